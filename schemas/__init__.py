@@ -1,0 +1,1 @@
+"""Every wire and file format of Trackside, defined once and versioned."""

@@ -1,0 +1,110 @@
+"""Frame batches: the interrogator's wavelength stream on the wire (`trackside.frames/1`).
+
+One Zenoh put carries one batch of consecutive frames of one sampling group (about
+10 ms of data).  All integers are little-endian.  Byte layout, version 1::
+
+    offset  size  type      field
+         0     4  bytes     magic b"TSFB"
+         4     2  uint16    version (1)
+         6     2  uint16    header_size: bytes before the values (multiple of 8)
+         8     8  uint64    first_sample_index: index of the first frame on the group clock
+        16     8  int64     t0_ns: time of the first frame, ns since the Unix epoch
+        24     8  float64   rate_hz: nominal frame rate of the group
+        32     4  uint32    frame_count (>= 1)
+        36     2  uint16    sensor_count (>= 1): columns, in the layout's order for the group
+        38     4  uint32    layout_id: CRC-32 of the canonical layout JSON the columns follow
+        42     1  uint8     site_len
+        43     1  uint8     group_len
+        44  site_len        site name, UTF-8
+         .  group_len       group name, UTF-8
+         .  pad to header_size with zero bytes
+    header_size  frame_count * sensor_count * 8   float64 wavelengths in nm, frame-major;
+                                                  NaN where the interrogator lost the peak
+
+The total size must equal ``header_size + 8 * frame_count * sensor_count`` exactly.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+
+import numpy as np
+
+MAGIC = b"TSFB"
+VERSION = 1
+_FIXED = struct.Struct("<4sHHQqdIHIBB")  # 44 bytes
+MAX_FRAMES = 1_000_000
+MAX_SENSORS = 4096
+
+
+class FrameFormatError(ValueError):
+    """A frame batch that does not follow `trackside.frames/1`."""
+
+
+@dataclass(frozen=True, eq=False)
+class FrameBatch:
+    site: str
+    group: str
+    first_sample_index: int
+    t0_ns: int
+    rate_hz: float
+    layout_id: int
+    wavelengths_nm: np.ndarray  # array of shape (frame_count, sensor_count), float64
+
+    @property
+    def frame_count(self) -> int:
+        return int(self.wavelengths_nm.shape[0])
+
+    @property
+    def sensor_count(self) -> int:
+        return int(self.wavelengths_nm.shape[1])
+
+    def frame_times_ns(self) -> np.ndarray:
+        """Nominal time of every frame, from t0 and the rate."""
+        return self.t0_ns + np.round(np.arange(self.frame_count) * (1e9 / self.rate_hz)).astype(np.int64)
+
+
+def encode(batch: FrameBatch) -> bytes:
+    values = np.ascontiguousarray(batch.wavelengths_nm, dtype="<f8")
+    if values.ndim != 2 or values.shape[0] < 1 or values.shape[1] < 1:
+        raise FrameFormatError(f"wavelengths must be a non-empty 2-D array, got shape {values.shape}")
+    site = batch.site.encode()
+    group = batch.group.encode()
+    if len(site) > 255 or len(group) > 255:
+        raise FrameFormatError("site and group names must be at most 255 bytes")
+    names = site + group
+    header_size = -(-(_FIXED.size + len(names)) // 8) * 8
+    head = _FIXED.pack(MAGIC, VERSION, header_size, batch.first_sample_index, batch.t0_ns,
+                       float(batch.rate_hz), values.shape[0], values.shape[1],
+                       batch.layout_id & 0xFFFFFFFF, len(site), len(group))
+    return head + names + bytes(header_size - _FIXED.size - len(names)) + values.tobytes()
+
+
+def decode(payload: bytes) -> FrameBatch:
+    """Parse one batch; raise :class:`FrameFormatError` saying what is wrong."""
+    if len(payload) < _FIXED.size:
+        raise FrameFormatError(f"batch of {len(payload)} bytes is shorter than the {_FIXED.size}-byte header")
+    (magic, version, header_size, first, t0_ns, rate, n_frames, n_sensors, layout_id,
+     site_len, group_len) = _FIXED.unpack_from(payload)
+    if magic != MAGIC:
+        raise FrameFormatError(f"bad magic {magic!r}, expected {MAGIC!r}")
+    if version != VERSION:
+        raise FrameFormatError(f"frame format version {version} is not supported (this build reads {VERSION})")
+    if not (0 < n_frames <= MAX_FRAMES) or not (0 < n_sensors <= MAX_SENSORS):
+        raise FrameFormatError(f"implausible batch shape {n_frames} frames x {n_sensors} sensors")
+    if not (np.isfinite(rate) and rate > 0):
+        raise FrameFormatError(f"rate_hz must be positive, got {rate}")
+    if header_size % 8 or header_size < _FIXED.size + site_len + group_len:
+        raise FrameFormatError(f"header_size {header_size} is inconsistent with the name lengths")
+    expected = header_size + 8 * n_frames * n_sensors
+    if len(payload) != expected:
+        raise FrameFormatError(f"batch is {len(payload)} bytes, header announces {expected}")
+    try:
+        site = payload[_FIXED.size:_FIXED.size + site_len].decode()
+        group = payload[_FIXED.size + site_len:_FIXED.size + site_len + group_len].decode()
+    except UnicodeDecodeError:
+        raise FrameFormatError("site or group name is not UTF-8") from None
+    values = np.frombuffer(payload, dtype="<f8", offset=header_size).reshape(n_frames, n_sensors)
+    return FrameBatch(site=site, group=group, first_sample_index=first, t0_ns=t0_ns, rate_hz=rate,
+                      layout_id=layout_id, wavelengths_nm=values)
