@@ -39,6 +39,19 @@ class _Model(BaseModel):
 
 
 # --------------------------------------------------------------------------- passages
+PASSAGE_START_SCHEMA = "trackside.passage_start/1"
+
+
+class PassageStarted(_Model):
+    """A train has entered the array: recorders open a file, detectors reset per-passage state."""
+
+    schema_: Literal["trackside.passage_start/1"] = Field(default=PASSAGE_START_SCHEMA, alias="schema")
+    passage_id: str
+    site: str
+    layout_id: int
+    t_start_s: float = Field(description="start of the passage including the pre-trigger margin")
+
+
 class AxleRecord(_Model):
     index: int = Field(ge=1, description="1 = leading axle in the direction of travel")
     t_s: float = Field(description="time the axle passes the middle of the instrumented section")

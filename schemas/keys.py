@@ -1,0 +1,68 @@
+"""Zenoh key expressions, built in one place (see docs/architecture.md for the plan).
+
+Grammar: ``trackside/<site>/<stage>/...``, lowercase, no leading slash, wildcards only on
+the subscribing side.  ``passage_key`` is the compact UTC start time of a passage.
+"""
+
+from __future__ import annotations
+
+import re
+from datetime import datetime, timezone
+
+ROOT = "trackside"
+_SITE = re.compile(r"^[a-z0-9][a-z0-9_-]*$")
+
+
+def _site(site: str) -> str:
+    if not _SITE.match(site):
+        raise ValueError(f"site name {site!r} must be lowercase letters, digits, '-' or '_'")
+    return site
+
+
+def raw(site: str, group: str) -> str:
+    return f"{ROOT}/{_site(site)}/raw/{group}"
+
+
+def passage_start(site: str, pkey: str) -> str:
+    return f"{ROOT}/{_site(site)}/passage/{pkey}/start"
+
+
+def passage(site: str, pkey: str) -> str:
+    return f"{ROOT}/{_site(site)}/passage/{pkey}"
+
+
+def wheel(site: str, pkey: str, axle: int, side: str) -> str:
+    return f"{ROOT}/{_site(site)}/wheel/{pkey}/{axle}/{side}"
+
+
+def verdict(site: str, pkey: str, axle: int, side: str) -> str:
+    return f"{ROOT}/{_site(site)}/verdict/{pkey}/{axle}/{side}"
+
+
+def alarm(site: str, pkey: str, axle: int, side: str) -> str:
+    return f"{ROOT}/{_site(site)}/alarm/{pkey}/{axle}/{side}"
+
+
+def recording(site: str, pkey: str) -> str:
+    return f"{ROOT}/{_site(site)}/recording/{pkey}"
+
+
+def truth(site: str, pkey: str) -> str:
+    return f"{ROOT}/{_site(site)}/truth/{pkey}"
+
+
+def all_sites(stage: str) -> str:
+    """Subscriber expression for one stage of every site, e.g. ``trackside/*/verdict/**``."""
+    return f"{ROOT}/*/{stage}/**"
+
+
+def passage_id(site: str, t_start_s: float) -> str:
+    """``<site>/<UTC ISO time, ms>`` of a passage that started at ``t_start_s`` (Unix s)."""
+    t = datetime.fromtimestamp(round(t_start_s, 3), tz=timezone.utc)
+    return f"{site}/{t.strftime('%Y-%m-%dT%H:%M:%S.')}{t.microsecond // 1000:03d}Z"
+
+
+def passage_key(pid: str) -> str:
+    """Compact key chunk for a passage id: ``20261213T081502120Z``."""
+    iso = pid.split("/", 1)[1]
+    return iso.replace("-", "").replace(":", "").replace(".", "")
