@@ -1,0 +1,182 @@
+"""MCAP files, one per passage: writing, crash recovery and reading back.
+
+A file is written as ``<name>.mcap.part`` and renamed to ``<name>.mcap`` only after
+``finish()`` wrote its summary, so an unfinished file is always recognisable.  At start-up
+:func:`recover_unfinished` re-writes the complete chunks of every ``.part`` file into a
+finished file and says in the log what was lost.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.records import Channel, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.well_known import MessageEncoding, SchemaEncoding
+from mcap.writer import CompressionType, Writer
+from pydantic import BaseModel
+
+from schemas import recording as rec
+
+logger = logging.getLogger(__name__)
+
+
+class RecordingError(Exception):
+    """A file that is not a readable Trackside recording; the message names file and problem."""
+
+
+class PassageRecorder:
+    """Writes one passage's MCAP file; registers schemas and channels on first use."""
+
+    def __init__(self, path: Path, metadata: dict[str, dict]):
+        self.final_path = Path(path)
+        self.part_path = self.final_path.with_name(self.final_path.name + ".part")
+        self.final_path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.part_path, "wb")
+        self._writer = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=1 << 20)
+        self._writer.start(profile=rec.RECORDING_PROFILE, library="trackside")
+        self._channels: dict[str, int] = {}
+        self._sequence = 0
+        self.finished = False
+        for name, data in metadata.items():
+            self._writer.add_metadata(name, {k: json.dumps(v) if not isinstance(v, str) else v
+                                             for k, v in data.items()})
+
+    def _channel(self, topic: str, encoding: str, schema_name: str | None, schema: dict | None) -> int:
+        if topic not in self._channels:
+            schema_id = 0
+            if schema_name is not None:
+                schema_id = self._writer.register_schema(
+                    name=schema_name, encoding=SchemaEncoding.JSONSchema,
+                    data=json.dumps(schema).encode())
+            self._channels[topic] = self._writer.register_channel(
+                topic=topic, message_encoding=encoding, schema_id=schema_id)
+        return self._channels[topic]
+
+    def _add(self, channel_id: int, log_time_ns: int, data: bytes) -> None:
+        self._sequence += 1
+        self._writer.add_message(channel_id=channel_id, log_time=log_time_ns,
+                                 publish_time=log_time_ns, sequence=self._sequence, data=data)
+
+    def add_raw(self, group: str, log_time_ns: int, batch_bytes: bytes) -> None:
+        cid = self._channel(rec.raw_topic(group), rec.RAW_ENCODING, None, None)
+        self._add(cid, log_time_ns, batch_bytes)
+
+    def add_model(self, topic: str, log_time_ns: int, model: BaseModel) -> None:
+        schema_name = getattr(model, "schema_", None) or type(model).__name__
+        cid = self._channel(topic, MessageEncoding.JSON, schema_name,
+                            type(model).model_json_schema(by_alias=True))
+        self._add(cid, log_time_ns, model.model_dump_json(by_alias=True).encode())
+
+    def add_json(self, topic: str, log_time_ns: int, schema_name: str, data: dict) -> None:
+        cid = self._channel(topic, MessageEncoding.JSON, schema_name,
+                            {"type": "object", "title": schema_name})
+        self._add(cid, log_time_ns, json.dumps(data).encode())
+
+    def finish(self) -> Path:
+        if not self.finished:
+            self._writer.finish()
+            self._file.flush()
+            os.fsync(self._file.fileno())
+            self._file.close()
+            os.replace(self.part_path, self.final_path)
+            self.finished = True
+        return self.final_path
+
+
+@dataclass
+class RecordedMessage:
+    topic: str
+    log_time_ns: int
+    data: bytes
+
+
+def read_messages(path: Path, topics: list[str] | None = None,
+                  start_ns: int | None = None, end_ns: int | None = None) -> Iterator[RecordedMessage]:
+    """Messages of a finished file in log-time order (``[start_ns, end_ns)`` when given)."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            for _schema, channel, message in reader.iter_messages(
+                    topics=topics, starting_at=start_ns, ending_before=end_ns, log_time_order=True):
+                yield RecordedMessage(channel.topic, message.log_time, message.data)
+    except FileNotFoundError:
+        raise RecordingError(f"{path}: no such file") from None
+    except (McapError, ValueError, EOFError, MemoryError) as err:
+        raise RecordingError(f"{path}: not a readable MCAP file ({type(err).__name__}: {err})") from None
+
+
+def read_metadata(path: Path) -> dict[str, dict]:
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            out = {}
+            for m in reader.iter_metadata():
+                out[m.name] = {k: _maybe_json(v) for k, v in m.metadata.items()}
+            return out
+    except FileNotFoundError:
+        raise RecordingError(f"{path}: no such file") from None
+    except (McapError, ValueError, EOFError, MemoryError) as err:
+        raise RecordingError(f"{path}: not a readable MCAP file ({type(err).__name__}: {err})") from None
+
+
+def _maybe_json(value: str):
+    try:
+        return json.loads(value)
+    except json.JSONDecodeError:
+        return value
+
+
+def recover_unfinished(directory: Path) -> list[Path]:
+    """Turn every ``*.mcap.part`` left by a crash into a finished ``*.mcap`` holding its
+    complete chunks; the log says how many messages were saved.  Returns the new files."""
+    recovered = []
+    for part in sorted(Path(directory).rglob("*.mcap.part")):
+        target = part.with_name(part.name[: -len(".part")])
+        schemas: dict[int, Schema] = {}
+        channels: dict[int, Channel] = {}
+        messages: list[Message] = []
+        metadata: list[Metadata] = []
+        error = None
+        with open(part, "rb") as f:
+            try:
+                for record in StreamReader(f, skip_magic=False).records:
+                    if isinstance(record, Schema):
+                        schemas[record.id] = record
+                    elif isinstance(record, Channel):
+                        channels[record.id] = record
+                    elif isinstance(record, Message):
+                        messages.append(record)
+                    elif isinstance(record, Metadata):
+                        metadata.append(record)
+            except (McapError, EOFError, ValueError, MemoryError) as err:
+                error = err
+        with open(target, "wb") as out:
+            writer = Writer(out, compression=CompressionType.ZSTD)
+            writer.start(profile=rec.RECORDING_PROFILE, library="trackside-recover")
+            for m in metadata:
+                writer.add_metadata(m.name, m.metadata)
+            schema_ids = {sid: writer.register_schema(s.name, s.encoding, s.data) for sid, s in schemas.items()}
+            channel_ids = {cid: writer.register_channel(c.topic, c.message_encoding,
+                                                        schema_ids.get(c.schema_id, 0), c.metadata)
+                           for cid, c in channels.items()}
+            for m in messages:
+                if m.channel_id in channel_ids:
+                    writer.add_message(channel_ids[m.channel_id], m.log_time, m.data, m.publish_time, m.sequence)
+            writer.add_metadata("trackside.recovered", {"from": part.name, "messages": str(len(messages)),
+                                                       "reason": str(error or "not finished")})
+            writer.finish()
+        part.unlink()
+        logger.warning("recovered unfinished recording %s: %d messages in complete chunks kept; "
+                       "the open chunk at the crash is lost (%s)", target, len(messages), error or "no footer")
+        recovered.append(target)
+    return recovered

@@ -1,0 +1,108 @@
+"""Zenoh sessions for every service, built in one place.
+
+Every config disables multicast scouting and gossip and names explicit TCP endpoints.
+Outside ``deploy/`` (real sites, real zenohd routers) endpoints must be on loopback:
+:func:`zenoh_config` refuses anything else unless ``allow_remote`` is set by a deployment
+config file.
+
+Topology on one machine: one hub session in router mode (``trackside up`` runs it, or
+``trackside hub``) listening on ``tcp/127.0.0.1:7447``; every service is a *client* of it.
+Zenoh >= 1.9 peers that only connect to a hub do not hear each other; clients behind a
+router do.
+
+Zenoh runs subscriber callbacks on its own threads; :class:`SampleQueue` is the only thing
+a callback touches: it copies the payload into a bounded queue and returns.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import re
+import threading
+from dataclasses import dataclass, field
+from typing import Literal
+
+import zenoh
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_HUB = "tcp/127.0.0.1:7447"
+_LOOPBACK = re.compile(r"^tcp/127\.0\.0\.1:(\d{1,5})$")
+
+Mode = Literal["client", "peer", "router"]
+
+
+def check_endpoint(endpoint: str, allow_remote: bool = False) -> str:
+    m = _LOOPBACK.match(endpoint)
+    if m and 0 < int(m.group(1)) < 65536:
+        return endpoint
+    if allow_remote and endpoint.startswith(("tcp/", "tls/", "quic/")):
+        return endpoint
+    raise ValueError(f"Zenoh endpoint {endpoint!r} must be tcp/127.0.0.1:PORT on this machine")
+
+
+def zenoh_config(mode: Mode = "client", listen: list[str] | None = None,
+                 connect: list[str] | None = None, allow_remote: bool = False) -> zenoh.Config:
+    listen = [check_endpoint(e, allow_remote) for e in (listen or [])]
+    connect = [check_endpoint(e, allow_remote) for e in (connect or [])]
+    if mode == "client" and not connect:
+        raise ValueError("a client session needs at least one endpoint to connect to")
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    # Always set listen explicitly: the default is every interface.
+    conf.insert_json5("listen/endpoints", json.dumps(listen))
+    conf.insert_json5("connect/endpoints", json.dumps(connect))
+    # A client keeps retrying its hub forever instead of giving up at start.
+    if mode == "client":
+        conf.insert_json5("connect/exit_on_failure", "false")
+        conf.insert_json5("connect/timeout_ms", "-1")
+    return conf
+
+
+def open_session(mode: Mode = "client", listen: list[str] | None = None,
+                 connect: list[str] | None = None) -> zenoh.Session:
+    conf = zenoh_config(mode, listen, connect)
+    logger.info("zenoh %s session: listen=%s connect=%s", mode, listen or [], connect or [])
+    return zenoh.open(conf)
+
+
+@dataclass
+class QueuedSample:
+    key: str
+    payload: bytes
+
+
+@dataclass
+class SampleQueue:
+    """Bounded hand-off from Zenoh's callback threads to the service's worker thread."""
+
+    maxsize: int = 10_000
+    dropped: int = 0
+    _q: queue.Queue = field(init=False)
+    _lock: threading.Lock = field(default_factory=threading.Lock, init=False)
+
+    def __post_init__(self) -> None:
+        self._q = queue.Queue(self.maxsize)
+
+    def callback(self, sample: zenoh.Sample) -> None:
+        try:
+            self._q.put_nowait(QueuedSample(str(sample.key_expr), sample.payload.to_bytes()))
+        except queue.Full:
+            with self._lock:
+                self.dropped += 1
+
+    def put(self, item: QueuedSample) -> None:
+        self._q.put(item)
+
+    def get(self, timeout: float) -> QueuedSample | None:
+        try:
+            return self._q.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+    def qsize(self) -> int:
+        return self._q.qsize()

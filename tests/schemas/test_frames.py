@@ -1,0 +1,62 @@
+import numpy as np
+import pytest
+
+from schemas import frames
+from schemas.frames import FrameBatch, FrameFormatError
+
+
+def _batch(n=50, k=42):
+    rng = np.random.default_rng(7)
+    values = 1527.0 + rng.normal(0, 1e-3, (n, k))
+    values[min(3, n - 1), min(5, k - 1)] = np.nan
+    return FrameBatch(site="demo-site", group="foot", first_sample_index=123_456, t0_ns=1_765_000_000_123_456_789,
+                      rate_hz=5000.0, layout_id=3180380020, wavelengths_nm=values)
+
+
+def test_round_trip_keeps_every_field_and_value_bit_exactly():
+    batch = _batch()
+    back = frames.decode(frames.encode(batch))
+    assert (back.site, back.group, back.first_sample_index, back.t0_ns, back.rate_hz, back.layout_id) == (
+        batch.site, batch.group, batch.first_sample_index, batch.t0_ns, batch.rate_hz, batch.layout_id)
+    assert back.wavelengths_nm.tobytes() == batch.wavelengths_nm.tobytes()  # NaN included
+
+
+def test_header_is_8_byte_aligned_and_size_is_exact():
+    payload = frames.encode(_batch(n=10, k=24))
+    header_size = int.from_bytes(payload[6:8], "little")
+    assert header_size % 8 == 0
+    assert len(payload) == header_size + 10 * 24 * 8
+
+
+@pytest.mark.parametrize("mutate, message", [
+    (lambda p: b"XXXX" + p[4:], "bad magic"),
+    (lambda p: p[:4] + (2).to_bytes(2, "little") + p[6:], "version 2 is not supported"),
+    (lambda p: p[:-8], "header announces"),
+    (lambda p: p + b"\0" * 8, "header announces"),
+    (lambda p: p[:20], "shorter than"),
+    (lambda p: p[:32] + (0).to_bytes(4, "little") + p[36:], "implausible batch shape"),
+    (lambda p: p[:32] + (10**9).to_bytes(4, "little") + p[36:], "implausible batch shape"),
+    (lambda p: p[:24] + np.float64(-5).tobytes() + p[32:], "rate_hz must be positive"),
+])
+def test_malformed_batches_are_refused_with_a_reason(mutate, message):
+    with pytest.raises(FrameFormatError, match=message):
+        frames.decode(mutate(frames.encode(_batch())))
+
+
+def test_random_bytes_never_raise_anything_but_frame_format_error():
+    rng = np.random.default_rng(1)
+    good = frames.encode(_batch(n=5, k=3))
+    for _ in range(2000):
+        n = int(rng.integers(0, 200))
+        payload = bytes(rng.integers(0, 256, n, dtype=np.uint8))
+        if rng.random() < 0.5:  # keep a valid-looking prefix so deeper checks are reached
+            payload = good[: int(rng.integers(0, len(good)))] + payload
+        try:
+            frames.decode(payload)
+        except FrameFormatError:
+            pass
+
+
+def test_frame_times_follow_the_rate():
+    t = _batch(n=5).frame_times_ns()
+    assert np.all(np.diff(t) == 200_000)

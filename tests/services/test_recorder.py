@@ -1,0 +1,54 @@
+import numpy as np
+import pytest
+
+from schemas import frames
+from schemas.frames import FrameBatch
+from schemas.messages import Alarm
+from services.recorder import (PassageRecorder, RecordingError, read_messages, read_metadata,
+                               recover_unfinished)
+
+
+def _raw(i):
+    values = np.round((1527.0 + np.random.default_rng(i).normal(0, 1e-3, (50, 42))) * 1e5) / 1e5
+    return frames.encode(FrameBatch("demo-site", "foot", 50 * i, 10_000_000 * i, 5000.0, 1, values))
+
+
+def test_a_finished_recording_reads_back_every_message_and_the_metadata(tmp_path):
+    path = tmp_path / "p.mcap"
+    r = PassageRecorder(path, {"trackside.software": {"version": "0.1.0"}})
+    for i in range(20):
+        r.add_raw("foot", 10_000_000 * i, _raw(i))
+    alarm = Alarm(alarm_id="s/t/1/left", passage_id="s/t", site="s", axle_index=1, side="left",
+                  tier="urgent", t_s=1.0, reason="flat 0.3 mm")
+    r.add_model("/alarm", 10**9, alarm)
+    assert not path.exists()  # only the .part exists until finished
+    r.finish()
+    msgs = list(read_messages(path))
+    assert [m.topic for m in msgs].count("/raw/foot") == 20
+    assert msgs[5].data == _raw(5)
+    assert Alarm.model_validate_json(msgs[-1].data) == alarm
+    assert read_metadata(path)["trackside.software"]["version"] == "0.1.0"
+
+
+def test_a_crashed_recording_is_recovered_at_start_up(tmp_path):
+    path = tmp_path / "crash.mcap"
+    r = PassageRecorder(path, {})
+    for i in range(400):  # several 1 MiB chunks
+        r.add_raw("foot", 10_000_000 * i, _raw(i))
+    r._file.flush()
+    r._file.close()  # the process died here: no summary, no footer
+    with pytest.raises(RecordingError):
+        list(read_messages(r.part_path))
+    [recovered] = recover_unfinished(tmp_path)
+    assert recovered == path
+    msgs = list(read_messages(path, topics=["/raw/foot"]))
+    assert 0 < len(msgs) <= 400
+    assert all(m.data == _raw(k) for k, m in enumerate(msgs))  # complete chunks, in order, intact
+    assert read_metadata(path)["trackside.recovered"]["from"] == "crash.mcap.part"
+
+
+def test_a_file_that_is_not_mcap_gives_a_clear_error(tmp_path):
+    bad = tmp_path / "notes.mcap"
+    bad.write_bytes(b"hello, this is not mcap" * 10)
+    with pytest.raises(RecordingError, match="notes.mcap: not a readable MCAP file"):
+        list(read_messages(bad))
