@@ -1,0 +1,120 @@
+"""Local-defect confirmation (thesis §5.2.5) and grouping of hits into defects.
+
+Noise crosses a Chauvenet limit on one grating at a time; a flat's impact loads the rail
+under the wheel and is felt by the neighbouring gratings at the same moment.  Scanning the
+anomaly masks of all gratings along time, every stretch where at least ``min_gratings``
+gratings are anomalous together is one anomaly dataset that confirms a hit.  A defect
+strikes the rail once per wheel revolution, so hits whose rolled distance differs by a
+whole number of circumferences are the same defect.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.ndimage
+
+
+@dataclass(frozen=True)
+class Hit:
+    """One confirmed impact on one wheel's rail.
+
+    Attributes
+    ----------
+    sample : int
+        Index (into the wheel's time axis) of the excitation time: the sample where the
+        anomalous gratings' summed squared standardised strain peaks.
+    start, stop : int
+        Sample range [start, stop) of the anomaly dataset.
+    gratings : tuple of int
+        Indices of the gratings with an anomaly in that range, ascending.
+    """
+
+    sample: int
+    start: int
+    stop: int
+    gratings: tuple[int, ...]
+
+
+def confirm_hits(masks: np.ndarray, standardised: np.ndarray, min_gratings: int,
+                 merge_gap: int) -> list[Hit]:
+    """Hits: stretches of time where at least ``min_gratings`` gratings are anomalous.
+
+    Parameters
+    ----------
+    masks : ndarray of bool, shape (n_gratings, n_samples)
+        Anomaly masks (exceedances with their neighbourhood) on one time axis.
+    standardised : ndarray, shape (n_gratings, n_samples)
+        (strain - predictive location) / predictive scale; NaN where not observed.
+    min_gratings : int
+        Gratings that must agree (thesis: 3).
+    merge_gap : int
+        Confirmed stretches closer than this many samples are one anomaly dataset
+        (the two pivot impacts of one flat).
+
+    Returns
+    -------
+    list of Hit, in time order.
+    """
+    masks = np.asarray(masks, dtype=bool)
+    if masks.ndim != 2 or masks.shape != np.shape(standardised):
+        raise ValueError(f"masks {masks.shape} and standardised {np.shape(standardised)} "
+                         "must both be (n_gratings, n_samples)")
+    confirmed = masks.sum(axis=0) >= min_gratings
+    if not confirmed.any():
+        return []
+    if merge_gap > 0:
+        # Closing joins stretches separated by fewer than merge_gap samples.
+        padded = np.pad(confirmed, merge_gap)
+        closed = scipy.ndimage.binary_closing(padded, structure=np.ones(merge_gap + 1, dtype=bool))
+        confirmed = closed[merge_gap:-merge_gap]
+    labels, count = scipy.ndimage.label(confirmed)
+    energy = np.where(masks, np.nan_to_num(standardised) ** 2, 0.0).sum(axis=0)
+    hits = []
+    for start_stop in scipy.ndimage.find_objects(labels):
+        span = start_stop[0]
+        gratings = tuple(int(g) for g in np.flatnonzero(masks[:, span].any(axis=1)))
+        sample = span.start + int(np.argmax(energy[span]))
+        hits.append(Hit(sample=sample, start=span.start, stop=span.stop, gratings=gratings))
+    return hits
+
+
+def group_by_revolution(rolled_m: np.ndarray, circumference_m: float, tolerance_m: float) -> list[list[int]]:
+    """Group hits whose rolled distances differ by whole circumferences.
+
+    Parameters
+    ----------
+    rolled_m : ndarray, shape (n_hits,)
+        Distance (m) the wheel has rolled at each hit, from any fixed origin.
+    circumference_m : float
+        Rolling circumference pi * D (m).
+    tolerance_m : float
+        Allowed deviation (m) from a whole number (>= 1) of circumferences; covers the
+        uncertainty of the diameter.
+
+    Returns
+    -------
+    list of list of int
+        Hit indices of each defect, defects ordered by their first hit, indices ascending.
+    """
+    rolled = np.asarray(rolled_m, dtype=float)
+    n = rolled.size
+    defect_of = list(range(n))
+
+    def root(i: int) -> int:
+        while defect_of[i] != i:
+            i = defect_of[i]
+        return i
+
+    for i in range(n):
+        for j in range(i + 1, n):
+            gap = abs(rolled[j] - rolled[i])
+            turns = round(gap / circumference_m)
+            if turns >= 1 and abs(gap - turns * circumference_m) <= tolerance_m:
+                a, b = sorted((root(i), root(j)))
+                defect_of[b] = a
+    groups: dict[int, list[int]] = {}
+    for i in range(n):
+        groups.setdefault(root(i), []).append(i)
+    return sorted(groups.values(), key=lambda g: min(rolled[k] for k in g))

@@ -1,0 +1,99 @@
+"""Normal-inverse-gamma posterior of one grating's normalised strain (thesis §5.2.2).
+
+The normalised strain y of a grating is modelled as N(mu, sigma^2) with both parameters
+unknown.  The joint posterior after data D is NIG(mu_n, k_n, alpha_n, beta_n):
+
+    sigma^2 ~ IG(alpha_n, beta_n),   mu | sigma^2 ~ N(mu_n, sigma^2 / k_n)
+
+and a new dataset of n samples (mean ybar, sum of squared deviations SS) updates it by the
+conjugate rules of thesis Eq. 5.12:
+
+    alpha' = alpha + n/2
+    beta'  = beta + SS/2 + k n (ybar - mu)^2 / (2 (k + n))
+    mu'    = (k mu + n ybar) / (k + n)
+    k'     = k + n
+
+Starting from the non-informative prior p(mu, sigma^2) ~ 1/sigma^2, which is the limit
+(mu=0, k=0, alpha=-1/2, beta=0), the first update gives the thesis's Eq. 5.14.  The
+posterior predictive of one new sample is Student-t with 2 alpha degrees of freedom,
+location mu and scale sqrt(beta (k + 1) / (alpha k)).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+NON_INFORMATIVE_ALPHA = -0.5
+
+
+class GratingPosterior(BaseModel):
+    """NIG posterior of one grating; immutable, JSON-serialisable."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    mu: float = Field(default=0.0, description="posterior mean of mu (microstrain)")
+    k: float = Field(default=0.0, ge=0, description="effective number of samples behind mu")
+    alpha: float = Field(default=NON_INFORMATIVE_ALPHA, ge=NON_INFORMATIVE_ALPHA,
+                         description="inverse-gamma shape of sigma^2")
+    beta: float = Field(default=0.0, ge=0, description="inverse-gamma scale of sigma^2 (microstrain^2)")
+
+    @property
+    def is_informative(self) -> bool:
+        """True once the predictive distribution is proper (alpha > 0, k > 0, beta > 0)."""
+        return self.alpha > 0 and self.k > 0 and self.beta > 0
+
+    def updated(self, samples: np.ndarray) -> GratingPosterior:
+        """Posterior after one more dataset.
+
+        Parameters
+        ----------
+        samples : ndarray, shape (n,)
+            Finite normalised strain samples (microstrain) of one dataset.
+        """
+        y = np.asarray(samples, dtype=float).ravel()
+        if y.size == 0:
+            return self
+        if not np.all(np.isfinite(y)):
+            raise ValueError("posterior update needs finite samples (drop NaN first)")
+        n = float(y.size)
+        ybar = float(np.mean(y))
+        squares = float(np.sum((y - ybar) ** 2))
+        k_new = self.k + n
+        return GratingPosterior(
+            mu=(self.k * self.mu + n * ybar) / k_new,
+            k=k_new,
+            alpha=self.alpha + n / 2.0,
+            beta=self.beta + squares / 2.0 + self.k * n * (ybar - self.mu) ** 2 / (2.0 * k_new),
+        )
+
+    def tempered(self, max_samples: float) -> GratingPosterior:
+        """Down-weight old data so that it counts as at most ``max_samples`` samples.
+
+        Raising the likelihood of the data behind the posterior to the power
+        a = max_samples / k keeps the NIG form: k and beta scale by a and alpha's data part
+        (alpha + 1/2) scales by a, mu is kept.  It lets the learned limits follow slow
+        changes at a site instead of freezing after the first weeks.
+        """
+        if self.k <= max_samples:
+            return self
+        weight = max_samples / self.k
+        return GratingPosterior(
+            mu=self.mu,
+            k=self.k * weight,
+            alpha=NON_INFORMATIVE_ALPHA + (self.alpha - NON_INFORMATIVE_ALPHA) * weight,
+            beta=self.beta * weight,
+        )
+
+    def predictive(self) -> tuple[float, float, float]:
+        """Posterior predictive Student-t of one new sample.
+
+        Returns
+        -------
+        (df, loc, scale) : tuple of float
+            Degrees of freedom, location (microstrain), scale (microstrain).
+        """
+        if not self.is_informative:
+            raise ValueError("posterior is not yet informative: update it with data first")
+        scale = np.sqrt(self.beta * (self.k + 1.0) / (self.alpha * self.k))
+        return 2.0 * self.alpha, self.mu, float(scale)

@@ -1,0 +1,149 @@
+"""Repeated Savitzky-Golay smoothing as one linear filter (thesis Eqs. 5.1-5.2).
+
+The thesis smooths each strain record m times with the 5-point quadratic Savitzky-Golay
+filter and subtracts the result.  m passes of one linear shift-invariant filter are the
+filter H(w)^m, so the whole cascade costs one FFT pair however large m is:
+
+    H(w) = (17 + 24 cos w - 6 cos 2w) / 35,      w in rad/sample.
+
+Near w = 0, H(w) = 1 - 3 w^4 / 35 + O(w^6), so H^m ~ exp(-3 m w^4 / 35): a smooth low-pass
+whose half-gain frequency is w_half = (35 ln 2 / (3 m))^(1/4).  The thesis's fixed m = 500
+at 5 kHz puts w_half at 285 Hz, i.e. it keeps only content above 285 Hz in the residual;
+a rounded flat hit of length L lasts L / v (13.6 ms for 38 mm at 10 km/h, content near
+70 Hz) and is mostly removed at low speed.  :func:`passes_for_wavelength` instead fixes the
+cut-off in *space*: the round-wheel response and the flat's hit are both shapes along the
+rail (influence line ~1 m, flat 15-50 mm) that a passing wheel turns into time at speed v,
+so a cut-off at f = v / lambda_c keeps the same part of both at every speed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.fft
+
+SG5_QUADRATIC_KERNEL = np.array([-3.0, 12.0, 17.0, 12.0, -3.0]) / 35.0
+"""5-point quadratic (and cubic) Savitzky-Golay smoothing weights (Savitzky and Golay 1964)."""
+
+_HALF_GAIN_CONSTANT = 35.0 * np.log(2.0) / 3.0
+
+
+def savgol_response(omega: np.ndarray) -> np.ndarray:
+    """Frequency response of one 5-point quadratic S-G pass.
+
+    Parameters
+    ----------
+    omega : ndarray
+        Angular frequency in rad/sample, any shape.
+
+    Returns
+    -------
+    ndarray
+        Real gain H(omega), same shape (the kernel is symmetric, so the phase is zero).
+    """
+    return (17.0 + 24.0 * np.cos(omega) - 6.0 * np.cos(2.0 * omega)) / 35.0
+
+
+def half_gain_frequency_hz(passes: int, rate_hz: float) -> float:
+    """Frequency (Hz) where H^passes falls to one half (quartic approximation of H)."""
+    if passes < 1:
+        raise ValueError(f"passes must be >= 1, got {passes}")
+    omega = (_HALF_GAIN_CONSTANT / passes) ** 0.25
+    return float(omega * rate_hz / (2.0 * np.pi))
+
+
+def passes_for_cutoff(cutoff_hz: float, rate_hz: float) -> int:
+    """Number of S-G passes m whose cascade H^m has its half gain at ``cutoff_hz``.
+
+    Inverts w_half = (35 ln 2 / (3 m))^(1/4); at least one pass.
+    """
+    if not cutoff_hz > 0 or not rate_hz > 0:
+        raise ValueError(f"cutoff_hz and rate_hz must be > 0, got {cutoff_hz}, {rate_hz}")
+    omega = 2.0 * np.pi * cutoff_hz / rate_hz
+    if omega >= np.pi:
+        raise ValueError(f"cut-off {cutoff_hz} Hz is above the Nyquist frequency of {rate_hz} Hz")
+    return max(1, int(round(_HALF_GAIN_CONSTANT / omega**4)))
+
+
+def passes_for_wavelength(speed_mps: float, rate_hz: float, cutoff_wavelength_m: float) -> int:
+    """S-G passes that put the half-gain at spatial wavelength ``cutoff_wavelength_m``.
+
+    A wheel at ``speed_mps`` turns a rail-position wavelength lambda into the frequency
+    v / lambda; this keeps the high-pass cut-off fixed along the rail.
+    """
+    if not speed_mps > 0:
+        raise ValueError(f"speed must be > 0 m/s, got {speed_mps}")
+    return passes_for_cutoff(speed_mps / cutoff_wavelength_m, rate_hz)
+
+
+def repeated_savgol_periodic(signal: np.ndarray, passes: int, axis: int = 0) -> np.ndarray:
+    """``passes`` circular 5-point quadratic S-G passes in one FFT pair.
+
+    Equals ``passes`` iterations of ``scipy.signal.savgol_filter(x, 5, 2, mode='wrap')``
+    along ``axis`` up to rounding.
+
+    Parameters
+    ----------
+    signal : ndarray
+        Real samples, any shape; filtered along ``axis`` (length n >= 5).
+    passes : int
+        Number of passes m >= 1.
+    axis : int
+        Time axis.
+
+    Returns
+    -------
+    ndarray
+        Smoothed samples, same shape as ``signal``.
+    """
+    if passes < 1:
+        raise ValueError(f"passes must be >= 1, got {passes}")
+    x = np.asarray(signal, dtype=float)
+    n = x.shape[axis]
+    if n < 5:
+        raise ValueError(f"need at least 5 samples along axis {axis}, got {n}")
+    omega = 2.0 * np.pi * np.arange(n // 2 + 1) / n
+    gain = np.power(savgol_response(omega), passes)
+    shape = [1] * x.ndim
+    shape[axis] = gain.size
+    spectrum = scipy.fft.rfft(x, axis=axis) * gain.reshape(shape)
+    return scipy.fft.irfft(spectrum, n=n, axis=axis)
+
+
+def repeated_savgol(signal: np.ndarray, passes: int, axis: int = 0) -> np.ndarray:
+    """``passes`` S-G passes of a non-periodic record, with mirrored ends.
+
+    The record is extended at both ends by an even reflection long enough to hold the
+    cascade's impulse response, filtered circularly, and cut back.  Away from the ends
+    (further than the impulse response) this equals iterated ``savgol_filter`` passes in
+    any edge mode; near the ends it is the smooth continuation a mirror gives, not the
+    polynomial edge fit of ``mode='interp'`` (which is not one linear filter).
+
+    Parameters
+    ----------
+    signal : ndarray
+        Real samples without NaN, any shape; filtered along ``axis``.
+    passes : int
+        Number of passes m >= 1.
+    axis : int
+        Time axis.
+
+    Returns
+    -------
+    ndarray
+        Smoothed samples, same shape as ``signal``.
+    """
+    x = np.asarray(signal, dtype=float)
+    n = x.shape[axis]
+    if n < 5:
+        raise ValueError(f"need at least 5 samples along axis {axis}, got {n}")
+    # H^m has half gain at w_half; its impulse response has decayed well inside 8 / w_half.
+    omega_half = (_HALF_GAIN_CONSTANT / max(passes, 1)) ** 0.25
+    pad = min(int(np.ceil(8.0 / omega_half)) + 2, n - 1)
+    total = scipy.fft.next_fast_len(n + 2 * pad, real=True)
+    pad_after = total - n - pad
+    widths = [(0, 0)] * x.ndim
+    widths[axis] = (pad, pad_after)
+    # Padding longer than the record repeats the mirror; 'symmetric' never fails for that.
+    padded = np.pad(x, widths, mode="symmetric")
+    smoothed = repeated_savgol_periodic(padded, passes, axis=axis)
+    return np.take(smoothed, np.arange(pad, pad + n), axis=axis)

@@ -1,0 +1,165 @@
+"""Unit tests of the flat detector's steps against hand-computable cases."""
+
+import numpy as np
+import pytest
+import scipy.signal
+import scipy.stats
+
+from pipeline.flat.chauvenet import anomaly_mask, chauvenet_limits
+from pipeline.flat.confirmation import confirm_hits, group_by_revolution
+from pipeline.flat.posterior import GratingPosterior
+from pipeline.flat.proximity import outlier_mask, similarity_matrix
+from pipeline.flat.smoothing import (half_gain_frequency_hz, passes_for_cutoff, passes_for_wavelength,
+                                     repeated_savgol, repeated_savgol_periodic, savgol_response)
+
+
+# --------------------------------------------------------------------------- smoothing
+def _iterated_savgol(x, passes, mode):
+    for _ in range(passes):
+        x = scipy.signal.savgol_filter(x, 5, 2, mode=mode, axis=0)
+    return x
+
+
+def test_composed_savgol_equals_iterated_wrap_passes():
+    x = np.random.default_rng(1).normal(size=(600, 3)).cumsum(axis=0)
+    expected = _iterated_savgol(x, 200, "wrap")
+    np.testing.assert_allclose(repeated_savgol_periodic(x, 200), expected, atol=1e-10, rtol=0)
+
+
+def test_mirrored_savgol_equals_iterated_passes_in_the_interior():
+    x = np.random.default_rng(2).normal(size=1500).cumsum()
+    expected = _iterated_savgol(x, 300, "interp")
+    got = repeated_savgol(x, 300)
+    np.testing.assert_allclose(got[150:-150], expected[150:-150], atol=1e-8, rtol=0)
+
+
+def test_one_pass_response_is_the_kernel_spectrum():
+    omega = np.linspace(0, np.pi, 7)
+    kernel = np.array([-3, 12, 17, 12, -3]) / 35
+    _, spectrum = scipy.signal.freqz(kernel, worN=omega)
+    # freqz centres the kernel at sample 0; shift by two samples to the symmetric centre.
+    np.testing.assert_allclose(savgol_response(omega), (spectrum * np.exp(2j * omega)).real, atol=1e-12)
+
+
+def test_thesis_500_passes_cut_at_285_hz_and_cutoff_inverts():
+    assert half_gain_frequency_hz(500, 5000.0) == pytest.approx(284, abs=2)
+    m = passes_for_cutoff(100.0, 5000.0)
+    assert half_gain_frequency_hz(m, 5000.0) == pytest.approx(100.0, rel=1e-3)
+    # measured half gain of the exact response, not the quartic approximation
+    omega = 2 * np.pi * 100.0 / 5000.0
+    assert savgol_response(omega) ** m == pytest.approx(0.5, abs=0.01)
+
+
+def test_spatial_cutoff_scales_passes_with_speed():
+    slow = passes_for_wavelength(10 / 3.6, 5000.0, 0.3)
+    fast = passes_for_wavelength(50 / 3.6, 5000.0, 0.3)
+    # w_half ~ m^(-1/4) and w_half ~ v, so m ~ v^-4
+    assert slow / fast == pytest.approx(5.0**4, rel=1e-3)
+
+
+# --------------------------------------------------------------------------- posterior
+def test_sequential_updates_equal_one_batch_update():
+    rng = np.random.default_rng(3)
+    parts = [rng.normal(2.0, 0.7, size=n) for n in (40, 7, 120)]
+    sequential = GratingPosterior()
+    for part in parts:
+        sequential = sequential.updated(part)
+    batch = GratingPosterior().updated(np.concatenate(parts))
+    for name in ("mu", "k", "alpha", "beta"):
+        assert getattr(sequential, name) == pytest.approx(getattr(batch, name), rel=1e-12)
+
+
+def test_first_update_is_the_closed_form_of_eq_5_14():
+    y = np.array([1.0, 2.0, 4.0, 5.0])
+    post = GratingPosterior().updated(y)
+    assert post.mu == 3.0 and post.k == 4
+    assert post.alpha == pytest.approx((4 - 1) / 2)
+    assert post.beta == pytest.approx(np.sum((y - 3.0) ** 2) / 2)  # (n-1) s^2 / 2 = 5
+    df, loc, scale = post.predictive()
+    # predictive of a new sample: t_{n-1}(ybar, s sqrt(1 + 1/n))
+    assert (df, loc) == (3.0, 3.0)
+    assert scale == pytest.approx(np.std(y, ddof=1) * np.sqrt(1 + 1 / 4))
+
+
+def test_tempering_keeps_mean_and_variance_and_caps_the_count():
+    post = GratingPosterior().updated(np.random.default_rng(4).normal(1.0, 2.0, size=5000))
+    capped = post.tempered(500)
+    assert capped.k == pytest.approx(500) and capped.mu == post.mu
+    # the data's variance estimate SS / n = beta / (alpha + 1/2) is kept exactly
+    assert capped.beta / (capped.alpha + 0.5) == pytest.approx(post.beta / (post.alpha + 0.5), rel=1e-12)
+    assert post.tempered(10_000) is post
+
+
+def test_uninformative_posterior_refuses_a_predictive():
+    with pytest.raises(ValueError, match="not yet informative"):
+        GratingPosterior().predictive()
+
+
+def test_nan_samples_are_refused():
+    with pytest.raises(ValueError, match="finite"):
+        GratingPosterior().updated(np.array([1.0, np.nan, 2.0]))
+
+
+# --------------------------------------------------------------------------- proximity
+def test_identical_pdfs_have_proximity_one_and_disjoint_zero():
+    pdfs = np.array([[0, 1, 2, 1, 0, 0, 0, 0], [0, 1, 2, 1, 0, 0, 0, 0], [0, 0, 0, 0, 0, 1, 2, 1]], float)
+    s = similarity_matrix(pdfs)
+    np.testing.assert_allclose(s, [[1, 1, 0], [1, 1, 0], [0, 0, 1]])
+    half = similarity_matrix(np.array([[1, 1, 0], [0, 1, 1]], float))
+    assert half[0, 1] == pytest.approx(1 / 3)  # overlap 1 of covered 3
+
+
+def test_wide_dataset_is_an_outlier():
+    rng = np.random.default_rng(5)
+    datasets = [rng.normal(0, 0.5, size=400) for _ in range(10)]
+    datasets[6] = rng.normal(0, 3.0, size=400)
+    mask = outlier_mask(datasets, min_fraction_of_median=0.5)
+    assert mask.tolist() == [i == 6 for i in range(10)]
+
+
+# --------------------------------------------------------------------------- Chauvenet
+def test_chauvenet_limits_are_student_t_quantiles():
+    post = GratingPosterior().updated(np.random.default_rng(6).normal(0.3, 0.6, size=50))
+    df, loc, scale = 49.0, post.mu, post.predictive()[2]
+    lower, upper = chauvenet_limits(post, 400)
+    assert lower == pytest.approx(scipy.stats.t.ppf(0.25 / 400, df, loc, scale), rel=1e-12)
+    assert upper == pytest.approx(scipy.stats.t.ppf(1 - 0.25 / 400, df, loc, scale), rel=1e-12)
+    assert upper - loc == pytest.approx(loc - lower, rel=1e-12)
+
+
+def test_anomalies_include_their_neighbourhood():
+    y = np.zeros(20)
+    y[[5, 15]] = [5.0, -5.0]
+    y[10] = np.nan
+    mask = anomaly_mask(y, -1.0, 1.0, neighbourhood=2)
+    assert np.flatnonzero(mask).tolist() == [3, 4, 5, 6, 7, 13, 14, 15, 16, 17]
+
+
+# --------------------------------------------------------------------------- confirmation
+def test_three_gratings_at_one_time_confirm_a_hit_one_grating_does_not():
+    masks = np.zeros((5, 100), dtype=bool)
+    masks[0, 20:26] = masks[1, 21:27] = masks[2, 22:25] = True    # 3 gratings together
+    masks[4, 70:75] = True                                       # a lone exceedance
+    standardised = np.zeros((5, 100))
+    standardised[1, 23] = 9.0
+    hits = confirm_hits(masks, standardised, min_gratings=3, merge_gap=0)
+    assert len(hits) == 1
+    assert hits[0].gratings == (0, 1, 2)
+    assert (hits[0].start, hits[0].stop, hits[0].sample) == (22, 25, 23)
+
+
+def test_close_confirmed_stretches_merge_into_one_dataset():
+    masks = np.zeros((3, 60), dtype=bool)
+    masks[:, 10:13] = True
+    masks[:, 16:19] = True
+    hits_apart = confirm_hits(masks, np.zeros((3, 60)), min_gratings=3, merge_gap=2)
+    hits_merged = confirm_hits(masks, np.zeros((3, 60)), min_gratings=3, merge_gap=4)
+    assert len(hits_apart) == 2 and len(hits_merged) == 1
+    assert (hits_merged[0].start, hits_merged[0].stop) == (10, 19)
+
+
+def test_hits_one_circumference_apart_are_one_defect():
+    circumference = np.pi * 0.92
+    rolled = np.array([0.10, 1.35, 0.10 + circumference + 0.04, 1.35 + circumference - 0.3])
+    groups = group_by_revolution(rolled, circumference, tolerance_m=0.15)
+    assert groups == [[0, 2], [1], [3]]
