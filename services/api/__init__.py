@@ -1,0 +1,1 @@
+"""The FastAPI service: alarms, per-train wheel reports, recordings, health."""

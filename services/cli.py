@@ -1,0 +1,266 @@
+"""The ``trackside`` command: the whole system (``up``), each service alone, and the
+offline tools (``analyze``, ``replay``)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from services.runtime import SOFTWARE_VERSION, die_with_parent, setup_logging, stop_on_signals
+from services.transport import DEFAULT_HUB
+
+DEFAULT_DATA_DIR = Path(os.environ.get("TRACKSIDE_DATA_DIR", "data"))
+DEFAULT_CONNECT = os.environ.get("TRACKSIDE_CONNECT", DEFAULT_HUB)
+
+
+def _layout(path: str | None):
+    from schemas.layout import default_layout, load_layout
+    return load_layout(path) if path else default_layout()
+
+
+def _train(path: str | None) -> dict | None:
+    return json.loads(Path(path).read_text()) if path else None
+
+
+def _add_bus(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help=f"Zenoh endpoint of the hub to connect to (default {DEFAULT_CONNECT}; env TRACKSIDE_CONNECT)")
+    p.add_argument("--layout", help="layout.json of the site (default: the packaged 66-FBG hybrid layout)")
+
+
+def _connect(args) -> list[str]:
+    return args.connect or [DEFAULT_CONNECT]
+
+
+# --------------------------------------------------------------------------- services
+def cmd_hub(args) -> int:
+    import zenoh
+
+    from services.transport import zenoh_config
+    log = setup_logging("hub")
+    stop = stop_on_signals()
+    session = zenoh.open(zenoh_config("router", listen=[args.listen]))
+    log.info("Zenoh hub (router) listening on %s", args.listen)
+    stop.wait()
+    session.close()
+    return 0
+
+
+def cmd_sim(args) -> int:
+    from interrogator_sim import ScenarioError, load_scenario, write_recording
+    log = setup_logging("sim")
+    layout = _layout(args.layout)
+    try:
+        scenario = load_scenario(Path(args.scenario) if args.scenario else _default_scenario())
+    except ScenarioError as err:
+        print(f"trackside sim: {err}", file=sys.stderr)
+        return 2
+    if args.out:
+        write_recording(scenario, layout, Path(args.out))
+        log.info("wrote recording folder %s", args.out)
+        return 0
+    from services.sim_service import SimService
+    stop = stop_on_signals()
+    SimService(scenario, layout, _connect(args), realtime=not args.as_fast_as_possible).run(stop)
+    return 0
+
+
+def _default_scenario() -> Path:
+    import interrogator_sim
+    return Path(interrogator_sim.__file__).with_name("scenarios") / "demo.json"
+
+
+def cmd_segment(args) -> int:
+    from services.segment import SegmentService
+    setup_logging("segment")
+    stop = stop_on_signals()
+    SegmentService(_layout(args.layout), _connect(args), train=_train(args.train)).run(stop)
+    return 0
+
+
+def cmd_detect(args) -> int:
+    from services.detect import DetectService
+    setup_logging("detect")
+    stop = stop_on_signals()
+    DetectService(_layout(args.layout), _connect(args), Path(args.data_dir),
+                  train=_train(args.train)).run(stop)
+    return 0
+
+
+def cmd_api(args) -> int:
+    import uvicorn
+
+    from services.api.app import create_app
+    setup_logging("api")
+    app = create_app(Path(args.data_dir) / "trackside.sqlite", connect=_connect(args))
+    uvicorn.run(app, host=args.host, port=args.port, log_level="warning")
+    return 0
+
+
+def cmd_up(args) -> int:
+    """Hub in this process, every service as a child process; Ctrl-C stops them all."""
+    import zenoh
+
+    from services.transport import zenoh_config
+    log = setup_logging("up")
+    stop = stop_on_signals()
+    hub = zenoh.open(zenoh_config("router", listen=[args.listen]))
+    base = [sys.executable, "-m", "services.cli"]
+    bus = ["--connect", args.listen] + (["--layout", args.layout] if args.layout else [])
+    data = ["--data-dir", str(args.data_dir)]
+    sim = ["--scenario", args.scenario] if args.scenario else []
+    commands = {
+        "api": base + ["api", *bus, *data, "--host", "127.0.0.1", "--port", str(args.port)],
+        "detect": base + ["detect", *bus, *data],
+        "segment": base + ["segment", *bus],
+        "sim": base + ["sim", *bus, *sim],
+    }
+    children: dict[str, subprocess.Popen] = {}
+    for name, cmd in commands.items():
+        children[name] = subprocess.Popen(cmd, preexec_fn=die_with_parent)
+    log.info("Trackside is up: API on http://127.0.0.1:%d (docs at /docs), hub %s, data in %s",
+             args.port, args.listen, args.data_dir)
+    exit_code = 0
+    while not stop.wait(0.5):
+        if "sim" in children and children["sim"].poll() == 0:
+            log.info("the simulator's scenario has ended; the other services keep running")
+            children.pop("sim")
+        dead = {n: c.returncode for n, c in children.items() if c.poll() is not None}
+        if dead:
+            log.error("service(s) exited unexpectedly: %s; stopping the others", dead)
+            exit_code = 1
+            break
+    _stop_children(children, log)
+    hub.close()
+    return exit_code
+
+
+def _stop_children(children: dict[str, subprocess.Popen], log, grace_s: float = 4.0) -> None:
+    # The simulator stops first so that the detector can finish the files it has open.
+    for name in ("sim", "segment", "detect", "api"):
+        c = children.get(name)
+        if c and c.poll() is None:
+            c.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + grace_s
+    for name, c in children.items():
+        try:
+            c.wait(timeout=max(0.05, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            log.warning("%s did not stop within %.0f s: killed", name, grace_s)
+            c.kill()
+            c.wait()
+
+
+# --------------------------------------------------------------------------- offline tools
+def cmd_analyze(args) -> int:
+    from schemas.messages import report_json
+    from services.offline import InputError, analyze_dir
+    setup_logging("analyze")
+    try:
+        report = analyze_dir(Path(args.recording_dir), SOFTWARE_VERSION)
+    except InputError as err:
+        print(f"trackside analyze: {err}", file=sys.stderr)
+        return 2
+    text = report_json(report)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+    else:
+        sys.stdout.write(text + "\n")
+    return 0
+
+
+def cmd_replay(args) -> int:
+    from services.recorder import RecordingError
+    from services.replay import replay_file
+    setup_logging("replay")
+    try:
+        diff = replay_file(Path(args.file), config_path=Path(args.config) if args.config else None,
+                           start_s=args.start, end_s=args.end)
+    except RecordingError as err:
+        print(f"trackside replay: {err}", file=sys.stderr)
+        return 2
+    sys.stdout.write(diff.render() + "\n")
+    return 0 if diff.identical or args.config else 1
+
+
+# --------------------------------------------------------------------------- parser
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="trackside", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"trackside {SOFTWARE_VERSION}")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("up", help="run the whole system on this machine (hub, simulator, segmentation, "
+                                  "detector, API on http://127.0.0.1:8000)")
+    p.add_argument("--listen", default=DEFAULT_HUB, help=f"hub endpoint (default {DEFAULT_HUB})")
+    p.add_argument("--port", type=int, default=8000, help="API port on 127.0.0.1 (default 8000)")
+    p.add_argument("--data-dir", type=Path, default=DEFAULT_DATA_DIR, help="recordings and store (default ./data)")
+    p.add_argument("--scenario", help="simulator scenario (default: the endless demo)")
+    p.add_argument("--layout", help="layout.json (default: packaged hybrid layout)")
+    p.set_defaults(func=cmd_up)
+
+    p = sub.add_parser("hub", help="a Zenoh router on loopback for services on this machine")
+    p.add_argument("--listen", default=DEFAULT_HUB)
+    p.set_defaults(func=cmd_hub)
+
+    p = sub.add_parser("sim", help="the simulated interrogator: stream a scenario over Zenoh, or write "
+                                   "it as an interchange folder with --out")
+    _add_bus(p)
+    p.add_argument("--scenario", help="scenario JSON (default: the endless demo)")
+    p.add_argument("--out", help="write an interchange recording folder (layout, CSVs, truth.json) instead")
+    p.add_argument("--as-fast-as-possible", action="store_true", help="do not pace in real time")
+    p.set_defaults(func=cmd_sim)
+
+    p = sub.add_parser("segment", help="trigger and segmentation service: passages, axles, wheel windows")
+    _add_bus(p)
+    p.add_argument("--train", help="trackside.train/1 JSON with facts about the trains")
+    p.set_defaults(func=cmd_segment)
+
+    p = sub.add_parser("detect", help="detector worker: flat and polygon verdicts, alarms, MCAP per passage")
+    _add_bus(p)
+    p.add_argument("--data-dir", type=Path, default=DEFAULT_DATA_DIR)
+    p.add_argument("--train", help="trackside.train/1 JSON")
+    p.set_defaults(func=cmd_detect)
+
+    p = sub.add_parser("api", help="REST API: alarms, per-train wheel reports, recordings")
+    _add_bus(p)
+    p.add_argument("--data-dir", type=Path, default=DEFAULT_DATA_DIR)
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.set_defaults(func=cmd_api)
+
+    p = sub.add_parser("analyze", help="analyse an interchange recording folder and print the report "
+                                       "(trackside.report/1)")
+    p.add_argument("recording_dir")
+    p.add_argument("--out", help="write the report here instead of standard output")
+    p.set_defaults(func=cmd_analyze)
+
+    p = sub.add_parser("replay", help="re-run segmentation and detectors on a passage's MCAP file and "
+                                      "compare with the recorded verdicts")
+    p.add_argument("file")
+    p.add_argument("--start", type=float, help="first second (Unix time) to replay")
+    p.add_argument("--end", type=float, help="last second (Unix time) to replay")
+    p.add_argument("--config", help="detector configuration JSON to replay under instead of the recorded one")
+    p.set_defaults(func=cmd_replay)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from schemas.layout import LayoutError
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except LayoutError as err:
+        print(f"trackside {args.command}: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,86 @@
+"""Audit replay: run segmentation and the detectors again on a passage's recorded raw
+frames, under the recorded (or a new) configuration, and diff the verdicts."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from pipeline.detect import DetectorConfig
+from schemas import frames
+from schemas import recording as rec
+from schemas.layout import LayoutError, parse_layout
+from schemas.messages import WheelVerdict
+from services.offline import run_pipeline
+from services.recorder import RecordingError, read_messages, read_metadata
+from services.runtime import SOFTWARE_VERSION
+
+_COMPARED = ("alarm", "flat", "polygon", "static_load_kN", "peak_dynamic_load_kN", "dynamic_ratio")
+
+
+@dataclass
+class ReplayDiff:
+    file: Path
+    recorded: dict[tuple[int, str], WheelVerdict]
+    replayed: dict[tuple[int, str], WheelVerdict]
+    differences: list[str] = field(default_factory=list)
+
+    @property
+    def identical(self) -> bool:
+        return not self.differences
+
+    def render(self) -> str:
+        head = (f"{self.file}: {len(self.recorded)} recorded verdicts, {len(self.replayed)} replayed")
+        if self.identical:
+            return head + "\nidentical: every wheel gets the same verdict"
+        return head + "\n" + "\n".join(self.differences)
+
+
+def _raw_blocks(path: Path, groups: list[str], start_ns: int | None, end_ns: int | None):
+    for m in read_messages(path, topics=[rec.raw_topic(g) for g in groups], start_ns=start_ns, end_ns=end_ns):
+        batch = frames.decode(m.data)
+        yield batch.group, batch.first_sample_index, batch.t0_ns / 1e9, batch.wavelengths_nm
+
+
+def replay_file(path: Path, config_path: Path | None = None, start_s: float | None = None,
+                end_s: float | None = None) -> ReplayDiff:
+    meta = read_metadata(path)
+    try:
+        layout = parse_layout(meta[rec.META_LAYOUT]["layout"], f"{path} (recorded layout)")
+        recorded_config = DetectorConfig.model_validate(meta[rec.META_CONFIG]["config"])
+        train = meta[rec.META_CONFIG].get("train") or None
+    except KeyError as err:
+        raise RecordingError(f"{path}: missing metadata {err} (not a trackside.recording/1 file?)") from None
+    except (LayoutError, ValueError) as err:
+        raise RecordingError(f"{path}: recorded configuration unreadable: {err}") from None
+    config = recorded_config
+    if config_path is not None:
+        try:
+            config = DetectorConfig.model_validate(json.loads(Path(config_path).read_text()))
+        except (OSError, ValueError) as err:
+            raise RecordingError(f"{config_path}: not a detector configuration: {err}") from None
+    start_ns = int(start_s * 1e9) if start_s is not None else None
+    end_ns = int(end_s * 1e9) if end_s is not None else None
+    recorded = {}
+    for m in read_messages(path, topics=[rec.TOPIC_VERDICT]):
+        v = WheelVerdict.model_validate_json(m.data)
+        recorded[(v.axle_index, v.side)] = v
+    result = run_pipeline(layout, _raw_blocks(path, [g.name for g in layout.groups], start_ns, end_ns),
+                          config, SOFTWARE_VERSION, train=train)
+    replayed = {(v.axle_index, v.side): v for v in result.verdicts}
+    diff = ReplayDiff(Path(path), recorded, replayed)
+    for key in sorted(set(recorded) | set(replayed)):
+        a, b = recorded.get(key), replayed.get(key)
+        where = f"axle {key[0]} {key[1]}"
+        if a is None:
+            diff.differences.append(f"{where}: not in the recording, replay says {b.alarm}")
+        elif b is None:
+            diff.differences.append(f"{where}: recorded {a.alarm}, replay found no such wheel")
+        else:
+            for name in _COMPARED:
+                va, vb = getattr(a, name), getattr(b, name)
+                if va != vb:
+                    fmt = (lambda v: v.model_dump_json()) if hasattr(va, "model_dump_json") else repr
+                    diff.differences.append(f"{where}: {name} recorded {fmt(va)} -> replayed {fmt(vb)}")
+    return diff

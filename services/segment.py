@@ -1,0 +1,94 @@
+"""Segmentation service: raw frame batches in, passages and per-wheel windows out."""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+import zenoh
+
+from pipeline.segmentation import Segmenter
+from schemas import frames, keys
+from schemas.layout import Layout
+from schemas.messages import PassageRecord, PassageStarted, WheelWindow, dumps
+from services.runtime import Counters, ThrottledLog
+from services.transport import SampleQueue, open_session
+
+logger = logging.getLogger(__name__)
+
+
+class SegmentService:
+    def __init__(self, layout: Layout, connect: list[str], train: dict | None = None):
+        self.layout = layout
+        self.layout_id = layout.layout_id()
+        self.segmenter = Segmenter(layout, train=train)
+        self.counters = Counters()
+        self.throttled = ThrottledLog(logger)
+        self.queue = SampleQueue(maxsize=20_000)
+        self.session = open_session("client", connect=connect)
+        self.sub = self.session.declare_subscriber(keys.raw(layout.site, "*"), self.queue.callback)
+        self.expected_columns = {g.name: len(layout.sensors_in(g.name)) for g in layout.groups}
+
+    def _validate(self, batch: frames.FrameBatch) -> str | None:
+        if batch.site != self.layout.site:
+            return f"batch from site {batch.site!r}, this service serves {self.layout.site!r}"
+        if batch.layout_id != self.layout_id:
+            return f"batch made for layout {batch.layout_id}, this service runs layout {self.layout_id}"
+        if batch.group not in self.expected_columns:
+            return f"unknown group {batch.group!r}"
+        if batch.sensor_count != self.expected_columns[batch.group]:
+            return (f"group {batch.group!r} batch has {batch.sensor_count} sensors, "
+                    f"layout has {self.expected_columns[batch.group]}")
+        return None
+
+    def handle(self, payload: bytes) -> None:
+        try:
+            batch = frames.decode(payload)
+        except frames.FrameFormatError as err:
+            self.counters.add("malformed_batches")
+            self.throttled.warn("malformed frame batch", str(err))
+            return
+        problem = self._validate(batch)
+        if problem:
+            self.counters.add("refused_batches")
+            self.throttled.warn("refused frame batch", problem)
+            return
+        self.counters.add(f"frames_{batch.group}", batch.frame_count)
+        try:
+            events = self.segmenter.feed(batch.group, batch.first_sample_index, batch.t0_ns / 1e9,
+                                         batch.wavelengths_nm)
+        except ValueError as err:
+            self.counters.add("refused_batches")
+            self.throttled.warn("segmenter refused batch", str(err))
+            return
+        self.publish(events)
+
+    def publish(self, events: list) -> None:
+        site = self.layout.site
+        for ev in events:
+            if isinstance(ev, PassageStarted):
+                self.session.put(keys.passage_start(site, keys.passage_key(ev.passage_id)), dumps(ev))
+                logger.info("passage %s started", ev.passage_id)
+            elif isinstance(ev, WheelWindow):
+                h = ev.header
+                self.session.put(keys.wheel(site, keys.passage_key(h.passage_id), h.axle_index, h.side),
+                                 ev.encode())
+                self.counters.add("windows")
+            elif isinstance(ev, PassageRecord):
+                self.session.put(keys.passage(site, keys.passage_key(ev.passage_id)), dumps(ev))
+                self.counters.add("passages")
+                logger.info("passage %s ended: %d axles, direction %s%s", ev.passage_id, ev.axle_count,
+                            ev.direction, f", degraded: {ev.degraded}" if ev.degraded else "")
+
+    def run(self, stop: threading.Event) -> None:
+        logger.info("segmenting site %s (layout %d) ", self.layout.site, self.layout_id)
+        while not stop.is_set():
+            item = self.queue.get(timeout=0.2)
+            if item is not None:
+                self.handle(item.payload)
+        self.publish(self.segmenter.flush())
+        self.close()
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.session.close()

@@ -1,0 +1,68 @@
+"""The simulated interrogator on the bus: paces the simulator in real time and publishes
+frame batches (about 10 ms each) and each train's ground truth after it has left."""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+
+from interrogator_sim import Simulator
+from interrogator_sim.stream import SimBlock
+from schemas import frames, keys
+from schemas.layout import Layout
+from schemas.truth import PassageTruth
+from services.transport import open_session
+
+logger = logging.getLogger(__name__)
+
+
+class SimService:
+    def __init__(self, scenario, layout: Layout, connect: list[str], realtime: bool = True,
+                 block_s: float = 0.01):
+        self.sim = Simulator(scenario, layout)
+        self.layout = layout
+        self.layout_id = layout.layout_id()
+        self.realtime = realtime
+        self.block_s = block_s
+        self.session = open_session("client", connect=connect)
+        self.publishers = {g.name: self.session.declare_publisher(keys.raw(layout.site, g.name))
+                           for g in layout.groups}
+        self.batches_sent = 0
+
+    def run(self, stop: threading.Event) -> None:
+        # Wall-clock origin of the simulator clock: frames carry absolute Unix times.
+        start_ns = time.time_ns()
+        mono0 = time.monotonic()
+        logger.info("simulator streaming site %s (%s)", self.layout.site,
+                    "paced in real time" if self.realtime else "as fast as possible")
+        for item in self.sim.stream(block_s=self.block_s):
+            if stop.is_set():
+                break
+            if isinstance(item, SimBlock):
+                rate = self.layout.group(item.group).rate_hz
+                if self.realtime:
+                    due = mono0 + item.t0_s + item.wavelengths_nm.shape[0] / rate
+                    delay = due - time.monotonic()
+                    if delay > 0 and stop.wait(delay):
+                        break
+                batch = frames.FrameBatch(
+                    site=self.layout.site, group=item.group, first_sample_index=item.first_sample_index,
+                    t0_ns=start_ns + round(item.t0_s * 1e9), rate_hz=rate, layout_id=self.layout_id,
+                    wavelengths_nm=item.wavelengths_nm)
+                self.publishers[item.group].put(frames.encode(batch))
+                self.batches_sent += 1
+            elif isinstance(item, PassageTruth):
+                offset_s = start_ns / 1e9
+                pid = keys.passage_id(self.layout.site, offset_s + item.t_first_axle_s)
+                self.session.put(keys.truth(self.layout.site, keys.passage_key(pid)), json.dumps(
+                    {"clock_offset_s": offset_s, "truth": item.model_dump(by_alias=True, mode="json")}))
+                logger.info("train %d (%s, %d axles) has left the array", item.train_index,
+                            item.consist, len(item.axles))
+        self.close()
+
+    def close(self) -> None:
+        for p in self.publishers.values():
+            p.undeclare()
+        self.session.close()
