@@ -160,7 +160,8 @@ def _stop_children(children: dict[str, subprocess.Popen], log, grace_s: float = 
 # --------------------------------------------------------------------------- offline tools
 def cmd_analyze(args) -> int:
     from schemas.messages import report_json
-    from services.offline import InputError, analyze_dir
+    from services.interchange import InputError
+    from services.offline import analyze_dir
     setup_logging("analyze")
     try:
         report = analyze_dir(Path(args.recording_dir), SOFTWARE_VERSION)
