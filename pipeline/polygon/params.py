@@ -1,0 +1,78 @@
+"""Tunables of the polygon detector; recorded with every verdict."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from pipeline.polygon.calibration import LevelCalibration, builtin_calibration
+
+
+class PolygonParams(BaseModel):
+    """Every number the polygon detector decides with (thesis section 5.3, notes section 4)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    max_order: int = Field(40, ge=1, le=200, description="highest polygon order evaluated; orders 1..max_order")
+    min_cycles_in_window: float = Field(
+        2.0, gt=0, description="an order is judged only if the analysis window holds at least this many "
+        "periods of its band's lower edge; lower orders cannot be told from the quasi-static pulse")
+    max_band_fraction_of_rate: float = Field(
+        0.4, gt=0, le=0.5, description="an order is judged on a group only if its band's upper edge is below "
+        "this fraction of the group's sample rate (1 kHz web data cannot reach high orders at speed)")
+    half_window_m: float = Field(
+        1.25, gt=0.2, le=5.0, description="analysis window: this much travel either side of the wheel being "
+        "over the grating, m; 1.25 m (half the bogie wheelbase) keeps the neighbouring axle's peak out")
+    edge_taper_fraction: float = Field(
+        0.0, ge=0, le=0.5, description="fraction of the window at each end that is cosine-tapered before the "
+        "DFT (0 = rectangular, as in the thesis); the PI is corrected for the taper's power loss")
+    dft_pad: int = Field(8, ge=1, le=64, description="zero-padding factor of the DFT; an order band is narrower "
+                         "than one bin of the unpadded window")
+    rail_base_bay_m: tuple[float, float] | None = Field(
+        None, description="sleeper bay [start, end] m whose foot gratings form the rail-base layout "
+        "(thesis SBL1..5); None = the bay that holds the web rosettes")
+    nominal_diameter_m: float = Field(0.92, gt=0.3, lt=1.6, description="wheel diameter used when neither "
+                                      "the window, train.json nor the consist default gives one, m")
+    consist_default_diameter_m: float | None = Field(
+        None, gt=0.3, lt=1.6, description="the site's usual fleet wheel diameter, m (diameter_source "
+        "'consist_default'); None = not configured")
+    max_lost_fraction: float = Field(0.02, ge=0, le=1, description="a grating whose window lost more than this "
+                                     "fraction of peaks is not used for that wheel")
+    max_lost_run_s: float = Field(0.004, ge=0, description="a grating whose window has a run of lost peaks "
+                                  "longer than this, s, is not used for that wheel (shorter runs are "
+                                  "bridged by linear interpolation)")
+    min_template_wheels: int = Field(4, ge=2, description="fewest wheels on one rail for a round-wheel "
+                                     "template of a grating")
+    min_reference_wheels: int = Field(8, ge=3, description="fewest wheels of the same train for a per-order "
+                                      "reference of a grating when the site has no baseline for it")
+    min_log_spread: float = Field(0.05, gt=0, description="floor of the robust spread (1.4826 MAD) of "
+                                  "log10 PI of healthy wheels, decades; keeps z finite on quiet channels")
+    z_threshold: float = Field(4.0, gt=0, description="a (grating, order) is flagged when log10 PI exceeds "
+                               "the healthy reference by this many robust spreads ...")
+    ratio_threshold: float = Field(1.8, gt=1, description="... and PI is at least this multiple of the "
+                                   "healthy median PI")
+    order_tolerance: int = Field(1, ge=0, le=3, description="flags within +-this many orders of h count for "
+                                 "h (the rail-base strain splits order h into h-1 and h+1 sidebands)")
+    min_agreeing: dict[str, int] = Field(
+        default_factory=lambda: {"rail_base": 2, "vertical": 2, "rosette": 1},
+        description="per layout, how many of its channels must flag the same order (+-order_tolerance) "
+        "for a detection")
+    min_order_judged: int = Field(3, ge=1, description="a wheel is 'judged' only if every order from this "
+                                  "one to max_order could be judged on some layout")
+    site_memory_wheels: int = Field(256, ge=1, description="weight cap of the site baseline, in wheels: older "
+                                    "trains fade out as new ones arrive")
+    speed_bin_ratio: float = Field(1.25, gt=1.01, description="site baselines are kept per speed bin; bin "
+                                   "edges are powers of this ratio (km/h)")
+    calibration: LevelCalibration = Field(default_factory=builtin_calibration,
+                                          description="PI excess per micrometre RMS roughness vs speed and "
+                                          "order, per channel class (level_db)")
+
+    @model_validator(mode="after")
+    def _check(self) -> PolygonParams:
+        if self.rail_base_bay_m is not None and self.rail_base_bay_m[1] <= self.rail_base_bay_m[0]:
+            raise ValueError("rail_base_bay_m: end must be greater than start")
+        unknown = set(self.min_agreeing) - {"rail_base", "vertical", "rosette"}
+        if unknown:
+            raise ValueError(f"min_agreeing: unknown layout {sorted(unknown)[0]!r}")
+        if self.min_order_judged > self.max_order:
+            raise ValueError("min_order_judged must not exceed max_order")
+        return self
