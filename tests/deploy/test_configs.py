@@ -1,0 +1,33 @@
+"""Deployment files parse as Zenoh configs and never turn on multicast scouting or gossip."""
+
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from services.transport import check_endpoint, zenoh_config
+
+DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
+
+
+@pytest.mark.parametrize("path", sorted((DEPLOY / "zenoh").glob("*.json5")), ids=lambda p: p.name)
+def test_router_configs_parse_with_multicast_and_gossip_off(path):
+    conf = zenoh.Config.from_file(str(path))
+    assert conf.get_json("mode") == '"router"'
+    assert conf.get_json("scouting/multicast/enabled") == "false"
+    assert conf.get_json("scouting/gossip/enabled") == "false"
+    assert conf.get_json("access_control/enabled") == "true"
+
+
+@pytest.mark.parametrize("endpoint", ["tcp/0.0.0.0:7447", "tcp/[::]:7447", "tcp/10.0.0.5:7447",
+                                      "udp/127.0.0.1:7447", "tcp/127.0.0.1:99999", "tcp/localhost:7447"])
+def test_services_refuse_endpoints_off_loopback(endpoint):
+    with pytest.raises(ValueError, match="127.0.0.1"):
+        check_endpoint(endpoint)
+
+
+def test_service_configs_name_explicit_loopback_endpoints_only():
+    conf = zenoh_config("client", connect=["tcp/127.0.0.1:7447"])
+    assert conf.get_json("scouting/multicast/enabled") == "false"
+    assert conf.get_json("scouting/gossip/enabled") == "false"
+    assert conf.get_json("listen/endpoints") == "[]"
