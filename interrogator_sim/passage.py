@@ -1,0 +1,192 @@
+"""One train's passage over the array: kinematics, wheel forces, flat hits and truth."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from interrogator_sim.kinematics import Motion
+from interrogator_sim.scenario import PhysicsSpec, TrainSpec, flat_length_mm
+from interrogator_sim.wheel_rail import (ImpactForce, PolygonForceModel, flat_impact,
+                                         polygon_amplitude_um)
+from schemas.truth import AxleTruth, FlatHit, FlatTruth, PassageTruth, PolygonTruth, WheelTruth
+
+APPROACH_M = 6.5  # a wheel this far outside the array no longer strains it
+HIT_REACH_M = 3.0  # flat hits farther than this outside the array are not simulated
+MIN_IMPACT_SPEED_MPS = 1.0  # below this a flat rolls over quasi-statically, no impact
+TRUTH_DELAY_S = 1.0
+SIDES = ("left", "right")
+POLYGON_DEFECT_DB = 15.0  # a polygon order at or above this level makes the wheel defective
+
+
+@dataclass(frozen=True)
+class ArrayGeometry:
+    """Where the array is: extent of all gratings and the middle of the foot gratings, m."""
+
+    x_lo_m: float
+    x_hi_m: float
+    x_mid_m: float
+    sleepers_x_m: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class TrackDynamics:
+    """Rail impulse responses at the bay offsets of ``offsets_m`` (m/(N s))."""
+
+    offsets_m: tuple[float, ...]
+    impulses: np.ndarray  # shape (n_offsets, n_steps)
+    pitch_m: float
+
+    def at(self, x_m: float, sleepers_x_m: tuple[float, ...]) -> np.ndarray:
+        """Impulse response for a load at ``x_m`` (nearest tabulated bay offset)."""
+        offset = (x_m - sleepers_x_m[0]) % self.pitch_m
+        folded = min(offset, self.pitch_m - offset)
+        return self.impulses[int(np.argmin(np.abs(np.asarray(self.offsets_m) - folded)))]
+
+
+@dataclass(frozen=True)
+class FlatEvent:
+    """A flat hit: force deviation on one wheel and a share of it on the other wheel."""
+
+    axle: int
+    side: int
+    force: ImpactForce
+
+
+class TrainPassage:
+    """A scheduled train.
+
+    Parameters
+    ----------
+    spec : TrainSpec
+    index : int
+        Index of the train in the scenario.
+    t_enter_s : float
+        Time the leading axle is APPROACH_M before the array, s.
+    geometry : ArrayGeometry
+    side_rail : dict
+        ``{"left": rail_index, "right": rail_index}`` for this direction (0 north, 1 south).
+    physics : PhysicsSpec
+    dynamics : TrackDynamics
+    """
+
+    def __init__(self, spec: TrainSpec, index: int, t_enter_s: float, geometry: ArrayGeometry,
+                 side_rail: dict[str, int], physics: PhysicsSpec, dynamics: TrackDynamics):
+        self.spec, self.index, self.t_enter_s = spec, index, t_enter_s
+        self.geometry = geometry
+        consist = spec.consist_data()
+        self.consist = consist
+        self.offsets_m = consist.axle_offsets_m()
+        n_axles = len(self.offsets_m)
+        self.loads_kn = np.repeat(consist.wheel_loads_kN()[:, None], 2, axis=1)
+        self.radius_m = consist.wheel_diameter_m / 2
+        self.unsprung_kg = physics.unsprung_mass_kg or consist.unsprung_mass_kg
+        self.sign = 1.0 if spec.direction == "+x" else -1.0
+        self.rail_of_side = np.array([side_rail["left"], side_rail["right"]])
+        profile = spec.speed_profile or [(0.0, spec.speed_kmh)]
+        self.motion = Motion(list(profile))
+        self.x_entry_m = (geometry.x_lo_m - APPROACH_M if self.sign > 0
+                          else geometry.x_hi_m + APPROACH_M)
+        span = geometry.x_hi_m - geometry.x_lo_m
+        last = self.offsets_m[-1]
+        self.t_leave_s = t_enter_s + float(self.motion.time_at_distance(APPROACH_M + span + last))
+        self.t_exit_s = t_enter_s + float(self.motion.time_at_distance(2 * APPROACH_M + span + last))
+        self.t_truth_s = self.t_leave_s + TRUTH_DELAY_S
+        self.s_mid_m = self.sign * (geometry.x_mid_m - self.x_entry_m) + self.offsets_m
+
+        wheels = {(a, s): spec.wheels.get(f"{a + 1}/{SIDES[s]}")
+                  for a in range(n_axles) for s in range(2)}
+        self.polygons = {k: w.polygon for k, w in wheels.items() if w is not None and w.polygon}
+        self._polygon_models = {}
+        mean_impulse = dynamics.impulses.mean(0)
+        for (a, s) in self.polygons:
+            self._polygon_models[(a, s)] = PolygonForceModel(mean_impulse, self.unsprung_kg,
+                                                             self.loads_kn[a, s] * 1e3)
+        self.events: list[FlatEvent] = []
+        self.truth = self._build_truth(wheels, physics, dynamics)
+
+    # -- kinematics ------------------------------------------------------------------------
+    def distance_m(self, t_s: np.ndarray) -> np.ndarray:
+        return self.motion.distance_m(np.asarray(t_s) - self.t_enter_s)
+
+    def axle_x_m(self, t_s: np.ndarray) -> np.ndarray:
+        """Axle positions, m, shape (n_axles,) + t_s.shape."""
+        s = self.distance_m(t_s)
+        return self.x_entry_m + self.sign * (s[None] - self.offsets_m.reshape(-1, *[1] * s.ndim))
+
+    def wheel_force_kn(self, t_s: np.ndarray, distance_m: np.ndarray) -> np.ndarray:
+        """Static load plus polygon force, kN, shape (n_axles, 2, n_t)."""
+        force = np.repeat(self.loads_kn[:, :, None], len(t_s), axis=2)
+        if not self.polygons:
+            return force
+        speed = self.motion.speed_mps(t_s - self.t_enter_s)
+        for (a, s), orders in self.polygons.items():
+            theta = (distance_m - self.s_mid_m[a]) / self.radius_m
+            model = self._polygon_models[(a, s)]
+            for p in orders:
+                h = model.force_per_m(p.order * speed / (2 * np.pi * self.radius_m))
+                amp_m = polygon_amplitude_um(p.level_db) * 1e-6
+                phase = p.order * theta + math.radians(p.phase_deg)
+                force[a, s] += amp_m * (h * np.exp(1j * phase)).real * 1e-3
+        return force
+
+    # -- truth and flat hits -----------------------------------------------------------------
+    def _build_truth(self, wheels, physics: PhysicsSpec, dynamics: TrackDynamics) -> PassageTruth:
+        circumference = 2 * np.pi * self.radius_m
+        t_mid = self.t_enter_s + self.motion.time_at_distance(self.s_mid_m)
+        v_mid = self.motion.speed_mps(t_mid - self.t_enter_s)
+        rail_names = ("north", "south")
+        axles = []
+        for a in range(len(self.offsets_m)):
+            wheel_truths = []
+            for s in range(2):
+                spec = wheels[(a, s)]
+                flats = []
+                for flat in (spec.flats if spec else []):
+                    flats.append(self._flat_truth(a, s, flat, circumference, physics, dynamics))
+                polygon = [PolygonTruth(order=p.order, level_db=p.level_db, phase_deg=p.phase_deg)
+                           for p in (spec.polygon if spec else [])]
+                defective = bool(flats) or any(p.level_db >= POLYGON_DEFECT_DB for p in polygon)
+                wheel_truths.append(WheelTruth(
+                    side=SIDES[s], rail=rail_names[self.rail_of_side[s]],
+                    static_load_kN=float(self.loads_kn[a, s]), diameter_m=2 * self.radius_m,
+                    flats=flats, polygon=polygon, defective=defective))
+            axles.append(AxleTruth(index=a + 1, t_s=float(t_mid[a]),
+                                   speed_kmh=float(v_mid[a] * 3.6), wheels=wheel_truths))
+        return PassageTruth(train_index=self.index, consist=self.spec.consist,
+                            train_id=self.spec.train_id, direction=self.spec.direction,
+                            t_first_axle_s=float(t_mid[0]), t_last_axle_s=float(t_mid[-1]),
+                            axles=axles)
+
+    def _flat_truth(self, a: int, s: int, flat, circumference: float, physics: PhysicsSpec,
+                    dynamics: TrackDynamics) -> FlatTruth:
+        g = self.geometry
+        length_m = flat_length_mm(flat.depth_mm, flat.kind, 2 * self.radius_m) / 1000
+        first_arc = flat.position_deg / 360 * circumference
+        # Hit k is at travelled distance s_mid + first_arc + k C; keep those near the array.
+        s_lo = self.sign * (g.x_lo_m - HIT_REACH_M - self.x_entry_m) if self.sign > 0 else \
+            self.sign * (g.x_hi_m + HIT_REACH_M - self.x_entry_m)
+        s_hi = s_lo + (g.x_hi_m - g.x_lo_m) + 2 * HIT_REACH_M
+        base = self.s_mid_m[a] + first_arc
+        ks = np.arange(math.ceil((s_lo + self.offsets_m[a] - base) / circumference),
+                       math.floor((s_hi + self.offsets_m[a] - base) / circumference) + 1)
+        hits = []
+        for k in ks:
+            s_hit = base + k * circumference
+            t_hit = self.t_enter_s + float(self.motion.time_at_distance(s_hit))
+            v = float(self.motion.speed_mps(t_hit - self.t_enter_s))
+            if v < MIN_IMPACT_SPEED_MPS:
+                continue
+            x_hit = float(self.x_entry_m + self.sign * (s_hit - self.offsets_m[a]))
+            force = flat_impact(t_hit, v, self.loads_kn[a, s] * 1e3, self.unsprung_kg,
+                                self.radius_m, flat.kind, flat.depth_mm / 1000, length_m,
+                                dynamics.at(x_hit, g.sleepers_x_m), physics.flat_gain)
+            self.events.append(FlatEvent(a, s, force))
+            hits.append(FlatHit(t_s=t_hit, x_m=x_hit, peak_force_kN=force.peak_force_n / 1e3,
+                                min_force_kN=force.min_force_n / 1e3,
+                                contact_loss=force.contact_loss))
+        return FlatTruth(kind=flat.kind, depth_mm=flat.depth_mm, length_mm=length_m * 1000,
+                         depth_relation="L^2/(8R)" if flat.kind == "fresh" else "L^2/(16R)",
+                         position_deg=flat.position_deg, hits=hits)

@@ -1,0 +1,267 @@
+"""Scenario files (`trackside.scenario/1`): trains, wheel defects, read-out and faults.
+
+:func:`load_scenario` validates a JSON file or dict and raises :class:`ScenarioError`
+whose message names the offending field, e.g. ``trains.0.speed_kmh: ...``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from interrogator_sim.consists import CONSISTS
+
+SCENARIO_SCHEMA = "trackside.scenario/1"
+MAX_FLAT_DEPTH_MM = 3.0  # the shallow-flat contact model (d << R) holds up to a few mm
+_WHEEL_KEY = re.compile(r"^([1-9][0-9]*)/(left|right)$")
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be simulated; the message names the field."""
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+
+
+def flat_length_mm(depth_mm: float, kind: str, diameter_m: float) -> float:
+    """Flat length from depth: fresh d = L^2/(8R), rounded d = L^2/(16R).
+
+    Parameters
+    ----------
+    depth_mm : float
+        Flat depth, mm.
+    kind : {"fresh", "rounded"}
+    diameter_m : float
+        Wheel diameter, m.
+
+    Returns
+    -------
+    float
+        Flat length, mm.
+    """
+    radius_mm = diameter_m * 500.0
+    factor = 8.0 if kind == "fresh" else 16.0
+    return math.sqrt(factor * radius_mm * depth_mm)
+
+
+class FlatSpec(_Model):
+    depth_mm: float = Field(gt=0, le=MAX_FLAT_DEPTH_MM)
+    kind: Literal["fresh", "rounded"] = "fresh"
+    position_deg: float = Field(default=0.0, ge=0, lt=360,
+                                description="tread angle of the flat centre from the contact "
+                                            "point when the wheel passes the array middle")
+    length_mm: float | None = Field(default=None, gt=0,
+                                    description="optional; must agree with depth and kind")
+
+
+class PolygonSpec(_Model):
+    order: int = Field(ge=1, le=40)
+    level_db: float = Field(ge=-20, le=50, description="RMS radius deviation, dB re 1 um")
+    phase_deg: float = Field(default=0.0, ge=0, lt=360)
+
+
+class WheelSpec(_Model):
+    flats: list[FlatSpec] = Field(default_factory=list)
+    polygon: list[PolygonSpec] = Field(default_factory=list)
+
+
+class TrainSpec(_Model):
+    consist: str
+    vehicles: int | None = Field(default=None, ge=1, le=60,
+                                 description="number of vehicles (default: the consist's)")
+    speed_kmh: float | None = Field(default=None, ge=5, le=350)
+    speed_profile: list[tuple[float, float]] | None = Field(
+        default=None, min_length=1, description="[[t_rel_s, km/h], ...] from the train's entry")
+    direction: Literal["+x", "-x"] = "+x"
+    gap_before_s: float = Field(default=5.0, ge=0)
+    train_id: str | None = None
+    wheels: dict[str, WheelSpec] = Field(default_factory=dict)
+
+    @field_validator("consist")
+    @classmethod
+    def _known_consist(cls, name: str) -> str:
+        if name not in CONSISTS:
+            raise ValueError(f"unknown consist {name!r}; known: {sorted(CONSISTS)}")
+        return name
+
+    @field_validator("speed_profile")
+    @classmethod
+    def _profile(cls, profile: list[tuple[float, float]] | None):
+        if profile is None:
+            return profile
+        times = [p[0] for p in profile]
+        if times[0] != 0:
+            raise ValueError("the first point must be at t_rel_s = 0")
+        if any(b <= a for a, b in zip(times, times[1:])):
+            raise ValueError("t_rel_s must be strictly increasing")
+        for i, (_, kmh) in enumerate(profile):
+            if not 0 <= kmh <= 350:
+                raise ValueError(f"point {i}: speed {kmh} km/h is outside 0..350")
+        if profile[-1][1] < 5:
+            raise ValueError("the last speed must be >= 5 km/h so the train leaves the array")
+        return profile
+
+    @model_validator(mode="after")
+    def _speed_and_wheels(self) -> TrainSpec:
+        if (self.speed_kmh is None) == (self.speed_profile is None):
+            raise ValueError("give exactly one of speed_kmh and speed_profile")
+        consist = CONSISTS[self.consist]
+        if self.vehicles is not None:
+            consist = consist.truncated(self.vehicles)
+        n_axles = len(consist.axle_offsets_m())
+        for key, wheel in self.wheels.items():
+            match = _WHEEL_KEY.match(key)
+            if not match:
+                raise ValueError(f"wheels: key {key!r} must be '<axle>/<left|right>'")
+            if int(match.group(1)) > n_axles:
+                raise ValueError(f"wheels.{key}: this train has only {n_axles} axles")
+            _check_flats(key, wheel.flats, consist.wheel_diameter_m)
+        return self
+
+    def consist_data(self):
+        """The :class:`~interrogator_sim.consists.Consist` of this train."""
+        consist = CONSISTS[self.consist]
+        return consist if self.vehicles is None else consist.truncated(self.vehicles)
+
+
+def _check_flats(key: str, flats: list[FlatSpec], diameter_m: float) -> None:
+    circumference_mm = math.pi * diameter_m * 1000
+    arcs = []
+    for i, flat in enumerate(flats):
+        length = flat_length_mm(flat.depth_mm, flat.kind, diameter_m)
+        where = f"wheels.{key}.flats.{i}"
+        if flat.length_mm is not None and abs(flat.length_mm - length) > 0.02 * length:
+            raise ValueError(f"{where}.length_mm: {flat.length_mm} mm contradicts a {flat.kind} "
+                             f"flat of depth {flat.depth_mm} mm on a {diameter_m} m wheel, "
+                             f"which is {length:.1f} mm long")
+        centre = flat.position_deg / 360 * circumference_mm
+        arcs.append((centre - length / 2, centre + length / 2, i))
+    arcs.sort()
+    # Consecutive flats on the tread, including the pair that wraps around the circumference.
+    pairs = list(zip(arcs, arcs[1:]))
+    if len(arcs) > 1:
+        first = arcs[0]
+        pairs.append((arcs[-1], (first[0] + circumference_mm, first[1] + circumference_mm, first[2])))
+    for (_, a_end, i), (b_start, _, j) in pairs:
+        if b_start < a_end:
+            raise ValueError(f"wheels.{key}.flats: flats {i} and {j} overlap on the tread")
+
+
+class ReadoutSpec(_Model):
+    noise_pm: float = Field(default=0.5, ge=0, description="white noise per sample (RMS), pm")
+    temperature_offset_pm: float = Field(default=30.0, ge=0,
+                                         description="max |offset| of a grating's unloaded reading")
+    drift_common_pm: float = Field(default=20.0, ge=0, description="slow common-mode drift amplitude")
+    drift_per_grating_pm: float = Field(default=5.0, ge=0)
+    sub_samples: int = Field(default=4, ge=1, le=16,
+                             description="points averaged per output sample (spectrum integration)")
+
+
+class FaultSpec(_Model):
+    lost_peak_fraction: float = Field(default=0.0, ge=0, le=1)
+    dead_sensors: list[str] = Field(default_factory=list)
+    stuck_sensors: list[str] = Field(default_factory=list)
+    spikes_per_s: float = Field(default=0.0, ge=0, description="per grating")
+    spike_pm: float = Field(default=50.0, ge=0)
+    dropped_batches_per_min: float = Field(default=0.0, ge=0)
+    dropped_batch_s: float = Field(default=0.05, gt=0, le=1)
+    clock_jitter_s: float = Field(default=0.0, ge=0, le=1e-4,
+                                  description="RMS jitter of every block's first time stamp")
+
+
+class PhysicsSpec(_Model):
+    flat_gain: float = Field(default=1.0, ge=0, description="scale of flat impact force deviation")
+    opposite_wheel_fraction: float = Field(default=0.3, ge=0, le=1,
+                                           description="share of a flat's force deviation felt "
+                                                       "by the other wheel of the axle")
+    unsprung_mass_kg: float | None = Field(default=None, gt=0,
+                                           description="per wheel; default from the consist")
+
+
+class EndlessSpec(_Model):
+    gap_min_s: float = Field(default=20.0, ge=0)
+    gap_max_s: float = Field(default=60.0, ge=0)
+    consists: list[str] = Field(default_factory=lambda: ["emu8", "metro6", "freight4_loaded",
+                                                         "freight4_empty"], min_length=1)
+    speed_min_kmh: float = Field(default=20.0, ge=5, le=350)
+    speed_max_kmh: float = Field(default=80.0, ge=5, le=350)
+    defective_train_fraction: float = Field(default=0.6, ge=0, le=1)
+
+    @model_validator(mode="after")
+    def _ranges(self) -> EndlessSpec:
+        if self.gap_max_s < self.gap_min_s:
+            raise ValueError("gap_max_s must be >= gap_min_s")
+        if self.speed_max_kmh < self.speed_min_kmh:
+            raise ValueError("speed_max_kmh must be >= speed_min_kmh")
+        for i, name in enumerate(self.consists):
+            if name not in CONSISTS:
+                raise ValueError(f"consists.{i}: unknown consist {name!r}; known: {sorted(CONSISTS)}")
+        return self
+
+
+class Scenario(_Model):
+    schema_: Literal["trackside.scenario/1"] = Field(alias="schema")
+    seed: int = Field(ge=0)
+    quiet_before_s: float = Field(default=2.0, ge=0)
+    quiet_after_s: float = Field(default=2.0, ge=0)
+    trains: list[TrainSpec] = Field(default_factory=list)
+    endless: EndlessSpec | None = None
+    readout: ReadoutSpec = Field(default_factory=ReadoutSpec)
+    faults: FaultSpec = Field(default_factory=FaultSpec)
+    physics: PhysicsSpec = Field(default_factory=PhysicsSpec)
+
+    @model_validator(mode="after")
+    def _trains_or_endless(self) -> Scenario:
+        if self.endless is not None and self.trains:
+            raise ValueError("give either trains or endless, not both")
+        return self
+
+
+def _format_error(source: str, err: ValidationError) -> str:
+    first = err.errors()[0]
+    where = ".".join(str(p) for p in first["loc"]) or "(top level)"
+    return f"{source}: {where}: {first['msg']}"
+
+
+def load_scenario(path_or_dict: str | Path | dict) -> Scenario:
+    """Read and validate a scenario.
+
+    Parameters
+    ----------
+    path_or_dict : str, Path or dict
+        A ``trackside.scenario/1`` JSON file, or its already-parsed content.
+
+    Returns
+    -------
+    Scenario
+
+    Raises
+    ------
+    ScenarioError
+        When the file is missing or unreadable, or a field is invalid (named in the message).
+    """
+    if isinstance(path_or_dict, dict):
+        data, source = path_or_dict, "scenario"
+    else:
+        path = Path(path_or_dict)
+        source = str(path)
+        try:
+            data = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise ScenarioError(f"{path}: no such file") from None
+        except (OSError, UnicodeDecodeError) as err:
+            raise ScenarioError(f"{path}: cannot read: {err}") from None
+        except json.JSONDecodeError as err:
+            raise ScenarioError(f"{path}: not valid JSON: {err.msg} at line {err.lineno}") from None
+        if not isinstance(data, dict):
+            raise ScenarioError(f"{path}: top level must be a JSON object")
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as err:
+        raise ScenarioError(_format_error(source, err)) from None

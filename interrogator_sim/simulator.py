@@ -1,0 +1,270 @@
+"""The simulated interrogator: a time-ordered stream of wavelength blocks and passage truth."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from interrogator_sim.endless import endless_trains
+from interrogator_sim.influence import InfluenceTable, influence_table
+from interrogator_sim.passage import ArrayGeometry, TrackDynamics, TrainPassage
+from interrogator_sim.readout import Readout
+from interrogator_sim.scenario import Scenario, ScenarioError
+from interrogator_sim.track import point_impulse_response
+from interrogator_sim.wheel_rail import IMPULSE_DT_S
+from schemas.layout import Layout, default_layout
+from schemas.truth import PassageTruth
+
+BAY_OFFSETS_FRACTION = (0.0, 0.25, 0.5, 0.75)
+COMPUTE_CHUNK_S = 1.0  # strain is computed in chunks this long, then cut into blocks
+
+
+@dataclass(frozen=True, eq=False)
+class SimBlock:
+    """Consecutive samples of one sampling group.
+
+    Attributes
+    ----------
+    group : str
+    first_sample_index : int
+        Index of the first sample on the group clock (sample k is at k / rate_hz).
+    t0_s : float
+        Time of the first sample, s on the simulator clock.
+    wavelengths_nm : ndarray, shape (n, n_sensors_of_group), float64
+        Columns in ``layout.sensors_in(group)`` order; NaN where a peak was lost.
+    """
+
+    group: str
+    first_sample_index: int
+    t0_s: float
+    wavelengths_nm: np.ndarray
+
+
+@dataclass
+class _Group:
+    name: str
+    index: int
+    rate_hz: float
+    rails: np.ndarray  # shape (n_sensors,), 0 north / 1 south
+    influence: InfluenceTable
+    readout: Readout
+
+
+class Simulator:
+    """Simulate the interrogator for a scenario.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        From :func:`~interrogator_sim.load_scenario`.
+    layout : Layout, optional
+        Sensor layout (default: :func:`schemas.layout.default_layout`).
+
+    Raises
+    ------
+    ScenarioError
+        When the scenario names sensors the layout does not have.
+    """
+
+    def __init__(self, scenario: Scenario, layout: Layout | None = None):
+        self.scenario = scenario
+        self.layout = layout = layout or default_layout()
+        ids = {s.id for s in layout.sensors}
+        for field in ("dead_sensors", "stuck_sensors"):
+            for i, sid in enumerate(getattr(scenario.faults, field)):
+                if sid not in ids:
+                    raise ScenarioError(f"scenario: faults.{field}.{i}: layout of site "
+                                        f"{layout.site!r} has no sensor {sid!r}")
+        xs = [s.x_m for s in layout.sensors]
+        foot_x = [s.x_m for s in layout.sensors if s.mount == "foot"] or xs
+        self.geometry = ArrayGeometry(min(xs), max(xs), float(np.mean(foot_x)),
+                                      tuple(layout.sleepers_x_m))
+        sleepers = tuple(layout.sleepers_x_m)
+        pitch = float(np.median(np.diff(sleepers)))
+        offsets = tuple(round(f * pitch, 6) for f in BAY_OFFSETS_FRACTION)
+        self.dynamics = TrackDynamics(offsets, point_impulse_response(sleepers, offsets), pitch)
+        self._passages: list[TrainPassage] | None = None
+        self._groups = []
+        for gi, group in enumerate(layout.groups):
+            if abs(group.rate_hz - round(group.rate_hz)) > 1e-9:
+                raise ScenarioError(f"layout: groups.{gi}.rate_hz: the simulator needs a whole "
+                                    f"number of Hz, got {group.rate_hz}")
+            sensors = layout.sensors_in(group.name)
+            readout = Readout(scenario.seed, gi, group.rate_hz,
+                              np.array([s.lambda0_nm for s in sensors]),
+                              np.array([s.k_pm_per_ue for s in sensors]),
+                              [s.id for s in sensors], scenario.readout, scenario.faults)
+            self._groups.append(_Group(group.name, gi, float(group.rate_hz),
+                                       np.array([0 if s.rail == "north" else 1 for s in sensors]),
+                                       influence_table(layout, sensors), readout))
+
+    # -- schedule ------------------------------------------------------------------------------
+    def _side_rail(self, direction: str) -> dict[str, int]:
+        return {side: 0 if self.layout.side_rail(side, direction) == "north" else 1
+                for side in ("left", "right")}
+
+    def passages(self) -> Iterator[TrainPassage]:
+        """Trains in time order (endless scenarios: forever, generated from the seed)."""
+        sc = self.scenario
+        specs = endless_trains(sc.seed, sc.endless) if sc.endless else iter(sc.trains)
+        t_free = sc.quiet_before_s
+        for index, spec in enumerate(specs):
+            passage = TrainPassage(spec, index, t_free + spec.gap_before_s, self.geometry,
+                                   self._side_rail(spec.direction), sc.physics, self.dynamics)
+            t_free = passage.t_exit_s
+            yield passage
+
+    def end_time_s(self) -> float | None:
+        """End of a finite scenario, s (None when endless)."""
+        if self.scenario.endless:
+            return None
+        last = self.scenario.quiet_before_s
+        for p in self._finite_passages():
+            last = max(p.t_exit_s, p.t_truth_s)
+        return last + self.scenario.quiet_after_s
+
+    def _finite_passages(self) -> list[TrainPassage]:
+        if self._passages is None:
+            self._passages = list(self.passages())
+        return self._passages
+
+    # -- strain --------------------------------------------------------------------------------
+    def _strain(self, group: _Group, first: int, count: int, trains: list[TrainPassage]) -> np.ndarray:
+        """Sample-averaged strain (microstrain), shape (count, n_sensors)."""
+        n_sub = self.scenario.readout.sub_samples
+        rate = group.rate_hz
+        offsets = (np.arange(n_sub) + 0.5) / n_sub - 0.5
+        t = ((first + np.arange(count))[:, None] + offsets[None]).ravel() / rate
+        strain = np.zeros((group.rails.size, t.size))
+        inf = group.influence
+        reach_lo, reach_hi = inf.x0_m, inf.x0_m + inf.dx_m * (inf.ue_per_kn.shape[1] - 1)
+        for train in trains:
+            live = (t >= train.t_enter_s) & (t <= train.t_exit_s)
+            if not live.any():
+                continue
+            tl = t[live]
+            dist = train.distance_m(tl)
+            x = train.axle_x_m(tl)  # (n_axles, n_t)
+            near = ((x >= reach_lo) & (x <= reach_hi)).any(1)
+            if not near.any():
+                continue
+            force = train.wheel_force_kn(tl, dist)[near]
+            g = inf.at(x[near])  # (n_sensors, n_near, n_t)
+            for side in range(2):
+                on_rail = group.rails == train.rail_of_side[side]
+                strain[np.ix_(on_rail, live)] += np.einsum("san,an->sn", g[on_rail],
+                                                           force[:, side])
+        strain = strain.reshape(-1, count, n_sub).mean(2).T
+        self._add_impacts(group, first, count, trains, strain)
+        return strain
+
+    def _add_impacts(self, group: _Group, first: int, count: int, trains: list[TrainPassage],
+                     strain: np.ndarray) -> None:
+        """Add the quasi-static strain of flat impact forces, averaged over each sample."""
+        rate = group.rate_hz
+        t_first, t_last = first / rate, (first + count - 1) / rate
+        width = max(1, int(round(1 / (rate * IMPULSE_DT_S))))
+        kappa = self.scenario.physics.opposite_wheel_fraction
+        for train in trains:
+            for ev in train.events:
+                f = ev.force
+                t_end = f.t0_s + IMPULSE_DT_S * (len(f.delta_force_n) - 1)
+                if t_end < t_first or f.t0_s > t_last:
+                    continue
+                k = np.arange(max(first, int(np.ceil(f.t0_s * rate))),
+                              min(first + count - 1, int(np.floor(t_end * rate))) + 1)
+                if k.size == 0:
+                    continue
+                tk = k / rate
+                averaged = np.convolve(f.delta_force_n, np.ones(width) / width, mode="same")
+                dforce_kn = np.interp(tk, f.t0_s + IMPULSE_DT_S * np.arange(len(averaged)),
+                                      averaged) * 1e-3
+                x = train.axle_x_m(tk)[ev.axle]
+                g = group.influence.at(x)  # (n_sensors, n_k)
+                own = group.rails == train.rail_of_side[ev.side]
+                share = np.where(own, 1.0, kappa)
+                strain[k - first] += (g * share[:, None] * dforce_kn[None]).T
+
+    # -- stream --------------------------------------------------------------------------------
+    def stream(self, block_s: float = 0.01) -> Iterator[SimBlock | PassageTruth]:
+        """Blocks of every group for consecutive time spans, and truth after each train.
+
+        Parameters
+        ----------
+        block_s : float
+            Duration of one span, s; must hold a whole number of samples of every group.
+
+        Yields
+        ------
+        SimBlock or PassageTruth
+            Per span: one block per group (layout order), fewer samples or none where
+            frames were dropped; a train's truth right after the span in which it has left
+            the array + 1 s.
+        """
+        per_block = {}
+        for g in self._groups:
+            n = block_s * g.rate_hz
+            if block_s <= 0 or abs(n - round(n)) > 1e-6:
+                raise ValueError(f"block_s={block_s} s is not a whole number of samples of "
+                                 f"group {g.name!r} at {g.rate_hz} Hz")
+            per_block[g.name] = int(round(n))
+        end_s = self.end_time_s()
+        n_spans = None if end_s is None else int(np.ceil(end_s / block_s - 1e-9))
+        spans_per_chunk = max(1, int(round(COMPUTE_CHUNK_S / block_s)))
+        trains = self.passages() if n_spans is None else iter(self._finite_passages())
+        live: list[TrainPassage] = []
+        awaiting_truth: list[TrainPassage] = []
+        upcoming = next(trains, None)
+        span = 0
+        while n_spans is None or span < n_spans:
+            chunk = spans_per_chunk if n_spans is None else min(spans_per_chunk, n_spans - span)
+            chunk_end_s = (span + chunk) * block_s
+            while upcoming is not None and upcoming.t_enter_s <= chunk_end_s:
+                live.append(upcoming)
+                awaiting_truth.append(upcoming)
+                upcoming = next(trains, None)
+            live = [p for p in live if p.t_exit_s >= span * block_s]
+            chunks = {}
+            for g in self._groups:
+                first = span * per_block[g.name]
+                count = chunk * per_block[g.name]
+                strain = self._strain(g, first, count, live)
+                chunks[g.name] = g.readout.wavelengths(first, strain)
+            for j in range(chunk):
+                for g in self._groups:
+                    n = per_block[g.name]
+                    first = (span + j) * n
+                    yield from self._blocks(g, first, chunks[g.name][j * n:(j + 1) * n])
+                span_end = (span + j + 1) * block_s
+                for p in [p for p in awaiting_truth if p.t_truth_s <= span_end]:
+                    awaiting_truth.remove(p)
+                    yield p.truth
+            span += chunk
+
+    def _blocks(self, group: _Group, first: int, values: np.ndarray) -> Iterator[SimBlock]:
+        """Cut dropped frames out of a block; add clock jitter to each piece's time stamp."""
+        faults = self.scenario.faults
+        keep = np.ones(len(values), dtype=bool)
+        if faults.dropped_batches_per_min:
+            keep = ~self._dropped((first + np.arange(len(values))) / group.rate_hz)
+        runs = np.flatnonzero(np.diff(np.concatenate([[0], keep.astype(int), [0]])))
+        for start, stop in zip(runs[::2], runs[1::2]):
+            index = first + int(start)
+            t0 = index / group.rate_hz
+            if faults.clock_jitter_s:
+                rng = np.random.default_rng([self.scenario.seed, group.index, index, 0x717])
+                t0 += float(rng.normal(0, faults.clock_jitter_s))
+            yield SimBlock(group.name, index, t0, values[start:stop])
+
+    def _dropped(self, t_s: np.ndarray) -> np.ndarray:
+        """Which times fall into a dropped batch of frames (same for every group)."""
+        f = self.scenario.faults
+        dropped = np.zeros(t_s.shape, dtype=bool)
+        for sec in range(int(np.floor(t_s.min())) - 1, int(np.floor(t_s.max())) + 1):
+            rng = np.random.default_rng([self.scenario.seed, max(sec, 0), 0xD7])
+            starts = sec + rng.random(rng.poisson(f.dropped_batches_per_min / 60))
+            for s0 in starts if sec >= 0 else []:
+                dropped |= (t_s >= s0) & (t_s < s0 + f.dropped_batch_s)
+        return dropped

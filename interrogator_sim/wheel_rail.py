@@ -1,0 +1,145 @@
+"""Wheel-rail contact forces: Hertz impacts of wheel flats and polygon force harmonics.
+
+Flats (seed notes §4.4 b): the unsprung mass on a nonlinear Hertz spring rides over the
+flat's irregularity while the rail answers through its driving-point impulse response
+(convolution), stepped at the impulse-response rate.  Polygons (§4.4 a): a linear
+receptance model, wheel + contact + track in series.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from interrogator_sim.track import IMPULSE_DT_S, receptance
+
+HERTZ_CONSTANT = 9.17e10  # N/m^1.5
+EVENT_LEAD_S = 0.002
+EVENT_TAIL_S = 0.025
+
+
+def flat_irregularity_m(arc_m: np.ndarray, kind: str, depth_m: float, length_m: float,
+                        radius_m: float) -> np.ndarray:
+    """Drop of the wheel centre over a flat (radius deficit seen by the contact), m.
+
+    Parameters
+    ----------
+    arc_m : ndarray
+        Tread arc position from the flat's leading edge, m.
+    kind : {"fresh", "rounded"}
+        Fresh: rigid pivot about the edges, R - sqrt(R^2 - p^2).  Rounded: raised cosine.
+    """
+    inside = (arc_m >= 0) & (arc_m <= length_m)
+    if kind == "fresh":
+        p = np.minimum(arc_m, length_m - arc_m)
+        drop = radius_m - np.sqrt(np.clip(radius_m**2 - p**2, 0, None))
+    else:
+        drop = depth_m / 2 * (1 - np.cos(2 * np.pi * arc_m / length_m))
+    return np.where(inside, drop, 0.0)
+
+
+@dataclass(frozen=True)
+class ImpactForce:
+    """Force deviation from the static wheel load during one flat hit.
+
+    Attributes
+    ----------
+    t0_s : float
+        Time of the first sample, s.
+    delta_force_n : ndarray, shape (n,)
+        P(t) - P0 at IMPULSE_DT_S spacing, N.
+    peak_force_n, min_force_n : float
+    contact_loss : bool
+    """
+
+    t0_s: float
+    delta_force_n: np.ndarray
+    peak_force_n: float
+    min_force_n: float
+    contact_loss: bool
+
+
+def flat_impact(t_hit_s: float, speed_mps: float, static_load_n: float, unsprung_mass_kg: float,
+                radius_m: float, kind: str, depth_m: float, length_m: float,
+                track_impulse: np.ndarray, gain: float = 1.0) -> ImpactForce:
+    """Simulate one flat hit.
+
+    Parameters
+    ----------
+    t_hit_s : float
+        Time the flat's centre meets the rail, s.
+    speed_mps : float
+        Train speed during the hit (held constant over the ~30 ms event), m/s.
+    static_load_n, unsprung_mass_kg, radius_m : float
+        Wheel: static load (N), unsprung mass (kg), rolling radius (m).
+    kind, depth_m, length_m
+        The flat.
+    track_impulse : ndarray, shape (n_k,)
+        Rail displacement impulse response at the contact, m/(N s), at IMPULSE_DT_S.
+    gain : float
+        Scale applied to the resulting force deviation (calibration knob).
+    """
+    dt = IMPULSE_DT_S
+    half_s = length_m / 2 / speed_mps
+    t0 = t_hit_s - half_s - EVENT_LEAD_S
+    n = int(math.ceil((2 * half_s + EVENT_LEAD_S + EVENT_TAIL_S) / dt))
+    t = t0 + dt * np.arange(n)
+    eta = flat_irregularity_m(speed_mps * (t - (t_hit_s - half_s)), kind, depth_m, length_m,
+                              radius_m)
+    kernel = track_impulse * dt
+    n_k = len(kernel)
+    delta0 = (static_load_n / HERTZ_CONSTANT) ** (2 / 3)
+    dforce = np.zeros(n)
+    z = zd = 0.0
+    # Explicit stepping: the rail deflection comes from past forces only (kernel[0] = 0).
+    for i in range(n):
+        lo = max(0, i - n_k + 1)
+        w = float(np.dot(dforce[lo:i], kernel[i - lo:0:-1])) if i else 0.0
+        penetration = delta0 + z - w - eta[i]
+        force = HERTZ_CONSTANT * penetration**1.5 if penetration > 0 else 0.0
+        dforce[i] = force - static_load_n
+        zd -= dforce[i] / unsprung_mass_kg * dt
+        z += zd * dt
+    total = static_load_n + dforce
+    return ImpactForce(t0, gain * dforce, float(static_load_n + gain * dforce.max()),
+                       float(max(static_load_n + gain * dforce.min(), 0.0)),
+                       bool(total.min() <= 0.0))
+
+
+def polygon_amplitude_um(level_db: float) -> float:
+    """Amplitude a (um) of a single harmonic of RMS level L dB re 1 um: a = sqrt(2) 10^(L/20)."""
+    return math.sqrt(2.0) * 10 ** (level_db / 20)
+
+
+def polygon_level_db(amplitude_um: float) -> float:
+    """Inverse of :func:`polygon_amplitude_um`."""
+    return 20 * math.log10(amplitude_um / math.sqrt(2.0))
+
+
+class PolygonForceModel:
+    """Force per unit radius deviation, H(f) = 1 / (alpha_wheel + alpha_track + 1/k_H).
+
+    Parameters
+    ----------
+    track_impulse : ndarray, shape (n_k,)
+        Bay-averaged rail impulse response at the contact, m/(N s).
+    unsprung_mass_kg, static_load_n : float
+    max_freq_hz : float
+        Table range; H is tabulated at 1 Hz steps and interpolated.
+    """
+
+    def __init__(self, track_impulse: np.ndarray, unsprung_mass_kg: float, static_load_n: float,
+                 max_freq_hz: float = 3000.0):
+        self._freq = np.arange(0.0, max_freq_hz + 1.0)
+        omega = 2 * np.pi * np.maximum(self._freq, 1e-3)
+        contact_stiffness = 1.5 * HERTZ_CONSTANT ** (2 / 3) * static_load_n ** (1 / 3)
+        alpha = -1 / (unsprung_mass_kg * omega**2) + receptance(track_impulse, self._freq) \
+            + 1 / contact_stiffness
+        self._h = 1 / alpha
+
+    def force_per_m(self, freq_hz: np.ndarray) -> np.ndarray:
+        """Complex H (N per m of radius deviation) at the given frequencies."""
+        return np.interp(freq_hz, self._freq, self._h.real) + 1j * np.interp(freq_hz, self._freq,
+                                                                             self._h.imag)
