@@ -22,6 +22,13 @@ One Zenoh put carries one batch of consecutive frames of one sampling group (abo
                                                   NaN where the interrogator lost the peak
 
 The total size must equal ``header_size + 8 * frame_count * sensor_count`` exactly.
+
+Recordings store the same header with magic ``b"TSFI"`` and the values as int32 in units
+of 0.01 pm (1e-5 nm), ``-2**31`` for a lost peak: 4 bytes a value instead of 8, and zstd
+compresses them about three times better.  :func:`encode_compact` uses it only when it
+is lossless for that batch (every value an exact multiple of 0.01 pm, as interrogators
+report them) and falls back to float64 otherwise, so a replay always sees the very values
+the live services saw.
 """
 
 from __future__ import annotations
@@ -32,6 +39,9 @@ from dataclasses import dataclass
 import numpy as np
 
 MAGIC = b"TSFB"
+MAGIC_COMPACT = b"TSFI"
+_LOST = np.int32(-(2**31))
+_UNITS_PER_NM = 1e5
 VERSION = 1
 _FIXED = struct.Struct("<4sHHQqdIHIBB")  # 44 bytes
 MAX_FRAMES = 1_000_000
@@ -66,7 +76,21 @@ class FrameBatch:
 
 
 def encode(batch: FrameBatch) -> bytes:
-    values = np.ascontiguousarray(batch.wavelengths_nm, dtype="<f8")
+    return _encode(batch, MAGIC, np.ascontiguousarray(batch.wavelengths_nm, dtype="<f8"))
+
+
+def encode_compact(batch: FrameBatch) -> bytes:
+    """The recording form: int32 0.01 pm units when lossless, else the wire form."""
+    values = np.asarray(batch.wavelengths_nm, dtype=np.float64)
+    lost = np.isnan(values)
+    units = np.round(np.where(lost, 0.0, values) * _UNITS_PER_NM)
+    if np.all(np.abs(units) < 2**31 - 1) and np.array_equal(units / _UNITS_PER_NM, np.where(lost, 0.0, values)):
+        ints = np.where(lost, _LOST, units.astype(np.int64)).astype("<i4")
+        return _encode(batch, MAGIC_COMPACT, np.ascontiguousarray(ints))
+    return encode(batch)
+
+
+def _encode(batch: FrameBatch, magic: bytes, values: np.ndarray) -> bytes:
     if values.ndim != 2 or values.shape[0] < 1 or values.shape[1] < 1:
         raise FrameFormatError(f"wavelengths must be a non-empty 2-D array, got shape {values.shape}")
     site = batch.site.encode()
@@ -75,7 +99,7 @@ def encode(batch: FrameBatch) -> bytes:
         raise FrameFormatError("site and group names must be at most 255 bytes")
     names = site + group
     header_size = -(-(_FIXED.size + len(names)) // 8) * 8
-    head = _FIXED.pack(MAGIC, VERSION, header_size, batch.first_sample_index, batch.t0_ns,
+    head = _FIXED.pack(magic, VERSION, header_size, batch.first_sample_index, batch.t0_ns,
                        float(batch.rate_hz), values.shape[0], values.shape[1],
                        batch.layout_id & 0xFFFFFFFF, len(site), len(group))
     return head + names + bytes(header_size - _FIXED.size - len(names)) + values.tobytes()
@@ -87,8 +111,9 @@ def decode(payload: bytes) -> FrameBatch:
         raise FrameFormatError(f"batch of {len(payload)} bytes is shorter than the {_FIXED.size}-byte header")
     (magic, version, header_size, first, t0_ns, rate, n_frames, n_sensors, layout_id,
      site_len, group_len) = _FIXED.unpack_from(payload)
-    if magic != MAGIC:
+    if magic not in (MAGIC, MAGIC_COMPACT):
         raise FrameFormatError(f"bad magic {magic!r}, expected {MAGIC!r}")
+    itemsize = 8 if magic == MAGIC else 4
     if version != VERSION:
         raise FrameFormatError(f"frame format version {version} is not supported (this build reads {VERSION})")
     if not (0 < n_frames <= MAX_FRAMES) or not (0 < n_sensors <= MAX_SENSORS):
@@ -97,7 +122,7 @@ def decode(payload: bytes) -> FrameBatch:
         raise FrameFormatError(f"rate_hz must be positive, got {rate}")
     if header_size % 8 or header_size < _FIXED.size + site_len + group_len:
         raise FrameFormatError(f"header_size {header_size} is inconsistent with the name lengths")
-    expected = header_size + 8 * n_frames * n_sensors
+    expected = header_size + itemsize * n_frames * n_sensors
     if len(payload) != expected:
         raise FrameFormatError(f"batch is {len(payload)} bytes, header announces {expected}")
     try:
@@ -105,6 +130,10 @@ def decode(payload: bytes) -> FrameBatch:
         group = payload[_FIXED.size + site_len:_FIXED.size + site_len + group_len].decode()
     except UnicodeDecodeError:
         raise FrameFormatError("site or group name is not UTF-8") from None
-    values = np.frombuffer(payload, dtype="<f8", offset=header_size).reshape(n_frames, n_sensors)
+    if magic == MAGIC:
+        values = np.frombuffer(payload, dtype="<f8", offset=header_size).reshape(n_frames, n_sensors)
+    else:
+        ints = np.frombuffer(payload, dtype="<i4", offset=header_size).reshape(n_frames, n_sensors)
+        values = np.where(ints == _LOST, np.nan, ints / _UNITS_PER_NM)
     return FrameBatch(site=site, group=group, first_sample_index=first, t0_ns=t0_ns, rate_hz=rate,
                       layout_id=layout_id, wavelengths_nm=values)

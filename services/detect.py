@@ -26,7 +26,11 @@ from services.transport import SampleQueue, open_session
 
 logger = logging.getLogger(__name__)
 
+# Raw data kept before a passage start and written to its file: the segmentation learns the
+# unloaded baseline from the quiet track before a train (10 s by default), so a replay
+# needs that stretch to reproduce the windows exactly.
 PRE_BUFFER_S = 15.0
+RECORDED_BEFORE_START_S = 14.0
 
 
 @dataclass
@@ -103,11 +107,12 @@ class DetectService:
             self.counters.add("refused_raw")
             self.throttled.warn("refused raw batch", f"site {batch.site!r} layout {batch.layout_id}")
             return
-        self.raw_buffer.append((batch.group, batch.t0_ns, payload))
+        stored = frames.encode_compact(batch)
+        self.raw_buffer.append((batch.group, batch.t0_ns, stored))
         while self.raw_buffer and self.raw_buffer[0][1] < batch.t0_ns - PRE_BUFFER_S * 1e9:
             self.raw_buffer.popleft()
         for p in self.open.values():
-            p.recorder.add_raw(batch.group, batch.t0_ns, payload)
+            p.recorder.add_raw(batch.group, batch.t0_ns, stored)
 
     def _refuse_foreign(self, site: str, layout_id: int, what: str) -> bool:
         if site != self.layout.site or layout_id != self.layout_id:
@@ -129,9 +134,9 @@ class DetectService:
             rec.META_SOFTWARE: {"version": SOFTWARE_VERSION},
         })
         t_start_ns = int(started.t_start_s * 1e9)
-        for group, t0_ns, payload in self.raw_buffer:
-            if t0_ns >= t_start_ns - 20_000_000:
-                recorder.add_raw(group, t0_ns, payload)
+        for group, t0_ns, stored in self.raw_buffer:
+            if t0_ns >= t_start_ns - RECORDED_BEFORE_START_S * 1e9:
+                recorder.add_raw(group, t0_ns, stored)
         recorder.add_model(rec.TOPIC_PASSAGE_START, t_start_ns, started)
         self.open[started.passage_id] = OpenPassage(started, recorder)
 

@@ -8,8 +8,7 @@ import logging
 import threading
 import time
 
-from interrogator_sim import Simulator
-from interrogator_sim.stream import SimBlock
+from interrogator_sim import SimBlock, Simulator
 from schemas import frames, keys
 from schemas.layout import Layout
 from schemas.truth import PassageTruth

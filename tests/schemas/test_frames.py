@@ -60,3 +60,21 @@ def test_random_bytes_never_raise_anything_but_frame_format_error():
 def test_frame_times_follow_the_rate():
     t = _batch(n=5).frame_times_ns()
     assert np.all(np.diff(t) == 200_000)
+
+
+def test_compact_recording_form_is_lossless_and_half_the_size():
+    batch = _batch()
+    quantised = FrameBatch(batch.site, batch.group, batch.first_sample_index, batch.t0_ns, batch.rate_hz,
+                           batch.layout_id, np.round(batch.wavelengths_nm * 1e5) / 1e5)
+    compact = frames.encode_compact(quantised)
+    assert compact[:4] == b"TSFI"
+    assert len(compact) < 0.55 * len(frames.encode(quantised))
+    back = frames.decode(compact)
+    assert back.wavelengths_nm.tobytes() == quantised.wavelengths_nm.tobytes()
+
+
+def test_compact_form_falls_back_to_float64_when_it_would_lose_precision():
+    batch = _batch()  # full-precision noise: not multiples of 0.01 pm
+    stored = frames.encode_compact(batch)
+    assert stored[:4] == b"TSFB"
+    assert frames.decode(stored).wavelengths_nm.tobytes() == batch.wavelengths_nm.tobytes()
