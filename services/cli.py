@@ -4,8 +4,6 @@ offline tools (``analyze``, ``replay``)."""
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import signal
 import subprocess
 import sys
@@ -13,29 +11,41 @@ import time
 from pathlib import Path
 
 from services.runtime import SOFTWARE_VERSION, die_with_parent, setup_logging, stop_on_signals
+from services.settings import Settings, SettingsError, load_settings
 from services.transport import DEFAULT_HUB
 
-DEFAULT_DATA_DIR = Path(os.environ.get("TRACKSIDE_DATA_DIR", "data"))
-DEFAULT_CONNECT = os.environ.get("TRACKSIDE_CONNECT", DEFAULT_HUB)
+
+def _settings(args) -> Settings:
+    return load_settings(args.config, connect=args.connect, layout=args.layout,
+                         data_dir=getattr(args, "data_dir", None), train=getattr(args, "train", None),
+                         api_host=getattr(args, "host", None), api_port=getattr(args, "port", None))
 
 
-def _layout(path: str | None):
+def _layout(settings: Settings):
     from schemas.layout import default_layout, load_layout
-    return load_layout(path) if path else default_layout()
+    return load_layout(settings.layout) if settings.layout else default_layout()
 
 
-def _train(path: str | None) -> dict | None:
-    return json.loads(Path(path).read_text()) if path else None
+def _train(settings: Settings) -> dict | None:
+    if settings.train is None:
+        return None
+    from services.interchange import InputError, read_train
+    try:
+        return read_train(settings.train)
+    except InputError as err:
+        raise SettingsError(str(err)) from None
 
 
-def _add_bus(p: argparse.ArgumentParser) -> None:
+def _add_common(p: argparse.ArgumentParser, data_dir: bool = False, train: bool = False) -> None:
+    p.add_argument("--config", type=Path, metavar="FILE",
+                   help="TOML configuration file (env TRACKSIDE_CONFIG); TRACKSIDE_* variables and flags override it")
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
-                   help=f"Zenoh endpoint of the hub to connect to (default {DEFAULT_CONNECT}; env TRACKSIDE_CONNECT)")
-    p.add_argument("--layout", help="layout.json of the site (default: the packaged 66-FBG hybrid layout)")
-
-
-def _connect(args) -> list[str]:
-    return args.connect or [DEFAULT_CONNECT]
+                   help=f"Zenoh endpoint of the hub to connect to (default {DEFAULT_HUB}; env TRACKSIDE_CONNECT)")
+    p.add_argument("--layout", type=Path, help="layout.json of the site (default: the packaged 66-FBG hybrid layout)")
+    if data_dir:
+        p.add_argument("--data-dir", type=Path, help="recordings, store and learned state (default ./data)")
+    if train:
+        p.add_argument("--train", type=Path, help="trackside.train/1 JSON with facts about the trains")
 
 
 # --------------------------------------------------------------------------- services
@@ -55,7 +65,8 @@ def cmd_hub(args) -> int:
 def cmd_sim(args) -> int:
     from interrogator_sim import ScenarioError, load_scenario, write_recording
     log = setup_logging("sim")
-    layout = _layout(args.layout)
+    settings = _settings(args)
+    layout = _layout(settings)
     try:
         scenario = load_scenario(Path(args.scenario) if args.scenario else _default_scenario())
     except ScenarioError as err:
@@ -67,7 +78,7 @@ def cmd_sim(args) -> int:
         return 0
     from services.sim_service import SimService
     stop = stop_on_signals()
-    SimService(scenario, layout, _connect(args), realtime=not args.as_fast_as_possible).run(stop)
+    SimService(scenario, layout, settings.connect, realtime=not args.as_fast_as_possible).run(stop)
     return 0
 
 
@@ -79,17 +90,18 @@ def _default_scenario() -> Path:
 def cmd_segment(args) -> int:
     from services.segment import SegmentService
     setup_logging("segment")
+    settings = _settings(args)
     stop = stop_on_signals()
-    SegmentService(_layout(args.layout), _connect(args), train=_train(args.train)).run(stop)
+    SegmentService(_layout(settings), settings.connect, train=_train(settings)).run(stop)
     return 0
 
 
 def cmd_detect(args) -> int:
     from services.detect import DetectService
     setup_logging("detect")
+    settings = _settings(args)
     stop = stop_on_signals()
-    DetectService(_layout(args.layout), _connect(args), Path(args.data_dir),
-                  train=_train(args.train)).run(stop)
+    DetectService(_layout(settings), settings.connect, settings.data_dir, train=_train(settings)).run(stop)
     return 0
 
 
@@ -98,8 +110,9 @@ def cmd_api(args) -> int:
 
     from services.api.app import create_app
     setup_logging("api")
-    app = create_app(Path(args.data_dir) / "trackside.sqlite", connect=_connect(args))
-    uvicorn.run(app, host=args.host, port=args.port, log_level="warning")
+    settings = _settings(args)
+    app = create_app(settings.data_dir / "trackside.sqlite", connect=settings.connect)
+    uvicorn.run(app, host=settings.api_host, port=settings.api_port, log_level="warning")
     return 0
 
 
@@ -200,7 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
                                   "detector, API on http://127.0.0.1:8000)")
     p.add_argument("--listen", default=DEFAULT_HUB, help=f"hub endpoint (default {DEFAULT_HUB})")
     p.add_argument("--port", type=int, default=8000, help="API port on 127.0.0.1 (default 8000)")
-    p.add_argument("--data-dir", type=Path, default=DEFAULT_DATA_DIR, help="recordings and store (default ./data)")
+    p.add_argument("--data-dir", type=Path, default=Path("data"), help="recordings and store (default ./data)")
     p.add_argument("--scenario", help="simulator scenario (default: the endless demo)")
     p.add_argument("--layout", help="layout.json (default: packaged hybrid layout)")
     p.set_defaults(func=cmd_up)
@@ -211,28 +224,24 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("sim", help="the simulated interrogator: stream a scenario over Zenoh, or write "
                                    "it as an interchange folder with --out")
-    _add_bus(p)
+    _add_common(p)
     p.add_argument("--scenario", help="scenario JSON (default: the endless demo)")
     p.add_argument("--out", help="write an interchange recording folder (layout, CSVs, truth.json) instead")
     p.add_argument("--as-fast-as-possible", action="store_true", help="do not pace in real time")
     p.set_defaults(func=cmd_sim)
 
     p = sub.add_parser("segment", help="trigger and segmentation service: passages, axles, wheel windows")
-    _add_bus(p)
-    p.add_argument("--train", help="trackside.train/1 JSON with facts about the trains")
+    _add_common(p, train=True)
     p.set_defaults(func=cmd_segment)
 
     p = sub.add_parser("detect", help="detector worker: flat and polygon verdicts, alarms, MCAP per passage")
-    _add_bus(p)
-    p.add_argument("--data-dir", type=Path, default=DEFAULT_DATA_DIR)
-    p.add_argument("--train", help="trackside.train/1 JSON")
+    _add_common(p, data_dir=True, train=True)
     p.set_defaults(func=cmd_detect)
 
     p = sub.add_parser("api", help="REST API: alarms, per-train wheel reports, recordings")
-    _add_bus(p)
-    p.add_argument("--data-dir", type=Path, default=DEFAULT_DATA_DIR)
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8000)
+    _add_common(p, data_dir=True)
+    p.add_argument("--host", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, help="port (default 8000)")
     p.set_defaults(func=cmd_api)
 
     p = sub.add_parser("analyze", help="analyse an interchange recording folder and print the report "
@@ -256,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except LayoutError as err:
+    except (LayoutError, SettingsError) as err:
         print(f"trackside {args.command}: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

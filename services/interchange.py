@@ -102,15 +102,21 @@ def read_recording_dir(directory: Path) -> tuple[Layout, dict[str, GroupSamples]
                 break
         else:
             raise InputError(f"{directory}: no {g.name}.csv for group {g.name!r} of the layout")
-    train = None
-    if (directory / "train.json").exists():
-        try:
-            train = json.loads((directory / "train.json").read_text())
-        except (OSError, json.JSONDecodeError) as err:
-            raise InputError(f"{directory / 'train.json'}: not valid JSON: {err}") from None
-        if not isinstance(train, dict) or train.get("schema") != "trackside.train/1":
-            raise InputError(f"{directory / 'train.json'}: schema must be 'trackside.train/1'")
+    train = read_train(directory / "train.json") if (directory / "train.json").exists() else None
     return layout, groups, train
+
+
+def read_train(path: Path) -> dict:
+    """Optional ``train.json`` (``trackside.train/1``): facts a site knows from outside."""
+    try:
+        train = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise InputError(f"{path}: not valid JSON: {err}") from None
+    if not isinstance(train, dict) or train.get("schema") != "trackside.train/1":
+        raise InputError(f"{path}: schema must be 'trackside.train/1'")
+    return train
 
 
 def interleaved_blocks(groups: dict[str, GroupSamples], block_s: float = 0.01

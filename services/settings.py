@@ -1,0 +1,78 @@
+"""Service configuration: a TOML file, then ``TRACKSIDE_*`` environment variables, then
+command-line flags, each overriding the one before; validated by pydantic so a wrong value
+stops the service at start with a message naming the field and where it came from.
+
+Example ``/etc/trackside/trackside.toml``::
+
+    connect = ["tcp/127.0.0.1:7447"]
+    data_dir = "/var/lib/trackside"
+    layout = "/etc/trackside/layout.json"
+"""
+
+from __future__ import annotations
+
+import os
+import tomllib
+from pathlib import Path
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from services.transport import DEFAULT_HUB, check_endpoint
+
+ENV_PREFIX = "TRACKSIDE_"
+
+
+class SettingsError(ValueError):
+    """Configuration that cannot be used; the message names the field and its source."""
+
+
+class Settings(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    connect: list[str] = Field(default_factory=lambda: [DEFAULT_HUB], min_length=1,
+                               description="Zenoh endpoints of the hub/router this service is a client of")
+    data_dir: Path = Field(default=Path("data"), description="recordings, store and learned state")
+    layout: Path | None = Field(default=None, description="layout.json of the site; default: packaged hybrid layout")
+    train: Path | None = Field(default=None, description="trackside.train/1 facts about the trains, if known")
+    api_host: str = Field(default="127.0.0.1", description="address the API binds to")
+    api_port: int = Field(default=8000, ge=1, le=65535)
+
+    @field_validator("connect")
+    @classmethod
+    def _loopback(cls, endpoints: list[str]) -> list[str]:
+        return [check_endpoint(e) for e in endpoints]
+
+
+def _from_env(environ) -> dict:
+    out: dict = {}
+    for name in Settings.model_fields:
+        raw = environ.get(ENV_PREFIX + name.upper())
+        if raw is not None:
+            out[name] = [e.strip() for e in raw.split(",") if e.strip()] if name == "connect" else raw
+    return out
+
+
+def load_settings(config_file: Path | None = None, environ=None, **overrides) -> Settings:
+    environ = os.environ if environ is None else environ
+    layers: list[tuple[str, dict]] = []
+    config_file = config_file or (Path(environ["TRACKSIDE_CONFIG"]) if environ.get("TRACKSIDE_CONFIG") else None)
+    if config_file is not None:
+        try:
+            layers.append((str(config_file), tomllib.loads(Path(config_file).read_text())))
+        except FileNotFoundError:
+            raise SettingsError(f"{config_file}: no such configuration file") from None
+        except tomllib.TOMLDecodeError as err:
+            raise SettingsError(f"{config_file}: not valid TOML: {err}") from None
+    layers.append(("environment", _from_env(environ)))
+    layers.append(("command line", {k: v for k, v in overrides.items() if v is not None}))
+    merged: dict = {}
+    source: dict[str, str] = {}
+    for name, layer in layers:
+        merged.update(layer)
+        source.update({k: name for k in layer})
+    try:
+        return Settings.model_validate(merged)
+    except ValidationError as err:
+        first = err.errors()[0]
+        field = str(first["loc"][0]) if first["loc"] else "(top level)"
+        where = source.get(field, "defaults")
+        raise SettingsError(f"configuration field {field!r} (from {where}): {first['msg']}") from None
