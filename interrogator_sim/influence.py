@@ -4,7 +4,8 @@ Each mount type has its own strain model on top of the rail's static section for
 
 * ``foot``: bending strain M y0 / EI (tension positive under a sagging moment);
 * ``web_rosette``: the +-45 deg gauges see +-gamma/2, gamma = V S / (I b G), so the sign
-  flips as the load passes the section;
+  flips as the load passes the section (V = sum of upward forces on the -x side: negative
+  while the load is on the -x side, so the +45 deg gauge is then compressed);
 * ``web_vertical``: web compression above a support, a narrow negative bell
   -P phi(x - x_s) / (E b h), phi(u) = 1 / (1 + (u/a)^2)^2.
 """

@@ -11,7 +11,7 @@ import numpy as np
 from interrogator_sim.scenario import FaultSpec, ReadoutSpec
 
 DRIFT_PERIODS_S = (1200.0, 420.0, 150.0)  # slow temperature swings, minutes
-QUANTUM_NM = 1e-5
+DRIFT_STEP_S = 0.01
 
 
 def quantise_nm(wavelength_nm: np.ndarray) -> np.ndarray:
@@ -51,11 +51,20 @@ class Readout:
         self._cached_second: tuple[int, np.ndarray, np.ndarray] | None = None
 
     def drift_pm(self, t_s: np.ndarray) -> np.ndarray:
-        """Common-mode plus per-grating slow drift, pm, shape (len(t_s), n_sensors)."""
+        """Common-mode plus per-grating slow drift, pm, shape (len(t_s), n_sensors).
+
+        Evaluated every DRIFT_STEP_S and interpolated linearly: it changes over minutes.
+        """
+        pos = np.asarray(t_s) / DRIFT_STEP_S
+        i = np.floor(pos).astype(np.int64)
+        frac = (pos - i)[:, None]
+        knots = np.arange(i.min(), i.max() + 2) * DRIFT_STEP_S
         w = 2 * np.pi / np.asarray(DRIFT_PERIODS_S)
-        common = np.sin(np.outer(t_s, w) + self._phase_common).sum(1) / len(w)
-        own = np.sin(t_s[:, None, None] * w + self._phase_own[None]).sum(2) / len(w)
-        return self._spec.drift_common_pm * common[:, None] + self._spec.drift_per_grating_pm * own
+        common = np.sin(np.outer(knots, w) + self._phase_common).sum(1) / len(w)
+        own = np.sin(knots[:, None, None] * w + self._phase_own[None]).sum(2) / len(w)
+        at_knots = self._spec.drift_common_pm * common[:, None] + self._spec.drift_per_grating_pm * own
+        j = i - i.min()
+        return at_knots[j] * (1 - frac) + at_knots[j + 1] * frac
 
     def _random_part(self, first: int, count: int) -> tuple[np.ndarray, np.ndarray]:
         """Noise (pm) and lost-peak mask for samples [first, first + count)."""
@@ -77,7 +86,8 @@ class Readout:
             if f.spikes_per_s:
                 hit = rng.random((per_second, self._n)) < f.spikes_per_s / self._rate
                 n += hit * rng.choice([-1.0, 1.0], (per_second, self._n)) * f.spike_pm
-            lost_s = rng.random((per_second, self._n)) < f.lost_peak_fraction
+            lost_s = (rng.random((per_second, self._n)) < f.lost_peak_fraction
+                      if f.lost_peak_fraction else np.zeros((per_second, self._n), dtype=bool))
             self._cached_second = (sec, n, lost_s)
         return self._cached_second[1], self._cached_second[2]
 

@@ -159,8 +159,10 @@ class ReadoutSpec(_Model):
                                          description="max |offset| of a grating's unloaded reading")
     drift_common_pm: float = Field(default=20.0, ge=0, description="slow common-mode drift amplitude")
     drift_per_grating_pm: float = Field(default=5.0, ge=0)
-    sub_samples: int = Field(default=4, ge=1, le=16,
-                             description="points averaged per output sample (spectrum integration)")
+    integration_rate_hz: float = Field(
+        default=5000.0, ge=100, le=100000,
+        description="strain is evaluated at this rate (at least once per sample) and averaged "
+                    "over each sample interval, like the interrogator's spectrum integration")
 
 
 class FaultSpec(_Model):

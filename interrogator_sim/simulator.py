@@ -49,6 +49,7 @@ class _Group:
     rate_hz: float
     rails: np.ndarray  # shape (n_sensors,), 0 north / 1 south
     influence: InfluenceTable
+    rail_influence: tuple[InfluenceTable, InfluenceTable]  # rows of the sensors on each rail
     readout: Readout
 
 
@@ -96,9 +97,12 @@ class Simulator:
                               np.array([s.lambda0_nm for s in sensors]),
                               np.array([s.k_pm_per_ue for s in sensors]),
                               [s.id for s in sensors], scenario.readout, scenario.faults)
-            self._groups.append(_Group(group.name, gi, float(group.rate_hz),
-                                       np.array([0 if s.rail == "north" else 1 for s in sensors]),
-                                       influence_table(layout, sensors), readout))
+            rails = np.array([0 if s.rail == "north" else 1 for s in sensors])
+            table = influence_table(layout, sensors)
+            per_rail = tuple(InfluenceTable(table.x0_m, table.dx_m, table.ue_per_kn[rails == r])
+                             for r in (0, 1))
+            self._groups.append(_Group(group.name, gi, float(group.rate_hz), rails, table,
+                                       per_rail, readout))
 
     # -- schedule ------------------------------------------------------------------------------
     def _side_rail(self, direction: str) -> dict[str, int]:
@@ -133,8 +137,8 @@ class Simulator:
     # -- strain --------------------------------------------------------------------------------
     def _strain(self, group: _Group, first: int, count: int, trains: list[TrainPassage]) -> np.ndarray:
         """Sample-averaged strain (microstrain), shape (count, n_sensors)."""
-        n_sub = self.scenario.readout.sub_samples
         rate = group.rate_hz
+        n_sub = max(1, int(np.ceil(self.scenario.readout.integration_rate_hz / rate - 1e-9)))
         offsets = (np.arange(n_sub) + 0.5) / n_sub - 0.5
         t = ((first + np.arange(count))[:, None] + offsets[None]).ravel() / rate
         strain = np.zeros((group.rails.size, t.size))
@@ -151,11 +155,12 @@ class Simulator:
             if not near.any():
                 continue
             force = train.wheel_force_kn(tl, dist)[near]
-            g = inf.at(x[near])  # (n_sensors, n_near, n_t)
+            x_near = x[near]
             for side in range(2):
-                on_rail = group.rails == train.rail_of_side[side]
-                strain[np.ix_(on_rail, live)] += np.einsum("san,an->sn", g[on_rail],
-                                                           force[:, side])
+                rail = train.rail_of_side[side]
+                g = group.rail_influence[rail].at(x_near)  # (n_rail_sensors, n_near, n_t)
+                strain[np.ix_(group.rails == rail, live)] += np.einsum("san,an->sn", g,
+                                                                       force[:, side])
         strain = strain.reshape(-1, count, n_sub).mean(2).T
         self._add_impacts(group, first, count, trains, strain)
         return strain
