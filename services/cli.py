@@ -189,6 +189,32 @@ def cmd_analyze(args) -> int:
     return 0
 
 
+def cmd_import(args) -> int:
+    from services.convert import import_dir
+    from services.interchange import InputError
+    setup_logging("import")
+    try:
+        path = import_dir(Path(args.recording_dir), Path(args.out))
+    except InputError as err:
+        print(f"trackside import: {err}", file=sys.stderr)
+        return 2
+    print(path)
+    return 0
+
+
+def cmd_export(args) -> int:
+    from services.convert import export_file
+    from services.recorder import RecordingError
+    setup_logging("export")
+    try:
+        out = export_file(Path(args.file), Path(args.out))
+    except RecordingError as err:
+        print(f"trackside export: {err}", file=sys.stderr)
+        return 2
+    print(out)
+    return 0
+
+
 def cmd_replay(args) -> int:
     from services.recorder import RecordingError
     from services.replay import replay_file
@@ -249,6 +275,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("recording_dir")
     p.add_argument("--out", help="write the report here instead of standard output")
     p.set_defaults(func=cmd_analyze)
+
+    p = sub.add_parser("import", help="convert an interchange recording folder into one MCAP file")
+    p.add_argument("recording_dir")
+    p.add_argument("--out", required=True, help="MCAP file to write")
+    p.set_defaults(func=cmd_import)
+
+    p = sub.add_parser("export", help="convert an MCAP recording into an interchange folder")
+    p.add_argument("file")
+    p.add_argument("--out", required=True, help="folder to write layout.json and the CSVs into")
+    p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("replay", help="re-run segmentation and detectors on a passage's MCAP file and "
                                       "compare with the recorded verdicts")
