@@ -86,14 +86,19 @@ def _peak_time(t: np.ndarray, strain: np.ndarray, t_pred: float, speed_mps: floa
     if -sn.min() > sn.max():
         sn = -sn
     k = int(np.argmax(sn))
-    fit = np.abs(tn - tn[k]) <= _PEAK_FIT_M / speed_mps
-    if fit.sum() < 3 or k in (0, len(tn) - 1):
+    half = int((_PEAK_FIT_M / speed_mps) / (tn[1] - tn[0]))
+    if half < 1 or k < half or k + half >= len(tn):
         return None
-    a, b, _ = np.polyfit(tn[fit] - tn[k], sn[fit], 2)
+    # Least-squares parabola over equally spaced samples u = -half..half, in closed form.
+    u = np.arange(-half, half + 1, dtype=float)
+    y = sn[k - half:k + half + 1]
+    centred = u ** 2 - np.mean(u ** 2)
+    a = np.dot(centred, y) / np.dot(centred, centred)
+    b = np.dot(u, y) / np.dot(u, u)
     if a >= 0:
         return None
     vertex = -b / (2 * a)
-    return float(tn[k] + vertex) if abs(vertex) <= _PEAK_FIT_M / speed_mps else None
+    return float(tn[k] + vertex * (tn[1] - tn[0])) if abs(vertex) <= half else None
 
 
 def wheel_track(layout: Layout, window: WheelWindow, foot: dict[str, np.ndarray],

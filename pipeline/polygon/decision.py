@@ -123,13 +123,20 @@ def decide(evidence: list[ChannelEvidence], min_agreeing: dict[str, int], order_
     uncovered = [int(h) for h in orders[(orders >= min_order_judged) & ~coverage]]
     if not candidate.any():
         return WheelDecision(False, None, {}, uncovered)
-    score = np.zeros(n_orders)
+    energy = np.zeros(n_orders)
     for e in evidence:
         if e.channel.layout in support and (support[e.channel.layout] > 0).any():
-            flagged_excess = np.where(e.flags, np.nan_to_num(e.excess_squared()) / 10.0 ** (2 * e.mu), 0.0)
-            score += np.convolve(np.nan_to_num(flagged_excess), kernel, mode="same")
+            energy += np.where(e.flags, np.nan_to_num(e.excess_squared()), 0.0)
+    score = np.convolve(energy, kernel, mode="same")
     score[~candidate] = -np.inf
-    best = int(np.argmax(score))
+    peak = int(np.argmax(score))
+    # The rail base splits order h into h-1 and h+1: the energy centroid around the best
+    # neighbourhood recovers h where the argmax alone would pick a sideband.
+    around = slice(max(peak - order_tolerance - 1, 0), peak + order_tolerance + 2)
+    centroid = np.sum(orders[around] * energy[around]) / np.sum(energy[around])
+    best = int(np.clip(np.rint(centroid), 1, n_orders)) - 1
+    if not candidate[best]:
+        best = peak
     window = slice(max(best - order_tolerance, 0), best + order_tolerance + 1)
     agreeing = {layout: [e.channel.name for e in evidence
                          if e.channel.layout == layout and e.flags[window].any()]

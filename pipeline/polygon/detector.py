@@ -95,32 +95,68 @@ def _judgeable_orders(wheel: _Wheel, rate_hz: float, params: PolygonParams) -> t
     return edges, ok
 
 
-def _channel_log_pi(wheels: list[_Wheel], channel: Channel, params: PolygonParams
+def _channel_log_pi(wheels: list[_Wheel], groups: list[list[int]], channel: Channel, params: PolygonParams
                     ) -> tuple[np.ndarray, np.ndarray]:
-    """log10 PI (n_wheels, n_orders), NaN where not measurable, and quasi-static peaks (n_wheels,)."""
+    """log10 PI (n_wheels, n_orders), NaN where not measurable, and quasi-static peaks (n_wheels,).
+
+    ``groups``: indices of wheels with the same neighbouring axles, which share a template.
+    """
     log_pi = np.full((len(wheels), params.max_order), np.nan)
     peaks = np.full(len(wheels), np.nan)
     cut = [_channel_window(w, channel, params) for w in wheels]
-    present = [i for i, c in enumerate(cut) if c is not None]
-    if len(present) < params.min_template_wheels:
-        return log_pi, peaks
-    windows = [cut[i] for i in present]
-    template = build_template(windows)
-    if template is None:
-        return log_pi, peaks
-    # Second pass: rebuild the template with each wheel's residual misalignment removed.
-    shifts = np.array([fit_template(w, template)[2] for w in windows])
-    template = build_template(windows, np.clip(shifts, -params.half_window_m / 10, params.half_window_m / 10))
-    for i, w in zip(present, windows):
-        residual, peak, _ = fit_template(w, template)
-        if not peak > 0:
+    limit = params.half_window_m / 10
+    for group in groups:
+        present = [i for i in group if cut[i] is not None]
+        if len(present) < params.min_template_wheels:
             continue
-        edges, ok = _judgeable_orders(wheels[i], w.rate_hz, params)
-        pi = polygonisation_index(residual, w.rate_hz, edges, peak, params.dft_pad, params.edge_taper_fraction)
-        with np.errstate(divide="ignore"):
-            log_pi[i] = np.where(ok & (pi > 0), np.log10(pi), np.nan)
-        peaks[i] = peak
+        windows = [cut[i] for i in present]
+        template = build_template(windows)
+        if template is None:
+            continue
+        # Second pass: rebuild the template with each wheel's residual misalignment removed.
+        shifts = np.array([fit_template(w, template)[2] for w in windows])
+        template = build_template(windows, np.clip(shifts, -limit, limit))
+        for i, w in zip(present, windows):
+            residual, peak, _ = fit_template(w, template)
+            if not peak > 0:
+                continue
+            edges, ok = _judgeable_orders(wheels[i], w.rate_hz, params)
+            pi = polygonisation_index(residual, w.rate_hz, edges, peak, params.dft_pad,
+                                      params.edge_taper_fraction)
+            with np.errstate(divide="ignore"):
+                log_pi[i] = np.where(ok & (pi > 0), np.log10(pi), np.nan)
+            peaks[i] = peak
     return log_pi, peaks
+
+
+def _neighbour_groups(wheels: list[_Wheel], passage: PassageRecord, params: PolygonParams) -> list[list[int]]:
+    """Wheels whose neighbouring axles (within reach of the window) sit at the same distances.
+
+    A rail grating also feels the axles around the wheel, so the leading and trailing axle of
+    a bogie have different round-wheel responses; each set of alike wheels gets its own
+    template.
+    """
+    reach = params.half_window_m + params.neighbour_reach_m
+    axle_times = np.array([a.t_s for a in passage.axles])
+    signatures: list[np.ndarray | None] = []
+    for w in wheels:
+        if w.track is None:
+            signatures.append(None)
+            continue
+        offsets = w.track.speed_mps * (axle_times - w.window.header.t_center_s)
+        signatures.append(np.sort(offsets[(np.abs(offsets) <= reach) & (np.abs(offsets) > 0.1)]))
+    groups: list[tuple[np.ndarray, list[int]]] = []
+    for i, signature in enumerate(signatures):
+        if signature is None:
+            continue
+        for representative, members in groups:
+            if representative.shape == signature.shape and np.all(
+                    np.abs(representative - signature) <= params.neighbour_tolerance_m):
+                members.append(i)
+                break
+        else:
+            groups.append((signature, [i]))
+    return [members for _, members in groups]
 
 
 def detect_polygons(layout: Layout, passage: PassageRecord, windows: list[WheelWindow],
@@ -157,16 +193,20 @@ def detect_polygons(layout: Layout, passage: PassageRecord, windows: list[WheelW
     observations: dict[tuple[str, str], list[np.ndarray]] = {}
     for rail in sorted({w.window.header.rail for w in wheels}):
         on_rail = [w for w in wheels if w.window.header.rail == rail]
+        groups = _neighbour_groups(on_rail, passage, params)
         for channel in rail_channels(layout, rail, params.rail_base_bay_m):
-            log_pi, channel_peaks = _channel_log_pi(on_rail, channel, params)
+            log_pi, channel_peaks = _channel_log_pi(on_rail, groups, channel, params)
             stats = train_statistics(log_pi)
+            references: dict[str, tuple[np.ndarray, np.ndarray]] = {}
             for i, wheel in enumerate(on_rail):
                 if wheel.track is None:
                     continue
                 bin_label = speed_bin(wheel.speed_kmh, params.speed_bin_ratio)
-                site = state.lookup(channel.key, bin_label, params.max_order)
-                mu, sigma = reference(stats, site, params.min_reference_wheels, params.site_memory_wheels,
-                                      params.min_log_spread)
+                if bin_label not in references:
+                    references[bin_label] = reference(
+                        stats, state.lookup(channel.key, bin_label, params.max_order),
+                        params.min_reference_wheels, params.site_memory_wheels, params.min_log_spread)
+                mu, sigma = references[bin_label]
                 flags = flag_orders(log_pi[i], mu, sigma, params.z_threshold, params.ratio_threshold)
                 evidence[wheel.key].append(ChannelEvidence(channel, log_pi[i], mu, sigma, flags))
                 if np.isfinite(channel_peaks[i]):
@@ -234,7 +274,8 @@ def _uncovered_reason(orders: list[int], evidence: list[ChannelEvidence]) -> str
 def _spectrum(wheel: _Wheel, evidence: list[ChannelEvidence], peaks: dict[str, float],
               decision: WheelDecision | None, params: PolygonParams) -> dict:
     def listed(values: np.ndarray, digits: int = 6) -> list[float | None]:
-        return [None if not np.isfinite(v) else float(round(v, digits)) for v in values]
+        rounded = np.round(values, digits).tolist()
+        return [v if np.isfinite(v) else None for v in rounded]
 
     layouts: dict[str, dict] = {name: {} for name in LAYOUTS}
     for e in evidence:

@@ -25,6 +25,12 @@ class PolygonParams(BaseModel):
     edge_taper_fraction: float = Field(
         0.0, ge=0, le=0.5, description="fraction of the window at each end that is cosine-tapered before the "
         "DFT (0 = rectangular, as in the thesis); the PI is corrected for the taper's power loss")
+    neighbour_reach_m: float = Field(
+        3.0, ge=0, description="axles within half_window_m + this distance of a wheel shape its window "
+        "(the rail-foot bending influence line dies out within ~3 m); wheels share a round-wheel "
+        "template only if such neighbours sit at the same distances")
+    neighbour_tolerance_m: float = Field(0.15, gt=0, description="how far neighbour distances may differ "
+                                         "for two wheels to share a template, m")
     dft_pad: int = Field(8, ge=1, le=64, description="zero-padding factor of the DFT; an order band is narrower "
                          "than one bin of the unpadded window")
     rail_base_bay_m: tuple[float, float] | None = Field(

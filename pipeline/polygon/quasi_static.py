@@ -124,7 +124,7 @@ def fit_template(window: ChannelWindow, template: Template) -> tuple[np.ndarray,
         Travel by which the wheel's window lags the template, m.
     """
     design = template.design(window.xi_m)
-    coefficients, *_ = np.linalg.lstsq(design, window.strain_ue, rcond=None)
+    coefficients = np.linalg.solve(design.T @ design, design.T @ window.strain_ue)
     residual = window.strain_ue - design @ coefficients
     load = coefficients[0]
     peak = abs(load) * float(np.max(np.abs(design[:, 0])))
