@@ -1,0 +1,16 @@
+"""Trigger and segmentation: frame batches in, passages and per-wheel windows out.
+
+>>> seg = Segmenter(layout, params=SegmentationParams(), train=None)
+>>> events = seg.feed("foot", first_sample_index, t0_s, wavelengths_nm)
+>>> events += seg.flush()
+
+``events`` are :class:`PassageStarted`, :class:`~schemas.messages.WheelWindow` and
+:class:`~schemas.messages.PassageRecord`, in time order; any split of the same samples
+into ``feed`` calls gives identical events.
+"""
+
+from pipeline.segmentation.params import SegmentationParams, TrainInfo, parse_train
+from pipeline.segmentation.segmenter import Event, Segmenter
+from schemas.messages import PassageStarted
+
+__all__ = ["Event", "PassageStarted", "SegmentationParams", "Segmenter", "TrainInfo", "parse_train"]

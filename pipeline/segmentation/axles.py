@@ -1,0 +1,200 @@
+"""Axles from the wheel pulses of all foot gratings of both rails.
+
+Every axle draws a straight line ``x = x_mid + v (t - t_mid)`` through the (x, t) points
+of its pulses on both rails.  Projecting each pulse onto the array middle with the
+train's speed, ``tau = t - (x - x_mid) / v``, puts the pulses of one axle together and
+those of the next axle at least one wheelbase (>= 1.83 m) away, so a 1-D split in
+``tau`` separates axles; the split is redone with the axle's own fitted speed so a
+braking train is not cut into pieces.  An axle is complete once its own line says it
+is ``finalize_m`` past the far end of the array.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import theilslopes
+
+
+@dataclass(frozen=True)
+class AxlePass:
+    """One axle crossing the array.
+
+    Attributes
+    ----------
+    t_mid_s : float
+        Time the axle passes the middle of the foot array, s.
+    velocity_mps : float
+        Signed speed along the layout axis (positive = ``+x``), m/s.
+    n_gratings : int
+        Foot gratings whose pulse entered the fit.
+    rails : tuple of str
+        Rails on which the axle was seen.
+    """
+
+    t_mid_s: float
+    velocity_mps: float
+    n_gratings: int
+    rails: tuple[str, ...]
+
+
+def fit_line(x_m: np.ndarray, t_s: np.ndarray, x_mid_m: float) -> tuple[float, float, np.ndarray]:
+    """Least-squares ``x = x_mid + v (t - t_mid)`` with outlier rejection.
+
+    Parameters
+    ----------
+    x_m, t_s : np.ndarray
+        Grating positions and pulse times, shape (n,), at least two distinct times.
+    x_mid_m : float
+
+    Returns
+    -------
+    t_mid_s, velocity_mps : float
+    inliers : np.ndarray
+        bool, shape (n,); points within 5 robust sigmas (at least 3 cm) of the line.
+    """
+    inliers = np.ones(x_m.size, dtype=bool)
+    for _ in range(3):
+        t_bar, x_bar = t_s[inliers].mean(), x_m[inliers].mean()
+        dt = t_s[inliers] - t_bar
+        sxx = dt @ dt
+        v = (dt @ (x_m[inliers] - x_bar)) / sxx if sxx > 0 else 0.0
+        residual = x_m - (x_bar + v * (t_s - t_bar))
+        r_in = residual[inliers]
+        mad = np.median(np.abs(r_in - np.median(r_in)))
+        keep = np.abs(residual) <= max(5 * 1.4826 * mad, 0.03)
+        if keep.sum() < 2 or np.array_equal(keep, inliers):
+            break
+        inliers = keep
+    t_mid = t_bar + (x_mid_m - x_bar) / v if v != 0 else t_bar
+    return float(t_mid), float(v), inliers
+
+
+def leading_velocity(x_m: np.ndarray, t_s: np.ndarray, column: np.ndarray) -> float | None:
+    """Speed of the leading axle from the first pulse of every grating (Theil-Sen), m/s.
+
+    The first pulse a grating sees belongs to the leading axle, whatever the direction;
+    the robust slope ignores the odd grating that missed it.  None with < 4 positions.
+    """
+    _, first = np.unique(column, return_index=True)
+    if np.unique(x_m[first]).size < 4:
+        return None
+    slope = theilslopes(x_m[first], t_s[first])[0]
+    return float(slope) if np.isfinite(slope) and slope != 0 else None
+
+
+class AxleTracker:
+    """Collects pulses of one passage and turns them into axles, in order.
+
+    Parameters
+    ----------
+    x_min_m, x_max_m : float
+        Extent of the foot array.
+    min_gratings : int
+        Distinct gratings an axle needs.
+    split_m : float
+        Gap (in metres at the train's speed) between two axles' projected pulses.
+    finalize_m : float
+        Distance past the far end after which an axle is complete.
+    min_speed_mps : float
+        Smallest speed used for projections and time-outs.
+    """
+
+    def __init__(self, x_min_m: float, x_max_m: float, min_gratings: int, split_m: float,
+                 finalize_m: float, min_speed_mps: float):
+        self.x_mid = 0.5 * (x_min_m + x_max_m)
+        self.half_span = 0.5 * (x_max_m - x_min_m)
+        self.min_gratings = min_gratings
+        self.split_m = split_m
+        self.finalize_m = finalize_m
+        self.min_speed = min_speed_mps
+        self.velocity_hint: float | None = None
+        self.dropped_clusters = 0
+        self._x = np.empty(0)
+        self._t = np.empty(0)
+        self._col = np.empty(0, dtype=np.int64)
+        self._rail = np.empty(0, dtype=object)
+
+    def add(self, x_m: np.ndarray, t_s: np.ndarray, column: np.ndarray, rail: np.ndarray) -> None:
+        self._x = np.concatenate([self._x, x_m])
+        self._t = np.concatenate([self._t, t_s])
+        self._col = np.concatenate([self._col, column])
+        self._rail = np.concatenate([self._rail, rail])
+
+    @property
+    def pending(self) -> int:
+        """Pulses not yet assigned to a completed axle."""
+        return self._t.size
+
+    def _clip(self, v: float) -> float:
+        return float(np.copysign(max(abs(v), self.min_speed), v))
+
+    def _first_cluster(self, velocity: float) -> np.ndarray:
+        tau = self._t - (self._x - self.x_mid) / velocity
+        order = np.argsort(tau, kind="stable")
+        breaks = np.flatnonzero(np.diff(tau[order]) > self.split_m / abs(velocity))
+        return order[: breaks[0] + 1] if breaks.size else order
+
+    def update(self, t_now_s: float, final: bool = False) -> tuple[list[AxlePass], float | None]:
+        """Complete every axle that has left the array by ``t_now_s`` (all when ``final``).
+
+        Returns
+        -------
+        axles : list of AxlePass
+            In passing order.
+        next_check_s : float or None
+            Nothing can complete before this time unless pulses are added (None: unknown).
+        """
+        out: list[AxlePass] = []
+        while self._t.size:
+            hint = self.velocity_hint
+            if hint is None:
+                hint = leading_velocity(self._x, self._t, self._col)
+                if hint is None:
+                    if final:
+                        self.dropped_clusters += 1
+                        self._drop(np.arange(self._t.size))
+                    return out, None
+            members = self._first_cluster(self._clip(hint))
+            fit = self._fit(members)
+            if fit is not None:
+                members = self._first_cluster(self._clip(fit[1]))
+                fit = self._fit(members)
+            horizon = self._exit_time(members, fit, hint)
+            if not final and t_now_s < horizon:
+                return out, horizon
+            if fit is None:
+                self.dropped_clusters += 1
+                self._drop(members)
+                continue
+            t_mid, v, inliers = fit
+            used = members[inliers]
+            out.append(AxlePass(t_mid, v, int(np.unique(self._col[used]).size),
+                                tuple(sorted(set(self._rail[used])))))
+            self.velocity_hint = v
+            self._drop(members)
+        return out, None
+
+    def _fit(self, members: np.ndarray):
+        if np.unique(self._col[members]).size < self.min_gratings:
+            return None
+        t_mid, v, inliers = fit_line(self._x[members], self._t[members], self.x_mid)
+        if np.unique(self._col[members[inliers]]).size < self.min_gratings or abs(v) < 1e-6:
+            return None
+        return t_mid, v, inliers
+
+    def _exit_time(self, members: np.ndarray, fit, hint: float) -> float:
+        reach = self.half_span + self.finalize_m
+        if fit is not None:
+            return fit[0] + reach / abs(self._clip(fit[1]))
+        # too few gratings (noise, or an axle only just arriving): wait until even the
+        # slowest projection says it has passed
+        tau = self._t[members] - (self._x[members] - self.x_mid) / self._clip(hint)
+        return float(tau.max()) + reach / abs(self._clip(hint))
+
+    def _drop(self, members: np.ndarray) -> None:
+        keep = np.ones(self._t.size, dtype=bool)
+        keep[members] = False
+        self._x, self._t, self._col, self._rail = (self._x[keep], self._t[keep], self._col[keep],
+                                                   self._rail[keep])

@@ -1,0 +1,119 @@
+"""Tuning of the trigger and segmentation, and the optional ``trackside.train/1`` facts.
+
+Every threshold is a field of :class:`SegmentationParams` so a site can change it in its
+configuration file; pydantic names the offending field when a value is invalid.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+TRAIN_SCHEMA = "trackside.train/1"
+
+
+class SegmentationParams(BaseModel):
+    """Parameters of :class:`~pipeline.segmentation.Segmenter` (units in the names)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    block_s: float = Field(default=0.01, gt=0, le=0.1,
+                           description="internal block: every decision is taken per block of this "
+                                       "length, aligned on absolute sample index")
+    ring_s: float = Field(default=30.0, ge=5, description="raw data kept per group, s")
+    reorder_s: float = Field(default=0.02, ge=0,
+                             description="a block with missing samples waits this long for late "
+                                         "batches before it is processed with NaN in the hole")
+    clock_jump_tol_s: float = Field(default=0.005, gt=0,
+                                    description="batch time stamps further than this from the "
+                                                "sample clock count as a clock jump")
+    restart_gap_s: float = Field(default=10.0, gt=0,
+                                 description="a jump in sample index longer than this restarts "
+                                             "the stream (open passage closed)")
+
+    trigger_on_ue: float = Field(default=20.0, gt=0, description="passage starts above this")
+    trigger_off_ue: float = Field(default=8.0, gt=0, description="quiet track is below this")
+    trigger_rank: int = Field(default=3, ge=1,
+                              description="activity = this-largest foot strain over the gratings, "
+                                          "so one faulty grating can neither start nor hold a passage")
+    pre_trigger_s: float = Field(default=1.0, ge=0.1, description="passage start before the trigger")
+    post_margin_s: float = Field(default=1.0, ge=0, description="passage end after the last activity")
+    end_gap_m: float = Field(default=25.0, gt=0,
+                             description="quiet track this long at the train's speed ends a passage; "
+                                         "longer than any axle gap inside a train (15.5 m in an EMU car)")
+    quiet_min_s: float = Field(default=1.0, gt=0)
+    quiet_max_s: float = Field(default=30.0, gt=0)
+    max_passage_s: float = Field(default=600.0, gt=0,
+                                 description="cap: a passage still open after this is closed and "
+                                             "the unloaded baseline relearned")
+
+    baseline_tau_s: float = Field(default=1.0, gt=0,
+                                  description="time constant of the idle baseline the trigger uses")
+    baseline_fit_s: float = Field(default=10.0, gt=0,
+                                  description="quiet data before a passage start fitted with a line "
+                                              "(offset + temperature drift) as the unloaded reading")
+
+    pulse_on_ue: float = Field(default=15.0, gt=0, description="a wheel pulse on one grating starts above")
+    pulse_off_ue: float = Field(default=5.0, gt=0, description="... and ends below")
+    pulse_min_samples: int = Field(default=3, ge=1, description="shorter pulses are read-out spikes")
+    min_axle_gratings: int = Field(default=6, ge=3,
+                                   description="an axle needs pulses on this many foot gratings")
+    axle_split_m: float = Field(default=0.9, gt=0,
+                                description="pulses further apart than this (at the train's speed) "
+                                            "belong to different axles; half the shortest wheelbase")
+    finalize_m: float = Field(default=1.0, gt=0,
+                              description="an axle is complete when it is this far past the array")
+    min_speed_kmh: float = Field(default=1.0, gt=0, description="slower speed estimates are clipped")
+
+    window_margin_m: float = Field(default=1.25, gt=0,
+                                   description="wheel windows run from this far before the first "
+                                               "grating to this far after the last one")
+    max_window_s: float = Field(default=20.0, gt=0, description="longer windows are clipped")
+    max_pending_windows: int = Field(default=512, ge=1)
+
+    bogie_tolerance: float = Field(default=0.15, gt=0, lt=1,
+                                   description="axle gaps within this fraction of the shortest one "
+                                               "are bogie wheelbases")
+    dead_lost_fraction: float = Field(default=0.9, gt=0, le=1)
+    stuck_pm: float = Field(default=0.05, ge=0,
+                            description="a grating whose reading never varies more than this is stuck")
+    degraded_lost_fraction: float = Field(default=0.05, ge=0, le=1,
+                                          description="passage flagged when more foot samples are lost")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> SegmentationParams:
+        if self.trigger_off_ue >= self.trigger_on_ue:
+            raise ValueError("trigger_off_ue must be below trigger_on_ue (hysteresis)")
+        if self.pulse_off_ue >= self.pulse_on_ue:
+            raise ValueError("pulse_off_ue must be below pulse_on_ue (hysteresis)")
+        if self.quiet_max_s < self.quiet_min_s:
+            raise ValueError("quiet_max_s must be >= quiet_min_s")
+        if self.ring_s < 2 * self.pre_trigger_s + self.reorder_s:
+            raise ValueError("ring_s is too short for the pre-trigger margin")
+        return self
+
+
+class TrainInfo(BaseModel):
+    """Facts from ``train.json`` (`trackside.train/1`); every field optional."""
+
+    model_config = ConfigDict(extra="ignore", frozen=True, populate_by_name=True)
+
+    schema_: Literal["trackside.train/1"] = Field(default=TRAIN_SCHEMA, alias="schema")
+    train_id: str | None = None
+    wheel_diameter_m: float | None = Field(default=None, gt=0.3, lt=1.6)
+    axles_per_vehicle: int | None = Field(default=None, ge=1, le=12)
+
+
+def parse_train(train: dict | None) -> TrainInfo | None:
+    """Validate a ``trackside.train/1`` dict; raise ValueError naming the field."""
+    if train is None:
+        return None
+    if not isinstance(train, dict):
+        raise ValueError(f"train must be a trackside.train/1 dict, got {type(train).__name__}")
+    try:
+        return TrainInfo.model_validate(train)
+    except ValidationError as err:
+        first = err.errors()[0]
+        where = ".".join(str(p) for p in first["loc"]) or "(top level)"
+        raise ValueError(f"train: {where}: {first['msg']}") from None

@@ -1,0 +1,544 @@
+"""The streaming segmenter: trigger, axles, wheel windows and passage records.
+
+Data flow per internal block (see :mod:`pipeline.segmentation.stream`):
+
+* every group: block statistics into a :class:`BlockHistory` (baseline fits, health);
+* foot group, quiet track: the trigger compares the ``trigger_rank``-largest foot strain
+  against the idle baseline; on a trigger the passage's unloaded reference is fixed by a
+  line fit to the quiet blocks before the passage start, and the pulse detector replays
+  the pre-trigger margin from the ring buffer;
+* foot group, inside a passage: wheel pulses -> :class:`AxleTracker` -> axles; each
+  completed axle plans two wheel windows; the passage ends after quiet track long enough
+  for the train's speed (``end_gap_m / v``), or at the ``max_passage_s`` cap;
+* after every block of any group: windows whose data every group has processed are
+  cut, and a closed passage's record follows its last window.
+
+Nothing depends on how the samples were split into ``feed`` calls.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.segmentation.axles import AxlePass, AxleTracker
+from pipeline.segmentation.baseline import BlockHistory, IdleBaseline, ReferenceLine, block_stats
+from pipeline.segmentation.grouping import axle_positions_m, group_axles
+from pipeline.segmentation.health import grating_status
+from pipeline.segmentation.params import SegmentationParams, parse_train
+from pipeline.segmentation.pulses import PulseDetector
+from pipeline.segmentation.stream import Block, GroupStream
+from pipeline.segmentation.windows import GroupPart, WindowPlan, sample_range, strain_of, window_span
+from schemas.keys import passage_id as make_passage_id
+from schemas.layout import Layout
+from schemas.messages import (AxleRecord, GroupWindowHeader, PassageRecord, PassageStarted,
+                              SensorHealth, WheelWindow, WindowHeader)
+
+Event = PassageStarted | WheelWindow | PassageRecord
+_GROUP_COUNTERS = ("batches", "samples", "late_batches", "duplicate_batches", "duplicate_samples",
+                   "overlapping_batches", "gaps", "gap_samples", "lost_samples", "clock_jumps",
+                   "restarts", "nan_samples")
+_COUNTERS = ("malformed_batches", "passages", "passages_capped", "passages_without_axles",
+             "axles", "windows", "windows_clipped", "windows_forced", "dropped_pulse_clusters")
+
+
+class _Group:
+    """Static facts and live state of one sampling group."""
+
+    def __init__(self, layout: Layout, name: str, p: SegmentationParams, counters: Counter):
+        sensors = layout.sensors_in(name)
+        self.name = name
+        self.ids = [s.id for s in sensors]
+        self.rate = layout.group(name).rate_hz
+        self.k = np.array([s.k_pm_per_ue for s in sensors])
+        self.rails = np.array([s.rail for s in sensors])
+        self.x = np.array([s.x_m for s in sensors])
+        self.faulty = np.array([s.faulty for s in sensors])
+        self.is_foot = np.array([s.mount == "foot" for s in sensors])
+        self.block_len = max(1, round(p.block_s * self.rate))
+        self.block_s = self.block_len / self.rate
+        self.stream = GroupStream(name, self.rate, len(sensors), self.block_len,
+                                  math.ceil(p.ring_s * self.rate), math.ceil(p.reorder_s * self.rate),
+                                  p.clock_jump_tol_s, math.ceil(p.restart_gap_s * self.rate), counters)
+        self.history = BlockHistory(len(sensors), math.ceil((p.ring_s + p.baseline_fit_s) / self.block_s),
+                                    self.block_len)
+
+    def processed_past(self, t_s: float) -> bool:
+        """Has every sample up to time ``t_s`` been processed?"""
+        s = self.stream
+        return s.started and math.floor(s.index_of(t_s) + 1e-9) < s.next_block
+
+
+@dataclass
+class _Passage:
+    """An open (or closing) passage."""
+
+    key: int
+    pid: str
+    t_start: float
+    t_trigger: float
+    exclude: list[tuple[float, float]]
+    tracker: AxleTracker
+    foot_reference: ReferenceLine
+    foot_enabled: np.ndarray
+    start_status: dict[str, np.ndarray] = field(default_factory=dict)
+    references: dict[str, ReferenceLine] = field(default_factory=dict)
+    next_check: float | None = None
+    axles: list[AxlePass] = field(default_factory=list)
+    quiet_s: float = 0.0
+    last_active: float = 0.0
+    foot_lost: np.ndarray | None = None
+    foot_samples: int = 0
+    foot_ptp: np.ndarray | None = None
+    notes: list[str] = field(default_factory=list)
+    counters_at_start: dict[str, int] = field(default_factory=dict)
+    t_end: float | None = None
+    open_windows: int = 0
+
+
+class Segmenter:
+    """Streaming trigger and segmentation of one site's frame batches.
+
+    Parameters
+    ----------
+    layout : schemas.layout.Layout
+        The site layout; exactly one group must hold the ``foot`` gratings.
+    params : SegmentationParams, optional
+    train : dict, optional
+        A ``trackside.train/1`` dict (``train_id``, ``wheel_diameter_m``,
+        ``axles_per_vehicle``); used for every passage of this segmenter.
+
+    Notes
+    -----
+    Feed the groups interleaved in time (as the interrogator sends them).  A wheel window
+    is published once every group has delivered data past its end, so a group that lags
+    only delays windows; a group fed much later than ``ring_s`` loses its part of them.
+    """
+
+    def __init__(self, layout: Layout, params: SegmentationParams | None = None,
+                 train: dict | None = None):
+        self.layout = layout
+        self.params = params if params is not None else SegmentationParams()
+        self.train = parse_train(train)
+        self._counters: Counter = Counter()
+        self._layout_id = layout.layout_id()
+        self._groups = {g.name: _Group(layout, g.name, self.params, self._counters)
+                        for g in layout.groups}
+        feet = [g for g in self._groups.values() if g.is_foot.any()]
+        if len(feet) != 1:
+            raise ValueError(f"layout {layout.site!r}: the foot gratings must form exactly one "
+                             f"sampling group, found them in {[g.name for g in feet]}")
+        self._foot = feet[0]
+        foot = self._foot
+        self._foot_usable = foot.is_foot & ~foot.faulty
+        x_foot = foot.x[foot.is_foot]
+        self._x_mid = 0.5 * (x_foot.min() + x_foot.max())
+        self._half_span = 0.5 * (x_foot.max() - x_foot.min())
+        p = self.params
+        self._idle = IdleBaseline(len(foot.ids), foot.block_s / p.baseline_tau_s,
+                                  math.ceil(p.pre_trigger_s / foot.block_s))
+        self._pulses = PulseDetector(len(foot.ids), p.pulse_on_ue, p.pulse_off_ue, p.pulse_min_samples)
+        self._passage: _Passage | None = None
+        self._closing: list[_Passage] = []
+        self._closed_intervals: list[tuple[float, float]] = []
+        self._windows: list[WindowPlan] = []
+        self._n_passages = 0
+        for name in self._groups:
+            for c in _GROUP_COUNTERS:
+                self._counters[f"{name}.{c}"] += 0
+        for c in _COUNTERS:
+            self._counters[c] += 0
+
+    # ------------------------------------------------------------------ public API
+    @property
+    def counters(self) -> dict[str, int]:
+        """Counts of batches, data problems, passages, axles and windows (for /metrics)."""
+        return dict(sorted(self._counters.items()))
+
+    def feed(self, group: str, first_sample_index: int, t0_s: float,
+             wavelengths_nm: np.ndarray) -> list[Event]:
+        """Take one batch of one group; return the events it completes, in time order.
+
+        Parameters
+        ----------
+        group : str
+            Sampling group name from the layout.
+        first_sample_index : int
+            Index of the batch's first frame on the group's sample clock.
+        t0_s : float
+            Time of that frame, s.
+        wavelengths_nm : np.ndarray
+            Peak wavelengths, nm, shape (n, n_sensors_of_group), NaN = lost peak.
+
+        Raises
+        ------
+        ValueError
+            Unknown group, or a batch of the wrong shape or type (counted as malformed).
+        """
+        g = self._groups.get(group)
+        if g is None:
+            self._counters["malformed_batches"] += 1
+            raise ValueError(f"unknown sampling group {group!r}; the layout has {list(self._groups)}")
+        values = self._checked(g, first_sample_index, t0_s, wavelengths_nm)
+        self._counters[f"{g.name}.batches"] += 1
+        self._counters[f"{g.name}.samples"] += values.shape[0]
+        self._counters[f"{g.name}.nan_samples"] += int(np.isnan(values).sum())
+        events: list[Event] = []
+        piece = max(g.block_len, (g.stream.ring_len // 4) // g.block_len * g.block_len)
+        first = int(first_sample_index)
+        for lo in range(0, values.shape[0], piece):
+            part = values[lo:lo + piece]
+            t_part = float(t0_s) + lo / g.rate
+            if g.stream.write(first + lo, t_part, part) == "restart":
+                events += self._restart(g)
+                g.stream.write(first + lo, t_part, part)
+            events += self._drain(g, final=False)
+        return events
+
+    def flush(self) -> list[Event]:
+        """End of stream: process partial blocks, close an open passage, emit everything."""
+        events: list[Event] = []
+        for g in self._groups.values():
+            events += self._drain(g, final=True)
+        if self._passage is not None:
+            events += self._close(self._passage.last_active, "stream ended during the passage")
+        events += self._emit_ready(force=True)
+        return events
+
+    # ------------------------------------------------------------------ input checks
+    def _checked(self, g: _Group, first: int, t0_s: float, wavelengths_nm) -> np.ndarray:
+        def bad(reason: str) -> ValueError:
+            self._counters["malformed_batches"] += 1
+            return ValueError(f"batch of group {g.name!r}: {reason}")
+
+        values = np.asarray(wavelengths_nm)
+        if values.ndim != 2:
+            raise bad(f"wavelengths must be 2-D (frames, sensors), got shape {values.shape}")
+        if values.shape[1] != len(g.ids):
+            raise bad(f"has {values.shape[1]} sensor columns, the layout has {len(g.ids)}")
+        if values.shape[0] == 0:
+            raise bad("has no frames")
+        if not np.issubdtype(values.dtype, np.floating) and not np.issubdtype(values.dtype, np.integer):
+            raise bad(f"wavelengths must be numbers, got dtype {values.dtype}")
+        if isinstance(first, bool) or not isinstance(first, (int, np.integer)) or first < 0:
+            raise bad(f"first_sample_index must be a non-negative integer, got {first!r}")
+        if not np.isfinite(t0_s):
+            raise bad(f"t0_s must be finite, got {t0_s!r}")
+        return values.astype(np.float64, copy=False)
+
+    # ------------------------------------------------------------------ block loop
+    def _drain(self, g: _Group, final: bool) -> list[Event]:
+        events: list[Event] = []
+        while (block := g.stream.next_ready_block(final)) is not None:
+            mean, maximum, ptp, lost = block_stats(block.values)
+            g.history.push(block.t0_s + 0.5 * g.block_s, mean, ptp, lost)
+            if g is self._foot:
+                events += self._foot_block(block, mean, maximum, ptp, lost)
+            events += self._emit_ready(force=False)
+        return events
+
+    def _restart(self, g: _Group) -> list[Event]:
+        self._counters[f"{g.name}.restarts"] += 1
+        events = self._drain(g, final=True)
+        if g is self._foot:
+            if self._passage is not None:
+                events += self._close(self._passage.last_active, "stream restarted (sample index jump)")
+            self._idle.relearn(np.full(len(g.ids), np.nan))
+        g.stream.reset()
+        return events
+
+    def _activity(self, strain_max_ue: np.ndarray) -> float:
+        """The ``trigger_rank``-largest strain over usable foot gratings, microstrain."""
+        vals = np.where(np.isnan(strain_max_ue), -np.inf, strain_max_ue)[self._foot_usable]
+        rank = min(self.params.trigger_rank, vals.size)
+        return float(np.partition(vals, vals.size - rank)[vals.size - rank])
+
+    def _foot_block(self, block: Block, mean, maximum, ptp, lost) -> list[Event]:
+        foot = self._foot
+        if self._passage is None:
+            activity = self._activity((maximum - self._idle.level) * (1000.0 / foot.k))
+            if activity >= self.params.trigger_on_ue:
+                return self._open(block)
+            self._idle.push(mean)
+            return []
+        events = self._passage_block(block.start_index, block.values, lost, ptp)
+        p = self._passage
+        if p is not None and block.t0_s - p.t_start > self.params.max_passage_s:
+            self._counters["passages_capped"] += 1
+            events += self._close(block.t0_s + foot.block_s,
+                                  f"passage longer than the {self.params.max_passage_s:g} s cap: "
+                                  f"closed and the unloaded baseline relearned")
+            self._idle.relearn(mean)
+        return events
+
+    # ------------------------------------------------------------------ passages
+    def _open(self, block: Block) -> list[Event]:
+        prm = self.params
+        foot = self._foot
+        self._idle.drop_recent()
+        t_start = block.t0_s - prm.pre_trigger_s
+        self._n_passages += 1
+        self._counters["passages"] += 1
+        pid = make_passage_id(self.layout.site, t_start)
+        exclude = list(self._closed_intervals)
+        status = self._start_status(foot, t_start)
+        tracker = AxleTracker(float(foot.x[foot.is_foot].min()), float(foot.x[foot.is_foot].max()),
+                              prm.min_axle_gratings, prm.axle_split_m, prm.finalize_m,
+                              prm.min_speed_kmh / 3.6)
+        p = _Passage(key=self._n_passages, pid=pid, t_start=t_start, t_trigger=block.t0_s,
+                     exclude=exclude, tracker=tracker,
+                     foot_reference=foot.history.reference(t_start, prm.baseline_fit_s, exclude),
+                     foot_enabled=self._foot_usable & (status == "ok"),
+                     start_status={foot.name: status},
+                     foot_lost=np.zeros(len(foot.ids), dtype=np.int64),
+                     foot_ptp=np.full(len(foot.ids), -np.inf),
+                     counters_at_start=dict(self._counters))
+        self._passage = p
+        self._pulses.reset()
+        events: list[Event] = [PassageStarted(passage_id=pid, site=self.layout.site,
+                                              layout_id=self._layout_id, t_start_s=t_start)]
+        # replay the pre-trigger margin (and the trigger block) from the ring buffer
+        s = foot.stream
+        lo = math.floor(s.index_of(t_start))
+        lo -= lo % foot.block_len
+        for start in range(lo, block.start_index + foot.block_len, foot.block_len):
+            values = s.read(start, start + foot.block_len)
+            _, _, ptp, lost = block_stats(values)
+            events += self._passage_block(start, values, lost, ptp)
+            if self._passage is None:
+                break
+        return events
+
+    def _start_status(self, g: _Group, t_start: float) -> np.ndarray:
+        """Grating status from the quiet track before a passage start."""
+        lo = t_start - self.params.baseline_fit_s
+        return grating_status(g.history.lost_fraction(lo, t_start), g.history.max_ptp(lo, t_start),
+                              g.faulty, self.params.dead_lost_fraction, self.params.stuck_pm * 1e-3)
+
+    def _passage_block(self, start_index: int, values: np.ndarray, lost: np.ndarray,
+                       ptp: np.ndarray) -> list[Event]:
+        p = self._passage
+        prm = self.params
+        foot = self._foot
+        s = foot.stream
+        t0 = s.time_of(start_index)
+        n = values.shape[0]
+        t_end_block = t0 + n / foot.rate
+        if t0 >= p.t_start:
+            p.foot_lost += lost
+            p.foot_samples += n
+            p.foot_ptp = np.fmax(p.foot_ptp, ptp)
+        t = t0 + np.arange(n) / foot.rate
+        strain = strain_of(values, t, p.foot_reference, np.arange(len(foot.ids)), foot.k)
+        pulses = self._pulses.feed(start_index, strain, p.foot_enabled)
+        if pulses:
+            cols = np.array([q.column for q in pulses])
+            times = np.array([s.time_of(q.centroid_index) for q in pulses])
+            p.tracker.add(foot.x[cols], times, cols, foot.rails[cols])
+        if (pulses and p.next_check is None) or (p.next_check is not None and t_end_block >= p.next_check):
+            axles, p.next_check = p.tracker.update(t_end_block)
+            for axle in axles:
+                self._add_axle(p, axle)
+        strain_max = np.where(np.isnan(strain), -np.inf, strain).max(axis=0)
+        strain_max[~p.foot_enabled] = -np.inf
+        activity = self._activity(strain_max)
+        if np.isfinite(activity):
+            if activity >= prm.trigger_off_ue:
+                p.quiet_s = 0.0
+                p.last_active = t_end_block
+            else:
+                p.quiet_s += n / foot.rate
+        if t0 >= p.t_trigger and p.quiet_s >= self._quiet_needed(p, t_end_block):
+            reason = None if p.axles or p.tracker.pending else "no axle found (false trigger)"
+            return self._close(p.last_active, reason)
+        return []
+
+    def _quiet_needed(self, p: _Passage, t_now: float) -> float:
+        """Quiet track that ends the passage: ``end_gap_m`` at the predicted speed, s."""
+        prm = self.params
+        if not p.axles:
+            return prm.quiet_min_s
+        recent = p.axles[-8:]
+        speed = abs(recent[-1].velocity_mps)
+        if len(recent) >= 2:
+            t = np.array([a.t_mid_s for a in recent])
+            v = np.abs([a.velocity_mps for a in recent])
+            if np.ptp(t) > 0:
+                accel = np.polyfit(t - t[-1], v, 1)[0]
+                speed += min(accel, 0.0) * (t_now - t[-1])  # a braking train may be stopping
+        if speed <= prm.min_speed_kmh / 3.6:
+            return prm.quiet_max_s
+        return float(np.clip(prm.end_gap_m / speed, prm.quiet_min_s, prm.quiet_max_s))
+
+    def _add_axle(self, p: _Passage, axle: AxlePass) -> None:
+        prm = self.params
+        if p.axles and np.sign(axle.velocity_mps) != np.sign(p.axles[0].velocity_mps):
+            p.notes.append(f"axle {len(p.axles) + 1} moved against the train's direction")
+        p.axles.append(axle)
+        self._counters["axles"] += 1
+        index = len(p.axles)
+        if len(axle.rails) < 2:
+            p.notes.append(f"axle {index} seen on the {axle.rails[0]} rail only")
+        direction = "+x" if p.axles[0].velocity_mps > 0 else "-x"
+        t_lo, t_hi, clipped = window_span(axle.t_mid_s, axle.velocity_mps, self._half_span,
+                                          prm.window_margin_m, prm.max_window_s)
+        if clipped:
+            self._counters["windows_clipped"] += 2
+            p.notes.append(f"axle {index}: wheel windows clipped to {prm.max_window_s:g} s "
+                           f"(train slower than the array can hold)")
+        for side in ("left", "right"):
+            self._windows.append(WindowPlan(
+                passage_key=p.key, axle_index=index, side=side,
+                rail=self.layout.side_rail(side, direction), t_center_s=axle.t_mid_s,
+                speed_kmh=abs(axle.velocity_mps) * 3.6, t_lo_s=t_lo, t_hi_s=t_hi))
+            p.open_windows += 1
+
+    def _close(self, last_active: float, reason: str | None) -> list[Event]:
+        p = self._passage
+        axles, _ = p.tracker.update(np.inf, final=True)
+        for axle in axles:
+            self._add_axle(p, axle)
+        self._counters["dropped_pulse_clusters"] += p.tracker.dropped_clusters
+        if reason:
+            p.notes.append(reason)
+        if not p.axles:
+            self._counters["passages_without_axles"] += 1
+        p.t_end = max(last_active, p.t_trigger) + self.params.post_margin_s
+        self._closed_intervals.append((p.t_start, p.t_end))
+        horizon = p.t_start - self.params.ring_s - self.params.baseline_fit_s
+        self._closed_intervals = [iv for iv in self._closed_intervals if iv[1] >= horizon]
+        self._closing.append(p)
+        self._passage = None
+        self._pulses.reset()
+        return self._emit_ready(force=False)
+
+    # ------------------------------------------------------------------ output
+    def _passage_by_key(self, key: int) -> _Passage:
+        if self._passage is not None and self._passage.key == key:
+            return self._passage
+        return next(q for q in self._closing if q.key == key)
+
+    def _group_state(self, p: _Passage, g: _Group) -> tuple[ReferenceLine, np.ndarray]:
+        """Reference line and status of a group for a passage, fixed at first use."""
+        if g.name not in p.references:
+            p.references[g.name] = (p.foot_reference if g is self._foot else
+                                    g.history.reference(p.t_start, self.params.baseline_fit_s, p.exclude))
+            if g.name not in p.start_status:
+                p.start_status[g.name] = self._start_status(g, p.t_start)
+        return p.references[g.name], p.start_status[g.name]
+
+    def _cut(self, plan: WindowPlan, g: _Group) -> GroupPart:
+        p = self._passage_by_key(plan.passage_key)
+        s = g.stream
+        if not s.started:
+            return GroupPart(0, plan.t_lo_s, [], np.empty((0, 0)))
+        reference, status = self._group_state(p, g)
+        columns = np.flatnonzero((g.rails == plan.rail) & (status == "ok"))
+        lo, hi = sample_range(plan.t_lo_s, plan.t_hi_s, s.index_of)
+        values = s.read(lo, hi + 1)
+        t0 = s.time_of(lo)
+        t = t0 + np.arange(values.shape[0]) / g.rate
+        return GroupPart(lo, t0, [g.ids[c] for c in columns],
+                         strain_of(values, t, reference, columns, g.k))
+
+    def _emit_ready(self, force: bool) -> list[Event]:
+        events: list[Event] = []
+        overflow = len(self._windows) - self.params.max_pending_windows
+        while self._windows:
+            plan = self._windows[0]
+            forced = force or overflow > 0
+            for g in self._groups.values():
+                if g.name not in plan.parts and (forced or g.processed_past(plan.t_hi_s)):
+                    plan.parts[g.name] = self._cut(plan, g)
+            if len(plan.parts) < len(self._groups):
+                break
+            if forced and not force:
+                self._counters["windows_forced"] += 1
+                self._passage_by_key(plan.passage_key).notes.append(
+                    f"axle {plan.axle_index} {plan.side}: window published before every group "
+                    f"had delivered its data")
+            overflow -= 1
+            self._windows.pop(0)
+            events.append(self._window(plan))
+        while self._closing:
+            p = self._closing[0]
+            if p.open_windows or not (force or all(g.processed_past(p.t_end) for g in self._groups.values())):
+                break
+            self._closing.pop(0)
+            events.append(self._record(p))
+        return events
+
+    def _window(self, plan: WindowPlan) -> WheelWindow:
+        p = self._passage_by_key(plan.passage_key)
+        p.open_windows -= 1
+        self._counters["windows"] += 1
+        groups = []
+        for g in self._groups.values():
+            part = plan.parts[g.name]
+            groups.append(GroupWindowHeader(group=g.name, rate_hz=g.rate, first_sample_index=part.first_index,
+                                            t0_s=part.t0_s, sensor_ids=part.sensor_ids,
+                                            frame_count=part.strain_ue.shape[0]))
+        direction = "+x" if p.axles[0].velocity_mps > 0 else "-x"
+        header = WindowHeader(passage_id=p.pid, site=self.layout.site, layout_id=self._layout_id,
+                              axle_index=plan.axle_index, side=plan.side, rail=plan.rail,
+                              direction=direction, t_center_s=plan.t_center_s,
+                              speed_kmh=plan.speed_kmh,
+                              wheel_diameter_m=self.train.wheel_diameter_m if self.train else None,
+                              groups=groups)
+        return WheelWindow(header=header, strain_ue={g: part.strain_ue for g, part in plan.parts.items()})
+
+    def _record(self, p: _Passage) -> PassageRecord:
+        prm = self.params
+        notes = list(p.notes)
+        health = self._health(p, notes)
+        for name in self._groups:
+            for what in ("gaps", "clock_jumps", "late_batches", "duplicate_batches"):
+                key = f"{name}.{what}"
+                delta = self._counters[key] - p.counters_at_start.get(key, 0)
+                if delta:
+                    notes.append(f"{name}: {delta} {what.replace('_', ' ')} during the passage")
+        if p.foot_samples:
+            lost = p.foot_lost[self._foot_usable].sum() / (p.foot_samples * self._foot_usable.sum())
+            if lost > prm.degraded_lost_fraction:
+                notes.append(f"lost peaks: {100 * lost:.1f} % of foot samples")
+        axles = p.axles
+        t = np.array([a.t_mid_s for a in axles])
+        speed = np.abs([a.velocity_mps for a in axles])
+        accel = float(np.polyfit(t - t[0], speed, 1)[0]) if len(axles) >= 2 and np.ptp(t) > 0 else 0.0
+        grouping = (group_axles(axle_positions_m(t, speed), prm.bogie_tolerance,
+                                self.train.axles_per_vehicle if self.train else None)
+                    if axles else None)
+        records = [AxleRecord(index=i + 1, t_s=a.t_mid_s, speed_kmh=abs(a.velocity_mps) * 3.6,
+                              vehicle=grouping[i][0] if grouping else None,
+                              axle_in_vehicle=grouping[i][1] if grouping else None)
+                   for i, a in enumerate(axles)]
+        return PassageRecord(passage_id=p.pid, site=self.layout.site, layout_id=self._layout_id,
+                             t_start_s=p.t_start, t_end_s=p.t_end,
+                             direction="-x" if axles and axles[0].velocity_mps < 0 else "+x",
+                             axle_count=len(axles), axles=records, acceleration_mps2=accel,
+                             train_id=self.train.train_id if self.train else None,
+                             degraded=notes, sensor_health=health)
+
+    def _health(self, p: _Passage, notes: list[str]) -> list[SensorHealth]:
+        prm = self.params
+        out = []
+        for g in self._groups.values():
+            if g is self._foot and p.foot_samples:
+                lost = p.foot_lost / p.foot_samples
+                ptp = np.where(np.isfinite(p.foot_ptp), p.foot_ptp, np.nan)
+            else:
+                lost = g.history.lost_fraction(p.t_start, p.t_end)
+                ptp = g.history.max_ptp(p.t_start, p.t_end)
+            status = grating_status(lost, ptp, g.faulty, prm.dead_lost_fraction, prm.stuck_pm * 1e-3)
+            at_start = p.start_status.get(g.name)
+            if at_start is not None:
+                status = np.where((at_start != "ok") & (status == "ok"), at_start, status)
+            for i, sid in enumerate(g.ids):
+                if status[i] in ("dead", "stuck"):
+                    notes.append(f"grating {sid} {status[i]}, excluded")
+                out.append(SensorHealth(sensor_id=sid, status=status[i],
+                                        lost_fraction=float(np.clip(np.nan_to_num(lost[i], nan=1.0), 0, 1))))
+        return out

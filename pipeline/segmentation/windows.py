@@ -1,0 +1,105 @@
+"""Per-wheel windows: the strain of every grating of the wheel's rail while it crosses.
+
+A window runs from when the wheel is ``margin_m`` before the first grating of its rail (in
+travel direction) to ``margin_m`` after the last one, at the axle's fitted speed.  With the
+default 1.25 m (half the EMU wheelbase) every grating holds its whole influence-line bump
+(zero crossings at +-0.56 m, hogging valleys at +-1.15 m) around this wheel.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.segmentation.baseline import ReferenceLine
+
+
+@dataclass(frozen=True)
+class GroupPart:
+    """What one sampling group contributes to a window.
+
+    Attributes
+    ----------
+    first_index : int
+        Absolute index of the first sample.
+    t0_s : float
+        Time of ``first_index``, s.
+    sensor_ids : list of str
+        Gratings of the wheel's rail in use, in column order.
+    strain_ue : np.ndarray
+        Shape (frames, len(sensor_ids)).
+    """
+
+    first_index: int
+    t0_s: float
+    sensor_ids: list[str]
+    strain_ue: np.ndarray
+
+
+@dataclass
+class WindowPlan:
+    """A wheel window waiting for the data of every group.
+
+    ``t_lo_s``/``t_hi_s`` bound the window; ``parts`` fills in group by group as each
+    group's stream has processed past ``t_hi_s``.
+    """
+
+    passage_key: int
+    axle_index: int
+    side: str
+    rail: str
+    t_center_s: float
+    speed_kmh: float
+    t_lo_s: float
+    t_hi_s: float
+    parts: dict[str, GroupPart] = field(default_factory=dict)
+
+
+def window_span(t_mid_s: float, speed_mps: float, half_span_m: float, margin_m: float,
+                max_window_s: float) -> tuple[float, float, bool]:
+    """Start and end time of a wheel window, s, and whether it was clipped to ``max_window_s``.
+
+    The window is symmetric about ``t_mid_s`` because the array is: the wheel is
+    ``half_span_m + margin_m`` from the middle at both ends.
+    """
+    half = (half_span_m + margin_m) / max(abs(speed_mps), 1e-9)
+    clipped = 2 * half > max_window_s
+    if clipped:
+        half = 0.5 * max_window_s
+    return t_mid_s - half, t_mid_s + half, clipped
+
+
+def sample_range(t_lo_s: float, t_hi_s: float, index_of) -> tuple[int, int]:
+    """Inclusive sample indices inside ``[t_lo_s, t_hi_s]`` on a group's clock."""
+    lo = math.ceil(index_of(t_lo_s) - 1e-9)
+    hi = math.floor(index_of(t_hi_s) + 1e-9)
+    return lo, max(hi, lo)
+
+
+def strain_of(wavelengths_nm: np.ndarray, t_s: np.ndarray, reference: ReferenceLine,
+              columns: np.ndarray, k_pm_per_ue: np.ndarray) -> np.ndarray:
+    """Microstrain ``(lambda - lambda_ref(t)) * 1000 / k`` of ``columns``.
+
+    Parameters
+    ----------
+    wavelengths_nm : np.ndarray
+        Shape (n, m) (all columns of the group).
+    t_s : np.ndarray
+        Sample times, shape (n,).
+    reference : ReferenceLine
+        Unloaded reading of all m columns.
+    columns : np.ndarray
+        int, shape (c,).
+    k_pm_per_ue : np.ndarray
+        Shape (m,).
+
+    Returns
+    -------
+    np.ndarray
+        Shape (n, c).
+    """
+    ref = reference.level_nm[columns] + np.multiply.outer(t_s - reference.t_ref_s,
+                                                          reference.slope_nm_per_s[columns])
+    return (wavelengths_nm[:, columns] - ref) * (1000.0 / k_pm_per_ue[columns])
