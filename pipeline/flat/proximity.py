@@ -3,9 +3,15 @@
 Each dataset (one wheel's normalised strain at one grating) gets its own posterior
 predictive PDF from the non-informative prior.  The proximity of two datasets is the area
 the two PDF curves share divided by the area either covers (A2 / (A1 + A2 + A3) of thesis
-Fig. 5.7): 1 for identical PDFs, 0 for disjoint ones.  A dataset whose mean proximity to
-the others is low (a wheel whose flat widened the distribution, a noisy read-out) is an
-outlier and is kept out of the posterior update.
+Fig. 5.7): 1 for identical PDFs, 0 for disjoint ones.
+
+The thesis calls datasets with a low column mean of the similarity matrix outliers.  That
+mean is robust only while outliers are rare: with four wheels on a rail, two of them flat,
+the flat datasets' means are not much lower than the healthy ones'.  Here the reference is
+the medoid (the dataset with the largest summed proximity, i.e. the most typical one), and
+a dataset is an outlier when its proximity to the medoid is low compared with the others'
+(a wheel whose flat widened the distribution, a noisy read-out).  Outliers are kept out of
+the posterior update.
 """
 
 from __future__ import annotations
@@ -61,15 +67,15 @@ def similarity_matrix(pdfs: np.ndarray) -> np.ndarray:
 
 
 def outlier_mask(datasets: list[np.ndarray], min_fraction_of_median: float) -> np.ndarray:
-    """Datasets whose mean proximity to the others is below a fraction of the median one.
+    """Datasets whose proximity to the medoid is below a fraction of the median proximity.
 
     Parameters
     ----------
     datasets : list of ndarray
         The datasets of one grating in one passage.
     min_fraction_of_median : float
-        A dataset is an outlier when its mean proximity to the others is below this
-        fraction of the median of all datasets' mean proximities.
+        A dataset is an outlier when its proximity to the medoid dataset is below this
+        fraction of the median of all datasets' proximities to the medoid.
 
     Returns
     -------
@@ -81,5 +87,5 @@ def outlier_mask(datasets: list[np.ndarray], min_fraction_of_median: float) -> n
         return np.zeros(n, dtype=bool)
     _, pdfs = dataset_pdfs(datasets)
     similarity = similarity_matrix(pdfs)
-    mean_proximity = (similarity.sum(axis=0) - 1.0) / (n - 1)
-    return mean_proximity < min_fraction_of_median * np.median(mean_proximity)
+    to_medoid = similarity[int(np.argmax(similarity.sum(axis=0)))]
+    return to_medoid < min_fraction_of_median * np.median(to_medoid)

@@ -1,0 +1,308 @@
+"""Wheel-flat detection for one passage (thesis ch. 5.1-5.2).
+
+Steps, per passage:
+
+1. per wheel: fit the crossing line, high-pass the foot strain with the repeated S-G filter
+   (cut-off fixed along the rail), estimate the static load (:mod:`pipeline.flat.wheel`);
+2. per rail: fuse the ideal round-wheel response and subtract it (:mod:`.normalise`);
+3. per grating: drop outlier datasets by PDF overlap, update the site's NIG posterior
+   (:mod:`.proximity`, :mod:`.posterior`);
+4. per wheel and grating: Chauvenet limits from the posterior predictive, anomaly masks
+   (:mod:`.chauvenet`); hits = at least 3 gratings together (:mod:`.confirmation`);
+5. drop hits not under their own wheel, too weak, or echoes of a stronger coincident hit
+   on another wheel (the axle-mate, a bogie neighbour; :mod:`.opposite`);
+6. per wheel: group hits one revolution apart into defects, estimate size and force.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from schemas.layout import Layout
+from schemas.messages import FlatDefect, FlatResult, PassageRecord, WheelWindow
+
+from pipeline.flat.chauvenet import anomaly_mask, chauvenet_limits
+from pipeline.flat.confirmation import Hit, confirm_hits, group_by_revolution
+from pipeline.flat.estimates import depth_mm, impact_kN, rounded_length_mm
+from pipeline.flat.normalise import fuse_ideal_responses, normalised_strain
+from pipeline.flat.opposite import HitSummary, echo_source
+from pipeline.flat.params import FlatParams
+from pipeline.flat.posterior import GratingPosterior
+from pipeline.flat.proximity import outlier_mask
+from pipeline.flat.state import FlatSiteState
+from pipeline.flat.wheel import PreparedWheel, prepare_wheel
+
+WheelKey = tuple[int, str]
+_MIN_DATASET_SAMPLES = 3
+
+
+@dataclass(frozen=True)
+class FlatWheelResult:
+    """Flat verdict and load figures of one wheel.
+
+    Attributes
+    ----------
+    flat : FlatResult
+    static_load_kN : float or None
+        Quasi-static wheel load from the crossing strain over the influence peak.
+    peak_dynamic_load_kN : float or None
+        Largest wheel load seen: the largest crossing load, or a hit's impact force.
+    dynamic_ratio : float or None
+        peak_dynamic_load_kN / static_load_kN.
+    evidence : dict
+        JSON-able audit record: timing, filter, limits, hits and their amplitudes.
+    """
+
+    flat: FlatResult
+    static_load_kN: float | None
+    peak_dynamic_load_kN: float | None
+    dynamic_ratio: float | None
+    evidence: dict = field(default_factory=dict)
+
+
+@dataclass
+class _Judged:
+    """Per-wheel intermediate results between steps 4 and 6.
+
+    ``rejected`` maps a confirmed hit's index to why it is not this wheel's defect.
+    """
+
+    wheel: PreparedWheel
+    gratings_used: list[str]
+    hits: list[Hit]
+    summaries: list[HitSummary]
+    peaks_by_grating: list[dict[str, float]]
+    limits: dict[str, tuple[float, float]]
+    rejected: dict[int, str] = field(default_factory=dict)
+
+
+def _unusable_gratings(layout: Layout, passage: PassageRecord) -> dict[str, str]:
+    unusable = {s.id: "marked faulty in the layout" for s in layout.sensors if s.faulty}
+    for health in passage.sensor_health:
+        if health.status != "ok":
+            unusable.setdefault(health.sensor_id, f"passage health: {health.status}")
+    return unusable
+
+
+def _datasets_by_grating(normalised: dict[WheelKey, np.ndarray],
+                         wheels: dict[WheelKey, PreparedWheel]) -> dict[str, list[np.ndarray]]:
+    """Finite normalised samples of every (grating, wheel), wheels in sorted order."""
+    datasets: dict[str, list[np.ndarray]] = {}
+    for key in sorted(wheels):
+        for j, gid in enumerate(wheels[key].grating_ids):
+            y = normalised[key][:, j]
+            y = y[np.isfinite(y)]
+            if y.size >= _MIN_DATASET_SAMPLES:
+                datasets.setdefault(gid, []).append(y)
+    return datasets
+
+
+def _update_posteriors(datasets: dict[str, list[np.ndarray]], state: FlatSiteState,
+                       params: FlatParams) -> tuple[dict[str, GratingPosterior], dict[str, int]]:
+    posteriors = dict(state.posteriors)
+    outliers = {}
+    for gid in sorted(datasets):
+        sets = datasets[gid]
+        is_outlier = outlier_mask(sets, params.outlier_proximity_fraction)
+        posterior = posteriors.get(gid, GratingPosterior()).tempered(params.prior_max_samples)
+        for y, out in zip(sets, is_outlier):
+            if not out:
+                posterior = posterior.updated(y)
+        posteriors[gid] = posterior
+        outliers[gid] = int(is_outlier.sum())
+    return posteriors, outliers
+
+
+def _judge_wheel(wheel: PreparedWheel, y: np.ndarray, posteriors: dict[str, GratingPosterior],
+                 params: FlatParams) -> _Judged:
+    """Chauvenet anomalies, confirmed hits and the per-wheel plausibility checks."""
+    neighbourhood = int(round(params.anomaly_neighbourhood_s * wheel.rate_hz))
+    used, columns, masks, centred, half_widths, scales, limits = [], [], [], [], [], [], {}
+    for j, gid in enumerate(wheel.grating_ids):
+        column = y[:, j]
+        count = int(np.isfinite(column).sum())
+        posterior = posteriors.get(gid)
+        if count < _MIN_DATASET_SAMPLES or posterior is None or not posterior.is_informative:
+            continue
+        lower, upper = chauvenet_limits(posterior, count)
+        _, loc, scale = posterior.predictive()
+        used.append(gid)
+        columns.append(j)
+        limits[gid] = (lower, upper)
+        masks.append(anomaly_mask(column, lower, upper, neighbourhood))
+        centred.append(column - loc)
+        half_widths.append(0.5 * (upper - lower))
+        scales.append(scale)
+    if len(used) < params.min_gratings:
+        return _Judged(wheel, used, [], [], [], limits)
+    centred_arr = np.vstack(centred)
+    merge_gap = int(round(max(params.hit_merge_min_s, params.hit_merge_m / wheel.speed_mps)
+                          * wheel.rate_hz))
+    hits = confirm_hits(np.vstack(masks), centred_arr / np.array(scales)[:, None],
+                        params.min_gratings, merge_gap)
+    magnitude = np.abs(centred_arr)
+    summaries, peaks, rejected = [], [], {}
+    for i, hit in enumerate(hits):
+        span = magnitude[:, hit.start:hit.stop]
+        per_grating = {used[g]: float(np.nanmax(span[g])) for g in hit.gratings
+                       if np.isfinite(span[g]).any()}
+        t_hit = float(wheel.t_s[hit.sample])
+        summaries.append(HitSummary(wheel=wheel.key, t_s=t_hit,
+                                    peak_ue=max(per_grating.values(), default=0.0)))
+        peaks.append(per_grating)
+        if not per_grating:
+            rejected[i] = "no finite samples"
+            continue
+        strongest = max(per_grating, key=per_grating.get)
+        g = used.index(strongest)
+        offset = abs(wheel.grating_x_m[columns[g]] - wheel.position_m(t_hit))
+        if offset > params.hit_location_tolerance_m:
+            rejected[i] = f"strongest grating {strongest} is {offset:.2f} m from the wheel"
+        elif per_grating[strongest] < params.min_peak_over_limit * half_widths[g]:
+            rejected[i] = (f"peak {per_grating[strongest]:.2f} ue is below {params.min_peak_over_limit} "
+                           f"x the {strongest} limit")
+    return _Judged(wheel, used, hits, summaries, peaks, limits, rejected)
+
+
+def _mark_echoes(judged: dict[WheelKey, _Judged], params: FlatParams) -> None:
+    """Reject hits that are a weaker copy of a coincident hit on another wheel."""
+    candidates = [j.summaries[i] for j in judged.values() for i in range(len(j.hits))
+                  if i not in j.rejected]
+    for j in judged.values():
+        coincidence_s = params.opposite_coincidence_m / j.wheel.speed_mps
+        for i, hit in enumerate(j.summaries):
+            if i in j.rejected:
+                continue
+            source = echo_source(hit, candidates, coincidence_s, params.opposite_ratio)
+            if source is not None:
+                j.rejected[i] = (f"echo of the impact on axle {source.wheel[0]} {source.wheel[1]} "
+                                 f"({source.peak_ue:.1f} ue)")
+
+
+def _wheel_result(j: _Judged, diameter_m: float, outliers: dict[str, int],
+                  params: FlatParams) -> FlatWheelResult:
+    wheel = j.wheel
+    static = wheel.static_load_kN if np.isfinite(wheel.static_load_kN) else None
+    circumference = np.pi * diameter_m
+    kept = [i for i in range(len(j.hits)) if i not in j.rejected]
+    rolled = np.array([wheel.speed_mps * (j.summaries[i].t_s - wheel.t_mid_s) for i in kept])
+    groups = group_by_revolution(rolled, circumference, params.revolution_tolerance_m)
+    defects = []
+    for group in groups:
+        members = [kept[g] for g in group]
+        strongest = max(members, key=lambda i: j.summaries[i].peak_ue)
+        first = min(members, key=lambda i: j.summaries[i].t_s)
+        peak = j.summaries[strongest].peak_ue
+        depth = depth_mm(peak, wheel.speed_mps, params)
+        s_first = wheel.speed_mps * (j.summaries[first].t_s - wheel.t_mid_s)
+        defects.append(FlatDefect(
+            t_hit_s=j.summaries[first].t_s,
+            depth_mm=depth,
+            length_mm=rounded_length_mm(depth, diameter_m),
+            impact_kN=impact_kN(static, peak, params) if static is not None else None,
+            tread_position_deg=float((360.0 * s_first / circumference) % 360.0),
+            gratings=sorted({g for i in members for g in j.peaks_by_grating[i]})))
+    crossing = wheel.crossing_loads_kN[np.isfinite(wheel.crossing_loads_kN)]
+    peak_dynamic = max([float(crossing.max())] if crossing.size else []
+                       + [d.impact_kN for d in defects if d.impact_kN is not None], default=None)
+    evidence = {
+        "speed_mps": wheel.speed_mps,
+        "t_mid_s": wheel.t_mid_s,
+        "savgol_passes": wheel.passes,
+        "gratings_excluded": dict(sorted(wheel.excluded.items())),
+        "limits_ue": {g: list(v) for g, v in j.limits.items()},
+        "crossing_loads_kN": {g: float(v) for g, v in zip(wheel.grating_ids, wheel.crossing_loads_kN)
+                              if np.isfinite(v)},
+        "hits": [{"t_s": j.summaries[i].t_s,
+                  "x_m": wheel.position_m(j.summaries[i].t_s),
+                  "peak_ue": j.summaries[i].peak_ue,
+                  "peak_ue_by_grating": j.peaks_by_grating[i],
+                  "rejected": j.rejected.get(i)} for i in range(len(j.hits))],
+        "defect_hits": [[kept[g] for g in group] for group in groups],
+        "outlier_datasets_on_gratings": {g: outliers[g] for g in j.gratings_used if g in outliers},
+    }
+    if len(j.gratings_used) < params.min_gratings:
+        flat = FlatResult(status="insufficient_data", detected=False, gratings_used=j.gratings_used,
+                          reason=f"{len(j.gratings_used)} usable foot gratings, need "
+                                 f"{params.min_gratings}; excluded: "
+                                 + (", ".join(f"{g} ({r})" for g, r in sorted(wheel.excluded.items()))
+                                    or "none"))
+    else:
+        flat = FlatResult(status="judged", detected=bool(defects), defects=defects,
+                          gratings_used=j.gratings_used)
+    ratio = peak_dynamic / static if static and peak_dynamic is not None else None
+    return FlatWheelResult(flat=flat, static_load_kN=static, peak_dynamic_load_kN=peak_dynamic,
+                           dynamic_ratio=ratio, evidence=evidence)
+
+
+def detect_flats(layout: Layout, passage: PassageRecord, windows: list[WheelWindow],
+                 params: FlatParams, state: FlatSiteState | None
+                 ) -> tuple[dict[WheelKey, FlatWheelResult], FlatSiteState]:
+    """Judge every wheel of one passage for flats.
+
+    Parameters
+    ----------
+    layout : Layout
+        The site layout the windows were made against.
+    passage : PassageRecord
+    windows : list of WheelWindow
+        The passage's wheel windows, any order (processed sorted by (axle_index, side)).
+    params : FlatParams
+    state : FlatSiteState or None
+        The site's learned posteriors from earlier passages; None starts from scratch.
+
+    Returns
+    -------
+    results : dict of (axle_index, side) to FlatWheelResult
+    new_state : FlatSiteState
+        ``state`` updated with this passage's inlier datasets.
+    """
+    layout_id = layout.layout_id()
+    if passage.layout_id != layout_id:
+        raise ValueError(f"passage {passage.passage_id} was made against layout {passage.layout_id}, "
+                         f"not this layout ({layout_id})")
+    if state is None:
+        state = FlatSiteState(site=layout.site, layout_id=layout_id)
+    elif state.layout_id != layout_id:
+        warnings.warn(f"flat site state belongs to layout {state.layout_id}, not {layout_id}; "
+                      "starting from scratch", stacklevel=2)
+        state = FlatSiteState(site=layout.site, layout_id=layout_id)
+    by_key: dict[WheelKey, WheelWindow] = {}
+    for w in windows:
+        key = (w.header.axle_index, w.header.side)
+        if w.header.passage_id != passage.passage_id:
+            raise ValueError(f"window of axle {key[0]} {key[1]} belongs to passage "
+                             f"{w.header.passage_id}, not {passage.passage_id}")
+        if key in by_key:
+            raise ValueError(f"two windows for axle {key[0]} {key[1]}")
+        by_key[key] = w
+    unusable = _unusable_gratings(layout, passage)
+    wheels = {key: prepare_wheel(layout, by_key[key], unusable, params) for key in sorted(by_key)}
+
+    normalised: dict[WheelKey, np.ndarray] = {}
+    for rail in ("north", "south"):
+        on_rail = [wheels[k] for k in sorted(wheels) if wheels[k].rail == rail]
+        if len(on_rail) < params.min_wheels_for_ideal:
+            ideal = {}
+            if on_rail:
+                warnings.warn(f"only {len(on_rail)} wheels on the {rail} rail: judging the "
+                              "high-pass residual without an ideal round-wheel response", stacklevel=2)
+        else:
+            ideal = fuse_ideal_responses(on_rail, params.own_zone_m, params.min_wheels_for_ideal)
+        for w in on_rail:
+            normalised[w.key] = normalised_strain(w, ideal, params.own_zone_m)
+
+    posteriors, outliers = _update_posteriors(_datasets_by_grating(normalised, wheels), state, params)
+    judged = {key: _judge_wheel(wheels[key], normalised[key], posteriors, params) for key in sorted(wheels)}
+    _mark_echoes(judged, params)
+
+    results = {}
+    for key in sorted(judged):
+        diameter = by_key[key].header.wheel_diameter_m or params.nominal_wheel_diameter_m
+        results[key] = _wheel_result(judged[key], diameter, outliers, params)
+    new_state = FlatSiteState(site=state.site, layout_id=layout_id, passages=state.passages + 1,
+                              posteriors=dict(sorted(posteriors.items())))
+    return results, new_state

@@ -1,0 +1,103 @@
+"""Tunables of the wheel-flat detector, recorded with every verdict."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class FlatParams(BaseModel):
+    """Every tunable of :func:`pipeline.flat.detect_flats`; JSON-serialisable.
+
+    Lengths along the rail are in metres; the detector turns them into samples with the
+    wheel's own speed, so one parameter set holds from 10 to 50 km/h and beyond.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    cutoff_wavelength_m: float = Field(
+        default=0.25, gt=0.02, le=2.0,
+        description="rail wavelength (m) at which the repeated Savitzky-Golay high-pass has half "
+                    "gain; the number of passes m follows from the wheel speed and sample rate "
+                    "(m ~ (rate / speed)^4), so the cut-off stays at the same place along the rail")
+    own_zone_m: float = Field(
+        default=0.45, gt=0.05, lt=1.2,
+        description="a grating's samples are judged for a wheel only while that wheel is within "
+                    "this distance (m) of the grating; below half the shortest axle spacing "
+                    "(2.5 m bogie) so an anomaly is never charged to the neighbouring wheel")
+    nominal_wheel_diameter_m: float = Field(
+        default=0.92, gt=0.3, lt=1.5,
+        description="rolling diameter (m) used when the window header has none")
+    min_gratings: int = Field(
+        default=3, ge=2, description="gratings that must be anomalous together to confirm a hit")
+    outlier_proximity_fraction: float = Field(
+        default=0.6, gt=0, lt=1,
+        description="a dataset whose mean PDF-overlap proximity to the passage's other datasets "
+                    "on that grating is below this fraction of the median is an outlier and does "
+                    "not update the posterior")
+    prior_max_samples: float = Field(
+        default=200_000, gt=0,
+        description="carried-over posterior counts as at most this many samples when a new "
+                    "passage starts, so the limits follow slow changes at the site")
+    anomaly_neighbourhood_s: float = Field(
+        default=0.001, ge=0,
+        description="half-width (s) of the neighbourhood added to every exceedance; a flat's "
+                    "anomaly is long at low speed by itself, so this only bridges single samples")
+    hit_merge_m: float = Field(
+        default=0.35, ge=0,
+        description="confirmed stretches closer than this rolled distance (m) are one hit: the "
+                    "impacts at the two edges of one flat, its ringing, and the side lobes the "
+                    "high-pass leaves about one cut-off wavelength before and after a big hit")
+    hit_merge_min_s: float = Field(default=0.003, ge=0, description="lower bound (s) of that gap")
+    revolution_tolerance_m: float = Field(
+        default=0.15, gt=0,
+        description="hits whose rolled distance differs from a whole number of circumferences "
+                    "by at most this much (m) are one defect; covers worn-wheel diameters")
+    min_wheels_for_ideal: int = Field(
+        default=3, ge=2,
+        description="wheels on a rail needed to fuse the ideal round-wheel response; with fewer "
+                    "the high-pass residual is judged without it")
+    hit_location_tolerance_m: float = Field(
+        default=0.15, gt=0,
+        description="a hit belongs to the wheel only if its strongest grating is within this "
+                    "distance (m) of the wheel at the hit time (one grating pitch); an impact of "
+                    "another wheel ringing through the rail peaks elsewhere")
+    min_peak_over_limit: float = Field(
+        default=2.0, ge=1,
+        description="a hit's strongest excursion must exceed this multiple of its grating's "
+                    "Chauvenet half-width; noise that just grazes the limits on three gratings "
+                    "at once is not an impact")
+    opposite_coincidence_m: float = Field(
+        default=0.1, gt=0,
+        description="hits on different wheels closer than this rolled distance (m) are one "
+                    "impact")
+    opposite_ratio: float = Field(
+        default=0.6, gt=0, le=1,
+        description="of coincident hits on different wheels (the axle-mate, a bogie neighbour), "
+                    "one whose peak anomaly is below this fraction of another's is that impact's "
+                    "echo and not a defect of its own wheel")
+    max_lost_fraction: float = Field(
+        default=0.3, ge=0, lt=1,
+        description="a grating that lost more than this fraction of its samples near the wheel "
+                    "is not used for that wheel")
+    influence_peak_ue_per_kN: list[tuple[float, float]] = Field(
+        default=[(0.0, 1.81), (0.15, 2.09), (0.30, 2.21)],
+        description="foot strain (microstrain) per kN of wheel load with the wheel right over "
+                    "the grating, against the grating's distance (m) from the nearest sleeper; "
+                    "fitted to the simulator's rail model (bench/flat_calibrate.py)")
+    depth_coefficients: tuple[float, float, float] = Field(
+        default=(-2.0, 0.75, -0.5),
+        description="log depth model: ln d_mm = c0 + c1 ln A + c2 ln v, A = peak anomaly "
+                    "(microstrain) of the hit, v in m/s; fitted by bench/flat_calibrate.py")
+    impact_coefficients: tuple[float, float] = Field(
+        default=(0.0, 1.0),
+        description="impact force increment model: P_max - P_static = k0 + k1 A (kN, A in "
+                    "microstrain); fitted by bench/flat_calibrate.py")
+
+    @model_validator(mode="after")
+    def _influence_table(self) -> FlatParams:
+        offsets = [o for o, _ in self.influence_peak_ue_per_kN]
+        if len(offsets) < 1 or any(b <= a for a, b in zip(offsets, offsets[1:])):
+            raise ValueError("influence_peak_ue_per_kN: offsets must be strictly increasing")
+        if any(v <= 0 for _, v in self.influence_peak_ue_per_kN):
+            raise ValueError("influence_peak_ue_per_kN: strain per kN must be > 0")
+        return self
