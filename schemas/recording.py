@@ -9,6 +9,7 @@
 | ``/verdict``     | json                    | trackside.verdict/1             | per-wheel verdict |
 | ``/evidence``    | json                    | trackside.evidence/1            | per-wheel detector evidence (anomalies, spectra) |
 | ``/alarm``       | json                    | trackside.alarm/1               | alarms raised |
+| ``/strain/<group>`` | json                 | trackside.strain_preview/1      | strain of every grating, microstrain from the quiet track at the file start, at most 1 kHz: for plotting in Foxglove |
 
 Metadata records: ``trackside.layout`` (the layout JSON), ``trackside.config`` (detector
 configuration and its version), ``trackside.software`` (software version).  Log times are
@@ -28,5 +29,23 @@ META_CONFIG = "trackside.config"
 META_SOFTWARE = "trackside.software"
 
 
+PREVIEW_MAX_RATE_HZ = 1000.0
+
+
 def raw_topic(group: str) -> str:
     return f"/raw/{group}"
+
+
+def preview_topic(group: str) -> str:
+    return f"/strain/{group}"
+
+
+def preview_schema(sensor_ids: list[str]) -> dict:
+    """JSON Schema (draft 2020-12, ``type: object``, as Foxglove requires) of a preview frame."""
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": "trackside.strain_preview/1",
+        "type": "object",
+        "properties": {sid: {"type": ["number", "null"], "description": f"{sid}, microstrain"}
+                       for sid in sensor_ids},
+    }

@@ -11,9 +11,12 @@ import json
 import logging
 import threading
 import time
+import warnings
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import numpy as np
 
 from pipeline.detect import DetectorConfig, SiteState, detect_passage
 from schemas import frames, keys
@@ -37,6 +40,7 @@ RECORDED_BEFORE_START_S = 14.0
 class OpenPassage:
     started: PassageStarted
     recorder: PassageRecorder
+    preview_baseline_nm: dict[str, np.ndarray]
     windows: list[WheelWindow] = field(default_factory=list)
 
 
@@ -112,7 +116,7 @@ class DetectService:
         while self.raw_buffer and self.raw_buffer[0][1] < batch.t0_ns - PRE_BUFFER_S * 1e9:
             self.raw_buffer.popleft()
         for p in self.open.values():
-            p.recorder.add_raw(batch.group, batch.t0_ns, stored)
+            self._record_raw(p, batch, stored)
 
     def _refuse_foreign(self, site: str, layout_id: int, what: str) -> bool:
         if site != self.layout.site or layout_id != self.layout_id:
@@ -134,11 +138,35 @@ class DetectService:
             rec.META_SOFTWARE: {"version": SOFTWARE_VERSION},
         })
         t_start_ns = int(started.t_start_s * 1e9)
-        for group, t0_ns, stored in self.raw_buffer:
-            if t0_ns >= t_start_ns - RECORDED_BEFORE_START_S * 1e9:
-                recorder.add_raw(group, t0_ns, stored)
+        earlier = [(g, t, b) for g, t, b in self.raw_buffer if t >= t_start_ns - RECORDED_BEFORE_START_S * 1e9]
+        p = OpenPassage(started, recorder, self._quiet_baseline(earlier))
+        for _group, _t0_ns, stored in earlier:
+            self._record_raw(p, frames.decode(stored), stored)
         recorder.add_model(rec.TOPIC_PASSAGE_START, t_start_ns, started)
-        self.open[started.passage_id] = OpenPassage(started, recorder)
+        self.open[started.passage_id] = p
+
+    def _quiet_baseline(self, batches: list[tuple[str, int, bytes]]) -> dict[str, np.ndarray]:
+        """Per group, the median reading over the first second of the file: the zero of the
+        strain preview (the detectors use the segmentation's own baseline, not this)."""
+        out = {}
+        for g in self.layout.groups:
+            first = [frames.decode(b).wavelengths_nm for grp, _t, b in batches if grp == g.name]
+            n = max(1, round(g.rate_hz / 100))  # batches of 10 ms in one second
+            lam0 = np.array([s.lambda0_nm for s in self.layout.sensors_in(g.name)])
+            if first:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN column: dead grating
+                    base = np.nanmedian(np.vstack(first[:n]), axis=0)
+                out[g.name] = np.where(np.isnan(base), lam0, base)
+            else:
+                out[g.name] = lam0
+        return out
+
+    def _record_raw(self, p: OpenPassage, batch: frames.FrameBatch, stored: bytes) -> None:
+        p.recorder.add_raw(batch.group, batch.t0_ns, stored)
+        sensors = self.layout.sensors_in(batch.group)
+        p.recorder.add_strain_preview(batch, [s.id for s in sensors], p.preview_baseline_nm[batch.group],
+                                      np.array([s.k_pm_per_ue for s in sensors]))
 
     def _on_window(self, window: WheelWindow) -> None:
         h = window.header

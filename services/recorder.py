@@ -21,9 +21,11 @@ from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
+import numpy as np
 from pydantic import BaseModel
 
 from schemas import recording as rec
+from schemas.frames import FrameBatch
 
 logger = logging.getLogger(__name__)
 
@@ -75,10 +77,31 @@ class PassageRecorder:
                             type(model).model_json_schema(by_alias=True))
         self._add(cid, log_time_ns, model.model_dump_json(by_alias=True).encode())
 
-    def add_json(self, topic: str, log_time_ns: int, schema_name: str, data: dict) -> None:
+    def add_json(self, topic: str, log_time_ns: int, schema_name: str, data: dict,
+                 schema: dict | None = None) -> None:
         cid = self._channel(topic, MessageEncoding.JSON, schema_name,
-                            {"type": "object", "title": schema_name})
-        self._add(cid, log_time_ns, json.dumps(data).encode())
+                            schema or {"type": "object", "title": schema_name})
+        self._add(cid, log_time_ns, json.dumps(data, allow_nan=False).encode())
+
+    def add_strain_preview(self, batch: FrameBatch, sensor_ids: list[str], baseline_nm: np.ndarray,
+                           k_pm_per_ue: np.ndarray) -> None:
+        """Strain of one batch as one JSON message per frame (decimated by averaging to at
+        most 1 kHz), so Foxglove's plot panel can draw ``/strain/<group>.<sensor id>``."""
+        factor = max(1, round(batch.rate_hz / rec.PREVIEW_MAX_RATE_HZ))
+        strain = (batch.wavelengths_nm - baseline_nm) * 1000.0 / k_pm_per_ue
+        n = strain.shape[0] // factor * factor
+        if n == 0:
+            return
+        with np.errstate(invalid="ignore"):
+            rows = np.nanmean(strain[:n].reshape(-1, factor, strain.shape[1]), axis=1) if factor > 1 \
+                else strain[:n]
+        rows = np.round(rows, 2)
+        times = batch.frame_times_ns()[:n:factor]
+        topic = rec.preview_topic(batch.group)
+        schema = rec.preview_schema(sensor_ids)
+        for t, row in zip(times, rows.tolist()):
+            data = {sid: (None if v != v else v) for sid, v in zip(sensor_ids, row)}
+            self.add_json(topic, int(t), "trackside.strain_preview/1", data, schema)
 
     def finish(self) -> Path:
         if not self.finished:

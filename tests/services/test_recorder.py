@@ -52,3 +52,27 @@ def test_a_file_that_is_not_mcap_gives_a_clear_error(tmp_path):
     bad.write_bytes(b"hello, this is not mcap" * 10)
     with pytest.raises(RecordingError, match="notes.mcap: not a readable MCAP file"):
         list(read_messages(bad))
+
+
+def test_strain_preview_is_foxglove_plottable_json(tmp_path):
+    import json
+
+    from mcap.reader import make_reader
+
+    path = tmp_path / "p.mcap"
+    r = PassageRecorder(path, {})
+    ids = [f"NF{i:02d}" for i in range(1, 43)]
+    batch = frames.decode(_raw(3))
+    base = np.nanmedian(batch.wavelengths_nm, axis=0)
+    r.add_strain_preview(batch, ids, base, np.ones(42))
+    r.finish()
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        [(schema, channel, first), *rest] = list(reader.iter_messages(topics=["/strain/foot"]))
+    assert len(rest) + 1 == 10  # 50 frames at 5 kHz averaged to 1 kHz
+    assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
+    js = json.loads(schema.data)
+    assert js["type"] == "object" and set(js["properties"]) == set(ids)
+    frame = json.loads(first.data)
+    assert set(frame) == set(ids)
+    assert all(v is None or isinstance(v, float) for v in frame.values())
