@@ -9,7 +9,7 @@
 | ``/verdict``     | json                    | trackside.verdict/1             | per-wheel verdict |
 | ``/evidence``    | json                    | trackside.evidence/1            | per-wheel detector evidence (anomalies, spectra) |
 | ``/alarm``       | json                    | trackside.alarm/1               | alarms raised |
-| ``/strain/<group>`` | json                 | trackside.strain_preview/1      | strain of every grating, microstrain from the quiet track at the file start, at most 1 kHz: for plotting in Foxglove |
+| ``/strain/<group>`` | json                 | trackside.strain_preview/1      | strain of every grating, microstrain from the quiet track at the file start, averaged to 250 Hz: for plotting in Foxglove (the raw topics keep every sample) |
 
 Metadata records: ``trackside.layout`` (the layout JSON), ``trackside.config`` (detector
 configuration and its version), ``trackside.software`` (software version).  Log times are
@@ -29,7 +29,7 @@ META_CONFIG = "trackside.config"
 META_SOFTWARE = "trackside.software"
 
 
-PREVIEW_MAX_RATE_HZ = 1000.0
+PREVIEW_MAX_RATE_HZ = 250.0
 
 
 def raw_topic(group: str) -> str:

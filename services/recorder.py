@@ -85,8 +85,8 @@ class PassageRecorder:
 
     def add_strain_preview(self, batch: FrameBatch, sensor_ids: list[str], baseline_nm: np.ndarray,
                            k_pm_per_ue: np.ndarray) -> None:
-        """Strain of one batch as one JSON message per frame (decimated by averaging to at
-        most 1 kHz), so Foxglove's plot panel can draw ``/strain/<group>.<sensor id>``."""
+        """Strain of one batch as one JSON message per frame (averaged down to
+        ``PREVIEW_MAX_RATE_HZ``), so Foxglove's plot panel can draw ``/strain/<group>.<sensor id>``."""
         factor = max(1, round(batch.rate_hz / rec.PREVIEW_MAX_RATE_HZ))
         strain = (batch.wavelengths_nm - baseline_nm) * 1000.0 / k_pm_per_ue
         n = strain.shape[0] // factor * factor

@@ -69,7 +69,7 @@ def test_strain_preview_is_foxglove_plottable_json(tmp_path):
     with open(path, "rb") as f:
         reader = make_reader(f)
         [(schema, channel, first), *rest] = list(reader.iter_messages(topics=["/strain/foot"]))
-    assert len(rest) + 1 == 10  # 50 frames at 5 kHz averaged to 1 kHz
+    assert len(rest) + 1 == 2  # 50 frames at 5 kHz averaged to 250 Hz
     assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
     js = json.loads(schema.data)
     assert js["type"] == "object" and set(js["properties"]) == set(ids)
