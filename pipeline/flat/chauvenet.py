@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.ndimage
-import scipy.stats
+import scipy.special
 
 from pipeline.flat.posterior import GratingPosterior
 
@@ -21,31 +21,32 @@ def chauvenet_limits(posterior: GratingPosterior, sample_count: int) -> tuple[fl
     if sample_count < 1:
         raise ValueError(f"sample_count must be >= 1, got {sample_count}")
     df, loc, scale = posterior.predictive()
-    tail = 0.25 / sample_count
-    lower, upper = scipy.stats.t.ppf([tail, 1.0 - tail], df, loc, scale)
-    return float(lower), float(upper)
+    # stdtrit is the Student-t quantile; the t is symmetric, so one quantile gives both limits.
+    half_width = scale * float(scipy.special.stdtrit(df, 1.0 - 0.25 / sample_count))
+    return loc - half_width, loc + half_width
 
 
-def anomaly_mask(samples: np.ndarray, lower: float, upper: float, neighbourhood: int) -> np.ndarray:
+def anomaly_mask(samples: np.ndarray, lower, upper, neighbourhood: int) -> np.ndarray:
     """Samples beyond the limits, widened by ``neighbourhood`` samples on each side.
 
     Parameters
     ----------
-    samples : ndarray, shape (n,)
-        Normalised strain (microstrain); NaN samples are never anomalous themselves.
-    lower, upper : float
-        Chauvenet limits (microstrain).
+    samples : ndarray, shape (..., n)
+        Normalised strain (microstrain), time along the last axis; NaN samples are never
+        anomalous themselves.
+    lower, upper : float or ndarray broadcastable to ``samples``
+        Chauvenet limits (microstrain), e.g. shape (n_gratings, 1) for one row per grating.
     neighbourhood : int
         Half-width (samples) of the neighbourhood that belongs to an exceedance.
 
     Returns
     -------
-    ndarray of bool, shape (n,)
+    ndarray of bool, same shape as ``samples``
     """
     y = np.asarray(samples, dtype=float)
     with np.errstate(invalid="ignore"):
         beyond = (y < lower) | (y > upper)
     if neighbourhood <= 0 or not beyond.any():
         return beyond
-    structure = np.ones(2 * neighbourhood + 1, dtype=bool)
-    return scipy.ndimage.binary_dilation(beyond, structure=structure)
+    shape = (1,) * (y.ndim - 1) + (2 * neighbourhood + 1,)
+    return scipy.ndimage.binary_dilation(beyond, structure=np.ones(shape, dtype=bool))

@@ -37,31 +37,43 @@ class Hit:
     gratings: tuple[int, ...]
 
 
-def confirm_hits(masks: np.ndarray, standardised: np.ndarray, min_gratings: int,
-                 merge_gap: int) -> list[Hit]:
+def confirm_hits(masks: np.ndarray, standardised: np.ndarray, offsets: np.ndarray,
+                 min_gratings: int, merge_gap: int) -> list[Hit]:
     """Hits: stretches of time where at least ``min_gratings`` gratings are anomalous.
+
+    Each grating's record is a segment of one common time axis: row g, column i of the
+    inputs is time index ``offsets[g] + i``.
 
     Parameters
     ----------
     masks : ndarray of bool, shape (n_gratings, n_samples)
-        Anomaly masks (exceedances with their neighbourhood) on one time axis.
+        Anomaly masks (exceedances with their neighbourhood).
     standardised : ndarray, shape (n_gratings, n_samples)
         (strain - predictive location) / predictive scale; NaN where not observed.
+    offsets : ndarray of int, shape (n_gratings,)
+        Common-axis index of each row's first sample (>= 0).
     min_gratings : int
         Gratings that must agree (thesis: 3).
     merge_gap : int
         Confirmed stretches closer than this many samples are one anomaly dataset
-        (the two pivot impacts of one flat).
+        (the two pivot impacts of one flat, its ringing).
 
     Returns
     -------
-    list of Hit, in time order.
+    list of Hit, in time order; sample indices on the common axis.
     """
     masks = np.asarray(masks, dtype=bool)
-    if masks.ndim != 2 or masks.shape != np.shape(standardised):
-        raise ValueError(f"masks {masks.shape} and standardised {np.shape(standardised)} "
-                         "must both be (n_gratings, n_samples)")
-    confirmed = masks.sum(axis=0) >= min_gratings
+    if masks.ndim != 2 or masks.shape != np.shape(standardised) or len(offsets) != masks.shape[0]:
+        raise ValueError(f"masks {masks.shape}, standardised {np.shape(standardised)} and "
+                         f"{len(offsets)} offsets do not match")
+    grating, column = np.nonzero(masks)
+    if grating.size == 0:
+        return []
+    when = np.asarray(offsets)[grating] + column
+    length = int(when.max()) + 1
+    # Distinct gratings per time index: a grating's mask marks each of its times once.
+    count = np.bincount(when, minlength=length)
+    confirmed = count >= min_gratings
     if not confirmed.any():
         return []
     if merge_gap > 0:
@@ -69,12 +81,14 @@ def confirm_hits(masks: np.ndarray, standardised: np.ndarray, min_gratings: int,
         padded = np.pad(confirmed, merge_gap)
         closed = scipy.ndimage.binary_closing(padded, structure=np.ones(merge_gap + 1, dtype=bool))
         confirmed = closed[merge_gap:-merge_gap]
-    labels, count = scipy.ndimage.label(confirmed)
-    energy = np.where(masks, np.nan_to_num(standardised) ** 2, 0.0).sum(axis=0)
+    energy = np.bincount(when, weights=np.nan_to_num(np.asarray(standardised)[grating, column]) ** 2,
+                         minlength=length)
+    labels, _ = scipy.ndimage.label(confirmed)
+    label_of_entry = labels[when]
     hits = []
-    for start_stop in scipy.ndimage.find_objects(labels):
+    for number, start_stop in enumerate(scipy.ndimage.find_objects(labels), start=1):
         span = start_stop[0]
-        gratings = tuple(int(g) for g in np.flatnonzero(masks[:, span].any(axis=1)))
+        gratings = tuple(int(g) for g in np.unique(grating[label_of_entry == number]))
         sample = span.start + int(np.argmax(energy[span]))
         hits.append(Hit(sample=sample, start=span.start, stop=span.stop, gratings=gratings))
     return hits

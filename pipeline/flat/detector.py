@@ -107,11 +107,10 @@ def _update_posteriors(datasets: dict[str, list[np.ndarray]], state: FlatSiteSta
     for gid in sorted(datasets):
         sets = datasets[gid]
         is_outlier = outlier_mask(sets, params.outlier_proximity_fraction)
-        posterior = posteriors.get(gid, GratingPosterior()).tempered(params.prior_max_samples)
-        for y, out in zip(sets, is_outlier):
-            if not out:
-                posterior = posterior.updated(y)
-        posteriors[gid] = posterior
+        prior = posteriors.get(gid, GratingPosterior()).tempered(params.prior_max_samples)
+        # One batch update with all inliers equals updating wheel by wheel (conjugacy).
+        inliers = [y for y, out in zip(sets, is_outlier) if not out]
+        posteriors[gid] = prior.updated(np.concatenate(inliers)) if inliers else prior
         outliers[gid] = int(is_outlier.sum())
     return posteriors, outliers
 
@@ -120,37 +119,40 @@ def _judge_wheel(wheel: PreparedWheel, y: np.ndarray, posteriors: dict[str, Grat
                  params: FlatParams) -> _Judged:
     """Chauvenet anomalies, confirmed hits and the per-wheel plausibility checks."""
     neighbourhood = int(round(params.anomaly_neighbourhood_s * wheel.rate_hz))
-    used, columns, masks, centred, half_widths, scales, limits = [], [], [], [], [], [], {}
-    for j, gid in enumerate(wheel.grating_ids):
-        column = y[:, j]
-        count = int(np.isfinite(column).sum())
-        posterior = posteriors.get(gid)
-        if count < _MIN_DATASET_SAMPLES or posterior is None or not posterior.is_informative:
-            continue
-        lower, upper = chauvenet_limits(posterior, count)
-        _, loc, scale = posterior.predictive()
-        used.append(gid)
-        columns.append(j)
-        limits[gid] = (lower, upper)
-        masks.append(anomaly_mask(column, lower, upper, neighbourhood))
-        centred.append(column - loc)
-        half_widths.append(0.5 * (upper - lower))
-        scales.append(scale)
+    counts = np.isfinite(y).sum(axis=0)
+    columns = [j for j, gid in enumerate(wheel.grating_ids)
+               if counts[j] >= _MIN_DATASET_SAMPLES and gid in posteriors
+               and posteriors[gid].is_informative]
+    used = [wheel.grating_ids[j] for j in columns]
     if len(used) < params.min_gratings:
-        return _Judged(wheel, used, [], [], [], limits)
-    centred_arr = np.vstack(centred)
+        return _Judged(wheel, used, [], [], [], {})
+    bounds = np.array([chauvenet_limits(posteriors[g], int(counts[j])) for g, j in zip(used, columns)])
+    loc, scales = np.array([posteriors[g].predictive()[1:] for g in used]).T
+    limits = {g: (float(lo), float(hi)) for g, (lo, hi) in zip(used, bounds)}
+    half_widths = 0.5 * (bounds[:, 1] - bounds[:, 0])
+    series = y[:, columns].T
+    masks = anomaly_mask(series, bounds[:, :1], bounds[:, 1:], neighbourhood)
+    centred_arr = series - loc[:, None]
+    # Gratings' segments start at different window samples: confirm on one time axis.
+    starts = wheel.segment_start[columns]
+    origin = int(starts.min())
     merge_gap = int(round(max(params.hit_merge_min_s, params.hit_merge_m / wheel.speed_mps)
                           * wheel.rate_hz))
-    hits = confirm_hits(np.vstack(masks), centred_arr / np.array(scales)[:, None],
+    hits = confirm_hits(masks, centred_arr / scales[:, None], starts - origin,
                         params.min_gratings, merge_gap)
     magnitude = np.abs(centred_arr)
     summaries, peaks, rejected = [], [], {}
     for i, hit in enumerate(hits):
-        span = magnitude[:, hit.start:hit.stop]
-        per_grating = {used[g]: float(np.nanmax(span[g])) for g in hit.gratings
-                       if np.isfinite(span[g]).any()}
-        t_hit = float(wheel.t_s[hit.sample])
-        summaries.append(HitSummary(wheel=wheel.key, t_s=t_hit,
+        per_grating = {}
+        for g in hit.gratings:
+            lo = max(hit.start - (starts[g] - origin), 0)
+            hi = max(hit.stop - (starts[g] - origin), 0)
+            span = magnitude[g, lo:hi]
+            if np.isfinite(span).any():
+                per_grating[used[g]] = float(np.nanmax(span))
+        t_hit = wheel.time_s(origin + hit.sample)
+        summaries.append(HitSummary(wheel=wheel.key, t_s=t_hit, t_start_s=wheel.time_s(origin + hit.start),
+                                    t_stop_s=wheel.time_s(origin + hit.stop - 1),
                                     peak_ue=max(per_grating.values(), default=0.0)))
         peaks.append(per_grating)
         if not per_grating:

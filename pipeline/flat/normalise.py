@@ -18,6 +18,29 @@ import numpy as np
 from pipeline.flat.wheel import PreparedWheel
 
 
+def _sample_columns(values: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """Linear interpolation of every column of ``values`` at fractional ``rows``.
+
+    Parameters
+    ----------
+    values : ndarray, shape (n, m)
+    rows : ndarray, shape (k, m)
+        Fractional row index per output sample and column.
+
+    Returns
+    -------
+    ndarray, shape (k, m); NaN outside [0, n - 1].
+    """
+    n = values.shape[0]
+    base = np.floor(rows)
+    inside = (base >= 0) & (base <= n - 2)
+    i0 = np.clip(base, 0, n - 2).astype(int)
+    frac = rows - i0
+    cols = np.arange(values.shape[1])[None, :]
+    out = values[i0, cols] * (1.0 - frac) + values[i0 + 1, cols] * frac
+    return np.where(inside, out, np.nan)
+
+
 def fuse_ideal_responses(wheels: list[PreparedWheel], own_zone_m: float,
                          min_wheels: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Ideal high-pass residual per kN of every grating seen by at least ``min_wheels`` wheels.
@@ -35,38 +58,41 @@ def fuse_ideal_responses(wheels: list[PreparedWheel], own_zone_m: float,
     dict of grating id to (grid_m, ideal_ue_per_kN)
         Each of shape (n_grid,); u grid in metres, residual in microstrain per kN.
     """
-    loaded = [w for w in wheels if np.isfinite(w.static_load_kN) and w.static_load_kN > 0]
+    loaded = [w for w in wheels if np.isfinite(w.static_load_kN) and w.static_load_kN > 0
+              and w.grating_ids]
     if not loaded:
         return {}
     step = min(w.speed_mps for w in loaded) / max(w.rate_hz for w in loaded)
     grid = np.arange(-own_zone_m, own_zone_m + 0.5 * step, step)
-    curves: dict[str, list[np.ndarray]] = {}
-    for w in loaded:
-        for j, gid in enumerate(w.grating_ids):
-            curves.setdefault(gid, []).append(
-                np.interp(grid, w.u_m[:, j], w.residual_ue[:, j] / w.static_load_kN,
-                          left=np.nan, right=np.nan))
-    ideal = {}
-    for gid, stack in curves.items():
-        if len(stack) < min_wheels:
-            continue
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns stay NaN
-            median = np.nanmedian(np.vstack(stack), axis=0)
-        ideal[gid] = (grid, median)
-    return ideal
+    ids = sorted({g for w in loaded for g in w.grating_ids})
+    column_of = {g: i for i, g in enumerate(ids)}
+    stack = np.full((len(loaded), grid.size, len(ids)), np.nan)
+    for k, w in enumerate(loaded):
+        # u is linear in the segment row: u[i, j] = u[0, j] + i * du.
+        du = w.speed_mps / w.rate_hz
+        rows = (grid[:, None] - w.u_m[0][None, :]) / du
+        stack[k][:, [column_of[g] for g in w.grating_ids]] = _sample_columns(
+            w.residual_ue / w.static_load_kN, rows)
+    seen_by = np.isfinite(stack).any(axis=1).sum(axis=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN grid points stay NaN
+        median = np.nanmedian(stack, axis=0)
+    return {g: (grid, median[:, i]) for g, i in column_of.items() if seen_by[i] >= min_wheels}
 
 
 def normalised_strain(wheel: PreparedWheel, ideal: dict[str, tuple[np.ndarray, np.ndarray]],
                       own_zone_m: float) -> np.ndarray:
-    """Normalised strain of one wheel, shape (n_t, n_g); NaN outside its own zone and where lost.
+    """Normalised strain of one wheel, shape (n_seg, n_g); NaN outside its own zone and where lost.
 
     Gratings without an ideal response keep the plain high-pass residual.
     """
     y = wheel.residual_ue.copy()
-    for j, gid in enumerate(wheel.grating_ids):
-        if gid in ideal and np.isfinite(wheel.static_load_kN):
-            grid, curve = ideal[gid]
-            y[:, j] -= wheel.static_load_kN * np.interp(wheel.u_m[:, j], grid, curve)
+    with_ideal = [j for j, g in enumerate(wheel.grating_ids) if g in ideal]
+    if with_ideal and np.isfinite(wheel.static_load_kN):
+        grid = ideal[wheel.grating_ids[with_ideal[0]]][0]
+        curves = np.column_stack([ideal[wheel.grating_ids[j]][1] for j in with_ideal])
+        rows = (wheel.u_m[:, with_ideal] - grid[0]) / (grid[1] - grid[0])
+        template = _sample_columns(curves, rows)
+        y[:, with_ideal] -= wheel.static_load_kN * np.nan_to_num(template)
     y[np.abs(wheel.u_m) > own_zone_m] = np.nan
     return y

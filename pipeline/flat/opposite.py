@@ -25,12 +25,16 @@ class HitSummary:
         (axle_index, side) of the wheel whose window shows the hit.
     t_s : float
         Excitation time, s.
+    t_start_s, t_stop_s : float
+        Time span of the hit's anomaly dataset, s.
     peak_ue : float
         Largest normalised-strain excursion of the hit on any grating, microstrain.
     """
 
     wheel: tuple[int, str]
     t_s: float
+    t_start_s: float
+    t_stop_s: float
     peak_ue: float
 
 
@@ -44,11 +48,13 @@ def echo_source(hit: HitSummary, candidates: list[HitSummary], coincidence_s: fl
     candidates : list of HitSummary
         Hits of the passage's wheels (those of ``hit.wheel`` are ignored).
     coincidence_s : float
-        Hits closer in time than this are one impact.
+        Hits whose time spans overlap once widened by this much (s) are one impact; spans,
+        not excitation times, because one anomaly dataset can hold the two edge impacts of
+        a flat whose strongest sample differs between the rails.
     ratio : float
         ``hit`` is an echo when its peak is below ``ratio`` times the other hit's.
     """
     sources = [c for c in candidates
-               if c.wheel != hit.wheel and abs(c.t_s - hit.t_s) <= coincidence_s
-               and hit.peak_ue < ratio * c.peak_ue]
+               if c.wheel != hit.wheel and c.t_start_s - coincidence_s <= hit.t_stop_s
+               and hit.t_start_s <= c.t_stop_s + coincidence_s and hit.peak_ue < ratio * c.peak_ue]
     return max(sources, key=lambda c: (c.peak_ue, c.wheel), default=None)

@@ -17,15 +17,25 @@ the posterior update.
 from __future__ import annotations
 
 import numpy as np
-import scipy.stats
+import scipy.special
 
-from pipeline.flat.posterior import GratingPosterior
+_GRID_POINTS = 256
 
-_GRID_POINTS = 512
+
+def _student_t_pdf(x: np.ndarray, df: np.ndarray, loc: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    z = (x - loc) / scale
+    log_norm = (scipy.special.gammaln((df + 1) / 2) - scipy.special.gammaln(df / 2)
+                - 0.5 * np.log(df * np.pi) - np.log(scale))
+    return np.exp(log_norm - (df + 1) / 2 * np.log1p(z * z / df))
 
 
 def dataset_pdfs(datasets: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """Posterior predictive PDF of every dataset on one common grid.
+
+    From the non-informative prior, the predictive of dataset i (n samples, mean ybar,
+    standard deviation s) is Student-t with n - 1 degrees of freedom, location ybar and
+    scale s sqrt(1 + 1/n) (:class:`~pipeline.flat.posterior.GratingPosterior` after one
+    update).
 
     Parameters
     ----------
@@ -34,22 +44,26 @@ def dataset_pdfs(datasets: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
 
     Returns
     -------
-    grid : ndarray, shape (512,)
+    grid : ndarray, shape (256,)
         Strain values (microstrain).
-    pdfs : ndarray, shape (len(datasets), 512)
+    pdfs : ndarray, shape (len(datasets), 256)
         PDF values (1/microstrain).
     """
-    params = []
-    for i, y in enumerate(datasets):
-        if np.asarray(y).size < 3:
-            raise ValueError(f"dataset {i} has {np.asarray(y).size} samples; need >= 3")
-        params.append(GratingPosterior().updated(y).predictive())
-    df, loc, scale = (np.array(p) for p in zip(*params))
+    counts = np.array([np.asarray(y).size for y in datasets])
+    if np.any(counts < 3):
+        raise ValueError(f"dataset {int(np.argmax(counts < 3))} has fewer than 3 samples")
+    samples = np.concatenate([np.asarray(y, dtype=float).ravel() for y in datasets])
+    offsets = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    sizes = counts.astype(float)
+    loc = np.add.reduceat(samples, offsets) / sizes
+    squares = np.add.reduceat((samples - np.repeat(loc, counts)) ** 2, offsets)
+    spread = np.sqrt(squares / (sizes - 1.0))
+    df = sizes - 1.0
+    scale = np.maximum(spread, 1e-12) * np.sqrt(1.0 + 1.0 / sizes)
     # Cover every PDF to its 0.1 % tails.
-    low = np.min(scipy.stats.t.ppf(0.001, df, loc, scale))
-    high = np.max(scipy.stats.t.ppf(0.999, df, loc, scale))
-    grid = np.linspace(low, high, _GRID_POINTS)
-    pdfs = scipy.stats.t.pdf(grid[None, :], df[:, None], loc[:, None], scale[:, None])
+    reach = scale * scipy.special.stdtrit(df, 0.999)
+    grid = np.linspace(np.min(loc - reach), np.max(loc + reach), _GRID_POINTS)
+    pdfs = _student_t_pdf(grid[None, :], df[:, None], loc[:, None], scale[:, None])
     return grid, pdfs
 
 
@@ -62,8 +76,9 @@ def similarity_matrix(pdfs: np.ndarray) -> np.ndarray:
         PDFs sampled on one uniform grid.
     """
     shared = np.minimum(pdfs[:, None, :], pdfs[None, :, :]).sum(axis=2)
-    covered = np.maximum(pdfs[:, None, :], pdfs[None, :, :]).sum(axis=2)
-    return shared / covered
+    area = pdfs.sum(axis=1)
+    # max(p, q) = p + q - min(p, q)
+    return shared / (area[:, None] + area[None, :] - shared)
 
 
 def outlier_mask(datasets: list[np.ndarray], min_fraction_of_median: float) -> np.ndarray:

@@ -109,6 +109,16 @@ def repeated_savgol_periodic(signal: np.ndarray, passes: int, axis: int = 0) -> 
     return scipy.fft.irfft(spectrum, n=n, axis=axis)
 
 
+def impulse_response_half_length(passes: int) -> int:
+    """Samples on each side beyond which the impulse response of H^passes has died out.
+
+    H^m has half gain at w_half; all but 1.3 % of its impulse response's absolute sum lies
+    within 6 / w_half (0.3 % beyond 8 / w_half).
+    """
+    omega_half = (_HALF_GAIN_CONSTANT / max(passes, 1)) ** 0.25
+    return int(np.ceil(6.0 / omega_half)) + 2
+
+
 def repeated_savgol(signal: np.ndarray, passes: int, axis: int = 0) -> np.ndarray:
     """``passes`` S-G passes of a non-periodic record, with mirrored ends.
 
@@ -136,9 +146,7 @@ def repeated_savgol(signal: np.ndarray, passes: int, axis: int = 0) -> np.ndarra
     n = x.shape[axis]
     if n < 5:
         raise ValueError(f"need at least 5 samples along axis {axis}, got {n}")
-    # H^m has half gain at w_half; its impulse response has decayed well inside 8 / w_half.
-    omega_half = (_HALF_GAIN_CONSTANT / max(passes, 1)) ** 0.25
-    pad = min(int(np.ceil(8.0 / omega_half)) + 2, n - 1)
+    pad = min(impulse_response_half_length(passes), n - 1)
     total = scipy.fft.next_fast_len(n + 2 * pad, real=True)
     pad_after = total - n - pad
     widths = [(0, 0)] * x.ndim

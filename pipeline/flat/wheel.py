@@ -1,10 +1,16 @@
 """One wheel's foot strain prepared for judging: timing, high-pass residual, static load.
 
+Only a short stretch of each grating's record matters for a wheel: while the wheel is
+within ``own_zone_m`` of the grating.  Each grating gets its own segment of the window,
+centred on the wheel's crossing, so the filtering and everything after it touch about a
+quarter of the window's samples (this is what makes the detector several hundred times
+faster than real time).
+
 The wheel's position is fitted from the data: with the wheel right over a grating the
 quasi-static foot strain peaks, so the peak times of the low-passed strain against the
 gratings' positions give the crossing line t(x) (speed and timing) more precisely than
 the segmentation's axle time.  Every sample then gets the signed distance u (m, along
-travel) of the wheel past each grating; the round-wheel response is a function of u only.
+travel) of the wheel past its grating; the round-wheel response is a function of u only.
 """
 
 from __future__ import annotations
@@ -18,14 +24,16 @@ from schemas.layout import Layout
 from schemas.messages import WheelWindow
 
 from pipeline.flat.params import FlatParams
-from pipeline.flat.smoothing import passes_for_wavelength, repeated_savgol
+from pipeline.flat.smoothing import impulse_response_half_length, passes_for_wavelength, repeated_savgol_periodic
 
 FOOT_GROUP = "foot"
+CROSSING_SEARCH_M = 0.08
+"""How far (m) the fitted crossing may lie from the one the window header predicts."""
 
 
 @dataclass(frozen=True)
 class PreparedWheel:
-    """Foot-strain quantities of one wheel, on the window's own time axis.
+    """Foot-strain quantities of one wheel, one segment of the window per grating.
 
     Attributes
     ----------
@@ -40,16 +48,20 @@ class PreparedWheel:
         +1 for travel towards +x, -1 towards -x.
     x_mid_m : float
         Middle of the rail's foot array on the layout axis, m.
-    t_s : ndarray, shape (n_t,)
-        Sample times, s.
+    t0_s : float
+        Time of the window's first sample, s.
+    window_samples : int
+        Samples n_t in the window.
+    segment_start : ndarray of int, shape (n_g,)
+        Window index of each grating's first segment sample.
     rate_hz : float
     speed_mps : float
         Fitted speed over the array, m/s.
     t_mid_s : float
         Fitted time the wheel passes the middle of the array, s.
-    u_m : ndarray, shape (n_t, n_g)
+    u_m : ndarray, shape (n_seg, n_g)
         Signed distance of the wheel past each grating (m, positive after the crossing).
-    residual_ue : ndarray, shape (n_t, n_g)
+    residual_ue : ndarray, shape (n_seg, n_g)
         Strain minus its repeated-S-G smooth (microstrain); NaN where the peak was lost.
     static_load_kN : float
         Median over gratings of the crossing strain divided by the influence peak.
@@ -67,7 +79,9 @@ class PreparedWheel:
     grating_x_m: np.ndarray
     direction: float
     x_mid_m: float
-    t_s: np.ndarray
+    t0_s: float
+    window_samples: int
+    segment_start: np.ndarray
     rate_hz: float
     speed_mps: float
     t_mid_s: float
@@ -77,6 +91,10 @@ class PreparedWheel:
     crossing_loads_kN: np.ndarray
     passes: int
     excluded: dict[str, str]
+
+    def time_s(self, window_index: int) -> float:
+        """Time (s) of a window sample."""
+        return self.t0_s + window_index / self.rate_hz
 
     def position_m(self, t_s: float) -> float:
         """Wheel position on the layout axis (m) at time ``t_s``."""
@@ -106,23 +124,34 @@ def _fill_lost(strain: np.ndarray) -> np.ndarray:
     return filled
 
 
-def _responds(values: np.ndarray) -> bool:
-    """True when a grating's samples near the wheel move at all."""
-    return values.size > 1 and float(np.ptp(values)) > 1e-6
+def _segments(values: np.ndarray, centres: np.ndarray, half: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per column j, ``values[centres[j] - half : centres[j] + half + 1, j]``, mirrored past the ends.
+
+    Returns the (2 half + 1, n_g) segments and the (n_g,) window index of their first row.
+    """
+    n = values.shape[0]
+    start = centres - half
+    rows = start[None, :] + np.arange(2 * half + 1)[:, None]
+    # Even reflection keeps the quasi-static curve smooth where a segment leaves the window.
+    period = 2 * n
+    rows_mod = np.mod(rows, period)
+    rows_in = np.where(rows_mod < n, rows_mod, period - 1 - rows_mod)
+    return values[rows_in, np.arange(values.shape[1])[None, :]], start
 
 
-def _peak_time(t: np.ndarray, y: np.ndarray, centre: float, half_width: float) -> float:
-    """Time of the maximum of ``y`` within ``centre +- half_width``, parabola-refined; NaN if none."""
-    inside = np.flatnonzero(np.abs(t - centre) <= half_width)
-    if inside.size < 3:
-        return np.nan
-    i = inside[np.argmax(y[inside])]
-    if i in (inside[0], inside[-1]):
-        return np.nan  # the maximum is at the edge of the search: no clear crossing peak
-    y0, y1, y2 = y[i - 1], y[i], y[i + 1]
+def _peak_offsets(smooth: np.ndarray, centre_row: int, half_width: int) -> np.ndarray:
+    """Row offset (samples, parabola-refined) of each column's maximum near ``centre_row``; NaN if at the edge."""
+    lo, hi = centre_row - half_width, centre_row + half_width + 1
+    part = smooth[lo:hi]
+    i = np.argmax(part, axis=0)
+    inner = (i > 0) & (i < part.shape[0] - 1)
+    cols = np.arange(part.shape[1])
+    i_c = np.clip(i, 1, part.shape[0] - 2)
+    y0, y1, y2 = part[i_c - 1, cols], part[i_c, cols], part[i_c + 1, cols]
     curvature = y0 - 2.0 * y1 + y2
-    shift = 0.5 * (y0 - y2) / curvature if curvature < 0 else 0.0
-    return float(t[i] + shift * (t[1] - t[0]))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        shift = np.where(curvature < 0, 0.5 * (y0 - y2) / curvature, 0.0)
+    return np.where(inner, lo + i + shift - centre_row, np.nan)
 
 
 def prepare_wheel(layout: Layout, window: WheelWindow, unusable: dict[str, str],
@@ -156,11 +185,14 @@ def prepare_wheel(layout: Layout, window: WheelWindow, unusable: dict[str, str],
     if not header.speed_kmh > 0:
         raise ValueError(f"window of axle {header.axle_index} {header.side}: speed_kmh must be "
                          f"> 0, got {header.speed_kmh}")
+    if group.frame_count < 5:
+        raise ValueError(f"window of axle {header.axle_index} {header.side} has only "
+                         f"{group.frame_count} foot samples")
     sensors = {s.id: s for s in layout.sensors}
     direction = 1.0 if header.direction == "+x" else -1.0
     rate = group.rate_hz
-    t = group.t0_s + np.arange(group.frame_count) / rate
     speed0 = header.speed_kmh / 3.6
+    x_mid = float(np.mean([s.x_m for s in layout.sensors if s.rail == header.rail and s.mount == "foot"]))
 
     excluded: dict[str, str] = {}
     columns = []
@@ -174,44 +206,47 @@ def prepare_wheel(layout: Layout, window: WheelWindow, unusable: dict[str, str],
             excluded[sid] = unusable[sid]
             continue
         columns.append(j)
-    x_all = np.array([sensors[group.sensor_ids[j]].x_m for j in columns])
-    x_mid = float(np.mean([s.x_m for s in layout.sensors if s.rail == header.rail and s.mount == "foot"]))
-    raw = strain[:, columns]
+    x_g = np.array([sensors[group.sensor_ids[j]].x_m for j in columns])
 
-    # Predicted crossings from the header; only needed to know where to look.
-    t_cross0 = header.t_center_s + direction * (x_all - x_mid) / speed0
-    near = np.abs(t[:, None] - t_cross0[None, :]) <= params.own_zone_m / speed0
-    lost = np.isnan(raw)
-    lost_fraction = (lost & near).sum(axis=0) / np.maximum(near.sum(axis=0), 1)
-    keep = lost_fraction <= params.max_lost_fraction
-    # A stuck or dead grating shows no wheel at all.
-    flat_line = np.array([keep[j] and not _responds(raw[near[:, j] & ~lost[:, j], j])
-                          for j in range(raw.shape[1])], dtype=bool)
-    for j in np.flatnonzero(~keep | flat_line):
-        sid = group.sensor_ids[columns[j]]
-        excluded[sid] = ("lost {:.0%} of samples near the wheel".format(lost_fraction[j])
-                         if not keep[j] else "no strain response (stuck or dead)")
-    keep &= ~flat_line
-    columns = [c for c, k in zip(columns, keep) if k]
-    x_g = x_all[keep]
-    raw = raw[:, keep]
-    lost = lost[:, keep]
-    t_cross0 = t_cross0[keep]
-    ids = tuple(group.sensor_ids[j] for j in columns)
-
+    # Segments centred on the crossings the header predicts, long enough for the own zone,
+    # the crossing search and the filter's impulse response on both sides.
     passes = passes_for_wavelength(speed0, rate, params.cutoff_wavelength_m)
-    if raw.shape[1] == 0:
+    zone = int(np.ceil((params.own_zone_m + CROSSING_SEARCH_M) * rate / speed0))
+    pad = impulse_response_half_length(passes)
+    half = zone + pad
+    centres = np.rint((header.t_center_s + direction * (x_g - x_mid) / speed0 - group.t0_s) * rate).astype(int)
+    raw, start = _segments(strain[:, columns], centres, half)
+    lost = np.isnan(raw)
+    judged_rows = slice(pad, pad + 2 * zone + 1)
+
+    lost_fraction = lost[judged_rows].mean(axis=0)
+    seen = ~lost[judged_rows]
+    part = raw[judged_rows]
+    swing = (np.max(np.where(seen, part, -np.inf), axis=0, initial=-np.inf)
+             - np.min(np.where(seen, part, np.inf), axis=0, initial=np.inf))
+    keep = lost_fraction <= params.max_lost_fraction
+    flat_line = keep & ~((seen.sum(axis=0) > 1) & (swing > 1e-6))  # stuck or dead: no wheel seen
+    for j in np.flatnonzero(~keep | flat_line):
+        excluded[group.sensor_ids[columns[j]]] = (
+            f"lost {lost_fraction[j]:.0%} of samples near the wheel" if not keep[j]
+            else "no strain response (stuck or dead)")
+    keep &= ~flat_line
+    ids = tuple(group.sensor_ids[c] for c, k in zip(columns, keep) if k)
+    x_g, raw, lost, start = x_g[keep], raw[:, keep], lost[:, keep], start[keep]
+    if not ids:
+        empty = np.zeros((2 * zone + 1, 0))
         return PreparedWheel((header.axle_index, header.side), header.rail, ids, x_g, direction, x_mid,
-                             t, rate, speed0,
-                             header.t_center_s, np.zeros((t.size, 0)), np.zeros((t.size, 0)),
-                             np.nan, np.zeros(0), passes, excluded)
+                             group.t0_s, group.frame_count, start + pad, rate, speed0, header.t_center_s,
+                             empty, empty, np.nan, np.zeros(0), passes, excluded)
+
     filled = _fill_lost(raw)
-    smooth = repeated_savgol(filled, passes, axis=0)
-    residual = np.where(lost, np.nan, filled - smooth)
+    smooth = repeated_savgol_periodic(filled, passes, axis=0)[judged_rows]
+    residual = np.where(lost, np.nan, filled)[judged_rows] - smooth
+    raw, lost, start = raw[judged_rows], lost[judged_rows], start + pad
 
     # Crossing line t = a + b x from the peaks of the low-passed strain.
-    search = 0.3 / speed0
-    t_peaks = np.array([_peak_time(t, smooth[:, j], t_cross0[j], search) for j in range(len(ids))])
+    search = int(np.ceil(CROSSING_SEARCH_M * rate / speed0))
+    t_peaks = (start + zone + _peak_offsets(smooth, zone, search)) / rate + group.t0_s
     found = np.isfinite(t_peaks)
     if found.sum() >= 3:
         slope, intercept = np.polyfit(x_g[found], t_peaks[found], 1)
@@ -225,16 +260,19 @@ def prepare_wheel(layout: Layout, window: WheelWindow, unusable: dict[str, str],
         slope, intercept = direction / speed0, header.t_center_s - direction * x_mid / speed0
     speed = 1.0 / abs(slope)
     t_cross = intercept + slope * x_g
-    u = speed * (t[:, None] - t_cross[None, :])
+    t_rows = group.t0_s + (start[None, :] + np.arange(raw.shape[0])[:, None]) / rate
+    u = speed * (t_rows - t_cross[None, :])
 
     # Crossing load: raw strain within +-1 cm of the crossing, over the influence peak.
-    at_crossing = np.abs(u) <= 0.01
-    crossing_strain = np.array([np.nanmean(raw[at_crossing[:, j], j]) if at_crossing[:, j].any()
-                                else np.nan for j in range(len(ids))])
+    at_crossing = (np.abs(u) <= 0.01) & ~lost
+    with np.errstate(invalid="ignore"):
+        crossing_strain = (np.where(at_crossing, raw, 0.0).sum(axis=0)
+                           / at_crossing.sum(axis=0))  # NaN where no sample near the crossing
     crossing_loads = crossing_strain / influence_peak(sleeper_offsets(x_g, layout.sleepers_x_m), params)
     static_load = float(np.nanmedian(crossing_loads)) if np.isfinite(crossing_loads).any() else np.nan
     return PreparedWheel(
         key=(header.axle_index, header.side), rail=header.rail, grating_ids=ids, grating_x_m=x_g,
-        direction=direction, x_mid_m=x_mid, t_s=t, rate_hz=rate,
-        speed_mps=float(speed), t_mid_s=float(intercept + slope * x_mid), u_m=u, residual_ue=residual,
+        direction=direction, x_mid_m=x_mid, t0_s=group.t0_s, window_samples=group.frame_count,
+        segment_start=start, rate_hz=rate, speed_mps=float(speed),
+        t_mid_s=float(intercept + slope * x_mid), u_m=u, residual_ue=residual,
         static_load_kN=static_load, crossing_loads_kN=crossing_loads, passes=passes, excluded=excluded)

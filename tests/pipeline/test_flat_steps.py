@@ -142,7 +142,7 @@ def test_three_gratings_at_one_time_confirm_a_hit_one_grating_does_not():
     masks[4, 70:75] = True                                       # a lone exceedance
     standardised = np.zeros((5, 100))
     standardised[1, 23] = 9.0
-    hits = confirm_hits(masks, standardised, min_gratings=3, merge_gap=0)
+    hits = confirm_hits(masks, standardised, np.zeros(5, int), min_gratings=3, merge_gap=0)
     assert len(hits) == 1
     assert hits[0].gratings == (0, 1, 2)
     assert (hits[0].start, hits[0].stop, hits[0].sample) == (22, 25, 23)
@@ -152,10 +152,19 @@ def test_close_confirmed_stretches_merge_into_one_dataset():
     masks = np.zeros((3, 60), dtype=bool)
     masks[:, 10:13] = True
     masks[:, 16:19] = True
-    hits_apart = confirm_hits(masks, np.zeros((3, 60)), min_gratings=3, merge_gap=2)
-    hits_merged = confirm_hits(masks, np.zeros((3, 60)), min_gratings=3, merge_gap=4)
+    hits_apart = confirm_hits(masks, np.zeros((3, 60)), np.zeros(3, int), min_gratings=3, merge_gap=2)
+    hits_merged = confirm_hits(masks, np.zeros((3, 60)), np.zeros(3, int), min_gratings=3, merge_gap=4)
     assert len(hits_apart) == 2 and len(hits_merged) == 1
     assert (hits_merged[0].start, hits_merged[0].stop) == (10, 19)
+
+
+def test_segments_at_different_offsets_meet_on_the_common_axis():
+    masks = np.zeros((3, 10), dtype=bool)
+    masks[0, 5:7] = True   # common times 5, 6
+    masks[1, 2:4] = True   # offset 3: common times 5, 6
+    masks[2, 0:2] = True   # offset 6: common times 6, 7
+    hits = confirm_hits(masks, np.ones((3, 10)), np.array([0, 3, 6]), min_gratings=3, merge_gap=0)
+    assert [(h.start, h.stop, h.gratings) for h in hits] == [(6, 7, (0, 1, 2))]
 
 
 def test_hits_one_circumference_apart_are_one_defect():
