@@ -14,7 +14,7 @@ from __future__ import annotations
 import os
 import tomllib
 from pathlib import Path
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError, field_validator
 
 from services.transport import DEFAULT_HUB, check_endpoint
 
@@ -35,6 +35,9 @@ class Settings(BaseModel):
     train: Path | None = Field(default=None, description="trackside.train/1 facts about the trains, if known")
     api_host: str = Field(default="127.0.0.1", description="address the API binds to")
     api_port: int = Field(default=8000, ge=1, le=65535)
+    api_key: SecretStr | None = Field(default=None, min_length=16,
+                                      description="key for API writes (acknowledgements); none: writes refused")
+    api_protect_reads: bool = Field(default=False, description="reads need the API key too")
 
     @field_validator("connect")
     @classmethod

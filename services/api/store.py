@@ -1,15 +1,32 @@
-"""SQLite store (WAL) of passages, verdicts, alarms and recordings, fed from Zenoh."""
+"""SQLite store (WAL) of passages, verdicts, alarms, wheel histories and recordings.
+
+Every write is one transaction; with WAL a committed transaction survives ``kill -9`` of
+the API (``synchronous=NORMAL`` only risks the last transactions on power loss, not on a
+process crash).  Migrations are numbered and only ever appended.
+
+Each write that a control room should see at once (a new passage, a new alarm, an
+acknowledgement) also appends a row to ``events`` in the same transaction: the event
+stream (``GET /events``) is the ordered, resumable log of those rows.  Event ids are
+``<store epoch>:<row id>``: a rebuilt store gets a new epoch, so a client resuming with an
+id from an older store is recognised instead of silently skipping events.
+"""
 
 from __future__ import annotations
 
 import json
 import sqlite3
 import threading
+import time
+import uuid
+from dataclasses import dataclass
 from pathlib import Path
 
+from pipeline.alarm_policy import AlarmPolicy, damage_score, escalate
 from schemas.messages import ALARM_TIERS, Alarm, PassageRecord, WheelVerdict
+from services.api.identity import wheel_identity
+from services.api.models import RecordingIndex
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 _MIGRATIONS = {
     1: """
@@ -30,15 +47,75 @@ _MIGRATIONS = {
         passage_id TEXT PRIMARY KEY, site TEXT NOT NULL, path TEXT NOT NULL, t_start_s REAL NOT NULL,
         t_end_s REAL NOT NULL, axle_count INTEGER NOT NULL, alarms INTEGER NOT NULL, train_id TEXT);
     """,
+    # Escalation, vehicle identity and acknowledgement time on alarms; wheel histories;
+    # the event log behind GET /events; which config version decided which passage.
+    2: """
+    ALTER TABLE alarms ADD COLUMN detector_tier TEXT;
+    ALTER TABLE alarms ADD COLUMN escalation TEXT;
+    ALTER TABLE alarms ADD COLUMN vehicle TEXT;
+    ALTER TABLE alarms ADD COLUMN axle_in_vehicle INTEGER;
+    ALTER TABLE alarms ADD COLUMN acked_at_s REAL;
+    CREATE INDEX alarms_rank ON alarms (tier_rank, t_s);
+    CREATE INDEX alarms_vehicle ON alarms (vehicle, t_s);
+    CREATE INDEX alarms_site ON alarms (site, t_s);
+    CREATE TABLE wheel_history (
+        vehicle TEXT NOT NULL, axle_in_vehicle INTEGER NOT NULL, side TEXT NOT NULL,
+        passage_id TEXT NOT NULL, site TEXT NOT NULL, axle_index INTEGER NOT NULL, t_s REAL NOT NULL,
+        detector_tier TEXT NOT NULL, damage_score REAL NOT NULL, flat_depth_mm REAL,
+        polygon_level_db REAL, speed_kmh REAL NOT NULL, config_version TEXT NOT NULL,
+        PRIMARY KEY (vehicle, axle_in_vehicle, side, passage_id));
+    CREATE INDEX wheel_history_time ON wheel_history (vehicle, axle_in_vehicle, side, t_s);
+    CREATE TABLE events (
+        seq INTEGER PRIMARY KEY AUTOINCREMENT, kind TEXT NOT NULL, data TEXT NOT NULL);
+    CREATE TABLE config_versions (
+        config_version TEXT NOT NULL, passage_id TEXT NOT NULL, site TEXT NOT NULL, t_s REAL NOT NULL,
+        PRIMARY KEY (config_version, passage_id));
+    CREATE TABLE store_meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+    """,
 }
+
+_ALARM_COLUMNS = ("alarm_id, passage_id, site, axle_index, side, tier, COALESCE(detector_tier, tier) "
+                  "AS detector_tier, escalation, t_s, reason, state, acked_by, ack_comment, acked_at_s, "
+                  "vehicle, axle_in_vehicle")
+
+
+class StoreCorrupt(Exception):
+    """The database file is not a usable SQLite store."""
+
+
+@dataclass(frozen=True)
+class Event:
+    """One entry of the event log: ``kind`` is ``passage``, ``alarm`` or ``ack``."""
+
+    id: str
+    kind: str
+    data: dict
+
+
+def _max_dp(defects) -> float | None:
+    depths = [d.depth_mm for d in defects if d.depth_mm is not None]
+    return max(depths) if depths else None
 
 
 class Store:
-    def __init__(self, path: Path):
+    """The API's database; safe to share between threads (one connection per thread).
+
+    Parameters
+    ----------
+    path : SQLite file, created with its parent directory when missing.
+    policy : gives the repeat-offender rule and the damage-score weights applied on ingest.
+    """
+
+    def __init__(self, path: Path, policy: AlarmPolicy | None = None):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.policy = policy or AlarmPolicy()
         self._local = threading.local()
-        self._migrate()
+        try:
+            self._migrate()
+            self.epoch = self._epoch()
+        except sqlite3.DatabaseError as err:
+            raise StoreCorrupt(f"{self.path}: {err}") from None
 
     def conn(self) -> sqlite3.Connection:
         c = getattr(self._local, "conn", None)
@@ -52,52 +129,146 @@ class Store:
 
     def _migrate(self) -> None:
         c = self.conn()
+        if c.execute("PRAGMA quick_check").fetchone()[0] != "ok":
+            raise sqlite3.DatabaseError("integrity check failed")
         version = c.execute("PRAGMA user_version").fetchone()[0]
+        if version > SCHEMA_VERSION:
+            raise sqlite3.DatabaseError(f"store schema {version} is newer than this software ({SCHEMA_VERSION})")
         for v in sorted(_MIGRATIONS):
             if v > version:
-                with c:
-                    c.executescript(_MIGRATIONS[v])
-                    c.execute(f"PRAGMA user_version = {v}")
+                # executescript commits on its own: BEGIN/COMMIT make the migration atomic.
+                c.executescript(f"BEGIN; {_MIGRATIONS[v]}; PRAGMA user_version = {v}; COMMIT;")
+
+    def _epoch(self) -> str:
+        with self.conn() as c:
+            c.execute("INSERT OR IGNORE INTO store_meta VALUES ('epoch', ?)", (uuid.uuid4().hex[:8],))
+            return c.execute("SELECT value FROM store_meta WHERE key = 'epoch'").fetchone()[0]
 
     def writable(self) -> bool:
         try:
             with self.conn() as c:
-                c.execute("CREATE TABLE IF NOT EXISTS _probe (x)")
+                c.execute("INSERT OR REPLACE INTO store_meta VALUES ('probe', ?)", (str(time.time()),))
             return True
         except sqlite3.Error:
             return False
 
+    # -- events ------------------------------------------------------------------------------
+    def _event(self, c: sqlite3.Connection, kind: str, data: dict) -> Event:
+        cur = c.execute("INSERT INTO events (kind, data) VALUES (?, ?)", (kind, json.dumps(data)))
+        return Event(f"{self.epoch}:{cur.lastrowid}", kind, data)
+
+    def events_after(self, event_id: str | None, limit: int = 1000, backlog: int = 100) -> list[Event]:
+        """Events newer than ``event_id``; for ``None`` or an id of another store epoch, the
+        last ``backlog`` events (a client that cannot be resumed exactly sees recent history)."""
+        epoch, _, seq = (event_id or "").partition(":")
+        if epoch == self.epoch and seq.isdigit():
+            rows = self.conn().execute("SELECT * FROM events WHERE seq > ? ORDER BY seq LIMIT ?",
+                                       (int(seq), limit)).fetchall()
+        else:
+            rows = self.conn().execute("SELECT * FROM (SELECT * FROM events ORDER BY seq DESC LIMIT ?) "
+                                       "ORDER BY seq", (backlog,)).fetchall()
+        return [Event(f"{self.epoch}:{r['seq']}", r["kind"], json.loads(r["data"])) for r in rows]
+
+    def event_seq(self, event: Event) -> int:
+        """Position of an event of this store's epoch in the log (-1 for another epoch)."""
+        epoch, _, seq = event.id.partition(":")
+        return int(seq) if epoch == self.epoch else -1
+
     # -- writes ------------------------------------------------------------------------------
-    def add_passage(self, p: PassageRecord) -> None:
+    def add_passage(self, p: PassageRecord) -> list[Event]:
         with self.conn() as c:
+            known = c.execute("SELECT 1 FROM passages WHERE passage_id = ?", (p.passage_id,)).fetchone()
             c.execute("INSERT OR REPLACE INTO passages VALUES (?,?,?,?,?,?,?,?)",
                       (p.passage_id, p.site, p.t_start_s, p.t_end_s, p.direction, p.axle_count,
                        p.train_id, p.model_dump_json(by_alias=True)))
+            for row in c.execute("SELECT verdict FROM verdicts WHERE passage_id = ?", (p.passage_id,)).fetchall():
+                self._link_wheel(c, p, WheelVerdict.model_validate_json(row["verdict"]))
+            if known:
+                return []
+            return [self._event(c, "passage", {
+                "passage_id": p.passage_id, "site": p.site, "t_start_s": p.t_start_s, "t_end_s": p.t_end_s,
+                "axle_count": p.axle_count, "train_id": p.train_id, "direction": p.direction})]
 
-    def add_verdict(self, v: WheelVerdict) -> None:
+    def add_verdict(self, v: WheelVerdict) -> list[Event]:
         with self.conn() as c:
             c.execute("INSERT OR REPLACE INTO verdicts VALUES (?,?,?,?,?,?,?)",
                       (v.passage_id, v.axle_index, v.side, v.site, v.t_s, v.alarm,
                        v.model_dump_json(by_alias=True)))
+            c.execute("INSERT OR IGNORE INTO config_versions VALUES (?,?,?,?)",
+                      (v.config_version, v.passage_id, v.site, v.t_s))
+            passage = self._passage(c, v.passage_id)
+            if passage is not None:
+                self._link_wheel(c, passage, v)
+        return []
 
-    def add_alarm(self, a: Alarm) -> None:
+    def _link_wheel(self, c: sqlite3.Connection, p: PassageRecord, v: WheelVerdict) -> None:
+        """Wheel history row of a verdict whose passage is known (damage score from the row before)."""
+        ident = wheel_identity(p, v.axle_index)
+        if ident is None:
+            return
+        vehicle, axle_in_vehicle = ident
+        before = c.execute("SELECT damage_score FROM wheel_history WHERE vehicle = ? AND axle_in_vehicle = ? "
+                           "AND side = ? AND t_s < ? ORDER BY t_s DESC LIMIT 1",
+                           (vehicle, axle_in_vehicle, v.side, v.t_s)).fetchone()
+        score = damage_score(before["damage_score"] if before else 0.0, v.alarm, self.policy)
+        c.execute("INSERT OR REPLACE INTO wheel_history VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                  (vehicle, axle_in_vehicle, v.side, v.passage_id, v.site, v.axle_index, v.t_s, v.alarm,
+                   score, _max_dp(v.flat.defects), v.polygon.level_db, v.speed_kmh, v.config_version))
+        c.execute("UPDATE alarms SET vehicle = ?, axle_in_vehicle = ? WHERE passage_id = ? AND axle_index = ? "
+                  "AND side = ?", (vehicle, axle_in_vehicle, v.passage_id, v.axle_index, v.side))
+
+    def add_alarm(self, a: Alarm) -> list[Event]:
+        """Store an alarm, raised by repeat-offender escalation when the wheel's history says so."""
         with self.conn() as c:
-            c.execute("INSERT OR IGNORE INTO alarms (alarm_id, passage_id, site, axle_index, side, tier, "
-                      "tier_rank, t_s, reason) VALUES (?,?,?,?,?,?,?,?,?)",
-                      (a.alarm_id, a.passage_id, a.site, a.axle_index, a.side, a.tier,
-                       ALARM_TIERS.index(a.tier), a.t_s, a.reason))
+            if c.execute("SELECT 1 FROM alarms WHERE alarm_id = ?", (a.alarm_id,)).fetchone():
+                return []
+            tier, escalation, vehicle, axle_in_vehicle = a.tier, None, None, None
+            wheel = c.execute("SELECT vehicle, axle_in_vehicle FROM wheel_history WHERE passage_id = ? "
+                              "AND axle_index = ? AND side = ?", (a.passage_id, a.axle_index, a.side)).fetchone()
+            if wheel is not None:
+                vehicle, axle_in_vehicle = wheel["vehicle"], wheel["axle_in_vehicle"]
+                earlier = c.execute("SELECT detector_tier FROM wheel_history WHERE vehicle = ? AND "
+                                    "axle_in_vehicle = ? AND side = ? AND t_s < ? ORDER BY t_s DESC LIMIT ?",
+                                    (vehicle, axle_in_vehicle, a.side, a.t_s,
+                                     self.policy.repeat_offender.passages)).fetchall()
+                tier, escalation = escalate(a.tier, [r["detector_tier"] for r in earlier], self.policy)
+            c.execute("INSERT INTO alarms (alarm_id, passage_id, site, axle_index, side, tier, tier_rank, t_s, "
+                      "reason, detector_tier, escalation, vehicle, axle_in_vehicle) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                      (a.alarm_id, a.passage_id, a.site, a.axle_index, a.side, tier, ALARM_TIERS.index(tier),
+                       a.t_s, a.reason, a.tier, escalation, vehicle, axle_in_vehicle))
+            return [self._event(c, "alarm", self._alarm_row(c, a.alarm_id))]
 
-    def add_recording(self, r: dict) -> None:
+    def add_recording(self, r: RecordingIndex) -> list[Event]:
         with self.conn() as c:
             c.execute("INSERT OR REPLACE INTO recordings VALUES (?,?,?,?,?,?,?,?)",
-                      (r["passage_id"], r["site"], r["path"], r["t_start_s"], r["t_end_s"],
-                       r["axle_count"], r["alarms"], r.get("train_id")))
+                      (r.passage_id, r.site, r.path, r.t_start_s, r.t_end_s, r.axle_count, r.alarms, r.train_id))
+        return []
+
+    def acknowledge(self, alarm_id: str, operator: str, comment: str, at_s: float) -> tuple[dict, list[Event]] | None:
+        """Mark an alarm acknowledged; ``None`` when there is no such alarm.  Acknowledging
+        again replaces operator and comment (the event log keeps every acknowledgement)."""
+        with self.conn() as c:
+            cur = c.execute("UPDATE alarms SET state = 'acknowledged', acked_by = ?, ack_comment = ?, "
+                            "acked_at_s = ? WHERE alarm_id = ?", (operator, comment, at_s, alarm_id))
+            if cur.rowcount == 0:
+                return None
+            row = self._alarm_row(c, alarm_id)
+            return row, [self._event(c, "ack", row)]
 
     # -- reads -------------------------------------------------------------------------------
-    def alarms(self, *, site=None, tier=None, state=None, since=None, until=None,
-               sort="newest", limit=100, offset=0) -> list[dict]:
+    @staticmethod
+    def _alarm_row(c: sqlite3.Connection, alarm_id: str) -> dict | None:
+        row = c.execute(f"SELECT {_ALARM_COLUMNS} FROM alarms WHERE alarm_id = ?", (alarm_id,)).fetchone()
+        return dict(row) if row else None
+
+    def alarm(self, alarm_id: str) -> dict | None:
+        return self._alarm_row(self.conn(), alarm_id)
+
+    def alarms(self, *, site=None, tier=None, state=None, since=None, until=None, vehicle=None,
+               sort="newest", limit=100, offset=0) -> tuple[list[dict], int]:
+        """One page of alarms and the number of alarms matching the filters."""
         where, args = [], []
-        for col, val in (("site", site), ("tier", tier), ("state", state)):
+        for col, val in (("site", site), ("tier", tier), ("state", state), ("vehicle", vehicle)):
             if val is not None:
                 where.append(f"{col} = ?")
                 args.append(val)
@@ -107,29 +278,95 @@ class Store:
         if until is not None:
             where.append("t_s < ?")
             args.append(until)
-        order = "tier_rank DESC, t_s DESC" if sort == "worst" else "t_s DESC, alarm_id"
-        sql = (f"SELECT * FROM alarms {'WHERE ' + ' AND '.join(where) if where else ''} "
-               f"ORDER BY {order} LIMIT ? OFFSET ?")
-        rows = self.conn().execute(sql, (*args, limit, offset)).fetchall()
-        return [{k: r[k] for k in r.keys() if k != "tier_rank"} for r in rows]
+        clause = f"WHERE {' AND '.join(where)}" if where else ""
+        order = "tier_rank DESC, t_s DESC, alarm_id" if sort == "worst" else "t_s DESC, alarm_id"
+        c = self.conn()
+        rows = c.execute(f"SELECT {_ALARM_COLUMNS} FROM alarms {clause} ORDER BY {order} LIMIT ? OFFSET ?",
+                         (*args, limit, offset)).fetchall()
+        total = c.execute(f"SELECT COUNT(*) FROM alarms {clause}", args).fetchone()[0]
+        return [dict(r) for r in rows], total
 
-    def passages(self, *, site=None, limit=100, offset=0) -> list[dict]:
-        sql = "SELECT record FROM passages " + ("WHERE site = ? " if site else "") + \
-              "ORDER BY t_start_s DESC LIMIT ? OFFSET ?"
-        args = ((site,) if site else ()) + (limit, offset)
-        return [json.loads(r["record"]) for r in self.conn().execute(sql, args)]
+    def passages(self, *, site=None, limit=100, offset=0) -> tuple[list[dict], int]:
+        clause, args = ("WHERE site = ?", (site,)) if site is not None else ("", ())
+        c = self.conn()
+        rows = c.execute(f"SELECT record FROM passages {clause} ORDER BY t_start_s DESC LIMIT ? OFFSET ?",
+                         (*args, limit, offset)).fetchall()
+        total = c.execute(f"SELECT COUNT(*) FROM passages {clause}", args).fetchone()[0]
+        return [json.loads(r["record"]) for r in rows], total
+
+    @staticmethod
+    def _passage(c: sqlite3.Connection, passage_id: str) -> PassageRecord | None:
+        row = c.execute("SELECT record FROM passages WHERE passage_id = ?", (passage_id,)).fetchone()
+        return PassageRecord.model_validate_json(row["record"]) if row else None
 
     def passage(self, passage_id: str) -> PassageRecord | None:
-        row = self.conn().execute("SELECT record FROM passages WHERE passage_id = ?", (passage_id,)).fetchone()
-        return PassageRecord.model_validate_json(row["record"]) if row else None
+        return self._passage(self.conn(), passage_id)
 
     def verdicts(self, passage_id: str) -> list[WheelVerdict]:
         rows = self.conn().execute("SELECT verdict FROM verdicts WHERE passage_id = ? "
                                    "ORDER BY axle_index, side", (passage_id,)).fetchall()
         return [WheelVerdict.model_validate_json(r["verdict"]) for r in rows]
 
-    def recordings(self, *, site=None, limit=100, offset=0) -> list[dict]:
-        sql = "SELECT * FROM recordings " + ("WHERE site = ? " if site else "") + \
-              "ORDER BY t_start_s DESC LIMIT ? OFFSET ?"
-        args = ((site,) if site else ()) + (limit, offset)
-        return [dict(r) for r in self.conn().execute(sql, args)]
+    def passage_alarms(self, passage_id: str) -> dict[tuple[int, str], dict]:
+        rows = self.conn().execute(f"SELECT {_ALARM_COLUMNS} FROM alarms WHERE passage_id = ?",
+                                   (passage_id,)).fetchall()
+        return {(r["axle_index"], r["side"]): dict(r) for r in rows}
+
+    def wheel_identities(self, passage_id: str) -> dict[tuple[int, str], tuple[str, int, float]]:
+        """``(axle_index, side) -> (vehicle, axle_in_vehicle, damage_score)`` of a passage's known wheels."""
+        rows = self.conn().execute("SELECT axle_index, side, vehicle, axle_in_vehicle, damage_score "
+                                   "FROM wheel_history WHERE passage_id = ?", (passage_id,)).fetchall()
+        return {(r["axle_index"], r["side"]): (r["vehicle"], r["axle_in_vehicle"], r["damage_score"]) for r in rows}
+
+    def wheel_history(self, vehicle: str, axle_in_vehicle: int, side: str, limit: int = 1000) -> list[dict]:
+        """A wheel's verdict summaries, oldest first, with the tier after escalation where it alarmed."""
+        rows = self.conn().execute(
+            "SELECT h.passage_id, h.site, h.axle_index, h.t_s, h.detector_tier, "
+            "COALESCE(a.tier, h.detector_tier) AS tier, a.escalation, h.damage_score, h.flat_depth_mm, "
+            "h.polygon_level_db, h.speed_kmh, h.config_version FROM wheel_history h "
+            "LEFT JOIN alarms a ON a.alarm_id = h.passage_id || '/' || h.axle_index || '/' || h.side "
+            "WHERE h.vehicle = ? AND h.axle_in_vehicle = ? AND h.side = ? ORDER BY h.t_s DESC LIMIT ?",
+            (vehicle, axle_in_vehicle, side, limit)).fetchall()
+        return [dict(r) for r in reversed(rows)]
+
+    def recordings(self, *, site=None, limit=100, offset=0) -> tuple[list[dict], int]:
+        clause, args = ("WHERE r.site = ?", (site,)) if site is not None else ("", ())
+        c = self.conn()
+        rows = c.execute(
+            "SELECT r.*, (SELECT group_concat(config_version) FROM config_versions cv "
+            f"WHERE cv.passage_id = r.passage_id) AS config_versions FROM recordings r {clause} "
+            "ORDER BY r.t_start_s DESC LIMIT ? OFFSET ?", (*args, limit, offset)).fetchall()
+        total = c.execute(f"SELECT COUNT(*) FROM recordings r {clause}", args).fetchone()[0]
+        out = []
+        for r in rows:
+            d = dict(r)
+            d["config_versions"] = sorted(d["config_versions"].split(",")) if d["config_versions"] else []
+            out.append(d)
+        return out, total
+
+    def recording(self, passage_id: str) -> dict | None:
+        row = self.conn().execute("SELECT * FROM recordings WHERE passage_id = ?", (passage_id,)).fetchone()
+        return dict(row) if row else None
+
+    def config_versions(self) -> list[dict]:
+        """Every detector configuration version seen: how many passages it decided, the first and the last."""
+        rows = self.conn().execute(
+            "SELECT config_version, COUNT(*) AS passages, MIN(t_s) AS first_t_s, MAX(t_s) AS last_t_s "
+            "FROM config_versions GROUP BY config_version ORDER BY first_t_s").fetchall()
+        out = []
+        for r in rows:
+            ends = self.conn().execute(
+                "SELECT (SELECT passage_id FROM config_versions WHERE config_version = ?1 ORDER BY t_s LIMIT 1), "
+                "(SELECT passage_id FROM config_versions WHERE config_version = ?1 ORDER BY t_s DESC LIMIT 1)",
+                (r["config_version"],)).fetchone()
+            out.append({**dict(r), "first_passage_id": ends[0], "last_passage_id": ends[1]})
+        return out
+
+    def totals(self) -> dict[str, int]:
+        c = self.conn()
+        return {table: c.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0]
+                for table in ("passages", "verdicts", "alarms", "recordings")}
+
+    def open_alarms_by_tier(self) -> dict[str, int]:
+        rows = self.conn().execute("SELECT tier, COUNT(*) AS n FROM alarms WHERE state = 'open' GROUP BY tier")
+        return {r["tier"]: r["n"] for r in rows}

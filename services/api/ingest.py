@@ -1,0 +1,116 @@
+"""From bus messages to the store and the event stream.
+
+:class:`Ingestor` does the work for one message and is what tests and the rebuild feed
+directly; :class:`ZenohIngest` subscribes to the bus and runs an Ingestor on a worker
+thread behind a bounded queue (a full queue drops and counts, never blocks Zenoh).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import sqlite3
+import threading
+import time
+
+from pydantic import ValidationError
+
+from schemas import keys
+from schemas.messages import Alarm, PassageRecord, WheelVerdict
+from services.api.events import Broker
+from services.api.metrics import Histogram
+from services.api.models import RecordingIndex
+from services.api.store import Store
+from services.runtime import Counters, ThrottledLog
+from services.transport import open_session
+
+logger = logging.getLogger(__name__)
+
+STAGES = ("passage", "verdict", "alarm", "recording")
+
+
+class Ingestor:
+    """Validates one message, writes it to the store and publishes the resulting events.
+
+    Counters (``ingested_<stage>``, ``malformed_<stage>``) and the ingest latency (from
+    receipt to commit, seconds) are what ``/metrics`` shows.
+    """
+
+    def __init__(self, store: Store, broker: Broker):
+        self.store = store
+        self.broker = broker
+        self.counters = Counters()
+        self.latency_s = Histogram()
+        self.last_detector_message: float | None = None  # time.monotonic() of the last verdict/recording
+        self._throttled = ThrottledLog(logger)
+
+    def handle(self, key: str, payload: bytes, received: float | None = None) -> None:
+        """Ingest one message published on ``key``; ``received`` is its ``time.monotonic()`` of receipt."""
+        received = time.monotonic() if received is None else received
+        parts = key.split("/")
+        stage = parts[2] if len(parts) > 2 and parts[2] in STAGES else "unknown"
+        try:
+            if stage == "passage":
+                if key.endswith("/start"):
+                    return
+                events = self.store.add_passage(PassageRecord.model_validate_json(payload))
+            elif stage == "verdict":
+                events = self.store.add_verdict(WheelVerdict.model_validate_json(payload))
+            elif stage == "alarm":
+                events = self.store.add_alarm(Alarm.model_validate_json(payload))
+            elif stage == "recording":
+                events = self.store.add_recording(RecordingIndex.model_validate_json(payload))
+            else:
+                raise ValueError(f"not a stage the API ingests (key {key!r})")
+        except (ValidationError, ValueError, json.JSONDecodeError) as err:
+            self.counters.add(f"malformed_{stage}")
+            self._throttled.warn(f"malformed {stage} message", f"{key}: {err}")
+            return
+        except sqlite3.Error as err:
+            self.counters.add(f"store_error_{stage}")
+            self._throttled.warn("store write failed", f"{key}: {err}")
+            return
+        if stage in ("verdict", "recording"):
+            self.last_detector_message = time.monotonic()
+        self.counters.add(f"ingested_{stage}")
+        self.latency_s.observe(time.monotonic() - received)
+        self.broker.publish(events)
+
+
+class ZenohIngest:
+    """Subscribes to ``trackside/*/{passage,verdict,alarm,recording}/**`` and feeds an Ingestor."""
+
+    def __init__(self, ingestor: Ingestor, connect: list[str], queue_size: int = 50_000):
+        self.ingestor = ingestor
+        self.queue: queue.Queue[tuple[str, bytes, float]] = queue.Queue(queue_size)
+        self.session = open_session("client", connect=connect)
+        self.subs = [self.session.declare_subscriber(keys.all_sites(stage), self._on_sample) for stage in STAGES]
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, name="ingest", daemon=True)
+        self.thread.start()
+
+    def _on_sample(self, sample) -> None:
+        try:
+            self.queue.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()))
+        except queue.Full:
+            self.ingestor.counters.add("ingest_dropped")
+
+    def _run(self) -> None:
+        while not self.stop.is_set():
+            try:
+                key, payload, received = self.queue.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            self.ingestor.handle(key, payload, received)
+
+    def connected(self) -> bool:
+        """The session has a router (hub) to talk to and the worker is alive."""
+        return self.thread.is_alive() and bool(list(self.session.info.routers_zid()))
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(timeout=2)
+        for s in self.subs:
+            s.undeclare()
+        self.session.close()
