@@ -51,6 +51,15 @@ def truth(site: str, pkey: str) -> str:
     return f"{ROOT}/{_site(site)}/truth/{pkey}"
 
 
+def alive(site: str, role: str, instance: str) -> str:
+    """Liveliness token of a running service instance (role: segment, detect, api, sim)."""
+    return f"{ROOT}/{_site(site)}/alive/{role}/{instance}"
+
+
+def alive_prefix(site: str) -> str:
+    return f"{ROOT}/{_site(site)}/alive/**"
+
+
 def all_sites(stage: str) -> str:
     """Subscriber expression for one stage of every site, e.g. ``trackside/*/verdict/**``."""
     return f"{ROOT}/*/{stage}/**"

@@ -78,7 +78,8 @@ def cmd_sim(args) -> int:
         return 0
     from services.sim_service import SimService
     stop = stop_on_signals()
-    SimService(scenario, layout, settings.connect, realtime=not args.as_fast_as_possible).run(stop)
+    SimService(scenario, layout, settings.connect, realtime=not args.as_fast_as_possible,
+               wait_for=args.wait_for).run(stop)
     return 0
 
 
@@ -132,7 +133,7 @@ def cmd_up(args) -> int:
         "api": base + ["api", *bus, *data, "--host", "127.0.0.1", "--port", str(args.port)],
         "detect": base + ["detect", *bus, *data],
         "segment": base + ["segment", *bus],
-        "sim": base + ["sim", *bus, *sim],
+        "sim": base + ["sim", *bus, *sim, "--wait-for", "segment", "--wait-for", "detect"],
     }
     children: dict[str, subprocess.Popen] = {}
     for name, cmd in commands.items():
@@ -254,6 +255,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", help="scenario JSON (default: the endless demo)")
     p.add_argument("--out", help="write an interchange recording folder (layout, CSVs, truth.json) instead")
     p.add_argument("--as-fast-as-possible", action="store_true", help="do not pace in real time")
+    p.add_argument("--wait-for", action="append", metavar="ROLE", default=[],
+                   help="start streaming only when this service (segment, detect) of the site is alive")
     p.set_defaults(func=cmd_sim)
 
     p = sub.add_parser("segment", help="trigger and segmentation service: passages, axles, wheel windows")

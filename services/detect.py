@@ -25,7 +25,7 @@ from schemas.layout import Layout
 from schemas.messages import PassageRecord, PassageStarted, WheelWindow, dumps
 from services.recorder import PassageRecorder, recover_unfinished
 from services.runtime import SOFTWARE_VERSION, Counters, ThrottledLog
-from services.transport import SampleQueue, open_session
+from services.transport import SampleQueue, declare_alive, open_session
 
 logger = logging.getLogger(__name__)
 
@@ -71,6 +71,7 @@ class DetectService:
         site = layout.site
         self.subs = [self.session.declare_subscriber(f"{keys.ROOT}/{site}/{stage}/**", self.queue.callback)
                      for stage in ("raw", "wheel", "passage")]
+        self.alive = declare_alive(self.session, site, "detect")
 
     # -- state -------------------------------------------------------------------------------
     def _load_state(self) -> SiteState | None:
@@ -234,6 +235,7 @@ class DetectService:
             logger.warning("shutdown during passage %s: raw data kept in %s, no verdicts",
                            p.started.passage_id, path)
         self.open.clear()
+        self.alive.undeclare()
         for s in self.subs:
             s.undeclare()
         self.session.close()

@@ -5,14 +5,12 @@ from __future__ import annotations
 import logging
 import threading
 
-import zenoh
-
 from pipeline.segmentation import Segmenter
 from schemas import frames, keys
 from schemas.layout import Layout
 from schemas.messages import PassageRecord, PassageStarted, WheelWindow, dumps
 from services.runtime import Counters, ThrottledLog
-from services.transport import SampleQueue, open_session
+from services.transport import SampleQueue, declare_alive, open_session
 
 logger = logging.getLogger(__name__)
 
@@ -27,6 +25,7 @@ class SegmentService:
         self.queue = SampleQueue(maxsize=20_000)
         self.session = open_session("client", connect=connect)
         self.sub = self.session.declare_subscriber(keys.raw(layout.site, "*"), self.queue.callback)
+        self.alive = declare_alive(self.session, layout.site, "segment")
         self.expected_columns = {g.name: len(layout.sensors_in(g.name)) for g in layout.groups}
 
     def _validate(self, batch: frames.FrameBatch) -> str | None:
@@ -90,5 +89,6 @@ class SegmentService:
         self.close()
 
     def close(self) -> None:
+        self.alive.undeclare()
         self.sub.undeclare()
         self.session.close()

@@ -12,14 +12,15 @@ from interrogator_sim import SimBlock, Simulator
 from schemas import frames, keys
 from schemas.layout import Layout
 from schemas.truth import PassageTruth
-from services.transport import open_session
+from services.transport import open_session, wait_for_roles
 
 logger = logging.getLogger(__name__)
 
 
 class SimService:
     def __init__(self, scenario, layout: Layout, connect: list[str], realtime: bool = True,
-                 block_s: float = 0.01):
+                 block_s: float = 0.01, wait_for: list[str] | None = None):
+        self.wait_for = wait_for or []
         self.sim = Simulator(scenario, layout)
         self.layout = layout
         self.layout_id = layout.layout_id()
@@ -31,6 +32,11 @@ class SimService:
         self.batches_sent = 0
 
     def run(self, stop: threading.Event) -> None:
+        # A real interrogator streams whether anyone listens; the simulator waits for the
+        # services it was told about so that a short scenario is not lost at start-up.
+        if not wait_for_roles(self.session, self.layout.site, self.wait_for, stop):
+            self.close()
+            return
         # Wall-clock origin of the simulator clock: frames carry absolute Unix times.
         start_ns = time.time_ns()
         mono0 = time.monotonic()

@@ -18,13 +18,17 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import queue
 import re
+import socket
 import threading
 from dataclasses import dataclass, field
 from typing import Literal
 
 import zenoh
+
+from schemas import keys
 
 logger = logging.getLogger(__name__)
 
@@ -106,3 +110,30 @@ class SampleQueue:
 
     def qsize(self) -> int:
         return self._q.qsize()
+
+
+def declare_alive(session: zenoh.Session, site: str, role: str) -> zenoh.LivelinessToken:
+    """Announce this process as a live ``role`` of ``site`` for as long as the token lives."""
+    instance = f"{socket.gethostname()}-{os.getpid()}".lower().replace(".", "-")
+    return session.liveliness().declare_token(keys.alive(site, role, instance))
+
+
+def alive_roles(session: zenoh.Session, site: str, timeout_s: float = 1.0) -> set[str]:
+    """Roles of ``site`` that have a live instance now."""
+    roles = set()
+    for reply in session.liveliness().get(keys.alive_prefix(site), timeout=timeout_s):
+        if reply.ok is not None:
+            roles.add(str(reply.ok.key_expr).split("/")[3])
+    return roles
+
+
+def wait_for_roles(session: zenoh.Session, site: str, roles: list[str], stop: threading.Event,
+                   poll_s: float = 0.5) -> bool:
+    """Block until every role in ``roles`` is alive (True) or ``stop`` is set (False)."""
+    missing = set(roles)
+    while missing and not stop.is_set():
+        missing = set(roles) - alive_roles(session, site)
+        if missing:
+            logger.info("waiting for %s of site %s", ", ".join(sorted(missing)), site)
+            stop.wait(poll_s)
+    return not missing
