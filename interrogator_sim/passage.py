@@ -9,6 +9,7 @@ import numpy as np
 
 from interrogator_sim.kinematics import Motion
 from interrogator_sim.scenario import PhysicsSpec, TrainSpec, flat_length_mm
+from interrogator_sim.track import ImpulseResponses
 from interrogator_sim.wheel_rail import (ImpactForce, PolygonForceModel, flat_impact,
                                          polygon_amplitude_um)
 from schemas.truth import AxleTruth, FlatHit, FlatTruth, PassageTruth, PolygonTruth, WheelTruth
@@ -32,26 +33,24 @@ class ArrayGeometry:
 
 
 @dataclass(frozen=True)
-class TrackDynamics:
-    """Rail impulse responses at the bay offsets of ``offsets_m`` (m/(N s))."""
-
-    offsets_m: tuple[float, ...]
-    impulses: np.ndarray  # shape (n_offsets, n_steps)
-    pitch_m: float
-
-    def at(self, x_m: float, sleepers_x_m: tuple[float, ...]) -> np.ndarray:
-        """Impulse response for a load at ``x_m`` (nearest tabulated bay offset)."""
-        offset = (x_m - sleepers_x_m[0]) % self.pitch_m
-        folded = min(offset, self.pitch_m - offset)
-        return self.impulses[int(np.argmin(np.abs(np.asarray(self.offsets_m) - folded)))]
-
-
-@dataclass(frozen=True)
 class FlatEvent:
-    """A flat hit: force deviation on one wheel and a share of it on the other wheel."""
+    """A flat hit: force deviation on one wheel (a share of it reaches the other wheel).
+
+    Attributes
+    ----------
+    axle, side : int
+        Wheel (0-based axle, 0 left / 1 right).
+    x_m : float
+        Rail position of the hit, m.
+    bay_index : int
+        Index of the impulse-response bay offset nearest to the hit.
+    force : ImpactForce
+    """
 
     axle: int
     side: int
+    x_m: float
+    bay_index: int
     force: ImpactForce
 
 
@@ -69,11 +68,11 @@ class TrainPassage:
     side_rail : dict
         ``{"left": rail_index, "right": rail_index}`` for this direction (0 north, 1 south).
     physics : PhysicsSpec
-    dynamics : TrackDynamics
+    dynamics : ImpulseResponses
     """
 
     def __init__(self, spec: TrainSpec, index: int, t_enter_s: float, geometry: ArrayGeometry,
-                 side_rail: dict[str, int], physics: PhysicsSpec, dynamics: TrackDynamics):
+                 side_rail: dict[str, int], physics: PhysicsSpec, dynamics: ImpulseResponses):
         self.spec, self.index, self.t_enter_s = spec, index, t_enter_s
         self.geometry = geometry
         consist = spec.consist_data()
@@ -100,7 +99,7 @@ class TrainPassage:
                   for a in range(n_axles) for s in range(2)}
         self.polygons = {k: w.polygon for k, w in wheels.items() if w is not None and w.polygon}
         self._polygon_models = {}
-        mean_impulse = dynamics.impulses.mean(0)
+        mean_impulse = dynamics.point.mean(0)
         for (a, s) in self.polygons:
             self._polygon_models[(a, s)] = PolygonForceModel(mean_impulse, self.unsprung_kg,
                                                              self.loads_kn[a, s] * 1e3)
@@ -133,7 +132,7 @@ class TrainPassage:
         return force
 
     # -- truth and flat hits -----------------------------------------------------------------
-    def _build_truth(self, wheels, physics: PhysicsSpec, dynamics: TrackDynamics) -> PassageTruth:
+    def _build_truth(self, wheels, physics: PhysicsSpec, dynamics: ImpulseResponses) -> PassageTruth:
         circumference = 2 * np.pi * self.radius_m
         t_mid = self.t_enter_s + self.motion.time_at_distance(self.s_mid_m)
         v_mid = self.motion.speed_mps(t_mid - self.t_enter_s)
@@ -161,7 +160,7 @@ class TrainPassage:
                             axles=axles)
 
     def _flat_truth(self, a: int, s: int, flat, circumference: float, physics: PhysicsSpec,
-                    dynamics: TrackDynamics) -> FlatTruth:
+                    dynamics: ImpulseResponses) -> FlatTruth:
         g = self.geometry
         length_m = flat_length_mm(flat.depth_mm, flat.kind, 2 * self.radius_m) / 1000
         first_arc = flat.position_deg / 360 * circumference
@@ -180,10 +179,11 @@ class TrainPassage:
             if v < MIN_IMPACT_SPEED_MPS:
                 continue
             x_hit = float(self.x_entry_m + self.sign * (s_hit - self.offsets_m[a]))
+            bay = dynamics.nearest(x_hit, g.sleepers_x_m[0])
             force = flat_impact(t_hit, v, self.loads_kn[a, s] * 1e3, self.unsprung_kg,
                                 self.radius_m, flat.kind, flat.depth_mm / 1000, length_m,
-                                dynamics.at(x_hit, g.sleepers_x_m), physics.flat_gain)
-            self.events.append(FlatEvent(a, s, force))
+                                dynamics.point[bay], physics.flat_gain)
+            self.events.append(FlatEvent(a, s, x_hit, bay, force))
             hits.append(FlatHit(t_s=t_hit, x_m=x_hit, peak_force_kN=force.peak_force_n / 1e3,
                                 min_force_kN=force.min_force_n / 1e3,
                                 contact_loss=force.contact_loss))

@@ -16,11 +16,13 @@ TRAIN_SCHEMA = "trackside.train/1"
 
 
 def _csv_rows(block: SimBlock, rate_hz: float) -> str:
+    """CSV lines of one block: t_s with 7 decimals, wavelengths with 5, empty for NaN."""
     t = block.t0_s + np.arange(len(block.wavelengths_nm)) / rate_hz
-    values = np.char.mod("%.5f", block.wavelengths_nm)
-    values[np.isnan(block.wavelengths_nm)] = ""
-    table = np.column_stack([np.char.mod("%.7f", t), values])
-    return "".join(",".join(row) + "\n" for row in table)
+    n = block.wavelengths_nm.shape[1]
+    row = ",".join(["%.7f"] + ["%.5f"] * n) + "\n"
+    table = np.column_stack([t, block.wavelengths_nm])
+    # "nan" appears nowhere else in the text, so dropping it leaves the empty cells.
+    return "".join(row % tuple(r) for r in table.tolist()).replace("nan", "")
 
 
 def write_recording(scenario: Scenario, layout: Layout, out_dir: str | Path,

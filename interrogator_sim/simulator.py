@@ -6,18 +6,19 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.ndimage import uniform_filter1d
+from scipy.signal import fftconvolve
 
 from interrogator_sim.endless import endless_trains
 from interrogator_sim.influence import InfluenceTable, influence_table
-from interrogator_sim.passage import ArrayGeometry, TrackDynamics, TrainPassage
+from interrogator_sim.passage import ArrayGeometry, TrainPassage
 from interrogator_sim.readout import Readout
 from interrogator_sim.scenario import Scenario, ScenarioError
-from interrogator_sim.track import point_impulse_response
+from interrogator_sim.track import CURVATURE_NODES, ELEMENT_M, RAIL, impulse_responses
 from interrogator_sim.wheel_rail import IMPULSE_DT_S
 from schemas.layout import Layout, default_layout
 from schemas.truth import PassageTruth
 
-BAY_OFFSETS_FRACTION = (0.0, 0.25, 0.5, 0.75)
 COMPUTE_CHUNK_S = 1.0  # strain is computed in chunks this long, then cut into blocks
 
 
@@ -48,6 +49,8 @@ class _Group:
     index: int
     rate_hz: float
     rails: np.ndarray  # shape (n_sensors,), 0 north / 1 south
+    x_m: np.ndarray  # shape (n_sensors,)
+    is_foot: np.ndarray  # shape (n_sensors,), bool
     influence: InfluenceTable
     rail_influence: tuple[InfluenceTable, InfluenceTable]  # rows of the sensors on each rail
     readout: Readout
@@ -82,10 +85,7 @@ class Simulator:
         foot_x = [s.x_m for s in layout.sensors if s.mount == "foot"] or xs
         self.geometry = ArrayGeometry(min(xs), max(xs), float(np.mean(foot_x)),
                                       tuple(layout.sleepers_x_m))
-        sleepers = tuple(layout.sleepers_x_m)
-        pitch = float(np.median(np.diff(sleepers)))
-        offsets = tuple(round(f * pitch, 6) for f in BAY_OFFSETS_FRACTION)
-        self.dynamics = TrackDynamics(offsets, point_impulse_response(sleepers, offsets), pitch)
+        self.dynamics = impulse_responses(tuple(layout.sleepers_x_m))
         self._passages: list[TrainPassage] | None = None
         self._groups = []
         for gi, group in enumerate(layout.groups):
@@ -101,7 +101,9 @@ class Simulator:
             table = influence_table(layout, sensors)
             per_rail = tuple(InfluenceTable(table.x0_m, table.dx_m, table.ue_per_kn[rails == r])
                              for r in (0, 1))
-            self._groups.append(_Group(group.name, gi, float(group.rate_hz), rails, table,
+            self._groups.append(_Group(group.name, gi, float(group.rate_hz), rails,
+                                       np.array([s.x_m for s in sensors]),
+                                       np.array([s.mount == "foot" for s in sensors]), table,
                                        per_rail, readout))
 
     # -- schedule ------------------------------------------------------------------------------
@@ -126,7 +128,7 @@ class Simulator:
             return None
         last = self.scenario.quiet_before_s
         for p in self._finite_passages():
-            last = max(p.t_exit_s, p.t_truth_s)
+            last = max(last, p.t_exit_s, p.t_truth_s)
         return last + self.scenario.quiet_after_s
 
     def _finite_passages(self) -> list[TrainPassage]:
@@ -167,7 +169,12 @@ class Simulator:
 
     def _add_impacts(self, group: _Group, first: int, count: int, trains: list[TrainPassage],
                      strain: np.ndarray) -> None:
-        """Add the quasi-static strain of flat impact forces, averaged over each sample."""
+        """Add the strain of flat impact forces, averaged over each sample.
+
+        Every grating gets the quasi-static part (force deviation times its influence line
+        at the moving contact); foot gratings also get the dynamic part, the difference
+        between the rail's dynamic and static curvature response to the force history.
+        """
         rate = group.rate_hz
         t_first, t_last = first / rate, (first + count - 1) / rate
         width = max(1, int(round(1 / (rate * IMPULSE_DT_S))))
@@ -183,14 +190,46 @@ class Simulator:
                 if k.size == 0:
                     continue
                 tk = k / rate
-                averaged = np.convolve(f.delta_force_n, np.ones(width) / width, mode="same")
-                dforce_kn = np.interp(tk, f.t0_s + IMPULSE_DT_S * np.arange(len(averaged)),
-                                      averaged) * 1e-3
-                x = train.axle_x_m(tk)[ev.axle]
-                g = group.influence.at(x)  # (n_sensors, n_k)
                 own = group.rails == train.rail_of_side[ev.side]
                 share = np.where(own, 1.0, kappa)
+                # Each output sample averages its interval (box filter), then is read off
+                # the event's time grid by linear interpolation.
+                pos = (tk - f.t0_s) / IMPULSE_DT_S
+                i0 = np.clip(pos.astype(np.intp), 0, len(f.delta_force_n) - 2)
+                frac = pos - i0
+                averaged = uniform_filter1d(f.delta_force_n, width, mode="nearest")
+                dforce_kn = (averaged[i0] * (1 - frac) + averaged[i0 + 1] * frac) * 1e-3
+                g = group.influence.at(train.axle_x_m(tk)[ev.axle])  # (n_sensors, n_k)
                 strain[k - first] += (g * share[:, None] * dforce_kn[None]).T
+                if group.is_foot.any():
+                    dynamic = uniform_filter1d(self._dynamic_foot_strain(group, ev), width,
+                                               axis=1, mode="nearest")
+                    sampled = dynamic[:, i0] * (1 - frac) + dynamic[:, i0 + 1] * frac
+                    strain[k - first] += (sampled * share[:, None]).T
+
+    def _dynamic_foot_strain(self, group: _Group, ev) -> np.ndarray:
+        """Dynamic minus static foot strain (microstrain) of one hit's force history.
+
+        The force is held at the hit position (it moves < 0.1 m during the impulse).
+        Returns shape (n_sensors_of_group, n_event); zero for other mounts and for gratings
+        more than CURVATURE_NODES elements from the hit.
+        """
+        dyn = self.dynamics
+        force = ev.force.delta_force_n
+        first_sleeper = self.layout.sleepers_x_m[0]
+        bays = np.round((ev.x_m - first_sleeper - dyn.offsets_m[ev.bay_index]) / dyn.pitch_m)
+        load_x = first_sleeper + dyn.offsets_m[ev.bay_index] + bays * dyn.pitch_m
+        rel = np.round((group.x_m - load_x) / ELEMENT_M).astype(int)
+        use = group.is_foot & (np.abs(rel) <= CURVATURE_NODES)
+        out = np.zeros((group.rails.size, len(force)))
+        if not use.any():
+            return out
+        h = dyn.curvature[ev.bay_index, CURVATURE_NODES + rel[use]]
+        h_static = dyn.static_curvature[ev.bay_index, CURVATURE_NODES + rel[use]]
+        curvature = fftconvolve(force[None], h, axes=1)[:, :len(force)] * IMPULSE_DT_S \
+            - h_static[:, None] * force[None]
+        out[use] = -RAIL.foot_lever_m * curvature * 1e6
+        return out
 
     # -- stream --------------------------------------------------------------------------------
     def stream(self, block_s: float = 0.01) -> Iterator[SimBlock | PassageTruth]:

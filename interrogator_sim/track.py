@@ -5,8 +5,9 @@ dashpots at the sleepers) is solved once per layout and cached:
 
 * static: for a unit load at every position of a 5 mm grid, the support reactions, from
   which the bending moment and shear force at any section follow exactly by equilibrium;
-* dynamic: the displacement impulse response of the rail under the load at a few bay
-  offsets (Newmark time stepping), i.e. the track's driving-point receptance in time.
+* dynamic: the impulse response of the rail at every 5 cm of one sleeper bay (Newmark time
+  stepping): displacement under the load (the track's driving-point receptance in time)
+  and curvature around it (the dynamic part of the foot strain of an impact).
 """
 
 from __future__ import annotations
@@ -155,14 +156,11 @@ class StaticResponse:
     support_x_m : ndarray, shape (n_supports,)
     reactions : ndarray, shape (n_supports, n_pos)
         Upward support reactions per newton of downward load.
-    deflection_m_per_n : ndarray, shape (n_pos,)
-        Rail deflection under the load, m/N.
     """
 
     load_x_m: np.ndarray
     support_x_m: np.ndarray
     reactions: np.ndarray
-    deflection_m_per_n: np.ndarray
 
     def moment(self, section_x_m: float) -> np.ndarray:
         """Sagging bending moment at a section per newton of load, N m/N, shape (n_pos,)."""
@@ -182,55 +180,107 @@ def static_response(sleepers_x_m: tuple[float, ...], lo_m: float, hi_m: float,
     """Unit-load response for load positions on [lo_m, hi_m] at GRID_STEP_M (cached)."""
     model = build_rail_model(sleepers_x_m, (lo_m + hi_m) / 2, rail)
     load_x = lo_m + GRID_STEP_M * np.arange(int(round((hi_m - lo_m) / GRID_STEP_M)) + 1)
-    loads = model.load_vectors(load_x)
-    displacement = spla.splu(model.stiffness).solve(loads.toarray())
-    w_support = displacement[2 * model.support_nodes]
-    reactions = rail.pad_stiffness_n_m * w_support
-    under_load = np.einsum("ij,ij->j", loads.toarray(), displacement)
-    return StaticResponse(load_x, model.nodes_m[model.support_nodes], reactions, under_load)
+    # Maxwell reciprocity: the deflection at support k under a load at x equals the
+    # deflection at x under a unit load at support k, so one solve per support suffices.
+    n_dof = model.stiffness.shape[0]
+    unit_at_supports = np.zeros((n_dof, len(model.support_nodes)))
+    unit_at_supports[2 * model.support_nodes, np.arange(len(model.support_nodes))] = 1.0
+    lines = spla.splu(model.stiffness).solve(unit_at_supports)
+    reactions = rail.pad_stiffness_n_m * (model.load_vectors(load_x).T @ lines).T
+    return StaticResponse(load_x, model.nodes_m[model.support_nodes], reactions)
+
+
+@dataclass(frozen=True)
+class ImpulseResponses:
+    """Rail response to a unit force impulse at bay offsets (one sleeper bay, periodic).
+
+    Attributes
+    ----------
+    offsets_m : ndarray, shape (n_q,)
+        Load positions after a sleeper, m (a grid of ELEMENT_M over one bay).
+    pitch_m : float
+        Sleeper pitch, m.
+    point : ndarray, shape (n_q, n_steps)
+        Rail displacement under the load, m/(N s), at IMPULSE_DT_S from t = 0.
+    curvature : ndarray, shape (n_q, 2 * CURVATURE_NODES + 1, n_steps)
+        Rail curvature w'' (1/m per N s) at nodes -CURVATURE_NODES..+CURVATURE_NODES
+        ELEMENT_M apart around the load.
+    static_curvature : ndarray, shape (n_q, 2 * CURVATURE_NODES + 1)
+        The same for a static unit force, 1/m per N, from the same mesh.
+    """
+
+    offsets_m: np.ndarray
+    pitch_m: float
+    point: np.ndarray
+    curvature: np.ndarray
+    static_curvature: np.ndarray
+
+    def nearest(self, x_m: float, first_sleeper_m: float) -> int:
+        """Index of the tabulated bay offset nearest to a load at ``x_m``."""
+        offset = (x_m - first_sleeper_m) % self.pitch_m
+        distance = np.abs(self.offsets_m - offset)
+        return int(np.argmin(np.minimum(distance, self.pitch_m - distance)))
+
+
+CURVATURE_NODES = 60  # +-3 m at ELEMENT_M: the impact strain beyond is below the noise
+
+
+def _nodal_curvature_matrix(nodes: np.ndarray) -> sp.csr_matrix:
+    """Sparse map from DOFs (w, w') to w'' at every node, averaging the two elements."""
+    n = len(nodes)
+    lengths = np.diff(nodes)
+    rows, cols, vals = [], [], []
+    for e, length in enumerate(lengths):
+        l2 = length**2
+        dofs = [2 * e, 2 * e + 1, 2 * e + 2, 2 * e + 3]
+        at_start = np.array([-6, -4 * length, 6, -2 * length]) / l2  # w'' at xi = 0
+        at_end = np.array([6, 2 * length, -6, 4 * length]) / l2      # w'' at xi = 1
+        for node, coeff in ((e, at_start), (e + 1, at_end)):
+            weight = 0.5 if 0 < node < n - 1 else 1.0
+            rows.extend([node] * 4)
+            cols.extend(dofs)
+            vals.extend(weight * coeff)
+    return sp.csr_matrix((vals, (rows, cols)), shape=(n, 2 * n))
 
 
 @lru_cache(maxsize=8)
-def point_impulse_response(sleepers_x_m: tuple[float, ...], bay_offsets_m: tuple[float, ...],
-                           rail: RailParams = RAIL) -> np.ndarray:
-    """Rail displacement under the load for a unit impulse of force there (cached).
+def impulse_responses(sleepers_x_m: tuple[float, ...], rail: RailParams = RAIL) -> ImpulseResponses:
+    """Impulse responses for loads at every ELEMENT_M of one bay (cached).
 
-    Newmark average-acceleration integration of the FE model, impulse applied as an
-    initial velocity M^-1 f.
-
-    Parameters
-    ----------
-    sleepers_x_m : tuple of float
-        Layout sleepers.
-    bay_offsets_m : tuple of float
-        Load positions measured from the first sleeper, m.
-
-    Returns
-    -------
-    ndarray, shape (n_offsets, n_steps)
-        g(t) in m/(N s) sampled at IMPULSE_DT_S from t = 0 (g[:, 0] = 0).
+    Newmark average-acceleration integration of the FE model; the impulse is applied as an
+    initial velocity M^-1 f.  The supports are taken as periodic with the layout's median
+    pitch, so one bay describes them all.
     """
     x0 = sleepers_x_m[0]
+    pitch = float(np.median(np.diff(sleepers_x_m)))
+    offsets = ELEMENT_M * np.arange(int(round(pitch / ELEMENT_M)))
     model = build_rail_model(sleepers_x_m, x0, rail)
-    load_x = x0 + np.asarray(bay_offsets_m)
-    f = model.load_vectors(load_x).toarray()
+    f = model.load_vectors(x0 + offsets).toarray()
+    load_nodes = np.searchsorted(model.nodes_m, np.round(x0 + offsets, 9))
+    around = load_nodes[:, None] + np.arange(-CURVATURE_NODES, CURVATURE_NODES + 1)[None]
+    curv = _nodal_curvature_matrix(model.nodes_m)
+    cols = np.arange(len(offsets))[:, None]
     dt = IMPULSE_DT_S
     m, c, k = model.mass, model.damping, model.stiffness
+    static = spla.splu(k).solve(f)
+    static_curvature = (curv @ static)[around, cols]
     mass_lu = spla.splu(m)
     u = np.zeros_like(f)
     v = mass_lu.solve(f)
     a = mass_lu.solve(-(c @ v))
     k_eff = spla.splu((k + 2 / dt * c + 4 / dt**2 * m).tocsc())
     n_steps = int(round(IMPULSE_DURATION_S / dt))
-    out = np.zeros((len(load_x), n_steps))
+    point = np.zeros((len(offsets), n_steps))
+    curvature = np.zeros((len(offsets), around.shape[1], n_steps))
     for n in range(1, n_steps):
         rhs = m @ (4 / dt**2 * u + 4 / dt * v + a) + c @ (2 / dt * u + v)
         u_new = k_eff.solve(rhs)
         v_new = 2 / dt * (u_new - u) - v
         a = 4 / dt**2 * (u_new - u) - 4 / dt * v - a
         u, v = u_new, v_new
-        out[:, n] = np.einsum("ij,ij->j", f, u)
-    return out
+        point[:, n] = np.einsum("ij,ij->j", f, u)
+        curvature[:, :, n] = (curv @ u)[around, cols]
+    return ImpulseResponses(offsets, pitch, point, curvature, static_curvature)
 
 
 def receptance(impulse_response: np.ndarray, freq_hz: np.ndarray) -> np.ndarray:

@@ -176,3 +176,20 @@ def test_direction_minus_x_reverses_order_and_rails(layout):
     t_at_3 = t[np.argmax(strain[:, ids.index("NF21")] > 50)]
     assert t_at_0 - t_at_3 == pytest.approx(3.0 / (30 / 3.6), abs=0.01)
     assert truths[0].axles[0].wheels[0].rail == layout.side_rail("left", "-x") == "south"
+
+
+def test_impact_strain_is_dynamic_and_decays_away_from_the_hit(layout):
+    """Fresh 0.353 mm at 50 km/h: the FE prototype of the notes gives -125/+100 ue at the
+    impact gauge, 60-70 % of it 0.15 m away and 30-45 % at 0.3 m."""
+    flat = {"1/left": {"flats": [{"depth_mm": 0.353, "kind": "fresh", "position_deg": 0}]}}
+    healthy, _, _ = run(scenario_dict([one_car(50)], readout=QUIET_READOUT))
+    flawed, truths, _ = run(scenario_dict([one_car(50, flat)], readout=QUIET_READOUT))
+    hit = truths[0].axles[0].wheels[0].flats[0].hits[1]
+    assert hit.x_m == pytest.approx(1.5)  # position 0 deg: at the array middle
+    t, wl = flawed["foot"]
+    diff = ((wl - healthy["foot"][1]) * 1000)[np.abs(t - hit.t_s) < 0.03]
+    ids = [s.id for s in layout.sensors_in("foot")]
+    at_hit, next_to, two_away = (diff[:, ids.index(i)] for i in ("NF11", "NF10", "NF09"))
+    assert -150 < at_hit.min() < -95 and 70 < at_hit.max() < 120
+    assert 0.45 < np.abs(next_to).max() / np.abs(at_hit).max() < 0.8
+    assert 0.2 < np.abs(two_away).max() / np.abs(at_hit).max() < 0.5

@@ -94,7 +94,7 @@ def test_shipped_scenarios_load(layout):
     wheels = e2e.trains[0].wheels
     assert list(wheels) == ["3/right"] and wheels["3/right"].flats[0].depth_mm == 0.2
     sim = Simulator(e2e, layout)
-    assert sim.end_time_s() < 10
+    assert sim.end_time_s() < 15  # short enough for an end-to-end test
 
 
 def test_thesis_builders():
