@@ -33,6 +33,26 @@ def _processes_mentioning(marker: str) -> list[int]:
     return pids
 
 
+def _assert_foxglove_readable(path: Path) -> None:
+    """What Foxglove needs of JSON channels: a jsonschema schema of type object, and
+    messages that are JSON objects whose fields have the declared types."""
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        for channel in summary.channels.values():
+            if channel.message_encoding != "json":
+                assert channel.topic.startswith("/raw/")
+                continue
+            schema = summary.schemas[channel.schema_id]
+            assert schema.encoding == "jsonschema"
+            assert json.loads(schema.data)["type"] == "object"
+        for _schema, channel, message in reader.iter_messages(topics=["/strain/foot", "/verdict", "/alarm"]):
+            data = json.loads(message.data)
+            assert isinstance(data, dict)
+            if channel.topic.startswith("/strain/"):
+                assert all(v is None or isinstance(v, (int, float)) for v in data.values())
+
+
 def _defective_wheels(scenario: dict) -> set[tuple[int, str]]:
     wheels = set()
     for spec_key, spec in scenario["trains"][0].get("wheels", {}).items():
@@ -83,6 +103,11 @@ def test_up_alarms_exactly_the_flat_wheel_records_mcap_and_stops_cleanly(tmp_pat
             assert {"/raw/foot", "/raw/web", "/verdict", "/passage"} <= topics
             verdicts = [json.loads(m.data) for _s, _c, m in reader.iter_messages(topics=["/verdict"])]
         assert len(verdicts) == 8
+        replay = subprocess.run([sys.executable, "-m", "services.cli", "replay", str(recording)],
+                                capture_output=True, text=True, timeout=300)
+        assert replay.returncode == 0, replay.stdout + replay.stderr
+        assert "identical" in replay.stdout
+        _assert_foxglove_readable(recording)
     finally:
         t0 = time.monotonic()
         proc.send_signal(signal.SIGINT)
