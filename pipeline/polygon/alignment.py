@@ -102,10 +102,11 @@ def _peak_time(t: np.ndarray, strain: np.ndarray, t_pred: float, speed_mps: floa
 
 
 def wheel_track(layout: Layout, window: WheelWindow, foot: dict[str, np.ndarray],
-                foot_group: str) -> WheelTrack | None:
+                foot_times_s: np.ndarray) -> WheelTrack | None:
     """Fit the wheel's position line from its foot-grating peaks.
 
-    Returns None when the header has no usable speed.
+    ``foot`` holds the usable foot columns sampled at ``foot_times_s``.  Returns None when
+    the header has no usable speed.
     """
     h = window.header
     if not (np.isfinite(h.speed_kmh) and h.speed_kmh > 0):
@@ -117,7 +118,7 @@ def wheel_track(layout: Layout, window: WheelWindow, foot: dict[str, np.ndarray]
     header_track = WheelTrack(h.t_center_s, x_mid, speed, sign, "header")
     if not foot:
         return header_track
-    t = group_times(window, foot_group)
+    t = foot_times_s
     xs, ts = [], []
     for sid, column in foot.items():
         if sid in foot_x:

@@ -8,6 +8,7 @@ the level from the calibration; merge the healthy wheels into the site baseline.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,6 +42,8 @@ class _Wheel:
     diameter_source: str
     track: WheelTrack | None
     columns: dict[str, dict[str, np.ndarray]]
+    times_s: dict[str, np.ndarray]
+    rates_hz: dict[str, float]
 
     @property
     def key(self) -> WheelKey:
@@ -68,12 +71,17 @@ def _prepare(layout: Layout, passage: PassageRecord, window: WheelWindow, train:
              params: PolygonParams) -> _Wheel:
     excluded = {h.sensor_id for h in passage.sensor_health if h.status != "ok"}
     excluded |= {s.id for s in layout.sensors if s.faulty}
-    columns = {g.group: usable_columns(window, g.group, excluded, params.max_lost_fraction,
-                                       params.max_lost_run_s) for g in window.header.groups}
+    diameter, source = _diameter(window, train, params)
+    columns, times, rates = {}, {}, {}
+    for g in window.header.groups:
+        columns[g.group] = usable_columns(window, g.group, excluded, params.max_lost_fraction,
+                                          params.max_lost_run_s)
+        times[g.group] = group_times(window, g.group)
+        rates[g.group] = g.rate_hz
     foot_group = next((s.group for s in layout.sensors if s.mount == "foot"), None)
     foot = columns.get(foot_group, {}) if foot_group else {}
-    diameter, source = _diameter(window, train, params)
-    return _Wheel(window, diameter, source, wheel_track(layout, window, foot, foot_group), columns)
+    track = wheel_track(layout, window, foot, times.get(foot_group, np.empty(0)))
+    return _Wheel(window, diameter, source, track, columns, times, rates)
 
 
 def _channel_window(wheel: _Wheel, channel: Channel, params: PolygonParams) -> ChannelWindow | None:
@@ -82,9 +90,8 @@ def _channel_window(wheel: _Wheel, channel: Channel, params: PolygonParams) -> C
     signal = channel.combine(wheel.columns.get(channel.group, {}))
     if signal is None:
         return None
-    group = next(g for g in wheel.window.header.groups if g.group == channel.group)
-    return cut_window(group_times(wheel.window, channel.group), signal, wheel.track.time_over(channel.x_m),
-                      wheel.track.speed_mps, group.rate_hz, params.half_window_m)
+    return cut_window(wheel.times_s[channel.group], signal, wheel.track.time_over(channel.x_m),
+                      wheel.track.speed_mps, wheel.rates_hz[channel.group], params.half_window_m)
 
 
 def _judgeable_orders(wheel: _Wheel, rate_hz: float, params: PolygonParams) -> tuple[np.ndarray, np.ndarray]:
@@ -275,7 +282,7 @@ def _spectrum(wheel: _Wheel, evidence: list[ChannelEvidence], peaks: dict[str, f
               decision: WheelDecision | None, params: PolygonParams) -> dict:
     def listed(values: np.ndarray, digits: int = 6) -> list[float | None]:
         rounded = np.round(values, digits).tolist()
-        return [v if np.isfinite(v) else None for v in rounded]
+        return [v if math.isfinite(v) else None for v in rounded]
 
     layouts: dict[str, dict] = {name: {} for name in LAYOUTS}
     for e in evidence:

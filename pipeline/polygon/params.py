@@ -59,9 +59,10 @@ class PolygonParams(BaseModel):
     order_tolerance: int = Field(1, ge=0, le=3, description="flags within +-this many orders of h count for "
                                  "h (the rail-base strain splits order h into h-1 and h+1 sidebands)")
     min_agreeing: dict[str, int] = Field(
-        default_factory=lambda: {"rail_base": 2, "vertical": 2, "rosette": 1},
+        default_factory=lambda: {"rail_base": 2, "vertical": 2, "rosette": 2},
         description="per layout, how many of its channels must flag the same order (+-order_tolerance) "
-        "for a detection")
+        "for a detection; the rosette layout has one channel, so 2 keeps it from deciding alone (one "
+        "channel's noise outlier among 40 orders x 64 wheels is too likely)")
     min_order_judged: int = Field(3, ge=1, description="a wheel is 'judged' only if every order from this "
                                   "one to max_order could be judged on some layout")
     site_memory_wheels: int = Field(256, ge=1, description="weight cap of the site baseline, in wheels: older "

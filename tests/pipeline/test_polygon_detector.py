@@ -1,0 +1,124 @@
+"""Polygon detector on simulated passages (simulator -> segmentation -> detector)."""
+
+import json
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from interrogator_sim import SimBlock, Simulator, load_scenario
+from pipeline.polygon import PolygonParams, PolygonSiteState, detect_polygons
+from pipeline.segmentation import Segmenter
+from schemas.layout import default_layout
+from schemas.messages import PassageRecord, WheelWindow
+
+LAYOUT = default_layout()
+POLYGON_WHEEL = (6, "right")
+
+
+def _passage(wheels: dict, speed_kmh: float, seed: int) -> tuple[PassageRecord, list[WheelWindow]]:
+    scenario = load_scenario({
+        "schema": "trackside.scenario/1", "seed": seed, "quiet_before_s": 1.0, "quiet_after_s": 1.0,
+        "trains": [{"consist": "emu8", "vehicles": 3, "speed_kmh": speed_kmh, "gap_before_s": 0.0,
+                    "wheels": wheels}]})
+    segmenter = Segmenter(LAYOUT)
+    events = []
+    for item in Simulator(scenario, LAYOUT).stream():
+        if isinstance(item, SimBlock):
+            events += segmenter.feed(item.group, item.first_sample_index, item.t0_s, item.wavelengths_nm)
+    events += segmenter.flush()
+    records = [e for e in events if isinstance(e, PassageRecord)]
+    assert len(records) == 1
+    return records[0], [e for e in events if isinstance(e, WheelWindow)]
+
+
+@pytest.fixture(scope="module")
+def healthy():
+    return _passage({}, 60.0, seed=41)
+
+
+@pytest.fixture(scope="module")
+def polygonal():
+    return _passage({f"{POLYGON_WHEEL[0]}/{POLYGON_WHEEL[1]}": {"polygon": [
+        {"order": 20, "level_db": 26.0, "phase_deg": 40.0}]}}, 60.0, seed=42)
+
+
+def test_a_healthy_train_gives_no_detection_and_every_wheel_is_judged(healthy):
+    passage, windows = healthy
+    results, state = detect_polygons(LAYOUT, passage, windows, PolygonParams(), None)
+    assert len(results) == len(windows) == 24
+    assert [k for k, r in results.items() if r.polygon.detected] == []
+    assert all(r.polygon.status == "judged" for r in results.values())
+    assert all(r.polygon.diameter_source == "nominal" for r in results.values())
+    assert state.trains == 1 and state.baselines
+
+
+def test_a_26_db_20th_order_wheel_is_found_with_order_and_level(polygonal):
+    passage, windows = polygonal
+    results, _ = detect_polygons(LAYOUT, passage, windows, PolygonParams(), None)
+    verdict = results[POLYGON_WHEEL].polygon
+    assert verdict.detected and verdict.status == "judged"
+    assert abs(verdict.order - 20) <= 1
+    assert verdict.level_db == pytest.approx(26.0, abs=3.0)
+    assert [k for k, r in results.items() if r.polygon.detected] == [POLYGON_WHEEL]
+    spectrum = results[POLYGON_WHEEL].spectrum
+    json.dumps(spectrum)  # stored with the verdict
+    assert set(spectrum["layouts"]) == {"rosette", "vertical", "rail_base"}
+    assert len(spectrum["layouts"]["rail_base"]) == 5
+    base = spectrum["layouts"]["rail_base"]["SF11"]["pi"]
+    assert base[0] is None  # order 1 is not judgeable within a 2.5 m window
+    assert max(range(15, 26), key=lambda h: base[h - 1]) in range(18, 23)
+
+
+def test_site_state_round_trips_and_carries_the_baseline(healthy, polygonal):
+    passage, windows = healthy
+    _, state = detect_polygons(LAYOUT, passage, windows, PolygonParams(), None)
+    restored = PolygonSiteState.from_json(json.loads(json.dumps(state.to_json())))
+    assert restored == state
+    passage2, windows2 = polygonal
+    results, state2 = detect_polygons(LAYOUT, passage2, windows2, PolygonParams(), restored)
+    assert results[POLYGON_WHEEL].polygon.detected
+    assert state2.trains == 2
+    with pytest.raises(ValueError, match="schema"):
+        PolygonSiteState.from_json({"schema": "something/9"})
+
+
+def test_unknown_speed_is_insufficient_data_not_healthy(healthy):
+    passage, windows = healthy
+    broken = [WheelWindow(w.header.model_copy(update={"speed_kmh": float("nan")}), w.strain_ue)
+              if (w.header.axle_index, w.header.side) == (3, "left") else w for w in windows]
+    results, _ = detect_polygons(LAYOUT, passage, broken, PolygonParams(), None)
+    verdict = results[(3, "left")].polygon
+    assert verdict.status == "insufficient_data" and not verdict.detected
+    assert "speed" in verdict.reason
+    assert results[(4, "left")].polygon.status == "judged"
+
+
+def test_a_window_with_every_grating_lost_is_insufficient_data(healthy):
+    passage, windows = healthy
+    lost = [WheelWindow(w.header, {g: np.full_like(a, np.nan) for g, a in w.strain_ue.items()})
+            if (w.header.axle_index, w.header.side) == (5, "right") else w for w in windows]
+    results, _ = detect_polygons(LAYOUT, passage, lost, PolygonParams(), None)
+    verdict = results[(5, "right")].polygon
+    assert verdict.status == "insufficient_data" and not verdict.detected
+    assert "not judged" in verdict.reason
+
+
+def test_diameter_comes_from_train_json_then_consist_default(healthy):
+    passage, windows = healthy
+    results, _ = detect_polygons(LAYOUT, passage, windows, PolygonParams(), None,
+                                 train={"schema": "trackside.train/1", "wheel_diameter_m": 0.92})
+    assert {r.polygon.diameter_source for r in results.values()} == {"train.json"}
+    results, _ = detect_polygons(LAYOUT, passage, windows, PolygonParams(consist_default_diameter_m=0.92), None)
+    assert {r.polygon.diameter_source for r in results.values()} == {"consist_default"}
+    with pytest.raises(ValueError, match="wheel_diameter_m"):
+        detect_polygons(LAYOUT, passage, windows, PolygonParams(), None, train={"wheel_diameter_m": 92})
+
+
+def test_params_are_json_and_bad_values_name_the_field():
+    params = PolygonParams()
+    assert PolygonParams.model_validate_json(params.model_dump_json()) == params
+    with pytest.raises(ValidationError, match="min_agreeing"):
+        PolygonParams(min_agreeing={"rail_bass": 2})
+    with pytest.raises(ValidationError, match="dft_pad"):
+        PolygonParams(dft_pad=0)
