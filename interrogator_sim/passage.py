@@ -19,7 +19,9 @@ HIT_REACH_M = 3.0  # flat hits farther than this outside the array are not simul
 MIN_IMPACT_SPEED_MPS = 1.0  # below this a flat rolls over quasi-statically, no impact
 TRUTH_DELAY_S = 1.0
 SIDES = ("left", "right")
-POLYGON_DEFECT_DB = 15.0  # a polygon order at or above this level makes the wheel defective
+# A polygon harmonic of order >= 2 at or above this level makes the wheel defective in the
+# truth (order 1 is eccentricity, 10-20 dB on healthy wheels, thesis Fig. 4.5).
+POLYGON_DEFECT_DB = 15.0
 
 
 @dataclass(frozen=True)
@@ -97,12 +99,21 @@ class TrainPassage:
 
         wheels = {(a, s): spec.wheels.get(f"{a + 1}/{SIDES[s]}")
                   for a in range(n_axles) for s in range(2)}
-        self.polygons = {k: w.polygon for k, w in wheels.items() if w is not None and w.polygon}
-        self._polygon_models = {}
-        mean_impulse = dynamics.point.mean(0)
-        for (a, s) in self.polygons:
-            self._polygon_models[(a, s)] = PolygonForceModel(mean_impulse, self.unsprung_kg,
-                                                             self.loads_kn[a, s] * 1e3)
+        # Per polygonal wheel: orders, amplitudes (m), phases (rad) and its force model
+        # (shared between wheels of equal load).
+        self.polygons = {}
+        models: dict[float, PolygonForceModel] = {}
+        for (a, s), w in wheels.items():
+            if w is None or not w.polygon:
+                continue
+            load = float(self.loads_kn[a, s])
+            if load not in models:
+                models[load] = PolygonForceModel(dynamics.receptance_freq_hz, dynamics.receptance,
+                                                 self.unsprung_kg, load * 1e3)
+            self.polygons[(a, s)] = (
+                np.array([p.order for p in w.polygon], dtype=float),
+                np.array([polygon_amplitude_um(p.level_db) * 1e-6 for p in w.polygon]),
+                np.radians([p.phase_deg for p in w.polygon]), models[load])
         self.events: list[FlatEvent] = []
         self.truth = self._build_truth(wheels, physics, dynamics)
 
@@ -115,20 +126,36 @@ class TrainPassage:
         s = self.distance_m(t_s)
         return self.x_entry_m + self.sign * (s[None] - self.offsets_m.reshape(-1, *[1] * s.ndim))
 
-    def wheel_force_kn(self, t_s: np.ndarray, distance_m: np.ndarray) -> np.ndarray:
-        """Static load plus polygon force, kN, shape (n_axles, 2, n_t)."""
-        force = np.repeat(self.loads_kn[:, :, None], len(t_s), axis=2)
-        if not self.polygons:
+    def wheel_force_kn(self, t_s: np.ndarray, distance_m: np.ndarray,
+                       axles: np.ndarray | None = None) -> np.ndarray:
+        """Static load plus polygon force, kN.
+
+        Parameters
+        ----------
+        t_s, distance_m : ndarray, shape (n_t,)
+            Times and the train's travelled distance at those times.
+        axles : ndarray of bool, shape (n_axles,), optional
+            Only these axles (default: all).
+
+        Returns
+        -------
+        ndarray, shape (n_selected_axles, 2, n_t)
+        """
+        chosen = np.arange(len(self.offsets_m)) if axles is None else np.flatnonzero(axles)
+        force = np.repeat(self.loads_kn[chosen, :, None], len(t_s), axis=2)
+        wanted = [(a, s) for (a, s) in self.polygons if a in set(chosen.tolist())]
+        if not wanted:
             return force
         speed = self.motion.speed_mps(t_s - self.t_enter_s)
-        for (a, s), orders in self.polygons.items():
+        row = {a: i for i, a in enumerate(chosen.tolist())}
+        for a, s in wanted:
+            orders, amp_m, phase, model = self.polygons[(a, s)]
             theta = (distance_m - self.s_mid_m[a]) / self.radius_m
-            model = self._polygon_models[(a, s)]
-            for p in orders:
-                h = model.force_per_m(p.order * speed / (2 * np.pi * self.radius_m))
-                amp_m = polygon_amplitude_um(p.level_db) * 1e-6
-                phase = p.order * theta + math.radians(p.phase_deg)
-                force[a, s] += amp_m * (h * np.exp(1j * phase)).real * 1e-3
+            h_re, h_im = model.force_per_m(orders[:, None] * speed[None] / (2 * np.pi * self.radius_m))
+            angle = orders[:, None] * theta[None] + phase[:, None]
+            # Re{a H exp(i angle)}, in real arithmetic (cheaper than complex exp).
+            force[row[a], s] += (amp_m[:, None] * (h_re * np.cos(angle) - h_im * np.sin(angle))
+                                 ).sum(0) * 1e-3
         return force
 
     # -- truth and flat hits -----------------------------------------------------------------
@@ -147,7 +174,8 @@ class TrainPassage:
                     flats.append(self._flat_truth(a, s, flat, circumference, physics, dynamics))
                 polygon = [PolygonTruth(order=p.order, level_db=p.level_db, phase_deg=p.phase_deg)
                            for p in (spec.polygon if spec else [])]
-                defective = bool(flats) or any(p.level_db >= POLYGON_DEFECT_DB for p in polygon)
+                defective = bool(flats) or any(p.level_db >= POLYGON_DEFECT_DB and p.order >= 2
+                                               for p in polygon)
                 wheel_truths.append(WheelTruth(
                     side=SIDES[s], rail=rail_names[self.rail_of_side[s]],
                     static_load_kN=float(self.loads_kn[a, s]), diameter_m=2 * self.radius_m,

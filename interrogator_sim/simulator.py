@@ -156,7 +156,7 @@ class Simulator:
             near = ((x >= reach_lo) & (x <= reach_hi)).any(1)
             if not near.any():
                 continue
-            force = train.wheel_force_kn(tl, dist)[near]
+            force = train.wheel_force_kn(tl, dist, near)
             x_near = x[near]
             for side in range(2):
                 rail = train.rail_of_side[side]

@@ -67,18 +67,35 @@ def thesis_test1_scenario(speed_kmh: float, run: int, kind: str = "fresh",
                     "wheels": wheels}]})
 
 
-def thesis_test2_scenario(pass_index: int) -> Scenario:
+def _background_roughness(rng: np.random.Generator) -> list[dict]:
+    """Healthy-wheel polygon spectrum (an assumption; the thesis shows it only graphically):
+    order 1 (eccentricity) at 10-20 dB, orders 2-40 at -5..8 dB, random phases."""
+    levels = np.concatenate([rng.uniform(10, 20, 1), rng.uniform(-5, 8, 39)])
+    phases = rng.uniform(0, 360, 40)
+    return [{"order": n + 1, "level_db": round(float(levels[n]), 1),
+             "phase_deg": round(float(phases[n]), 1) % 360} for n in range(40)]
+
+
+def thesis_test2_scenario(pass_index: int, background: bool = True) -> Scenario:
     """Blind test II: pass ``pass_index`` (0..10) at 19-22 km/h, polygonal wheels 9, 10, 12.
 
     The polygon sits on the right wheel in the direction of travel on every pass (the
-    thesis's south-side rail for its direction); its rotation phase changes per pass.
+    thesis's south-side rail for its direction).  Every wheel's rotation phase changes per
+    pass; with ``background`` every wheel also carries a healthy roughness spectrum.
     """
     speeds = np.linspace(19.0, 22.0, TEST2_PASSES)
     np.random.default_rng(7).shuffle(speeds)
     rng = np.random.default_rng([7, pass_index])
-    wheels = {f"{axle}/right": {"polygon": [{"order": 20, "level_db": level,
+    wheels: dict[str, dict] = {}
+    if background:
+        for axle in range(1, 33):
+            for side in ("left", "right"):
+                wheels[f"{axle}/{side}"] = {"polygon": _background_roughness(rng)}
+    for axle, level in TEST2_POLYGONS.items():
+        key = f"{axle}/right"
+        others = [p for p in wheels.get(key, {}).get("polygon", []) if p["order"] != 20]
+        wheels[key] = {"polygon": others + [{"order": 20, "level_db": level,
                                               "phase_deg": round(float(rng.uniform(0, 360)), 1) % 360}]}
-              for axle, level in TEST2_POLYGONS.items()}
     return load_scenario({
         "schema": "trackside.scenario/1", "seed": 2000 + pass_index,
         "quiet_before_s": 1.0, "quiet_after_s": 1.0,

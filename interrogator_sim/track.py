@@ -64,6 +64,7 @@ GRID_STEP_M = 0.005
 MODEL_HALF_LENGTH_M = 20.0
 IMPULSE_DT_S = 2e-5
 IMPULSE_DURATION_S = 0.02
+RECEPTANCE_MAX_HZ = 3000.0  # polygon order 40 at 350 km/h is ~1.3 kHz
 
 
 def _support_positions(sleepers_x_m: tuple[float, ...], lo: float, hi: float) -> np.ndarray:
@@ -207,6 +208,8 @@ class ImpulseResponses:
         ELEMENT_M apart around the load.
     static_curvature : ndarray, shape (n_q, 2 * CURVATURE_NODES + 1)
         The same for a static unit force, 1/m per N, from the same mesh.
+    receptance_freq_hz, receptance : ndarray, shape (n_f,)
+        Bay-averaged driving-point receptance (complex, m/N) on a 1 Hz grid.
     """
 
     offsets_m: np.ndarray
@@ -214,6 +217,8 @@ class ImpulseResponses:
     point: np.ndarray
     curvature: np.ndarray
     static_curvature: np.ndarray
+    receptance_freq_hz: np.ndarray
+    receptance: np.ndarray
 
     def nearest(self, x_m: float, first_sleeper_m: float) -> int:
         """Index of the tabulated bay offset nearest to a load at ``x_m``."""
@@ -280,7 +285,9 @@ def impulse_responses(sleepers_x_m: tuple[float, ...], rail: RailParams = RAIL) 
         u, v = u_new, v_new
         point[:, n] = np.einsum("ij,ij->j", f, u)
         curvature[:, :, n] = (curv @ u)[around, cols]
-    return ImpulseResponses(offsets, pitch, point, curvature, static_curvature)
+    freq = np.arange(0.0, RECEPTANCE_MAX_HZ + 1.0)
+    return ImpulseResponses(offsets, pitch, point, curvature, static_curvature, freq,
+                            receptance(point.mean(0), freq))
 
 
 def receptance(impulse_response: np.ndarray, freq_hz: np.ndarray) -> np.ndarray:

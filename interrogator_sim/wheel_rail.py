@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from interrogator_sim.track import IMPULSE_DT_S, receptance
+from interrogator_sim.track import IMPULSE_DT_S
 
 HERTZ_CONSTANT = 9.17e10  # N/m^1.5
 EVENT_LEAD_S = 0.002
@@ -123,23 +123,22 @@ class PolygonForceModel:
 
     Parameters
     ----------
-    track_impulse : ndarray, shape (n_k,)
-        Bay-averaged rail impulse response at the contact, m/(N s).
+    freq_hz : ndarray, shape (n_f,)
+        Uniform frequency grid of the track receptance, Hz.
+    track_receptance : ndarray of complex, shape (n_f,)
+        Bay-averaged driving-point receptance of the rail, m/N.
     unsprung_mass_kg, static_load_n : float
-    max_freq_hz : float
-        Table range; H is tabulated at 1 Hz steps and interpolated.
+        The wheel's unsprung mass and static load (linearised Hertz stiffness).
     """
 
-    def __init__(self, track_impulse: np.ndarray, unsprung_mass_kg: float, static_load_n: float,
-                 max_freq_hz: float = 3000.0):
-        self._freq = np.arange(0.0, max_freq_hz + 1.0)
-        omega = 2 * np.pi * np.maximum(self._freq, 1e-3)
+    def __init__(self, freq_hz: np.ndarray, track_receptance: np.ndarray,
+                 unsprung_mass_kg: float, static_load_n: float):
+        self._freq = freq_hz
+        omega = 2 * np.pi * np.maximum(freq_hz, 1e-3)
         contact_stiffness = 1.5 * HERTZ_CONSTANT ** (2 / 3) * static_load_n ** (1 / 3)
-        alpha = -1 / (unsprung_mass_kg * omega**2) + receptance(track_impulse, self._freq) \
-            + 1 / contact_stiffness
-        self._h = 1 / alpha
+        self._h = 1 / (-1 / (unsprung_mass_kg * omega**2) + track_receptance + 1 / contact_stiffness)
 
-    def force_per_m(self, freq_hz: np.ndarray) -> np.ndarray:
-        """Complex H (N per m of radius deviation) at the given frequencies."""
-        return np.interp(freq_hz, self._freq, self._h.real) + 1j * np.interp(freq_hz, self._freq,
-                                                                             self._h.imag)
+    def force_per_m(self, freq_hz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Real and imaginary part of H (N per m of radius deviation) at any-shaped frequencies."""
+        return (np.interp(freq_hz, self._freq, self._h.real),
+                np.interp(freq_hz, self._freq, self._h.imag))

@@ -103,10 +103,16 @@ def test_thesis_builders():
     assert [f.depth_mm for f in s.trains[0].wheels["27/left"].flats] == [0.207, 0.294, 0.125, 0.057]
     assert thesis_test1_scenario(30, run=3).seed != s.seed
     assert thesis_test1_scenario(30, run=3).trains[0].wheels == s.trains[0].wheels
-    p = thesis_test2_scenario(0)
+    p = thesis_test2_scenario(0, background=False)
     assert 19 <= p.trains[0].speed_kmh <= 22
     assert {k: w.polygon[0].level_db for k, w in p.trains[0].wheels.items()} == {
         "9/right": 18.0, "10/right": 26.0, "12/right": 20.0}
+    with_background = thesis_test2_scenario(0)
+    assert len(with_background.trains[0].wheels) == 64
+    order20 = {k: [q.level_db for q in w.polygon if q.order == 20][0]
+               for k, w in with_background.trains[0].wheels.items()}
+    assert order20["10/right"] == 26.0 and max(v for k, v in order20.items()
+                                               if k not in ("9/right", "10/right", "12/right")) <= 8
 
 
 def test_speed_profile_down_to_standstill_and_back(layout):
