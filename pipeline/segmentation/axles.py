@@ -115,17 +115,22 @@ class AxleTracker:
         self._t = np.empty(0)
         self._col = np.empty(0, dtype=np.int64)
         self._rail = np.empty(0, dtype=object)
+        self._queued: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
 
     def add(self, x_m: np.ndarray, t_s: np.ndarray, column: np.ndarray, rail: np.ndarray) -> None:
-        self._x = np.concatenate([self._x, x_m])
-        self._t = np.concatenate([self._t, t_s])
-        self._col = np.concatenate([self._col, column])
-        self._rail = np.concatenate([self._rail, rail])
+        """Queue pulses (arrays of shape (p,)); they join the pool at the next update."""
+        self._queued.append((x_m, t_s, column, rail))
+
+    def _merge_queue(self) -> None:
+        if self._queued:
+            parts = [(self._x, self._t, self._col, self._rail)] + self._queued
+            self._x, self._t, self._col, self._rail = (np.concatenate(a) for a in zip(*parts))
+            self._queued = []
 
     @property
     def pending(self) -> int:
         """Pulses not yet assigned to a completed axle."""
-        return self._t.size
+        return self._t.size + sum(q[1].size for q in self._queued)
 
     def _clip(self, v: float) -> float:
         return float(np.copysign(max(abs(v), self.min_speed), v))
@@ -146,6 +151,7 @@ class AxleTracker:
         next_check_s : float or None
             Nothing can complete before this time unless pulses are added (None: unknown).
         """
+        self._merge_queue()
         out: list[AxlePass] = []
         while self._t.size:
             hint = self.velocity_hint

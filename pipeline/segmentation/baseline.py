@@ -1,86 +1,51 @@
 """Unloaded reading of every grating, which drifts with temperature.
 
-Two estimates with different jobs:
+Both estimates come from per-block statistics kept in a :class:`BlockHistory`:
 
-* :class:`IdleBaseline` follows the quiet track block by block for the trigger.  It is
-  fed with a lag of ``pre_trigger_s`` so the rail bending ahead of an approaching wheel
-  never leaks into it before the trigger fires.
-* :class:`BlockHistory` keeps per-block statistics; :meth:`BlockHistory.reference` fits
-  a line (offset + drift) to the quiet blocks before a passage start and is the
-  ``lambda_ref(t)`` of the passage's strain, for every group alike.
+* :meth:`BlockHistory.idle_reference` is the trigger's baseline on quiet track: the mean
+  of the blocks ``[lag + avg, lag)`` before an epoch start, fixed for the epoch.  The lag
+  (the pre-trigger margin) keeps the rail bending ahead of an approaching wheel out of it.
+* :meth:`BlockHistory.reference` fits a line (offset + drift) to the quiet blocks before
+  a passage start: the ``lambda_ref(t)`` of that passage's strain, for every group alike.
 """
 
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
 
-def block_stats(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Per-column statistics of one block, without warnings for all-NaN columns.
+@dataclass(frozen=True)
+class BlockStats:
+    """Per-block, per-column statistics of a run of blocks; arrays of shape (K, m).
+
+    ``maximum``/``minimum``/``mean`` are NaN where a block's column is all NaN;
+    ``lost`` counts NaN samples.
+    """
+
+    mean: np.ndarray
+    maximum: np.ndarray
+    minimum: np.ndarray
+    lost: np.ndarray
+
+
+def block_stats(values: np.ndarray, block_len: int) -> BlockStats:
+    """Statistics of every block of a run.
 
     Parameters
     ----------
     values : np.ndarray
-        Wavelengths, nm, shape (n, m).
-
-    Returns
-    -------
-    mean, maximum, ptp : np.ndarray
-        nm, shape (m,); NaN (``-inf`` for ``maximum``) where a column is all NaN.
-    lost : np.ndarray
-        NaN count per column, int, shape (m,).
+        Wavelengths, nm, shape (K * block_len, m).
+    block_len : int
     """
-    lost_mask = np.isnan(values)
-    lost = lost_mask.sum(axis=0)
-    valid = values.shape[0] - lost
-    mean = np.where(valid > 0, np.where(lost_mask, 0.0, values).sum(axis=0) / np.maximum(valid, 1),
-                    np.nan)
-    maximum = np.where(lost_mask, -np.inf, values).max(axis=0)
-    minimum = np.where(lost_mask, np.inf, values).min(axis=0)
-    ptp = np.where(valid > 0, maximum - minimum, np.nan)
-    return mean, maximum, ptp, lost
-
-
-class IdleBaseline:
-    """Exponential average of quiet block means, fed ``lag_blocks`` late.
-
-    Parameters
-    ----------
-    n_sensors : int
-    alpha : float
-        Weight of one block, ``block_s / tau_s``.
-    lag_blocks : int
-        Blocks held back before they enter the average.
-    """
-
-    def __init__(self, n_sensors: int, alpha: float, lag_blocks: int):
-        self.alpha = alpha
-        self.level = np.full(n_sensors, np.nan)
-        self._queue: deque[np.ndarray] = deque()
-        self.lag_blocks = lag_blocks
-
-    def push(self, block_mean: np.ndarray) -> None:
-        """Add the mean of one quiet block (nm, shape (m,))."""
-        if np.isnan(self.level).all():
-            self.level = block_mean.copy()
-            return
-        self._queue.append(block_mean)
-        if len(self._queue) > self.lag_blocks:
-            mean = self._queue.popleft()
-            update = self.level + self.alpha * (mean - self.level)
-            self.level = np.where(np.isnan(mean), self.level, np.where(np.isnan(self.level), mean, update))
-
-    def drop_recent(self) -> None:
-        """Forget the held-back blocks (they saw the train that has just triggered)."""
-        self._queue.clear()
-
-    def relearn(self, block_mean: np.ndarray) -> None:
-        """Restart from the current reading (after a capped passage)."""
-        self._queue.clear()
-        self.level = block_mean.copy()
+    blocks = values.reshape(-1, block_len, values.shape[1])
+    lost_mask = np.isnan(blocks)
+    lost = lost_mask.sum(axis=1)
+    valid = block_len - lost
+    total = np.where(lost_mask, 0.0, blocks).sum(axis=1)
+    mean = np.where(valid > 0, total / np.maximum(valid, 1), np.nan)
+    return BlockStats(mean, np.fmax.reduce(blocks, axis=1), np.fmin.reduce(blocks, axis=1), lost)
 
 
 @dataclass(frozen=True)
@@ -117,13 +82,14 @@ class BlockHistory:
         self.lost = np.zeros((capacity, n_sensors), dtype=np.int64)
         self._count = 0
 
-    def push(self, t_mid_s: float, mean: np.ndarray, ptp: np.ndarray, lost: np.ndarray) -> None:
-        slot = self._count % self.capacity
-        self.t_mid[slot] = t_mid_s
-        self.mean[slot] = mean
-        self.ptp[slot] = ptp
-        self.lost[slot] = lost
-        self._count += 1
+    def push(self, t_mid_s: np.ndarray, stats: BlockStats) -> None:
+        """Append a run of blocks (times shape (K,), K <= capacity)."""
+        slots = (self._count + np.arange(t_mid_s.size)) % self.capacity
+        self.t_mid[slots] = t_mid_s
+        self.mean[slots] = stats.mean
+        self.ptp[slots] = stats.maximum - stats.minimum
+        self.lost[slots] = stats.lost
+        self._count += t_mid_s.size
 
     def clear(self) -> None:
         self.t_mid[:] = np.nan
@@ -157,6 +123,19 @@ class BlockHistory:
         slope = np.where((n >= 2) & (sxx > 0), sxy / np.where(sxx > 0, sxx, 1.0), 0.0)
         level = np.where(n > 0, y_bar + slope * (t_start_s - t_bar), np.nan)
         return ReferenceLine(level, slope, t_start_s)
+
+    def idle_reference(self, t_s: float, lag_s: float, avg_s: float,
+                       exclude: list[tuple[float, float]]) -> np.ndarray | None:
+        """Mean block reading per grating over ``[t_s - lag_s - avg_s, t_s - lag_s)``, nm.
+
+        Blocks inside ``exclude`` intervals are left out; None when no block is left.
+        """
+        rows = self._select(t_s - lag_s - avg_s, t_s - lag_s, exclude)
+        if rows.size == 0:
+            return None
+        y = self.mean[rows]
+        n = (~np.isnan(y)).sum(axis=0)
+        return np.where(n > 0, np.where(np.isnan(y), 0.0, y).sum(axis=0) / np.maximum(n, 1), np.nan)
 
     def lost_fraction(self, lo_s: float, hi_s: float) -> np.ndarray:
         """Share of samples lost per grating over blocks in ``[lo_s, hi_s)``; NaN if none."""

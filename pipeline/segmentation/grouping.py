@@ -52,7 +52,7 @@ def group_axles(positions_m: np.ndarray, tolerance: float,
             bogies[-1].append(k + 1)
         else:
             bogies.append([k + 1])
-    if len(bogies) % 2 or any(len(b) < 2 for b in bogies):
+    if len(bogies) % 2 or len({len(b) for b in bogies}) != 1 or len(bogies[0]) < 2:
         return None
     between = np.array([positions_m[b[0]] - positions_m[a[-1]] for a, b in zip(bogies, bogies[1:])])
     inside, across = between[0::2], between[1::2]

@@ -1,10 +1,16 @@
-"""Wheel pulses on every foot grating: a Schmitt trigger per grating, block by block.
+"""Wheel pulses on every foot grating: a Schmitt trigger per grating.
 
 A wheel rolling over a foot grating raises its strain into a bump (sagging moment under
-the load); the pulse is the stretch above ``on`` until the strain falls below ``off``, so
-the short dips of a flat impact inside the bump never split it.  Its time is the centroid
-of ``max(strain - off, 0)``: the influence line is symmetric about the load, so the
-centroid is when the wheel is over the grating, and a narrow impact spike barely moves it.
+the load).  A pulse starts at the first sample above ``on`` and ends at the first later
+sample below ``off``, so the short dips of a flat impact inside the bump never split it;
+NaN samples keep the state.  Its time is the centroid of ``max(strain - off, 0)``: the
+influence line is symmetric about the load, so the centroid is when the wheel is over the
+grating, and a narrow impact spike barely moves it.
+
+For speed the trigger runs per (block, grating) cell: block minimum and maximum decide
+most cells at once (all below ``off``, all above ``on``, all in between), and only the
+cells that may hold a transition are looked at sample by sample.  The result is exactly
+the sample-by-sample trigger, whatever the run length.
 """
 
 from __future__ import annotations
@@ -13,31 +19,24 @@ from dataclasses import dataclass
 
 import numpy as np
 
+# bounds from block extremes are widened by this much so rounding never misjudges a cell
+_BOUND_SLACK_UE = 1e-6
+
 
 @dataclass(frozen=True)
-class Pulse:
-    """One wheel crossing one grating.
+class PulseSpan:
+    """Completed pulses, in order of their end sample (then column); arrays of shape (p,).
 
-    Attributes
-    ----------
-    column : int
-        Column of the grating in the foot group.
-    centroid_index : float
-        Absolute (fractional) sample index of the centroid.
-    peak_ue : float
-        Largest strain in the pulse, microstrain.
-    n_samples : int
-        Length of the pulse, samples.
+    ``start``/``end`` are absolute sample indices, the pulse being ``[start, end)``.
     """
 
-    column: int
-    centroid_index: float
-    peak_ue: float
-    n_samples: int
+    column: np.ndarray
+    start: np.ndarray
+    end: np.ndarray
 
 
-class PulseDetector:
-    """Streaming pulse finder over a fixed set of columns.
+class PulseFinder:
+    """Schmitt trigger over all columns of a group, carried from run to run.
 
     Parameters
     ----------
@@ -53,93 +52,140 @@ class PulseDetector:
         self.off_ue = off_ue
         self.min_samples = min_samples
         self.active = np.zeros(n_columns, dtype=bool)
-        self._start = np.zeros(n_columns, dtype=np.int64)
-        self._w = np.zeros(n_columns)
-        self._wi = np.zeros(n_columns)
-        self._peak = np.full(n_columns, -np.inf)
-        self._count = np.zeros(n_columns, dtype=np.int64)
+        self.open_start = np.zeros(n_columns, dtype=np.int64)
 
     def reset(self) -> None:
         self.active[:] = False
 
-    def feed(self, start_index: int, strain_ue: np.ndarray, enabled: np.ndarray) -> list[Pulse]:
-        """Process one block.
+    def run(self, start_index: int, block_len: int, strain_lo: np.ndarray, strain_hi: np.ndarray,
+            lost: np.ndarray, enabled: np.ndarray, cell_strain) -> PulseSpan:
+        """Advance the trigger over K blocks.
 
         Parameters
         ----------
         start_index : int
-            Absolute sample index of the block's first row.
-        strain_ue : np.ndarray
-            Strain, microstrain, shape (n, n_columns); NaN holds the current state.
+            Absolute index of the run's first sample.
+        block_len : int
+        strain_lo, strain_hi : np.ndarray
+            Lower and upper bounds of each cell's strain, microstrain, shape (K, m)
+            (NaN for an all-NaN cell).
+        lost : np.ndarray
+            NaN samples per cell, shape (K, m).
         enabled : np.ndarray
-            bool, shape (n_columns,); disabled columns never start a pulse.
+            bool, shape (m,); disabled columns never start a pulse.
+        cell_strain : callable
+            ``cell_strain(blocks, columns)`` -> strain of those cells, shape (c, block_len).
 
         Returns
         -------
-        list of Pulse
-            Pulses that ended in this block, in column order, then time order.
+        PulseSpan
         """
-        n = strain_ue.shape[0]
-        above = (strain_ue > self.on_ue) & enabled
-        below = strain_ue < self.off_ue
-        weight = np.where(strain_ue > self.off_ue, strain_ue - self.off_ue, 0.0)
-        changing = ((above & ~self.active) | (below & self.active)).any(axis=0)
-        steady = self.active & ~changing
-        if steady.any():
-            self._accumulate(steady, 0, n, start_index, weight, strain_ue)
-        if not changing.any():
-            return []
-        return self._transitions(np.flatnonzero(changing), start_index, above, below, weight, strain_ue)
+        on, off = self.on_ue, self.off_ue
+        n_blocks, m = strain_hi.shape
+        full = (lost == 0) & enabled
+        low = full & (strain_hi < off - _BOUND_SLACK_UE)
+        high = full & (strain_lo > on + _BOUND_SLACK_UE)
+        between = (strain_lo > off + _BOUND_SLACK_UE) & (strain_hi < on - _BOUND_SLACK_UE)
+        carry = (lost == block_len) | between | ~enabled
+        unsure = ~(low | high | carry)
+        ub, uc = np.nonzero(unsure)
 
-    def _accumulate(self, cols, lo: int, hi: int, start_index: int, weight: np.ndarray,
-                    strain_ue: np.ndarray) -> None:
-        """Add rows [lo, hi) of ``cols`` (bool mask or index array) to their open pulses."""
-        w = weight[lo:hi, cols]
-        rows = np.arange(lo, hi, dtype=np.float64)
-        w_sum = w.sum(axis=0)
-        self._wi[cols] += rows @ w + (start_index - self._start[cols]) * w_sum
-        self._w[cols] += w_sum
-        seg = strain_ue[lo:hi, cols]
-        self._peak[cols] = np.maximum(self._peak[cols], np.where(np.isnan(seg), -np.inf, seg).max(axis=0, initial=-np.inf))
-        self._count[cols] += hi - lo
+        # state at the end of every cell: 0/1, or -1 when the cell leaves it unchanged
+        end_state = np.full((n_blocks, m), -1, dtype=np.int8)
+        end_state[low] = 0
+        end_state[high] = 1
+        rows = np.arange(block_len)
+        if ub.size:
+            s = cell_strain(ub, uc)
+            event = np.where(s > on, 1, np.where(s < off, 0, -1)).astype(np.int8)
+            last = np.where(event >= 0, rows, -1)
+            np.maximum.accumulate(last, axis=1, out=last)
+            end_state[ub, uc] = np.where(last[:, -1] >= 0,
+                                         event[np.arange(ub.size), np.maximum(last[:, -1], 0)], -1)
+        # state at the start of every cell: the last decided end state before it
+        decided = np.where(end_state >= 0, np.arange(n_blocks)[:, None], -1)
+        np.maximum.accumulate(decided, axis=0, out=decided)
+        cols = np.arange(m)
+        before = np.vstack([np.full((1, m), -1), decided[:-1]])
+        start_state = np.where(before >= 0, end_state[np.maximum(before, 0), cols], self.active)
+        start_state = start_state.astype(bool)
 
-    def _transitions(self, cols: np.ndarray, start_index: int, above: np.ndarray, below: np.ndarray,
-                     weight: np.ndarray, strain_ue: np.ndarray) -> list[Pulse]:
-        out: list[Pulse] = []
-        n = strain_ue.shape[0]
-        for c in cols:
-            c = int(c)
-            col = [c]
-            state = bool(self.active[c])
-            rises = np.flatnonzero(above[:, c])
-            falls = np.flatnonzero(below[:, c])
-            seg_lo = row = 0
-            while True:
-                # jump to the next row that flips the Schmitt state
-                rows = falls if state else rises
-                k = int(np.searchsorted(rows, row))
-                if k == rows.size:
-                    break
-                row = int(rows[k])
-                if state:
-                    self._accumulate(col, seg_lo, row, start_index, weight, strain_ue)
-                    pulse = self._finish(c)
-                    if pulse is not None:
-                        out.append(pulse)
-                else:
-                    seg_lo = row
-                    self._start[c] = start_index + row
-                    self._w[c] = self._wi[c] = 0.0
-                    self._peak[c] = -np.inf
-                    self._count[c] = 0
-                state = not state
-            if state:
-                self._accumulate(col, seg_lo, n, start_index, weight, strain_ue)
-            self.active[c] = state
-        return out
+        # transitions: (absolute sample, column, rising?)
+        t_index, t_col, t_rise = [], [], []
+        block_start = start_index + block_len * np.arange(n_blocks)
+        fall0 = low & start_state
+        rise0 = high & ~start_state
+        for mask, rising in ((fall0, False), (rise0, True)):
+            b, c = np.nonzero(mask)
+            t_index.append(block_start[b])
+            t_col.append(c)
+            t_rise.append(np.full(b.size, rising))
+        if ub.size:
+            s0 = start_state[ub, uc]
+            st = np.where(last >= 0, np.take_along_axis(event, np.maximum(last, 0), axis=1) == 1,
+                          s0[:, None])
+            prev = np.hstack([s0[:, None], st[:, :-1]])
+            for mask, rising in ((st & ~prev, True), (~st & prev, False)):
+                i, r = np.nonzero(mask)
+                t_index.append(block_start[ub[i]] + r)
+                t_col.append(uc[i])
+                t_rise.append(np.full(i.size, rising))
+        final_decided = decided[-1]
+        self_active_after = np.where(final_decided >= 0,
+                                     end_state[np.maximum(final_decided, 0), cols] == 1, self.active)
+        index = np.concatenate(t_index)
+        column = np.concatenate(t_col)
+        rising = np.concatenate(t_rise)
+        order = np.lexsort((index, column))
+        spans = self._pair(index[order], column[order], rising[order])
+        self.active = self_active_after.astype(bool)
+        return spans
 
-    def _finish(self, c: int) -> Pulse | None:
-        if self._count[c] < self.min_samples or self._w[c] <= 0:
-            return None
-        return Pulse(c, float(self._start[c] + self._wi[c] / self._w[c]), float(self._peak[c]),
-                     int(self._count[c]))
+    def _pair(self, index: np.ndarray, column: np.ndarray, rising: np.ndarray) -> PulseSpan:
+        """Match each fall with the rise before it (transitions sorted by column, time)."""
+        cols, starts, ends = [], [], []
+        open_start = self.open_start
+        for i, c, r in zip(index.tolist(), column.tolist(), rising.tolist()):
+            if r:
+                open_start[c] = i
+            else:
+                start = int(open_start[c])
+                if i - start >= self.min_samples:
+                    cols.append(c)
+                    starts.append(start)
+                    ends.append(i)
+        column = np.array(cols, dtype=np.int64)
+        start = np.array(starts, dtype=np.int64)
+        end = np.array(ends, dtype=np.int64)
+        order = np.lexsort((column, end))
+        return PulseSpan(column[order], start[order], end[order])
+
+
+def pulse_centroids(span: PulseSpan, strain_of_samples, off_ue: float) -> tuple[np.ndarray, np.ndarray]:
+    """Centroid index and peak strain of every pulse.
+
+    Parameters
+    ----------
+    span : PulseSpan
+    strain_of_samples : callable
+        ``strain_of_samples(index, column)`` -> strain, microstrain, of those samples
+        (1-D arrays of equal length).
+    off_ue : float
+
+    Returns
+    -------
+    centroid_index : np.ndarray
+        Fractional absolute sample index, shape (p,).
+    peak_ue : np.ndarray
+        Shape (p,).
+    """
+    lengths = span.end - span.start
+    seg = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    offset = np.arange(lengths.sum()) - np.repeat(seg, lengths)
+    strain = strain_of_samples(np.repeat(span.start, lengths) + offset, np.repeat(span.column, lengths))
+    weight = np.where(strain > off_ue, strain - off_ue, 0.0)
+    w = np.add.reduceat(weight, seg)
+    wi = np.add.reduceat(weight * offset, seg)
+    peak = np.maximum.reduceat(np.where(np.isnan(strain), -np.inf, strain), seg)
+    centroid = span.start + np.where(w > 0, wi / np.where(w > 0, w, 1.0), 0.5 * lengths)
+    return centroid, peak

@@ -1,19 +1,21 @@
 """The streaming segmenter: trigger, axles, wheel windows and passage records.
 
-Data flow per internal block (see :mod:`pipeline.segmentation.stream`):
+Data flow, decided per internal block (see :mod:`pipeline.segmentation.stream`) but
+computed on runs of consecutive blocks at once:
 
 * every group: block statistics into a :class:`BlockHistory` (baseline fits, health);
 * foot group, quiet track: the trigger compares the ``trigger_rank``-largest foot strain
-  against the idle baseline; on a trigger the passage's unloaded reference is fixed by a
+  (block maxima) against the idle baseline of the block's epoch; on a trigger the passage's unloaded reference is fixed by a
   line fit to the quiet blocks before the passage start, and the pulse detector replays
   the pre-trigger margin from the ring buffer;
 * foot group, inside a passage: wheel pulses -> :class:`AxleTracker` -> axles; each
   completed axle plans two wheel windows; the passage ends after quiet track long enough
   for the train's speed (``end_gap_m / v``), or at the ``max_passage_s`` cap;
-* after every block of any group: windows whose data every group has processed are
-  cut, and a closed passage's record follows its last window.
+* after every run of any group: windows whose data every group has processed are cut,
+  and a closed passage's record follows its last window.
 
-Nothing depends on how the samples were split into ``feed`` calls.
+Nothing depends on how the samples were split into ``feed`` calls: each feed's events are
+returned sorted by their time (trigger, window end, passage end).
 """
 
 from __future__ import annotations
@@ -25,12 +27,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.segmentation.axles import AxlePass, AxleTracker
-from pipeline.segmentation.baseline import BlockHistory, IdleBaseline, ReferenceLine, block_stats
+from pipeline.segmentation.baseline import BlockHistory, BlockStats, ReferenceLine, block_stats
 from pipeline.segmentation.grouping import axle_positions_m, group_axles
 from pipeline.segmentation.health import grating_status
 from pipeline.segmentation.params import SegmentationParams, parse_train
-from pipeline.segmentation.pulses import PulseDetector
-from pipeline.segmentation.stream import Block, GroupStream
+from pipeline.segmentation.pulses import PulseFinder, PulseSpan, pulse_centroids
+from pipeline.segmentation.stream import GroupStream, Run
 from pipeline.segmentation.windows import GroupPart, WindowPlan, sample_range, strain_of, window_span
 from schemas.keys import passage_id as make_passage_id
 from schemas.layout import Layout
@@ -80,6 +82,7 @@ class _Passage:
     pid: str
     t_start: float
     t_trigger: float
+    trigger_index: int
     exclude: list[tuple[float, float]]
     tracker: AxleTracker
     foot_reference: ReferenceLine
@@ -97,6 +100,8 @@ class _Passage:
     counters_at_start: dict[str, int] = field(default_factory=dict)
     t_end: float | None = None
     open_windows: int = 0
+    last_window_end: float = -np.inf
+    braking: tuple[int, float] = (0, 0.0)  # (axles seen, deceleration estimate m/s2)
 
 
 class Segmenter:
@@ -134,18 +139,22 @@ class Segmenter:
         self._foot = feet[0]
         foot = self._foot
         self._foot_usable = foot.is_foot & ~foot.faulty
+        self._foot_scale = 1000.0 / foot.k
         x_foot = foot.x[foot.is_foot]
-        self._x_mid = 0.5 * (x_foot.min() + x_foot.max())
-        self._half_span = 0.5 * (x_foot.max() - x_foot.min())
+        self._x_span = (float(x_foot.min()), float(x_foot.max()))
+        self._half_span = 0.5 * (self._x_span[1] - self._x_span[0])
         p = self.params
-        self._idle = IdleBaseline(len(foot.ids), foot.block_s / p.baseline_tau_s,
-                                  math.ceil(p.pre_trigger_s / foot.block_s))
-        self._pulses = PulseDetector(len(foot.ids), p.pulse_on_ue, p.pulse_off_ue, p.pulse_min_samples)
+        # the trigger's idle baseline is fixed per epoch of this many blocks
+        self._epoch_blocks = max(1, round(0.5 / foot.block_s))
+        self._epoch_ref: tuple[int, np.ndarray | None] = (-1, None)
+        self._pulses = PulseFinder(len(foot.ids), p.pulse_on_ue, p.pulse_off_ue, p.pulse_min_samples)
         self._passage: _Passage | None = None
         self._closing: list[_Passage] = []
-        self._closed_intervals: list[tuple[float, float]] = []
+        self._closed_intervals: list[tuple[float, float]] = []  # excluded from baseline fits
+        self._idle_exclusions: list[tuple[float, float]] = []  # ... and from the idle baseline
         self._windows: list[WindowPlan] = []
         self._n_passages = 0
+        self._sequence = 0
         for name in self._groups:
             for c in _GROUP_COUNTERS:
                 self._counters[f"{name}.{c}"] += 0
@@ -186,7 +195,7 @@ class Segmenter:
         self._counters[f"{g.name}.batches"] += 1
         self._counters[f"{g.name}.samples"] += values.shape[0]
         self._counters[f"{g.name}.nan_samples"] += int(np.isnan(values).sum())
-        events: list[Event] = []
+        events: list[tuple[float, int, Event]] = []
         piece = max(g.block_len, (g.stream.ring_len // 4) // g.block_len * g.block_len)
         first = int(first_sample_index)
         for lo in range(0, values.shape[0], piece):
@@ -196,17 +205,17 @@ class Segmenter:
                 events += self._restart(g)
                 g.stream.write(first + lo, t_part, part)
             events += self._drain(g, final=False)
-        return events
+        return self._sorted(events)
 
     def flush(self) -> list[Event]:
         """End of stream: process partial blocks, close an open passage, emit everything."""
-        events: list[Event] = []
+        events: list[tuple[float, int, Event]] = []
         for g in self._groups.values():
             events += self._drain(g, final=True)
         if self._passage is not None:
             events += self._close(self._passage.last_active, "stream ended during the passage")
         events += self._emit_ready(force=True)
-        return events
+        return self._sorted(events)
 
     # ------------------------------------------------------------------ input checks
     def _checked(self, g: _Group, first: int, t0_s: float, wavelengths_nm) -> np.ndarray:
@@ -221,96 +230,137 @@ class Segmenter:
             raise bad(f"has {values.shape[1]} sensor columns, the layout has {len(g.ids)}")
         if values.shape[0] == 0:
             raise bad("has no frames")
-        if not np.issubdtype(values.dtype, np.floating) and not np.issubdtype(values.dtype, np.integer):
+        if not (np.issubdtype(values.dtype, np.floating) or np.issubdtype(values.dtype, np.integer)):
             raise bad(f"wavelengths must be numbers, got dtype {values.dtype}")
         if isinstance(first, bool) or not isinstance(first, (int, np.integer)) or first < 0:
             raise bad(f"first_sample_index must be a non-negative integer, got {first!r}")
-        if not np.isfinite(t0_s):
-            raise bad(f"t0_s must be finite, got {t0_s!r}")
+        if not isinstance(t0_s, (int, float, np.floating, np.integer)) or not np.isfinite(t0_s):
+            raise bad(f"t0_s must be a finite number, got {t0_s!r}")
         return values.astype(np.float64, copy=False)
 
-    # ------------------------------------------------------------------ block loop
-    def _drain(self, g: _Group, final: bool) -> list[Event]:
-        events: list[Event] = []
-        while (block := g.stream.next_ready_block(final)) is not None:
-            mean, maximum, ptp, lost = block_stats(block.values)
-            g.history.push(block.t0_s + 0.5 * g.block_s, mean, ptp, lost)
+    def _event(self, key_s: float, event: Event) -> tuple[float, int, Event]:
+        self._sequence += 1
+        return (key_s, self._sequence, event)
+
+    @staticmethod
+    def _sorted(events: list[tuple[float, int, Event]]) -> list[Event]:
+        return [e for _, _, e in sorted(events, key=lambda item: (item[0], item[1]))]
+
+    # ------------------------------------------------------------------ runs of blocks
+    def _drain(self, g: _Group, final: bool) -> list[tuple[float, int, Event]]:
+        events: list[tuple[float, int, Event]] = []
+        while (run := g.stream.next_ready_run(final)) is not None:
+            stats = block_stats(run.values, g.block_len)
+            starts = run.start_index + g.block_len * np.arange(stats.mean.shape[0])
+            g.history.push(g.stream.times_of(starts + 0.5 * g.block_len), stats)
             if g is self._foot:
-                events += self._foot_block(block, mean, maximum, ptp, lost)
+                events += self._foot_run(run, stats)
             events += self._emit_ready(force=False)
         return events
 
-    def _restart(self, g: _Group) -> list[Event]:
+    def _restart(self, g: _Group) -> list[tuple[float, int, Event]]:
         self._counters[f"{g.name}.restarts"] += 1
         events = self._drain(g, final=True)
-        if g is self._foot:
-            if self._passage is not None:
-                events += self._close(self._passage.last_active, "stream restarted (sample index jump)")
-            self._idle.relearn(np.full(len(g.ids), np.nan))
+        if g is self._foot and self._passage is not None:
+            events += self._close(self._passage.last_active, "stream restarted (sample index jump)")
         g.stream.reset()
         return events
 
-    def _activity(self, strain_max_ue: np.ndarray) -> float:
-        """The ``trigger_rank``-largest strain over usable foot gratings, microstrain."""
-        vals = np.where(np.isnan(strain_max_ue), -np.inf, strain_max_ue)[self._foot_usable]
-        rank = min(self.params.trigger_rank, vals.size)
-        return float(np.partition(vals, vals.size - rank)[vals.size - rank])
+    def _rank_largest(self, strain_ue: np.ndarray, columns: np.ndarray) -> np.ndarray:
+        """The ``trigger_rank``-largest value of each row over ``columns`` (-inf for NaN)."""
+        vals = strain_ue[:, columns]
+        vals = np.where(np.isnan(vals), -np.inf, vals)
+        rank = min(self.params.trigger_rank, vals.shape[1])
+        return np.partition(vals, vals.shape[1] - rank, axis=1)[:, vals.shape[1] - rank]
 
-    def _foot_block(self, block: Block, mean, maximum, ptp, lost) -> list[Event]:
+    def _idle_reference(self, epoch: int) -> np.ndarray | None:
+        if self._epoch_ref[0] != epoch:
+            foot = self._foot
+            t_epoch = foot.stream.time_of(epoch * self._epoch_blocks * foot.block_len)
+            ref = foot.history.idle_reference(t_epoch, self.params.pre_trigger_s,
+                                              self.params.baseline_tau_s, self._idle_exclusions)
+            self._epoch_ref = (epoch, ref if ref is not None else self._epoch_ref[1])
+        return self._epoch_ref[1]
+
+    def _find_trigger(self, run: Run, stats: BlockStats, pos: int) -> int | None:
+        """First block (offset in the run, >= pos) whose activity reaches ``trigger_on_ue``."""
+        bl = self._foot.block_len
+        first_block = run.start_index // bl
+        n_blocks = stats.maximum.shape[0]
+        k = pos
+        while k < n_blocks:
+            epoch = (first_block + k) // self._epoch_blocks
+            stop = min(n_blocks, (epoch + 1) * self._epoch_blocks - first_block)
+            ref = self._idle_reference(epoch)
+            if ref is not None:
+                strain_max = (stats.maximum[k:stop] - ref) * self._foot_scale
+                hit = np.flatnonzero(self._rank_largest(strain_max, self._foot_usable)
+                                     >= self.params.trigger_on_ue)
+                if hit.size:
+                    return k + int(hit[0])
+            k = stop
+        return None
+
+    def _foot_run(self, run: Run, stats: BlockStats) -> list[tuple[float, int, Event]]:
         foot = self._foot
-        if self._passage is None:
-            activity = self._activity((maximum - self._idle.level) * (1000.0 / foot.k))
-            if activity >= self.params.trigger_on_ue:
-                return self._open(block)
-            self._idle.push(mean)
-            return []
-        events = self._passage_block(block.start_index, block.values, lost, ptp)
-        p = self._passage
-        if p is not None and block.t0_s - p.t_start > self.params.max_passage_s:
-            self._counters["passages_capped"] += 1
-            events += self._close(block.t0_s + foot.block_s,
-                                  f"passage longer than the {self.params.max_passage_s:g} s cap: "
-                                  f"closed and the unloaded baseline relearned")
-            self._idle.relearn(mean)
+        bl = foot.block_len
+        n_blocks = stats.maximum.shape[0]
+        run_end = run.start_index + n_blocks * bl
+        events: list[tuple[float, int, Event]] = []
+        pos = 0
+        while pos < n_blocks:
+            if self._passage is None:
+                hit = self._find_trigger(run, stats, pos)
+                if hit is None:
+                    break
+                events += self._open(run.start_index + hit * bl)
+                lo = self._passage_replay_start()
+                values = foot.stream.read(lo, run_end)
+                closed_at, more = self._passage_run(lo, values, block_stats(values, bl))
+            else:
+                lo = run.start_index + pos * bl
+                closed_at, more = self._passage_run(lo, run.values[pos * bl:],
+                                                    BlockStats(*(a[pos:] for a in (
+                                                        stats.mean, stats.maximum, stats.minimum,
+                                                        stats.lost))))
+            events += more
+            if closed_at is None:
+                break
+            pos = (closed_at - run.start_index) // bl
         return events
 
     # ------------------------------------------------------------------ passages
-    def _open(self, block: Block) -> list[Event]:
+    def _open(self, trigger_index: int) -> list[tuple[float, int, Event]]:
         prm = self.params
         foot = self._foot
-        self._idle.drop_recent()
-        t_start = block.t0_s - prm.pre_trigger_s
+        t_trigger = foot.stream.time_of(trigger_index)
+        t_start = t_trigger - prm.pre_trigger_s
         self._n_passages += 1
         self._counters["passages"] += 1
         pid = make_passage_id(self.layout.site, t_start)
         exclude = list(self._closed_intervals)
         status = self._start_status(foot, t_start)
-        tracker = AxleTracker(float(foot.x[foot.is_foot].min()), float(foot.x[foot.is_foot].max()),
-                              prm.min_axle_gratings, prm.axle_split_m, prm.finalize_m,
-                              prm.min_speed_kmh / 3.6)
-        p = _Passage(key=self._n_passages, pid=pid, t_start=t_start, t_trigger=block.t0_s,
-                     exclude=exclude, tracker=tracker,
+        tracker = AxleTracker(self._x_span[0], self._x_span[1], prm.min_axle_gratings,
+                              prm.axle_split_m, prm.finalize_m, prm.min_speed_kmh / 3.6)
+        p = _Passage(key=self._n_passages, pid=pid, t_start=t_start, t_trigger=t_trigger,
+                     trigger_index=trigger_index, exclude=exclude, tracker=tracker,
                      foot_reference=foot.history.reference(t_start, prm.baseline_fit_s, exclude),
                      foot_enabled=self._foot_usable & (status == "ok"),
                      start_status={foot.name: status},
                      foot_lost=np.zeros(len(foot.ids), dtype=np.int64),
                      foot_ptp=np.full(len(foot.ids), -np.inf),
+                     last_active=t_trigger,
                      counters_at_start=dict(self._counters))
         self._passage = p
         self._pulses.reset()
-        events: list[Event] = [PassageStarted(passage_id=pid, site=self.layout.site,
-                                              layout_id=self._layout_id, t_start_s=t_start)]
-        # replay the pre-trigger margin (and the trigger block) from the ring buffer
-        s = foot.stream
-        lo = math.floor(s.index_of(t_start))
-        lo -= lo % foot.block_len
-        for start in range(lo, block.start_index + foot.block_len, foot.block_len):
-            values = s.read(start, start + foot.block_len)
-            _, _, ptp, lost = block_stats(values)
-            events += self._passage_block(start, values, lost, ptp)
-            if self._passage is None:
-                break
-        return events
+        return [self._event(t_trigger, PassageStarted(passage_id=pid, site=self.layout.site,
+                                                      layout_id=self._layout_id, t_start_s=t_start))]
+
+    def _passage_replay_start(self) -> int:
+        """First block of the pre-trigger margin, which the pulse finder replays."""
+        foot = self._foot
+        lo = math.floor(foot.stream.index_of(self._passage.t_start))
+        return max(lo - lo % foot.block_len, foot.stream.received_end - foot.stream.ring_len)
 
     def _start_status(self, g: _Group, t_start: float) -> np.ndarray:
         """Grating status from the quiet track before a passage start."""
@@ -318,57 +368,113 @@ class Segmenter:
         return grating_status(g.history.lost_fraction(lo, t_start), g.history.max_ptp(lo, t_start),
                               g.faulty, self.params.dead_lost_fraction, self.params.stuck_pm * 1e-3)
 
-    def _passage_block(self, start_index: int, values: np.ndarray, lost: np.ndarray,
-                       ptp: np.ndarray) -> list[Event]:
+    def _foot_strain(self, index: np.ndarray, column: np.ndarray, values: np.ndarray) -> np.ndarray:
+        """Strain of foot samples ``(index, column)`` with the passage reference, microstrain."""
+        ref = self._passage.foot_reference
+        t = self._foot.stream.times_of(index)
+        return ((values - ref.level_nm[column] - ref.slope_nm_per_s[column] * (t - ref.t_ref_s))
+                * self._foot_scale[column])
+
+    def _passage_run(self, start: int, values: np.ndarray,
+                     stats: BlockStats) -> tuple[int | None, list[tuple[float, int, Event]]]:
+        """Advance the open passage over a run of foot blocks.
+
+        Returns
+        -------
+        closed_at : int or None
+            Sample index just after the block in which the passage closed.
+        events : list
+        """
         p = self._passage
         prm = self.params
         foot = self._foot
         s = foot.stream
-        t0 = s.time_of(start_index)
-        n = values.shape[0]
-        t_end_block = t0 + n / foot.rate
-        if t0 >= p.t_start:
-            p.foot_lost += lost
-            p.foot_samples += n
-            p.foot_ptp = np.fmax(p.foot_ptp, ptp)
-        t = t0 + np.arange(n) / foot.rate
-        strain = strain_of(values, t, p.foot_reference, np.arange(len(foot.ids)), foot.k)
-        pulses = self._pulses.feed(start_index, strain, p.foot_enabled)
-        if pulses:
-            cols = np.array([q.column for q in pulses])
-            times = np.array([s.time_of(q.centroid_index) for q in pulses])
-            p.tracker.add(foot.x[cols], times, cols, foot.rails[cols])
-        if (pulses and p.next_check is None) or (p.next_check is not None and t_end_block >= p.next_check):
-            axles, p.next_check = p.tracker.update(t_end_block)
-            for axle in axles:
-                self._add_axle(p, axle)
-        strain_max = np.where(np.isnan(strain), -np.inf, strain).max(axis=0)
-        strain_max[~p.foot_enabled] = -np.inf
-        activity = self._activity(strain_max)
-        if np.isfinite(activity):
-            if activity >= prm.trigger_off_ue:
-                p.quiet_s = 0.0
-                p.last_active = t_end_block
-            else:
-                p.quiet_s += n / foot.rate
-        if t0 >= p.t_trigger and p.quiet_s >= self._quiet_needed(p, t_end_block):
-            reason = None if p.axles or p.tracker.pending else "no axle found (false trigger)"
-            return self._close(p.last_active, reason)
-        return []
+        bl = foot.block_len
+        n_blocks = stats.maximum.shape[0]
+        block_start = start + bl * np.arange(n_blocks)
+        t_first = s.times_of(block_start)
+        t_next = s.times_of(block_start + bl)
+        ref = p.foot_reference
+        ref_a = ref.level_nm + np.multiply.outer(t_first - ref.t_ref_s, ref.slope_nm_per_s)
+        ref_b = ref.level_nm + np.multiply.outer(t_next - ref.t_ref_s, ref.slope_nm_per_s)
+        strain_hi = (stats.maximum - np.minimum(ref_a, ref_b)) * self._foot_scale
+        strain_lo = (stats.minimum - np.maximum(ref_a, ref_b)) * self._foot_scale
+        rows = np.arange(bl)
+
+        def cell_strain(b: np.ndarray, c: np.ndarray) -> np.ndarray:
+            index = block_start[b][:, None] + rows
+            return self._foot_strain(index, c[:, None], values[(b * bl)[:, None] + rows, c[:, None]])
+
+        def sample_strain(index: np.ndarray, column: np.ndarray) -> np.ndarray:
+            return self._foot_strain(index, column, s.read_samples(index, column))
+
+        spans = self._pulses.run(start, bl, strain_lo, strain_hi, stats.lost, p.foot_enabled, cell_strain)
+        if spans.end.size:
+            centroid, _ = pulse_centroids(spans, sample_strain, prm.pulse_off_ue)
+            pulse_time = s.times_of(centroid)
+            pulse_block = (spans.end - start) // bl
+        else:
+            pulse_time = pulse_block = np.empty(0)
+        cut = np.searchsorted(pulse_block, np.arange(n_blocks + 1), side="left")
+        active = self._rank_largest((stats.maximum - ref_a) * self._foot_scale, p.foot_enabled)
+        all_lost = (stats.lost == bl)[:, self._foot_usable].all(axis=1)
+        block_s = foot.block_s
+        events: list[tuple[float, int, Event]] = []
+        closed_at = None
+        reason = None
+        k = 0
+        for k in range(n_blocks):
+            a, b = cut[k], cut[k + 1]
+            if b > a:
+                cols = spans.column[a:b]
+                p.tracker.add(foot.x[cols], pulse_time[a:b], cols, foot.rails[cols])
+            t_now = float(t_next[k])
+            if (b > a and p.next_check is None) or (p.next_check is not None and t_now >= p.next_check):
+                axles, p.next_check = p.tracker.update(t_now)
+                for axle in axles:
+                    self._add_axle(p, axle)
+            if not all_lost[k]:
+                if active[k] >= prm.trigger_off_ue:
+                    p.quiet_s = 0.0
+                    p.last_active = t_now
+                else:
+                    p.quiet_s += block_s
+            if block_start[k] >= p.trigger_index:
+                if p.quiet_s >= prm.quiet_min_s and p.quiet_s >= self._quiet_needed(p, t_now):
+                    closed_at = int(block_start[k] + bl)
+                    reason = None if p.axles or p.tracker.pending else "no axle found (false trigger)"
+                    break
+                if t_first[k] - p.t_start > prm.max_passage_s:
+                    closed_at = int(block_start[k] + bl)
+                    reason = (f"passage longer than the {prm.max_passage_s:g} s cap: closed and the "
+                              f"unloaded baseline relearned")
+                    break
+        counted = (t_first >= p.t_start) & (np.arange(n_blocks) <= k)
+        p.foot_lost += stats.lost[counted].sum(axis=0)
+        p.foot_samples += int(counted.sum()) * bl
+        p.foot_ptp = np.fmax(p.foot_ptp, np.fmax.reduce(stats.maximum[counted] - stats.minimum[counted],
+                                                        axis=0, initial=-np.inf))
+        if closed_at is not None:
+            capped = reason is not None and reason.startswith("passage longer")
+            if capped:
+                self._counters["passages_capped"] += 1
+            events += self._close(p.last_active if not capped else t_now, reason, capped=capped)
+        return closed_at, events
 
     def _quiet_needed(self, p: _Passage, t_now: float) -> float:
         """Quiet track that ends the passage: ``end_gap_m`` at the predicted speed, s."""
         prm = self.params
         if not p.axles:
             return prm.quiet_min_s
-        recent = p.axles[-8:]
-        speed = abs(recent[-1].velocity_mps)
-        if len(recent) >= 2:
+        if p.braking[0] != len(p.axles):
+            recent = p.axles[-8:]
             t = np.array([a.t_mid_s for a in recent])
             v = np.abs([a.velocity_mps for a in recent])
-            if np.ptp(t) > 0:
-                accel = np.polyfit(t - t[-1], v, 1)[0]
-                speed += min(accel, 0.0) * (t_now - t[-1])  # a braking train may be stopping
+            accel = float(np.polyfit(t - t[-1], v, 1)[0]) if len(recent) >= 2 and np.ptp(t) > 0 else 0.0
+            p.braking = (len(p.axles), min(accel, 0.0))
+        last = p.axles[-1]
+        # a braking train may be about to stop on the array: extrapolate its speed
+        speed = abs(last.velocity_mps) + p.braking[1] * (t_now - last.t_mid_s)
         if speed <= prm.min_speed_kmh / 3.6:
             return prm.quiet_max_s
         return float(np.clip(prm.end_gap_m / speed, prm.quiet_min_s, prm.quiet_max_s))
@@ -395,8 +501,10 @@ class Segmenter:
                 rail=self.layout.side_rail(side, direction), t_center_s=axle.t_mid_s,
                 speed_kmh=abs(axle.velocity_mps) * 3.6, t_lo_s=t_lo, t_hi_s=t_hi))
             p.open_windows += 1
+        p.last_window_end = max(p.last_window_end, t_hi)
 
-    def _close(self, last_active: float, reason: str | None) -> list[Event]:
+    def _close(self, last_active: float, reason: str | None,
+               capped: bool = False) -> list[tuple[float, int, Event]]:
         p = self._passage
         axles, _ = p.tracker.update(np.inf, final=True)
         for axle in axles:
@@ -407,9 +515,13 @@ class Segmenter:
         if not p.axles:
             self._counters["passages_without_axles"] += 1
         p.t_end = max(last_active, p.t_trigger) + self.params.post_margin_s
-        self._closed_intervals.append((p.t_start, p.t_end))
         horizon = p.t_start - self.params.ring_s - self.params.baseline_fit_s
         self._closed_intervals = [iv for iv in self._closed_intervals if iv[1] >= horizon]
+        self._closed_intervals.append((p.t_start, p.t_end))
+        self._idle_exclusions = [iv for iv in self._idle_exclusions if iv[1] >= horizon]
+        if not capped:  # a capped passage's level becomes the new unloaded reading
+            self._idle_exclusions.append((p.t_start, p.t_end))
+        self._epoch_ref = (-1, self._epoch_ref[1])
         self._closing.append(p)
         self._passage = None
         self._pulses.reset()
@@ -438,14 +550,13 @@ class Segmenter:
         reference, status = self._group_state(p, g)
         columns = np.flatnonzero((g.rails == plan.rail) & (status == "ok"))
         lo, hi = sample_range(plan.t_lo_s, plan.t_hi_s, s.index_of)
-        values = s.read(lo, hi + 1)
-        t0 = s.time_of(lo)
-        t = t0 + np.arange(values.shape[0]) / g.rate
-        return GroupPart(lo, t0, [g.ids[c] for c in columns],
+        values = s.read(lo, hi + 1, columns)
+        t = s.times_of(np.arange(lo, hi + 1))
+        return GroupPart(lo, float(t[0]), [g.ids[c] for c in columns],
                          strain_of(values, t, reference, columns, g.k))
 
-    def _emit_ready(self, force: bool) -> list[Event]:
-        events: list[Event] = []
+    def _emit_ready(self, force: bool) -> list[tuple[float, int, Event]]:
+        events: list[tuple[float, int, Event]] = []
         overflow = len(self._windows) - self.params.max_pending_windows
         while self._windows:
             plan = self._windows[0]
@@ -462,13 +573,13 @@ class Segmenter:
                     f"had delivered its data")
             overflow -= 1
             self._windows.pop(0)
-            events.append(self._window(plan))
+            events.append(self._event(plan.t_hi_s, self._window(plan)))
         while self._closing:
             p = self._closing[0]
             if p.open_windows or not (force or all(g.processed_past(p.t_end) for g in self._groups.values())):
                 break
             self._closing.pop(0)
-            events.append(self._record(p))
+            events.append(self._event(max(p.t_end, p.last_window_end), self._record(p)))
         return events
 
     def _window(self, plan: WindowPlan) -> WheelWindow:

@@ -15,21 +15,19 @@ import numpy as np
 
 
 @dataclass(frozen=True)
-class Block:
-    """One internal block of one group.
+class Run:
+    """Consecutive internal blocks of one group, ready to be processed.
 
     Attributes
     ----------
     start_index : int
         Absolute sample index of the first row (a multiple of the block length).
-    t0_s : float
-        Time of ``start_index`` on the sample clock, s.
     values : np.ndarray
-        Wavelengths, nm, shape (block_len, n_sensors); NaN where lost or never received.
+        Wavelengths, nm, shape (n_blocks * block_len, n_sensors); NaN where lost or
+        never received.
     """
 
     start_index: int
-    t0_s: float
     values: np.ndarray
 
 
@@ -67,6 +65,7 @@ class GroupStream:
         self.clock_tol_s = clock_tol_s
         self.restart_len = restart_len
         self.counters = counters
+        # valid only where _filled; written once here so no page faults hit the stream
         self._ring = np.full((self.ring_len, n_sensors), np.nan)
         self._filled = np.zeros(self.ring_len, dtype=bool)
         self._anchors: list[tuple[int, float]] = []  # (sample index, time) where the clock was set
@@ -82,6 +81,17 @@ class GroupStream:
                 anchor_index, anchor_t = a_index, a_t
                 break
         return anchor_t + (index - anchor_index) / self.rate_hz
+
+    def times_of(self, index: np.ndarray) -> np.ndarray:
+        """Vectorised :meth:`time_of` for an array of sample indices, s."""
+        index = np.asarray(index)
+        if len(self._anchors) == 1:
+            a_index, a_t = self._anchors[0]
+            return a_t + (index - a_index) / self.rate_hz
+        a_index = np.array([a[0] for a in self._anchors])
+        a_t = np.array([a[1] for a in self._anchors])
+        k = np.clip(np.searchsorted(a_index, index, side="right") - 1, 0, None)
+        return a_t[k] + (index - a_index[k]) / self.rate_hz
 
     def index_of(self, t_s: float) -> float:
         """Fractional sample index at time ``t_s`` (inverse of :meth:`time_of`)."""
@@ -135,21 +145,31 @@ class GroupStream:
             self._clear(self.received_end, end)
             self.received_end = end
         lo = max(first, self.next_block)
-        rows = np.arange(lo, end)
-        slots = rows % self.ring_len
-        fresh = ~self._filled[slots]
-        if not fresh.any():
+        # the ring as at most two contiguous pieces
+        s0 = lo % self.ring_len
+        pieces = [(s0, min(self.ring_len, s0 + end - lo))]
+        if s0 + end - lo > self.ring_len:
+            pieces.append((0, s0 + end - lo - self.ring_len))
+        fresh_total = 0
+        offset = lo - first
+        for a, b in pieces:
+            fresh = ~self._filled[a:b]
+            n_fresh = int(fresh.sum())
+            fresh_total += n_fresh
+            if n_fresh == b - a:
+                self._ring[a:b] = values[offset:offset + b - a]
+            elif n_fresh:
+                self._ring[a:b][fresh] = values[offset:offset + b - a][fresh]
+            self._filled[a:b] = True
+            offset += b - a
+        if fresh_total == 0:
             c[f"{self.name}.duplicate_batches"] += 1
-            return None
-        if not fresh.all():
-            c[f"{self.name}.duplicate_samples"] += int((~fresh).sum())
-        self._ring[slots[fresh]] = values[rows[fresh] - first]
-        self._filled[slots[fresh]] = True
+        elif fresh_total < end - lo:
+            c[f"{self.name}.duplicate_samples"] += end - lo - fresh_total
         return None
 
     def reset(self) -> None:
         """Forget the stream: the next batch starts a new clock and ring."""
-        self._ring[:] = np.nan
         self._filled[:] = False
         self._anchors.clear()
         self.next_block = None
@@ -158,8 +178,7 @@ class GroupStream:
     def _start(self, first: int, t0_s: float) -> None:
         self._anchors = [(first, float(t0_s))]
         self.next_block = first - first % self.block_len
-        self.received_end = self.next_block
-        self._clear(self.next_block, first)
+        self.received_end = first  # the block's samples before ``first`` stay empty
 
     def _check_clock(self, first: int, t0_s: float) -> None:
         if abs(t0_s - self.time_of(first)) > self.clock_tol_s:
@@ -172,35 +191,66 @@ class GroupStream:
     def _clear(self, lo: int, hi: int) -> None:
         """Mark samples [lo, hi) empty (they wrap onto data older than the ring)."""
         if hi - lo >= self.ring_len:
-            self._ring[:] = np.nan
             self._filled[:] = False
             return
-        slots = np.arange(lo, hi) % self.ring_len
-        self._ring[slots] = np.nan
-        self._filled[slots] = False
+        self._filled[np.arange(lo, hi) % self.ring_len] = False
 
     # -- output ----------------------------------------------------------------------------
-    def next_ready_block(self, final: bool = False) -> Block | None:
-        """The next block, when complete or given up for late data (always when ``final``)."""
+    def next_ready_run(self, final: bool = False) -> Run | None:
+        """All consecutive blocks that are complete or given up for late data.
+
+        A block with a hole waits until data ``reorder_len`` past its end has arrived (or
+        ``final``); the hole is then NaN.  With ``final`` a last partial block is padded.
+        """
         if self.next_block is None:
             return None
-        start, stop = self.next_block, self.next_block + self.block_len
-        if stop > self.received_end and not (final and start < self.received_end):
+        bl = self.block_len
+        n_blocks = (self.received_end - self.next_block) // bl
+        if final and self.next_block + n_blocks * bl < self.received_end:
+            n_blocks += 1
+        if n_blocks == 0:
             return None
-        slots = np.arange(start, stop) % self.ring_len
-        complete = self._filled[slots].all()
-        if not complete and not final and self.received_end < stop + self.reorder_len:
+        slots = np.arange(self.next_block, self.next_block + n_blocks * bl) % self.ring_len
+        complete = self._filled[slots].reshape(n_blocks, bl).all(axis=1)
+        stops = self.next_block + bl * np.arange(1, n_blocks + 1)
+        complete |= final | (self.received_end >= stops + self.reorder_len)
+        waiting = np.flatnonzero(~complete)
+        n_ready = int(waiting[0]) if waiting.size else n_blocks
+        if n_ready == 0:
             return None
-        if not complete:
-            self.counters[f"{self.name}.lost_samples"] += int((~self._filled[slots]).sum())
-        self.next_block = stop
-        return Block(start, self.time_of(start), self._ring[slots].copy())
+        slots = slots[: n_ready * bl]
+        start = self.next_block
+        received = min(n_ready * bl, self.received_end - start)
+        self.counters[f"{self.name}.lost_samples"] += int((~self._filled[slots[:received]]).sum())
+        values = self._ring[slots]
+        values[~self._filled[slots]] = np.nan
+        values[received:] = np.nan  # padding of a final partial block
+        self.next_block = start + n_ready * bl
+        return Run(start, values)
 
-    def read(self, lo: int, hi: int) -> np.ndarray:
-        """Processed samples [lo, hi) (NaN where older than the ring), shape (hi - lo, n)."""
-        out = np.full((hi - lo, self.n_sensors), np.nan)
+    def read_samples(self, index: np.ndarray, column: np.ndarray) -> np.ndarray:
+        """Single samples (NaN where outside the ring's received data), shape of ``index``."""
+        kept = (index >= self.received_end - self.ring_len) & (index < self.received_end)
+        slots = index % self.ring_len
+        return np.where(kept & self._filled[slots], self._ring[slots, column], np.nan)
+
+    def read(self, lo: int, hi: int, columns: np.ndarray | None = None) -> np.ndarray:
+        """Samples [lo, hi) of ``columns`` (all by default), NaN where not held.
+
+        Returns
+        -------
+        np.ndarray
+            Shape (hi - lo, len(columns)).
+        """
+        columns = np.arange(self.n_sensors) if columns is None else columns
+        out = np.full((hi - lo, columns.size), np.nan)
         keep_lo = max(lo, self.received_end - self.ring_len)
-        if keep_lo < hi:
-            slots = np.arange(keep_lo, hi) % self.ring_len
-            out[keep_lo - lo:] = self._ring[slots]
+        keep_hi = min(hi, self.received_end)
+        if keep_lo < keep_hi:
+            slots = np.arange(keep_lo, keep_hi) % self.ring_len
+            rows = self._ring.take(slots, axis=0)[:, columns]
+            filled = self._filled[slots]
+            if not filled.all():
+                rows[~filled] = np.nan
+            out[keep_lo - lo:keep_hi - lo] = rows
         return out

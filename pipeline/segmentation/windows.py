@@ -80,16 +80,16 @@ def sample_range(t_lo_s: float, t_hi_s: float, index_of) -> tuple[int, int]:
 
 def strain_of(wavelengths_nm: np.ndarray, t_s: np.ndarray, reference: ReferenceLine,
               columns: np.ndarray, k_pm_per_ue: np.ndarray) -> np.ndarray:
-    """Microstrain ``(lambda - lambda_ref(t)) * 1000 / k`` of ``columns``.
+    """Microstrain ``(lambda - lambda_ref(t)) * 1000 / k`` of ``columns`` of a group.
 
     Parameters
     ----------
     wavelengths_nm : np.ndarray
-        Shape (n, m) (all columns of the group).
+        Shape (n, c): the readings of ``columns``.
     t_s : np.ndarray
         Sample times, shape (n,).
     reference : ReferenceLine
-        Unloaded reading of all m columns.
+        Unloaded reading of all m columns of the group.
     columns : np.ndarray
         int, shape (c,).
     k_pm_per_ue : np.ndarray
@@ -102,4 +102,4 @@ def strain_of(wavelengths_nm: np.ndarray, t_s: np.ndarray, reference: ReferenceL
     """
     ref = reference.level_nm[columns] + np.multiply.outer(t_s - reference.t_ref_s,
                                                           reference.slope_nm_per_s[columns])
-    return (wavelengths_nm[:, columns] - ref) * (1000.0 / k_pm_per_ue[columns])
+    return (wavelengths_nm - ref) * (1000.0 / k_pm_per_ue[columns])

@@ -1,0 +1,250 @@
+"""Segmentation building blocks on small hand-made arrays."""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+import pytest
+
+from pipeline.segmentation import SegmentationParams, Segmenter, parse_train
+from pipeline.segmentation.axles import fit_line
+from pipeline.segmentation.grouping import axle_positions_m, group_axles
+from pipeline.segmentation.pulses import PulseFinder, pulse_centroids
+from pipeline.segmentation.stream import GroupStream
+from schemas.messages import PassageRecord, PassageStarted, WheelWindow
+
+
+# ----------------------------------------------------------------------------- pulses
+def naive_pulses(strain: np.ndarray, on: float, off: float, min_samples: int):
+    """Sample-by-sample Schmitt trigger: the definition the fast finder must match."""
+    out = []
+    for c in range(strain.shape[1]):
+        active, start = False, 0
+        for i, s in enumerate(strain[:, c]):
+            if not active and s > on:
+                active, start = True, i
+            elif active and s < off:
+                active = False
+                if i - start >= min_samples:
+                    out.append((c, start, i))
+    return sorted(out, key=lambda p: (p[2], p[0]))
+
+
+def run_finder(strain: np.ndarray, block_len: int, splits: list[int]):
+    finder = PulseFinder(strain.shape[1], 15.0, 5.0, 3)
+    enabled = np.ones(strain.shape[1], dtype=bool)
+    found = []
+    for lo, hi in zip([0] + splits, splits + [strain.shape[0]]):
+        part = strain[lo:hi].reshape(-1, block_len, strain.shape[1])
+        lost = np.isnan(part).sum(axis=1)
+        spans = finder.run(lo, block_len, np.fmin.reduce(part, axis=1), np.fmax.reduce(part, axis=1),
+                           lost, enabled,
+                           lambda b, c, part=part: part[b, :, c])
+        found += list(zip(spans.column.tolist(), spans.start.tolist(), spans.end.tolist()))
+    return found
+
+
+def test_pulse_finder_is_the_sample_by_sample_trigger_for_any_run_split():
+    rng = np.random.default_rng(1)
+    n, m, block_len = 4000, 5, 50
+    t = np.arange(n)
+    bumps = sum(60 * np.exp(-0.5 * ((t - c) / 40.0) ** 2) for c in (500, 1400, 1480, 3000))
+    strain = bumps[:, None] + rng.normal(0, 4, (n, m))  # noise crosses both thresholds often
+    strain[rng.random((n, m)) < 0.05] = np.nan
+    strain[1000:1100, 2] = np.nan  # whole blocks lost keep the state
+    strain[2000:2150, 3] = 30.0  # steady between-the-thresholds stretch
+    expected = naive_pulses(strain, 15.0, 5.0, 3)
+    assert len(expected) > 20
+    for splits in ([], [50, 100, 1500], list(range(50, n, 50)), [1950, 2050, 3950]):
+        assert run_finder(strain, block_len, splits) == expected
+
+
+def test_pulse_centroid_is_the_bump_centre_despite_a_spike():
+    t = np.arange(400, dtype=float)
+    strain = 100 * np.exp(-0.5 * ((t - 200.3) / 30.0) ** 2)
+    strain[230] += 80.0  # an impact spike on the falling side
+    finder = PulseFinder(1, 15.0, 5.0, 3)
+    part = strain.reshape(8, 50, 1)
+    spans = finder.run(0, 50, part.min(axis=1), part.max(axis=1), np.zeros((8, 1), int),
+                       np.ones(1, bool), lambda b, c: part[b, :, c])
+    centroid, peak = pulse_centroids(spans, lambda i, c: strain[i], 5.0)
+    assert spans.column.tolist() == [0]
+    assert abs(centroid[0] - 200.3) < 1.5
+    assert peak[0] == pytest.approx(strain[230])
+
+
+# ----------------------------------------------------------------------------- stream
+def stream(counters: Counter, block_len: int = 10) -> GroupStream:
+    return GroupStream("foot", 1000.0, 2, block_len, 1000, 20, 0.005, 5000, counters)
+
+
+def drain(s: GroupStream, final: bool = False) -> list[tuple[int, np.ndarray]]:
+    out = []
+    while (run := s.next_ready_run(final)) is not None:
+        out.append((run.start_index, run.values))
+    return out
+
+
+def test_stream_blocks_are_aligned_on_absolute_index_whatever_the_batches():
+    values = np.arange(200.0).reshape(100, 2)
+    whole, pieces = stream(Counter()), stream(Counter())
+    whole.write(103, 0.103, values)
+    runs_whole = drain(whole, final=True)
+    got = []
+    for lo in range(0, 100, 7):
+        pieces.write(103 + lo, (103 + lo) / 1000, values[lo:lo + 7])
+        got += drain(pieces)
+    got += drain(pieces, final=True)
+    assert runs_whole[0][0] == 100  # first block starts on a multiple of the block length
+    stacked = np.vstack([v for _, v in got])
+    assert np.array_equal(stacked, np.vstack([v for _, v in runs_whole]), equal_nan=True)
+    assert np.isnan(stacked[:3]).all() and stacked[3, 0] == 0.0
+
+
+def test_stream_counts_duplicates_late_batches_gaps_and_clock_jumps():
+    c = Counter()
+    s = stream(c)
+    s.write(0, 0.0, np.ones((30, 2)))
+    s.write(20, 0.020, np.ones((10, 2)))  # duplicate
+    assert c["foot.duplicate_batches"] == 1
+    s.write(60, 0.060, np.ones((40, 2)))  # 30 samples missing
+    assert c["foot.gaps"] == 1 and c["foot.gap_samples"] == 30
+    s.write(40, 0.040, 2 * np.ones((10, 2)))  # late, but its block is still open: fills the hole
+    runs = drain(s)
+    values = np.vstack([v for _, v in runs])
+    assert values.shape[0] == 100
+    assert np.isnan(values[30:40]).all() and np.isnan(values[50:60]).all()
+    assert (values[40:50] == 2).all()
+    s.write(10, 0.010, np.ones((5, 2)))  # older than everything processed
+    assert c["foot.late_batches"] == 1
+    s.write(100, 7.5, np.ones((10, 2)))  # the interrogator clock jumped
+    assert c["foot.clock_jumps"] == 1
+    assert s.time_of(105) == pytest.approx(7.505)
+    assert s.time_of(50) == pytest.approx(0.050)
+
+
+def test_stream_reports_a_restart_for_a_huge_index_jump():
+    s = stream(Counter())
+    s.write(0, 0.0, np.ones((10, 2)))
+    assert s.write(10_000_000, 1e4, np.ones((10, 2))) == "restart"
+
+
+# ----------------------------------------------------------------------------- axles
+def test_line_fit_recovers_speed_and_middle_time_and_drops_an_outlier():
+    x = np.tile(np.arange(21) * 0.15, 2)
+    v, t_mid = -25.0, 3.0
+    t = t_mid + (x - 1.5) / v + np.random.default_rng(2).normal(0, 2e-5, x.size)
+    t[7] += 0.02  # a spurious pulse
+    t_fit, v_fit, inliers = fit_line(x, t, 1.5)
+    assert v_fit == pytest.approx(v, rel=2e-3)
+    assert t_fit == pytest.approx(t_mid, abs=1e-4)
+    assert not inliers[7] and inliers.sum() == x.size - 1
+
+
+@pytest.mark.parametrize("car, wheelbase, centres", [(25.0, 2.5, 18.0), (12.5, 1.83, 8.2)])
+def test_vehicles_are_found_from_axle_spacing(car, wheelbase, centres):
+    one = np.array([-centres - wheelbase, -centres + wheelbase, centres - wheelbase,
+                    centres + wheelbase]) / 2 + car / 2
+    positions = np.concatenate([one + k * car for k in range(3)])
+    positions -= positions[0]
+    grouping = group_axles(positions * 1.004, 0.15)  # 0.4 % speed error
+    assert grouping == [(v, a) for v in (1, 2, 3) for a in (1, 2, 3, 4)]
+
+
+def test_irregular_spacing_is_left_ungrouped_unless_train_json_says():
+    positions = np.array([0.0, 2.5, 5.0, 20.0, 22.5])
+    assert group_axles(positions, 0.15) is None
+    assert group_axles(positions, 0.15, axles_per_vehicle=4)[4] == (2, 1)
+
+
+def test_axle_positions_use_the_mean_speed_of_neighbours():
+    t = np.array([0.0, 1.0, 2.0])
+    v = np.array([10.0, 12.0, 14.0])
+    assert axle_positions_m(t, v).tolist() == [0.0, 11.0, 24.0]
+
+
+# ----------------------------------------------------------------------------- config and input
+def test_params_and_train_errors_name_the_field():
+    with pytest.raises(ValueError, match="trigger_off_ue"):
+        SegmentationParams(trigger_on_ue=5.0, trigger_off_ue=8.0)
+    with pytest.raises(ValueError, match="block_s"):
+        SegmentationParams(block_s=-1)
+    with pytest.raises(ValueError, match="wheel_diameter_m"):
+        parse_train({"schema": "trackside.train/1", "wheel_diameter_m": "big"})
+    assert parse_train({"train_id": "EMU-1", "axles_per_vehicle": 4}).axles_per_vehicle == 4
+
+
+def test_feed_rejects_wrong_column_count_and_unknown_group(layout):
+    seg = Segmenter(layout)
+    with pytest.raises(ValueError, match="42"):
+        seg.feed("foot", 0, 0.0, np.zeros((10, 41)))
+    with pytest.raises(ValueError, match="unknown sampling group"):
+        seg.feed("tail", 0, 0.0, np.zeros((10, 42)))
+    with pytest.raises(ValueError, match="2-D"):
+        seg.feed("foot", 0, 0.0, np.zeros(42))
+    assert seg.counters["malformed_batches"] == 3
+
+
+# ----------------------------------------------------------------------------- drift, hand-made train
+def influence_ue(xi_m: np.ndarray, load_kN: float) -> np.ndarray:
+    """Textbook beam-on-elastic-foundation foot strain (peak 2 ue/kN, zero at 0.564 m)."""
+    beta = np.pi / (4 * 0.564)
+    a = beta * np.abs(xi_m)
+    return 2.0 * load_kN * np.exp(-a) * (np.cos(a) - np.sin(a))
+
+
+def synthetic_foot(layout, duration_s: float, trains: list[tuple[float, float, list[float]]],
+                   drift_pm_per_s: float, seed: int = 4) -> np.ndarray:
+    """Foot wavelengths: trains (t_front_at_x0 s, v m/s, axle offsets m), drift and noise."""
+    sensors = layout.sensors_in("foot")
+    rate = layout.group("foot").rate_hz
+    t = np.arange(int(duration_s * rate)) / rate
+    x = np.array([s.x_m for s in sensors])
+    strain = np.zeros((t.size, x.size))
+    for t0, v, offsets in trains:
+        for off in offsets:
+            wheel_x = v * (t - t0) - off * np.sign(v) + (0.0 if v > 0 else 3.0)
+            strain += influence_ue(wheel_x[:, None] - x[None, :], 60.0)
+    rng = np.random.default_rng(seed)
+    lam0 = np.array([s.lambda0_nm for s in sensors]) + rng.uniform(-0.03, 0.03, x.size)
+    drift_nm = drift_pm_per_s * 1e-3 * t[:, None] * rng.uniform(0.5, 1.5, x.size)
+    return lam0 + strain * 1e-3 + drift_nm + rng.normal(0, 0.5e-3, strain.shape)
+
+
+def feed_foot_only(layout, foot: np.ndarray, chunk: int = 500) -> list:
+    seg = Segmenter(layout)
+    web = np.array([s.lambda0_nm for s in layout.sensors_in("web")])
+    events = []
+    for lo in range(0, foot.shape[0], chunk):
+        part = foot[lo:lo + chunk]
+        events += seg.feed("foot", lo, lo / 5000, part)
+        web_lo = lo // 5
+        events += seg.feed("web", web_lo, web_lo / 1000, np.tile(web, (len(part) // 5, 1)))
+    return events + seg.flush()
+
+
+def test_temperature_drift_alone_never_triggers(layout):
+    foot = synthetic_foot(layout, 60.0, [], drift_pm_per_s=1.0)  # 60 pm/min
+    assert feed_foot_only(layout, foot) == []
+
+
+def test_a_train_on_drifting_rails_is_found_with_its_speed_and_direction(layout):
+    bogie = [0.0, 2.5, 18.0, 20.5]
+    foot = synthetic_foot(layout, 40.0, [(8.0, 12.0, bogie), (25.0, -20.0, bogie)],
+                          drift_pm_per_s=1.0)
+    events = feed_foot_only(layout, foot)
+    records = [e for e in events if isinstance(e, PassageRecord)]
+    assert [type(e) for e in events].count(PassageStarted) == 2
+    assert [r.axle_count for r in records] == [4, 4]
+    assert [r.direction for r in records] == ["+x", "-x"]
+    for r, v in zip(records, (12.0, 20.0)):
+        for a in r.axles:
+            assert a.speed_kmh == pytest.approx(v * 3.6, rel=0.01)
+    windows = [e for e in events if isinstance(e, WheelWindow)]
+    assert len(windows) == 16
+    foot_part = windows[0].strain_ue["foot"]
+    assert foot_part.shape[1] == 21
+    # baseline removed: the strain before the wheel arrives is near zero, the peak near 120 ue
+    assert abs(np.nanmedian(foot_part[:20])) < 3
+    assert 100 < np.nanmax(foot_part) < 140
