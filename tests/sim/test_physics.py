@@ -5,9 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import QUIET_READOUT, one_car, run, scenario_dict
+from tests.sim.helpers import QUIET_READOUT, one_car, run, scenario_dict
 from interrogator_sim.influence import influence_table
-from interrogator_sim.passage import TrainPassage
 from interrogator_sim.wheel_rail import polygon_amplitude_um, polygon_level_db
 
 NOISE_PM = 0.5

@@ -10,7 +10,7 @@ from importlib import resources
 import numpy as np
 import pytest
 
-from conftest import QUIET_READOUT, one_car, run, scenario_dict
+from tests.sim.helpers import QUIET_READOUT, one_car, run, scenario_dict
 from interrogator_sim import ScenarioError, SimBlock, Simulator, load_scenario, write_recording
 from interrogator_sim.thesis import TEST1_DEFECTS, thesis_test1_scenario, thesis_test2_scenario
 from schemas.truth import PassageTruth
