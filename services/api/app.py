@@ -97,7 +97,8 @@ def create_app(store_path: Path, connect: list[str] | None = None, *, data_dir: 
     app.state.store = store
     app.state.ingestor = ingestor
     app.state.broker = broker
-    read = [Depends(keys_.require_read)]
+    # Declared only when reads are protected, so the OpenAPI schema says which operations need the key.
+    read = [Depends(keys_.require_key)] if protect_reads else []
 
     @app.exception_handler(sqlite3.OperationalError)
     async def _store_busy(_request: Request, err: sqlite3.OperationalError) -> JSONResponse:

@@ -22,7 +22,7 @@ _header = APIKeyHeader(name="X-API-Key", auto_error=False, description="the conf
 
 
 class KeyCheck:
-    """Dependencies ``require_write`` and ``require_read`` for the routes."""
+    """Dependencies ``require_write`` (writes) and ``require_key`` (protected reads) for the routes."""
 
     def __init__(self, api_key: SecretStr | str | None, protect_reads: bool):
         secret = api_key.get_secret_value() if isinstance(api_key, SecretStr) else api_key
@@ -31,7 +31,6 @@ class KeyCheck:
         if protect_reads and secret is None:
             raise ValueError("protect_reads is set but no api_key is configured: " + HOW_TO_CONFIGURE)
         self._key = secret.encode() if secret is not None else None
-        self.protect_reads = protect_reads
 
     def _check(self, bearer: HTTPAuthorizationCredentials | None, header: str | None) -> None:
         given = header if header is not None else (bearer.credentials if bearer is not None else None)
@@ -47,7 +46,7 @@ class KeyCheck:
             raise HTTPException(403, "writes are disabled because no API key is configured: " + HOW_TO_CONFIGURE)
         self._check(bearer, header)
 
-    def require_read(self, bearer: HTTPAuthorizationCredentials | None = Security(_bearer),
-                     header: str | None = Security(_header)) -> None:
-        if self.protect_reads:
-            self._check(bearer, header)
+    def require_key(self, bearer: HTTPAuthorizationCredentials | None = Security(_bearer),
+                    header: str | None = Security(_header)) -> None:
+        """For protected reads: the key must be configured (checked at start) and given."""
+        self._check(bearer, header)
