@@ -2,6 +2,36 @@
 
 :func:`load_scenario` validates a JSON file or dict and raises :class:`ScenarioError`
 whose message names the offending field, e.g. ``trains.0.speed_kmh: ...``.
+
+Format (every key but ``schema`` and ``seed`` optional; defaults shown)::
+
+    {"schema": "trackside.scenario/1", "seed": 7,
+     "quiet_before_s": 2.0, "quiet_after_s": 2.0,
+     "trains": [{
+        "consist": "emu8" | "metro6" | "freight4_empty" | "freight4_loaded",
+        "vehicles": null,                      # fewer/more vehicles than the consist's
+        "speed_kmh": 40,                       # 5..350, or instead:
+        "speed_profile": [[0, 40], [8, 0], [20, 0], [30, 30]],   # [t_rel_s, km/h], linear
+        "direction": "+x", "gap_before_s": 5.0,
+        "train_id": "EMU-0420",                # written to train.json
+        "wheels": {"3/right": {                # axle from 1 at the front, side in travel direction
+            "flats": [{"depth_mm": 0.2, "kind": "fresh" | "rounded", "position_deg": 0,
+                       "length_mm": null}],    # length, if given, must match the depth
+            "polygon": [{"order": 20, "level_db": 26, "phase_deg": 0}]}}}],
+     "endless": null | {"gap_min_s": 20, "gap_max_s": 60, "consists": [...],
+                        "speed_min_kmh": 20, "speed_max_kmh": 80,
+                        "defective_train_fraction": 0.6},
+     "readout": {"noise_pm": 0.5, "temperature_offset_pm": 30, "drift_common_pm": 20,
+                 "drift_per_grating_pm": 5, "integration_rate_hz": 5000},
+     "faults": {"lost_peak_fraction": 0, "dead_sensors": [], "stuck_sensors": [],
+                "spikes_per_s": 0, "spike_pm": 50, "dropped_batches_per_min": 0,
+                "dropped_batch_s": 0.05, "clock_jitter_s": 0},
+     "physics": {"flat_gain": 1.0, "opposite_wheel_fraction": 0.3, "unsprung_mass_kg": null}}
+
+A train enters (its leading axle 6.5 m before the array) ``gap_before_s`` after the previous
+train has left the same distance behind it, or after ``quiet_before_s`` for the first.
+A flat's ``position_deg`` is the tread angle of its centre from the contact point at the
+moment the wheel passes the array middle: 0 deg hits the rail at the array middle.
 """
 
 from __future__ import annotations

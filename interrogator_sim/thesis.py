@@ -2,11 +2,13 @@
 
 Test I (local defects): 8-car EMU, Table 6.1 defective wheels, 10-50 km/h x 4 runs with
 different noise seeds.  Test II (polygons): wheels 9, 10 and 12 with 20th-order polygons at
-18/26/20 dB, 11 passes at 19-22 km/h, web and foot at 1 kHz is a site choice (layout), not
-a scenario one.
+18/26/20 dB, 11 passes at 19-22 km/h (the thesis sampled test II at 1 kHz: sampling rates
+belong to the layout, not to the scenario).
 
-    python -m interrogator_sim.thesis test1 OUT_DIR   # one folder per speed and run
-    python -m interrogator_sim.thesis test2 OUT_DIR
+    python -m interrogator_sim.thesis test1 OUT_DIR [--speeds 10,50 --runs 4 --kind rounded]
+    python -m interrogator_sim.thesis test2 OUT_DIR [--passes 11]
+
+write one interchange folder per run (thesis_test1_<speed>kmh_run<k>, thesis_test2_pass<nn>).
 """
 
 from __future__ import annotations
@@ -34,9 +36,10 @@ def _flat_positions(seed: int, key: str, n: int) -> list[float]:
     """Tread positions of a wheel's flats: fixed per wheel (not per run), spread apart."""
     rng = np.random.default_rng([seed, int(key.split("/")[0])])
     if key == "27/left":
+        # Fig. 6.8 fixes the spacing of the first two; the other two sit in the remaining arc.
         base = float(rng.uniform(0, 360))
-        rest = base + 156.0 + np.array([70.0, 130.0])
-        return [round(p % 360, 1) for p in (base, base + WS27_SECOND_DEFECT_DEG, *rest)]
+        second = base + WS27_SECOND_DEFECT_DEG
+        return [round(p % 360, 1) for p in (base, second, second + 70.0, second + 130.0)]
     start = float(rng.uniform(0, 360))
     return [round((start + i * 360.0 / n + float(rng.uniform(-20, 20))) % 360, 1) for i in range(n)]
 
@@ -112,15 +115,21 @@ def main(argv: list[str] | None = None) -> int:
                                      description="write the thesis blind-test recordings")
     parser.add_argument("test", choices=["test1", "test2"])
     parser.add_argument("out_dir", type=Path)
-    parser.add_argument("--kind", choices=["fresh", "rounded"], default="fresh")
+    parser.add_argument("--kind", choices=["fresh", "rounded"], default="fresh",
+                        help="test1: depth relation of the flats")
+    parser.add_argument("--speeds", default=",".join(map(str, TEST1_SPEEDS_KMH)),
+                        help="test1: comma-separated km/h")
+    parser.add_argument("--runs", type=int, default=TEST1_RUNS, help="test1: runs per speed")
+    parser.add_argument("--passes", type=int, default=TEST2_PASSES, help="test2: passes")
     args = parser.parse_args(argv)
     layout = default_layout()
     if args.test == "test1":
+        speeds = [int(v) for v in args.speeds.split(",")]
         jobs = [(f"thesis_test1_{v}kmh_run{r}", thesis_test1_scenario(v, r, args.kind))
-                for v in TEST1_SPEEDS_KMH for r in range(1, TEST1_RUNS + 1)]
+                for v in speeds for r in range(1, args.runs + 1)]
     else:
         jobs = [(f"thesis_test2_pass{i + 1:02d}", thesis_test2_scenario(i))
-                for i in range(TEST2_PASSES)]
+                for i in range(min(args.passes, TEST2_PASSES))]
     for name, scenario in jobs:
         write_recording(scenario, layout, args.out_dir / name)
         print(name, file=sys.stderr)

@@ -13,6 +13,7 @@ import pytest
 from tests.sim.helpers import QUIET_READOUT, one_car, run, scenario_dict
 from interrogator_sim import ScenarioError, SimBlock, Simulator, load_scenario, write_recording
 from interrogator_sim.thesis import TEST1_DEFECTS, thesis_test1_scenario, thesis_test2_scenario
+from interrogator_sim.thesis import main as thesis_main
 from schemas.truth import PassageTruth
 
 
@@ -113,6 +114,16 @@ def test_thesis_builders():
                for k, w in with_background.trains[0].wheels.items()}
     assert order20["10/right"] == 26.0 and max(v for k, v in order20.items()
                                                if k not in ("9/right", "10/right", "12/right")) <= 8
+
+
+def test_thesis_cli_writes_one_folder_per_run(tmp_path):
+    assert thesis_main(["test1", str(tmp_path), "--speeds", "50", "--runs", "1"]) == 0
+    folder = tmp_path / "thesis_test1_50kmh_run1"
+    truths = json.loads((folder / "truth.json").read_text())
+    defective = {(a["index"], w["side"]) for a in truths[0]["axles"] for w in a["wheels"]
+                 if w["defective"]}
+    assert defective == {(1, "right"), (6, "right"), (24, "right"), (27, "left")}
+    assert json.loads((folder / "train.json").read_text())["train_id"] == "EMU-T1-50-1"
 
 
 def test_speed_profile_down_to_standstill_and_back(layout):
