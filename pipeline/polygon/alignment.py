@@ -54,18 +54,19 @@ def usable_columns(window: WheelWindow, group: str, excluded: set[str], max_lost
     g = next((g for g in window.header.groups if g.group == group), None)
     if g is None or g.frame_count < 2:
         return {}
-    data = window.strain_ue[group]
+    data = np.asarray(window.strain_ue[group], dtype=float)
     max_run = int(np.floor(max_lost_run_s * g.rate_hz))
     index = np.arange(g.frame_count)
+    any_lost = ~np.isfinite(data).all(axis=0)
     out: dict[str, np.ndarray] = {}
     for j, sid in enumerate(g.sensor_ids):
         if sid in excluded:
             continue
-        column = np.asarray(data[:, j], dtype=float)
-        lost = ~np.isfinite(column)
-        if not lost.any():
+        column = data[:, j]
+        if not any_lost[j]:
             out[sid] = column
             continue
+        lost = ~np.isfinite(column)
         if lost.mean() > max_lost_fraction or lost.all() or _longest_run(lost) > max_run:
             continue
         out[sid] = np.interp(index, index[~lost], column[~lost])

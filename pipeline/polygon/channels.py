@@ -51,7 +51,8 @@ class Channel:
             usable = [m for m in members if all(sid in columns for sid, _ in m)]
             if not usable:
                 return None
-            part = np.mean([sum(c * columns[sid] for sid, c in m) for m in usable], axis=0)
+            signals = [sum(c * columns[sid] for sid, c in m) for m in usable]
+            part = signals[0] if len(signals) == 1 else np.mean(signals, axis=0)
             total = coefficient * part if total is None else total + coefficient * part
         return total
 

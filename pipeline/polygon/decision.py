@@ -99,6 +99,7 @@ class WheelDecision:
     order: int | None
     agreeing: dict[str, list[str]]
     uncovered_orders: list[int]
+    energy: float = 0.0  # flagged PI excess energy around the dominant order (sum of PI^2 - ref^2)
 
 
 def decide(evidence: list[ChannelEvidence], min_agreeing: dict[str, int], order_tolerance: int,
@@ -141,4 +142,4 @@ def decide(evidence: list[ChannelEvidence], min_agreeing: dict[str, int], order_
     agreeing = {layout: [e.channel.name for e in evidence
                          if e.channel.layout == layout and e.flags[window].any()]
                 for layout, s in support.items() if s[best] > 0}
-    return WheelDecision(True, best + 1, agreeing, uncovered)
+    return WheelDecision(True, best + 1, agreeing, uncovered, float(score[peak]))

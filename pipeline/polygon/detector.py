@@ -219,11 +219,18 @@ def detect_polygons(layout: Layout, passage: PassageRecord, windows: list[WheelW
                 if np.isfinite(channel_peaks[i]):
                     peaks[wheel.key][channel.key] = float(channel_peaks[i])
 
+    decisions = {w.key: decide(evidence[w.key], params.min_agreeing, params.order_tolerance,
+                               params.min_order_judged, params.max_order) if w.track else None
+                 for w in wheels}
+    leaks = _neighbour_leaks(wheels, decisions, params)
     results: dict[WheelKey, PolygonWheelResult] = {}
     for wheel in wheels:
-        decision = decide(evidence[wheel.key], params.min_agreeing, params.order_tolerance,
-                          params.min_order_judged, params.max_order) if wheel.track else None
-        polygon = _verdict(wheel, decision, evidence[wheel.key], params)
+        decision = decisions[wheel.key]
+        if wheel.key in leaks:
+            polygon = PolygonResult(status="judged", detected=False, diameter_source=wheel.diameter_source,
+                                    reason=leaks[wheel.key])
+        else:
+            polygon = _verdict(wheel, decision, evidence[wheel.key], params)
         results[wheel.key] = PolygonWheelResult(polygon, _spectrum(wheel, evidence[wheel.key],
                                                                    peaks[wheel.key], decision, params))
         if polygon.status == "judged" and not polygon.detected:
@@ -232,6 +239,33 @@ def detect_polygons(layout: Layout, passage: PassageRecord, windows: list[WheelW
                 observations.setdefault((e.channel.key, bin_label), []).append(e.log_pi)
     new_state = state.merged({k: np.array(v) for k, v in observations.items()}, params.site_memory_wheels)
     return results, new_state
+
+
+def _neighbour_leaks(wheels: list[_Wheel], decisions: dict[WheelKey, WheelDecision | None],
+                     params: PolygonParams) -> dict[WheelKey, str]:
+    """Detections that are a neighbouring wheel's polygon seen through the rail.
+
+    A grating still feels the wheel's bogie mate at the window's edges, so a strong polygon
+    shows, about 11 dB down, at the same order on its neighbour.  A detection is withdrawn
+    when a wheel on the same rail within reach is detected at that order (+-order_tolerance)
+    with ``neighbour_leak_energy_ratio`` times its excess energy.
+    """
+    reach = params.half_window_m + params.neighbour_reach_m
+    detected = [w for w in wheels if decisions[w.key] is not None and decisions[w.key].detected]
+    out: dict[WheelKey, str] = {}
+    for w in detected:
+        mine = decisions[w.key]
+        for other in detected:
+            theirs = decisions[other.key]
+            if (other is w or other.window.header.rail != w.window.header.rail
+                    or abs(theirs.order - mine.order) > params.order_tolerance):
+                continue
+            distance = w.track.speed_mps * abs(other.window.header.t_center_s - w.window.header.t_center_s)
+            if distance <= reach and theirs.energy >= params.neighbour_leak_energy_ratio * mine.energy:
+                out[w.key] = (f"order {mine.order} response attributed to axle {other.key[0]}'s polygon "
+                              f"{distance:.1f} m away ({theirs.energy / mine.energy:.0f}x the energy)")
+                break
+    return out
 
 
 def _verdict(wheel: _Wheel, decision: WheelDecision | None, evidence: list[ChannelEvidence],
