@@ -54,6 +54,16 @@ def test_same_seed_same_bytes_and_block_size_does_not_matter(tmp_path, layout):
     assert (other / "foot.csv").read_bytes() != (a / "foot.csv").read_bytes()
 
 
+def test_output_does_not_depend_on_how_the_stream_is_cut():
+    wheels = {"2/left": {"flats": [{"depth_mm": 0.25, "kind": "rounded", "position_deg": 90}]},
+              "3/right": {"polygon": [{"order": 20, "level_db": 25}]}}
+    fine, _, _ = run(scenario_dict([one_car(40, wheels)]), block_s=0.01)
+    coarse, _, _ = run(scenario_dict([one_car(40, wheels)]), block_s=0.3)  # 0.9 s compute chunks
+    for group in ("foot", "web"):
+        n = len(fine[group][1])
+        assert np.array_equal(fine[group][1], coarse[group][1][:n], equal_nan=True)
+
+
 def test_recording_follows_the_interchange_contract(tmp_path, layout):
     data = scenario_dict([{**one_car(40), "train_id": "EMU-7"}], faults={"lost_peak_fraction": 0.02})
     out = write_recording(load_scenario(data), layout, tmp_path / "rec")
