@@ -274,6 +274,7 @@ class Segmenter:
         return np.partition(vals, vals.shape[1] - rank, axis=1)[:, vals.shape[1] - rank]
 
     def _idle_reference(self, epoch: int) -> np.ndarray | None:
+        """Trigger baseline of one epoch (the last one found when no quiet block is left)."""
         if self._epoch_ref[0] != epoch:
             foot = self._foot
             t_epoch = foot.stream.time_of(epoch * self._epoch_blocks * foot.block_len)
@@ -342,9 +343,15 @@ class Segmenter:
         status = self._start_status(foot, t_start)
         tracker = AxleTracker(self._x_span[0], self._x_span[1], prm.min_axle_gratings,
                               prm.axle_split_m, prm.finalize_m, prm.min_speed_kmh / 3.6)
+        reference = foot.history.reference(t_start, prm.baseline_fit_s, exclude)
+        idle = self._epoch_ref[1]
+        unknown = np.isnan(reference.level_nm) & ~np.isnan(idle)
+        if unknown.any():  # no quiet track before this passage: hold the trigger's baseline
+            reference = ReferenceLine(np.where(unknown, idle, reference.level_nm),
+                                      reference.slope_nm_per_s, reference.t_ref_s)
         p = _Passage(key=self._n_passages, pid=pid, t_start=t_start, t_trigger=t_trigger,
                      trigger_index=trigger_index, exclude=exclude, tracker=tracker,
-                     foot_reference=foot.history.reference(t_start, prm.baseline_fit_s, exclude),
+                     foot_reference=reference,
                      foot_enabled=self._foot_usable & (status == "ok"),
                      start_status={foot.name: status},
                      foot_lost=np.zeros(len(foot.ids), dtype=np.int64),
@@ -517,11 +524,18 @@ class Segmenter:
         p.t_end = max(last_active, p.t_trigger) + self.params.post_margin_s
         horizon = p.t_start - self.params.ring_s - self.params.baseline_fit_s
         self._closed_intervals = [iv for iv in self._closed_intervals if iv[1] >= horizon]
-        self._closed_intervals.append((p.t_start, p.t_end))
+        # after a capped passage the old level is gone: later fits start after it
+        self._closed_intervals.append((-np.inf if capped else p.t_start, p.t_end))
         self._idle_exclusions = [iv for iv in self._idle_exclusions if iv[1] >= horizon]
-        if not capped:  # a capped passage's level becomes the new unloaded reading
+        if capped:
+            # the level that held the passage open becomes the new unloaded reading at once
+            t_close = last_active
+            self._idle_exclusions.append((-np.inf, t_close))
+            relearned = self._foot.history.idle_reference(t_close, 0.0, 0.2, [])
+            self._epoch_ref = (-1, relearned if relearned is not None else self._epoch_ref[1])
+        else:
             self._idle_exclusions.append((p.t_start, p.t_end))
-        self._epoch_ref = (-1, self._epoch_ref[1])
+            self._epoch_ref = (-1, self._epoch_ref[1])
         self._closing.append(p)
         self._passage = None
         self._pulses.reset()

@@ -205,7 +205,8 @@ def synthetic_foot(layout, duration_s: float, trains: list[tuple[float, float, l
     for t0, v, offsets in trains:
         for off in offsets:
             wheel_x = v * (t - t0) - off * np.sign(v) + (0.0 if v > 0 else 3.0)
-            strain += influence_ue(wheel_x[:, None] - x[None, :], 60.0)
+            near = np.flatnonzero(np.abs(wheel_x - 1.5) < 6.0)  # the bending dies out beyond
+            strain[near] += influence_ue(wheel_x[near, None] - x[None, :], 60.0)
     rng = np.random.default_rng(seed)
     lam0 = np.array([s.lambda0_nm for s in sensors]) + rng.uniform(-0.03, 0.03, x.size)
     drift_nm = drift_pm_per_s * 1e-3 * t[:, None] * rng.uniform(0.5, 1.5, x.size)
@@ -231,7 +232,7 @@ def test_temperature_drift_alone_never_triggers(layout):
 
 def test_a_train_on_drifting_rails_is_found_with_its_speed_and_direction(layout):
     bogie = [0.0, 2.5, 18.0, 20.5]
-    foot = synthetic_foot(layout, 40.0, [(8.0, 12.0, bogie), (25.0, -20.0, bogie)],
+    foot = synthetic_foot(layout, 20.0, [(4.0, 12.0, bogie), (13.0, -20.0, bogie)],
                           drift_pm_per_s=1.0)
     events = feed_foot_only(layout, foot)
     records = [e for e in events if isinstance(e, PassageRecord)]

@@ -1,0 +1,172 @@
+"""Segmentation of simulated passages, scored against the simulator's ground truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.segmentation import SegmentationParams, Segmenter
+from schemas.keys import passage_id
+from schemas.messages import PassageRecord, PassageStarted, WheelWindow
+from tests.pipeline.conftest import feed_blocks, rechunked, scenario, simulate
+
+
+def split(events):
+    starts = [e for e in events if isinstance(e, PassageStarted)]
+    windows = [e for e in events if isinstance(e, WheelWindow)]
+    records = [e for e in events if isinstance(e, PassageRecord)]
+    return starts, windows, records
+
+
+def train(consist: str, speed_kmh: float, direction: str, vehicles: int, **extra) -> dict:
+    return {"consist": consist, "vehicles": vehicles, "speed_kmh": speed_kmh,
+            "direction": direction, "gap_before_s": 1.0, **extra}
+
+
+CASES = [
+    ("emu8", 10, "+x", 1),  # 5.6 s of quiet track between the bogies of one car
+    ("metro6", 60, "-x", 2),
+    ("freight4_empty", 80, "+x", 3),  # 25 kN wheels
+    ("freight4_loaded", 30, "-x", 3),
+    ("emu8", 160, "-x", 2),
+    ("emu8", 350, "+x", 2),
+]
+
+
+@pytest.mark.parametrize("consist, speed_kmh, direction, vehicles", CASES)
+def test_every_axle_found_with_speed_direction_numbering_and_side(layout, consist, speed_kmh,
+                                                                  direction, vehicles):
+    blocks, truths = simulate(scenario([train(consist, speed_kmh, direction, vehicles)]))
+    starts, windows, records = split(feed_blocks(Segmenter(layout), blocks))
+    truth = truths[0]
+    x_of = {sensor.id: sensor.x_m for sensor in layout.sensors}
+    assert len(starts) == len(records) == 1
+    rec = records[0]
+    assert rec.direction == truth.direction == direction
+    assert rec.axle_count == len(truth.axles)
+    assert rec.passage_id == passage_id(layout.site, rec.t_start_s) == starts[0].passage_id
+    for got, want in zip(rec.axles, truth.axles):
+        assert got.index == want.index
+        assert got.speed_kmh == pytest.approx(want.speed_kmh, rel=0.01)
+        assert abs(got.t_s - want.t_s) < max(0.005, 0.05 / (want.speed_kmh / 3.6))
+    assert [(a.vehicle, a.axle_in_vehicle) for a in rec.axles] == [
+        (k // 4 + 1, k % 4 + 1) for k in range(rec.axle_count)]
+    assert rec.t_start_s < truth.axles[0].t_s < truth.axles[-1].t_s < rec.t_end_s
+    # the dead grating is found, excluded from the windows and reported
+    health = {h.sensor_id: h for h in rec.sensor_health}
+    assert health["NF05"].status == "dead" and health["NF05"].lost_fraction == 1.0
+    assert health["NF04"].status == "ok" and 0.0 < health["NF04"].lost_fraction < 0.05
+    assert any("NF05" in note for note in rec.degraded)
+    # two windows per axle, sides and rails as the truth has them
+    assert len(windows) == 2 * rec.axle_count
+    truth_rail = {(a.index, w.side): w.rail for a in truth.axles for w in a.wheels}
+    for w in windows:
+        h = w.header
+        assert truth_rail[(h.axle_index, h.side)] == h.rail
+        assert h.rail == layout.side_rail(h.side, direction)
+        foot = next(g for g in h.groups if g.group == "foot")
+        web = next(g for g in h.groups if g.group == "web")
+        assert foot.rate_hz == 5000 and web.rate_hz == 1000
+        assert len(foot.sensor_ids) == (20 if h.rail == "north" else 21)
+        assert "NF05" not in foot.sensor_ids and len(web.sensor_ids) == 12
+        # every grating sees the wheel's bump inside the window, when the wheel is over it
+        strain = w.strain_ue["foot"]
+        x = np.array([x_of[sid] for sid in foot.sensor_ids])
+        t_over = h.t_center_s + (x - 1.5) / (h.speed_kmh / 3.6) * (1 if direction == "+x" else -1)
+        rows = np.round((t_over - foot.t0_s) * foot.rate_hz).astype(int)
+        assert (rows > 0.15 * len(strain)).all() and (rows < 0.85 * len(strain)).all()
+        near = np.array([np.nanmax(strain[r - 3:r + 4, j]) for j, r in enumerate(rows)])
+        assert (near > 0.8 * np.nanmax(strain, axis=0)).all()
+
+
+def test_chunking_does_not_change_a_single_bit(layout):
+    blocks, _ = simulate(scenario([train("metro6", 100, "-x", 1)],
+                                  faults={"lost_peak_fraction": 0.01, "dead_sensors": ["SF11"],
+                                          "spikes_per_s": 0.5}))
+    encoded = []
+    for frames in ({"foot": 1, "web": 1}, {"foot": 37, "web": 37}, {"foot": 50, "web": 10},
+                   {"foot": 10 ** 7, "web": 10 ** 7}):
+        seg = Segmenter(layout)
+        events = []
+        for group, first, t0, values in rechunked(blocks, layout, frames):
+            events += seg.feed(group, first, t0, values)
+        events += seg.flush()
+        encoded.append([e.encode() if isinstance(e, WheelWindow) else e.model_dump_json()
+                        for e in events])
+    assert len(encoded[0]) == 1 + 8 + 1
+    for other in encoded[1:]:
+        assert other == encoded[0]
+
+
+def test_two_trains_ten_seconds_apart_are_two_passages(layout):
+    trains = [train("emu8", 80, "+x", 1), {**train("metro6", 60, "-x", 1), "gap_before_s": 10.0}]
+    blocks, truths = simulate(scenario(trains))
+    starts, windows, records = split(feed_blocks(Segmenter(layout), blocks))
+    assert len(starts) == len(records) == 2
+    assert [r.axle_count for r in records] == [len(t.axles) for t in truths] == [4, 4]
+    assert [r.direction for r in records] == ["+x", "-x"]
+    assert records[0].t_end_s < records[1].t_start_s
+    assert len(windows) == 16
+
+
+def test_a_train_stopping_on_the_array_is_one_passage(layout):
+    # the third axle halts about 0.5 m into the array for four seconds, then the train leaves
+    stopping = {"consist": "emu8", "vehicles": 1, "direction": "+x", "gap_before_s": 1.0,
+                "speed_profile": [[0, 15], [5, 15], [7, 0], [11, 0], [14, 15]]}
+    blocks, truths = simulate(scenario([stopping]))
+    starts, windows, records = split(feed_blocks(Segmenter(layout), blocks))
+    assert len(starts) == len(records) == 1
+    assert records[0].axle_count == len(truths[0].axles) == 4
+    assert len(windows) == 8
+
+
+def test_stream_faults_are_counted_and_flag_the_passage(layout):
+    blocks, truths = simulate(scenario([train("emu8", 60, "+x", 1)],
+                                       faults={"lost_peak_fraction": 0.2,
+                                               "dropped_batches_per_min": 60.0,
+                                               "clock_jitter_s": 5e-5}))
+    seg = Segmenter(layout)
+    events = []
+    for k, b in enumerate(blocks):
+        events += seg.feed(b.group, b.first_sample_index, b.t0_s, b.wavelengths_nm)
+        if k % 97 == 0:  # the network repeats a batch now and then
+            events += seg.feed(b.group, b.first_sample_index, b.t0_s, b.wavelengths_nm)
+    events += seg.flush()
+    _, windows, records = split(events)
+    assert len(records) == 1 and records[0].axle_count == 4 and len(windows) == 8
+    c = seg.counters
+    assert c["foot.duplicate_batches"] > 0 and c["foot.gaps"] > 0
+    assert c["foot.clock_jumps"] == 0  # 50 us jitter is not a clock jump
+    assert any("lost peaks" in note for note in records[0].degraded)
+
+
+def test_train_json_sets_id_diameter_and_vehicle_grouping(layout):
+    blocks, _ = simulate(scenario([train("freight4_loaded", 40, "+x", 2)]))
+    seg = Segmenter(layout, train={"schema": "trackside.train/1", "train_id": "C80-7",
+                                   "wheel_diameter_m": 0.84, "axles_per_vehicle": 4})
+    _, windows, records = split(feed_blocks(seg, blocks))
+    assert records[0].train_id == "C80-7"
+    assert {w.header.wheel_diameter_m for w in windows} == {0.84}
+    assert records[0].axles[5].vehicle == 2 and records[0].axles[5].axle_in_vehicle == 2
+
+
+def test_a_never_ending_passage_is_capped_and_the_trigger_recovers(layout):
+    blocks, _ = simulate(scenario([{**train("emu8", 60, "+x", 1), "gap_before_s": 8.0}], faults={}))
+    params = SegmentationParams(max_passage_s=5.0)
+    # a permanent 50 pm step on every foot grating at 3 s looks like a train that never leaves
+    stepped = []
+    for b in blocks:
+        values = b.wavelengths_nm
+        if b.group == "foot" and b.t0_s >= 3.0:
+            values = values + 0.05
+        stepped.append((b.group, b.first_sample_index, b.t0_s, values))
+    seg = Segmenter(layout, params)
+    events = []
+    for item in stepped:
+        events += seg.feed(*item)
+    events += seg.flush()
+    _, _, records = split(events)
+    assert seg.counters["passages_capped"] == 1
+    assert len(records) == 2
+    assert "cap" in " ".join(records[0].degraded) and records[0].axle_count == 0
+    assert records[1].axle_count == 4  # the real train after the step is still found
