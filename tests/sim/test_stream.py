@@ -13,6 +13,8 @@ import pytest
 from tests.sim.helpers import QUIET_READOUT, one_car, run, scenario_dict
 from interrogator_sim import ScenarioError, SimBlock, Simulator, load_scenario, write_recording
 from interrogator_sim.thesis import TEST1_DEFECTS, thesis_test1_scenario, thesis_test2_scenario
+from interrogator_sim.readout import Readout
+from interrogator_sim.scenario import FaultSpec, ReadoutSpec
 from interrogator_sim.thesis import main as thesis_main
 from schemas.truth import PassageTruth
 
@@ -188,3 +190,21 @@ def test_faults_dead_stuck_lost_spikes_drops_jitter(layout):
     first = [b for b in itertools.islice(sim.stream(), 20) if b.group == "foot"]
     offsets = [b.t0_s - b.first_sample_index / 5000 for b in first]
     assert 0 < np.std(offsets) < 1e-4
+
+
+def test_readout_noise_offsets_and_slow_drift(layout):
+    data, _, _ = run(scenario_dict([one_car(40)]))
+    t, wl = data["foot"]
+    quiet = wl[t < 0.5]  # before the train
+    noise_pm = np.diff(quiet, axis=0).std(0) / np.sqrt(2) * 1000
+    assert np.allclose(noise_pm, 0.5, rtol=0.15)
+    lambda0 = np.array([s.lambda0_nm for s in layout.sensors_in("foot")])
+    offsets_pm = (quiet.mean(0) - lambda0) * 1000
+    assert np.abs(offsets_pm).max() < 30 + 25 + 1 and offsets_pm.std() > 5  # offsets + drift
+    sensors = layout.sensors_in("foot")
+    readout = Readout(5, 0, 5000.0, lambda0, np.ones(len(sensors)), [s.id for s in sensors],
+                      ReadoutSpec(), FaultSpec())
+    drift = readout.drift_pm(np.arange(0.0, 1200.0, 1.0))
+    swing = np.ptp(drift, axis=0)
+    assert 10 < swing.min() and swing.max() < 60  # tens of pm over minutes
+    assert np.abs(np.diff(drift, axis=0)).max() < 1.0  # slow: under 1 pm per second
