@@ -151,11 +151,17 @@ class TrainPassage:
         for a, s in wanted:
             orders, amp_m, phase, model = self.polygons[(a, s)]
             theta = (distance_m - self.s_mid_m[a]) / self.radius_m
-            h_re, h_im = model.force_per_m(orders[:, None] * speed[None] / (2 * np.pi * self.radius_m))
-            angle = orders[:, None] * theta[None] + phase[:, None]
-            # Re{a H exp(i angle)}, in real arithmetic (cheaper than complex exp).
-            force[row[a], s] += (amp_m[:, None] * (h_re * np.cos(angle) - h_im * np.sin(angle))
-                                 ).sum(0) * 1e-3
+            # At constant speed H is one value per order; otherwise it follows the speed.
+            speeds = speed[:1] if np.ptp(speed) == 0 else speed
+            h_re, h_im = model.force_per_m(orders[:, None] * speeds[None] / (2 * np.pi * self.radius_m))
+            coeff = amp_m[:, None] * (h_re + 1j * h_im) * np.exp(1j * phase)[:, None]
+            # exp(i n theta) for n = 1..max order by repeated multiplication (cheaper than trig).
+            rotor = np.exp(1j * theta)
+            powers = np.empty((int(orders.max()), len(theta)), dtype=complex)
+            powers[0] = rotor
+            for n in range(1, len(powers)):
+                powers[n] = powers[n - 1] * rotor
+            force[row[a], s] += (coeff * powers[orders.astype(int) - 1]).real.sum(0) * 1e-3
         return force
 
     # -- truth and flat hits -----------------------------------------------------------------
