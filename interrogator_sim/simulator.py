@@ -290,6 +290,9 @@ class Simulator:
     def _blocks(self, group: _Group, first: int, values: np.ndarray) -> Iterator[SimBlock]:
         """Cut dropped frames out of a block; add clock jitter to each piece's time stamp."""
         faults = self.scenario.faults
+        if not (faults.dropped_batches_per_min or faults.clock_jitter_s):
+            yield SimBlock(group.name, first, first / group.rate_hz, values)
+            return
         keep = np.ones(len(values), dtype=bool)
         if faults.dropped_batches_per_min:
             keep = ~self._dropped((first + np.arange(len(values))) / group.rate_hz)

@@ -18,6 +18,7 @@ from interrogator_sim.track import IMPULSE_DT_S
 HERTZ_CONSTANT = 9.17e10  # N/m^1.5
 EVENT_LEAD_S = 0.002
 EVENT_TAIL_S = 0.025
+CONVOLUTION_BLOCK = 64
 
 
 def flat_irregularity_m(arc_m: np.ndarray, kind: str, depth_m: float, length_m: float,
@@ -89,19 +90,23 @@ def flat_impact(t_hit_s: float, speed_mps: float, static_load_n: float, unsprung
     eta = flat_irregularity_m(speed_mps * (t - (t_hit_s - half_s)), kind, depth_m, length_m,
                               radius_m)
     kernel = track_impulse * dt
-    n_k = len(kernel)
     delta0 = (static_load_n / HERTZ_CONSTANT) ** (2 / 3)
     dforce = np.zeros(n)
+    from_past_blocks = np.zeros(n)  # rail deflection due to forces of finished blocks
     z = zd = 0.0
     # Explicit stepping: the rail deflection comes from past forces only (kernel[0] = 0).
-    for i in range(n):
-        lo = max(0, i - n_k + 1)
-        w = float(np.dot(dforce[lo:i], kernel[i - lo:0:-1])) if i else 0.0
-        penetration = delta0 + z - w - eta[i]
-        force = HERTZ_CONSTANT * penetration**1.5 if penetration > 0 else 0.0
-        dforce[i] = force - static_load_n
-        zd -= dforce[i] / unsprung_mass_kg * dt
-        z += zd * dt
+    # The convolution is split: within a block step by step, older blocks vectorised.
+    for b0 in range(0, n, CONVOLUTION_BLOCK):
+        b1 = min(b0 + CONVOLUTION_BLOCK, n)
+        for i in range(b0, b1):
+            w = from_past_blocks[i] + float(np.dot(dforce[b0:i], kernel[i - b0:0:-1]))
+            penetration = delta0 + z - w - eta[i]
+            force = HERTZ_CONSTANT * penetration**1.5 if penetration > 0 else 0.0
+            dforce[i] = force - static_load_n
+            zd -= dforce[i] / unsprung_mass_kg * dt
+            z += zd * dt
+        later = np.convolve(dforce[b0:b1], kernel)[b1 - b0:n - b0]
+        from_past_blocks[b1:b1 + len(later)] += later
     total = static_load_n + dforce
     return ImpactForce(t0, gain * dforce, float(static_load_n + gain * dforce.max()),
                        float(max(static_load_n + gain * dforce.min(), 0.0)),
