@@ -60,10 +60,12 @@ def fit_line(x_m: np.ndarray, t_s: np.ndarray, x_mid_m: float) -> tuple[float, f
         dt = t_s[inliers] - t_bar
         sxx = dt @ dt
         v = (dt @ (x_m[inliers] - x_bar)) / sxx if sxx > 0 else 0.0
-        residual = x_m - (x_bar + v * (t_s - t_bar))
+        residual = np.abs(x_m - (x_bar + v * (t_s - t_bar)))
+        if residual.max() <= 0.03:
+            break  # every point on the line: nothing to reject
         r_in = residual[inliers]
         mad = np.median(np.abs(r_in - np.median(r_in)))
-        keep = np.abs(residual) <= max(5 * 1.4826 * mad, 0.03)
+        keep = residual <= max(5 * 1.4826 * mad, 0.03)
         if keep.sum() < 2 or np.array_equal(keep, inliers):
             break
         inliers = keep
@@ -176,17 +178,21 @@ class AxleTracker:
                 continue
             t_mid, v, inliers = fit
             used = members[inliers]
-            out.append(AxlePass(t_mid, v, int(np.unique(self._col[used]).size),
+            out.append(AxlePass(t_mid, v, self._distinct(used),
                                 tuple(sorted(set(self._rail[used])))))
             self.velocity_hint = v
             self._drop(members)
         return out, None
 
+    def _distinct(self, members: np.ndarray) -> int:
+        """Number of distinct gratings among pulses ``members``."""
+        return int(np.count_nonzero(np.bincount(self._col[members])))
+
     def _fit(self, members: np.ndarray):
-        if np.unique(self._col[members]).size < self.min_gratings:
+        if self._distinct(members) < self.min_gratings:
             return None
         t_mid, v, inliers = fit_line(self._x[members], self._t[members], self.x_mid)
-        if np.unique(self._col[members[inliers]]).size < self.min_gratings or abs(v) < 1e-6:
+        if self._distinct(members[inliers]) < self.min_gratings or abs(v) < 1e-6:
             return None
         return t_mid, v, inliers
 

@@ -54,6 +54,11 @@ class SegmentationParams(BaseModel):
                                   description="quiet data before a passage start fitted with a line "
                                               "(offset + temperature drift) as the unloaded reading")
 
+    detect_rate_hz: float = Field(default=1000.0, gt=0,
+                                  description="block statistics, trigger and pulse finding look at "
+                                              "every n-th sample so they see about this rate (a "
+                                              "wheel bump lasts >= 10 ms even at 350 km/h); pulse "
+                                              "times and windows use every sample")
     pulse_on_ue: float = Field(default=15.0, gt=0, description="a wheel pulse on one grating starts above")
     pulse_off_ue: float = Field(default=5.0, gt=0, description="... and ends below")
     pulse_min_samples: int = Field(default=3, ge=1, description="shorter pulses are read-out spikes")

@@ -62,11 +62,18 @@ class _Group:
         self.is_foot = np.array([s.mount == "foot" for s in sensors])
         self.block_len = max(1, round(p.block_s * self.rate))
         self.block_s = self.block_len / self.rate
+        step = max(1, int(self.rate // p.detect_rate_hz))
+        self.step = step if self.block_len % step == 0 else 1  # detection grid: every step-th sample
+        self.detect_len = self.block_len // self.step
         self.stream = GroupStream(name, self.rate, len(sensors), self.block_len,
                                   math.ceil(p.ring_s * self.rate), math.ceil(p.reorder_s * self.rate),
                                   p.clock_jump_tol_s, math.ceil(p.restart_gap_s * self.rate), counters)
         self.history = BlockHistory(len(sensors), math.ceil((p.ring_s + p.baseline_fit_s) / self.block_s),
-                                    self.block_len)
+                                    self.detect_len)
+
+    def stats(self, values: np.ndarray) -> BlockStats:
+        """Statistics per block over the detection grid (absolute index multiple of ``step``)."""
+        return block_stats(values[::self.step], self.detect_len)
 
     def processed_past(self, t_s: float) -> bool:
         """Has every sample up to time ``t_s`` been processed?"""
@@ -250,7 +257,7 @@ class Segmenter:
     def _drain(self, g: _Group, final: bool) -> list[tuple[float, int, Event]]:
         events: list[tuple[float, int, Event]] = []
         while (run := g.stream.next_ready_run(final)) is not None:
-            stats = block_stats(run.values, g.block_len)
+            stats = g.stats(run.values)
             starts = run.start_index + g.block_len * np.arange(stats.mean.shape[0])
             g.history.push(g.stream.times_of(starts + 0.5 * g.block_len), stats)
             if g is self._foot:
@@ -317,7 +324,7 @@ class Segmenter:
                 events += self._open(run.start_index + hit * bl)
                 lo = self._passage_replay_start()
                 values = foot.stream.read(lo, run_end)
-                closed_at, more = self._passage_run(lo, values, block_stats(values, bl))
+                closed_at, more = self._passage_run(lo, values, foot.stats(values))
             else:
                 lo = run.start_index + pos * bl
                 closed_at, more = self._passage_run(lo, run.values[pos * bl:],
@@ -406,7 +413,8 @@ class Segmenter:
         ref_b = ref.level_nm + np.multiply.outer(t_next - ref.t_ref_s, ref.slope_nm_per_s)
         strain_hi = (stats.maximum - np.minimum(ref_a, ref_b)) * self._foot_scale
         strain_lo = (stats.minimum - np.maximum(ref_a, ref_b)) * self._foot_scale
-        rows = np.arange(bl)
+        step, n_detect = foot.step, foot.detect_len
+        rows = np.arange(n_detect) * step
 
         def cell_strain(b: np.ndarray, c: np.ndarray) -> np.ndarray:
             index = block_start[b][:, None] + rows
@@ -415,7 +423,10 @@ class Segmenter:
         def sample_strain(index: np.ndarray, column: np.ndarray) -> np.ndarray:
             return self._foot_strain(index, column, s.read_samples(index, column))
 
-        spans = self._pulses.run(start, bl, strain_lo, strain_hi, stats.lost, p.foot_enabled, cell_strain)
+        # the pulse finder counts on the detection grid; centroids use every sample
+        grid = self._pulses.run(start // step, n_detect, strain_lo, strain_hi, stats.lost,
+                                p.foot_enabled, cell_strain)
+        spans = PulseSpan(grid.column, grid.start * step, grid.end * step)
         if spans.end.size:
             centroid, _ = pulse_centroids(spans, sample_strain, prm.pulse_off_ue)
             pulse_time = s.times_of(centroid)
@@ -424,41 +435,45 @@ class Segmenter:
             pulse_time = pulse_block = np.empty(0)
         cut = np.searchsorted(pulse_block, np.arange(n_blocks + 1), side="left")
         active = self._rank_largest((stats.maximum - ref_a) * self._foot_scale, p.foot_enabled)
-        all_lost = (stats.lost == bl)[:, self._foot_usable].all(axis=1)
+        all_lost = (stats.lost == n_detect)[:, self._foot_usable].all(axis=1)
         block_s = foot.block_s
         events: list[tuple[float, int, Event]] = []
         closed_at = None
         reason = None
         k = 0
+        # the per-block decisions run on plain Python numbers
+        cut_l, t_next_l, t_first_l = cut.tolist(), t_next.tolist(), t_first.tolist()
+        quiet_l = (active < prm.trigger_off_ue).tolist()
+        all_lost_l, block_start_l = all_lost.tolist(), block_start.tolist()
         for k in range(n_blocks):
-            a, b = cut[k], cut[k + 1]
+            a, b = cut_l[k], cut_l[k + 1]
             if b > a:
                 cols = spans.column[a:b]
                 p.tracker.add(foot.x[cols], pulse_time[a:b], cols, foot.rails[cols])
-            t_now = float(t_next[k])
+            t_now = t_next_l[k]
             if (b > a and p.next_check is None) or (p.next_check is not None and t_now >= p.next_check):
                 axles, p.next_check = p.tracker.update(t_now)
                 for axle in axles:
                     self._add_axle(p, axle)
-            if not all_lost[k]:
-                if active[k] >= prm.trigger_off_ue:
+            if not all_lost_l[k]:
+                if quiet_l[k]:
+                    p.quiet_s += block_s
+                else:
                     p.quiet_s = 0.0
                     p.last_active = t_now
-                else:
-                    p.quiet_s += block_s
-            if block_start[k] >= p.trigger_index:
+            if block_start_l[k] >= p.trigger_index:
                 if p.quiet_s >= prm.quiet_min_s and p.quiet_s >= self._quiet_needed(p, t_now):
-                    closed_at = int(block_start[k] + bl)
+                    closed_at = block_start_l[k] + bl
                     reason = None if p.axles or p.tracker.pending else "no axle found (false trigger)"
                     break
-                if t_first[k] - p.t_start > prm.max_passage_s:
-                    closed_at = int(block_start[k] + bl)
+                if t_first_l[k] - p.t_start > prm.max_passage_s:
+                    closed_at = block_start_l[k] + bl
                     reason = (f"passage longer than the {prm.max_passage_s:g} s cap: closed and the "
                               f"unloaded baseline relearned")
                     break
         counted = (t_first >= p.t_start) & (np.arange(n_blocks) <= k)
         p.foot_lost += stats.lost[counted].sum(axis=0)
-        p.foot_samples += int(counted.sum()) * bl
+        p.foot_samples += int(counted.sum()) * n_detect
         p.foot_ptp = np.fmax(p.foot_ptp, np.fmax.reduce(stats.maximum[counted] - stats.minimum[counted],
                                                         axis=0, initial=-np.inf))
         if closed_at is not None:

@@ -222,8 +222,10 @@ class GroupStream:
         start = self.next_block
         received = min(n_ready * bl, self.received_end - start)
         self.counters[f"{self.name}.lost_samples"] += int((~self._filled[slots[:received]]).sum())
-        values = self._ring[slots]
-        values[~self._filled[slots]] = np.nan
+        values = self._ring.take(slots, axis=0)
+        filled = self._filled[slots]
+        if not filled.all():
+            values[~filled] = np.nan
         values[received:] = np.nan  # padding of a final partial block
         self.next_block = start + n_ready * bl
         return Run(start, values)
@@ -242,15 +244,17 @@ class GroupStream:
         np.ndarray
             Shape (hi - lo, len(columns)).
         """
-        columns = np.arange(self.n_sensors) if columns is None else columns
-        out = np.full((hi - lo, columns.size), np.nan)
         keep_lo = max(lo, self.received_end - self.ring_len)
         keep_hi = min(hi, self.received_end)
-        if keep_lo < keep_hi:
-            slots = np.arange(keep_lo, keep_hi) % self.ring_len
-            rows = self._ring.take(slots, axis=0)[:, columns]
-            filled = self._filled[slots]
-            if not filled.all():
-                rows[~filled] = np.nan
-            out[keep_lo - lo:keep_hi - lo] = rows
+        slots = np.arange(keep_lo, max(keep_lo, keep_hi)) % self.ring_len
+        rows = self._ring.take(slots, axis=0)
+        if columns is not None:
+            rows = rows[:, columns]
+        filled = self._filled[slots]
+        if not filled.all():
+            rows[~filled] = np.nan
+        if keep_lo == lo and keep_hi == hi:
+            return rows
+        out = np.full((hi - lo, rows.shape[1]), np.nan)
+        out[keep_lo - lo:keep_lo - lo + len(rows)] = rows
         return out
