@@ -11,6 +11,7 @@ use path converters, e.g. ``POST /api/v1/alarms/demo-site/2026-12-13T08:15:02.12
 
 from __future__ import annotations
 
+import functools
 import sqlite3
 import time
 from collections.abc import AsyncIterator
@@ -165,7 +166,7 @@ def create_app(store_path: Path, connect: list[str] | None = None, *, data_dir: 
     # -- alarms ------------------------------------------------------------------------------
     @app.get("/api/v1/alarms", tags=["alarms"], dependencies=read, response_model=list[AlarmOut],
              responses={422: {"description": "bad filter, with what is wrong"}})
-    def list_alarms(
+    async def list_alarms(
         response: Response,
         site: Site = None,
         severity: AlarmTier | None = Query(None, description="only alarms of this tier (after escalation)"),
@@ -181,8 +182,11 @@ def create_app(store_path: Path, connect: list[str] | None = None, *, data_dir: 
         """Alarms, one page; the number matching the filters is in the ``X-Total-Count`` header."""
         if since is not None and until is not None and until <= since:
             raise HTTPException(422, "until must be later than since")
-        rows, total = store.alarms(site=site, tier=severity, state=state, since=since, until=until,
-                                   vehicle=vehicle, sort=sort, limit=limit, offset=offset)
+        # async with one hop to a worker thread: the busiest read, so FastAPI's own per-step
+        # thread hops of a sync route are avoided, and the event loop never waits on SQLite.
+        rows, total = await run_in_threadpool(functools.partial(
+            store.alarms, site=site, tier=severity, state=state, since=since, until=until, vehicle=vehicle,
+            sort=sort, limit=limit, offset=offset))
         response.headers[TOTAL_HEADER] = str(total)
         return rows
 

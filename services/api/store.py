@@ -26,7 +26,7 @@ from schemas.messages import ALARM_TIERS, Alarm, PassageRecord, WheelVerdict
 from services.api.identity import wheel_identity
 from services.api.models import RecordingIndex
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 _MIGRATIONS = {
     1: """
@@ -72,6 +72,19 @@ _MIGRATIONS = {
         PRIMARY KEY (config_version, passage_id));
     CREATE TABLE store_meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
     """,
+    # Indexes in the exact order of the alarm listings (tie broken by id), so a page is read
+    # off the index without a sort.
+    3: """
+    DROP INDEX alarms_time;
+    DROP INDEX alarms_rank;
+    DROP INDEX alarms_vehicle;
+    DROP INDEX alarms_site;
+    CREATE INDEX alarms_newest ON alarms (t_s DESC, alarm_id);
+    CREATE INDEX alarms_worst ON alarms (tier_rank DESC, t_s DESC, alarm_id);
+    CREATE INDEX alarms_site_newest ON alarms (site, t_s DESC, alarm_id);
+    CREATE INDEX alarms_vehicle_newest ON alarms (vehicle, t_s DESC, alarm_id);
+    CREATE INDEX alarms_tier_newest ON alarms (tier, t_s DESC, alarm_id);
+    """,
 }
 
 _ALARM_COLUMNS = ("alarm_id, passage_id, site, axle_index, side, tier, COALESCE(detector_tier, tier) "
@@ -111,6 +124,11 @@ class Store:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.policy = policy or AlarmPolicy()
         self._local = threading.local()
+        # Alarm counts per filter, valid while no alarm changed: a control room re-reads the
+        # same few filters many times a second, and counting is the costly part of a page.
+        self._alarm_writes = 0
+        self._counts: dict[tuple, tuple[int, int]] = {}
+        self._counts_lock = threading.Lock()
         try:
             self._migrate()
             self.epoch = self._epoch()
@@ -152,6 +170,11 @@ class Store:
         except sqlite3.Error:
             return False
 
+    def _alarms_changed(self) -> None:
+        with self._counts_lock:
+            self._alarm_writes += 1
+            self._counts.clear()
+
     # -- events ------------------------------------------------------------------------------
     def _event(self, c: sqlite3.Connection, kind: str, data: dict) -> Event:
         cur = c.execute("INSERT INTO events (kind, data) VALUES (?, ?)", (kind, json.dumps(data)))
@@ -183,11 +206,11 @@ class Store:
                        p.train_id, p.model_dump_json(by_alias=True)))
             for row in c.execute("SELECT verdict FROM verdicts WHERE passage_id = ?", (p.passage_id,)).fetchall():
                 self._link_wheel(c, p, WheelVerdict.model_validate_json(row["verdict"]))
-            if known:
-                return []
-            return [self._event(c, "passage", {
+            event = None if known else self._event(c, "passage", {
                 "passage_id": p.passage_id, "site": p.site, "t_start_s": p.t_start_s, "t_end_s": p.t_end_s,
-                "axle_count": p.axle_count, "train_id": p.train_id, "direction": p.direction})]
+                "axle_count": p.axle_count, "train_id": p.train_id, "direction": p.direction})
+        self._alarms_changed()  # wheel identities may have been filled in
+        return [event] if event else []
 
     def add_verdict(self, v: WheelVerdict) -> list[Event]:
         with self.conn() as c:
@@ -199,6 +222,7 @@ class Store:
             passage = self._passage(c, v.passage_id)
             if passage is not None:
                 self._link_wheel(c, passage, v)
+        self._alarms_changed()
         return []
 
     def _link_wheel(self, c: sqlite3.Connection, p: PassageRecord, v: WheelVerdict) -> None:
@@ -236,7 +260,9 @@ class Store:
                       "reason, detector_tier, escalation, vehicle, axle_in_vehicle) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?)",
                       (a.alarm_id, a.passage_id, a.site, a.axle_index, a.side, tier, ALARM_TIERS.index(tier),
                        a.t_s, a.reason, a.tier, escalation, vehicle, axle_in_vehicle))
-            return [self._event(c, "alarm", self._alarm_row(c, a.alarm_id))]
+            event = self._event(c, "alarm", self._alarm_row(c, a.alarm_id))
+        self._alarms_changed()
+        return [event]
 
     def add_recording(self, r: RecordingIndex) -> list[Event]:
         with self.conn() as c:
@@ -253,7 +279,9 @@ class Store:
             if cur.rowcount == 0:
                 return None
             row = self._alarm_row(c, alarm_id)
-            return row, [self._event(c, "ack", row)]
+            event = self._event(c, "ack", row)
+        self._alarms_changed()
+        return row, [event]
 
     # -- reads -------------------------------------------------------------------------------
     @staticmethod
@@ -283,8 +311,20 @@ class Store:
         c = self.conn()
         rows = c.execute(f"SELECT {_ALARM_COLUMNS} FROM alarms {clause} ORDER BY {order} LIMIT ? OFFSET ?",
                          (*args, limit, offset)).fetchall()
+        return [dict(r) for r in rows], self._alarm_count(c, clause, tuple(args))
+
+    def _alarm_count(self, c: sqlite3.Connection, clause: str, args: tuple) -> int:
+        with self._counts_lock:
+            writes = self._alarm_writes
+            cached = self._counts.get((clause, args))
+        if cached is not None and cached[0] == writes:
+            return cached[1]
         total = c.execute(f"SELECT COUNT(*) FROM alarms {clause}", args).fetchone()[0]
-        return [dict(r) for r in rows], total
+        with self._counts_lock:
+            if len(self._counts) > 1000:
+                self._counts.clear()
+            self._counts[(clause, args)] = (writes, total)
+        return total
 
     def passages(self, *, site=None, limit=100, offset=0) -> tuple[list[dict], int]:
         clause, args = ("WHERE site = ?", (site,)) if site is not None else ("", ())

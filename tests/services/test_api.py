@@ -74,6 +74,9 @@ def test_alarm_pages_carry_the_total_count(client):
     r = client.get("/api/v1/alarms", params={"limit": 1, "offset": 1})
     assert r.headers["X-Total-Count"] == "2"
     assert len(r.json()) == 1
+    client.app.state.store.add_alarm(Alarm(alarm_id=f"{PID}/2/left", passage_id=PID, site="demo-site", axle_index=2,
+                                           side="left", tier="watch", t_s=13.3, reason="polygon"))
+    assert client.get("/api/v1/alarms", params={"limit": 1}).headers["X-Total-Count"] == "3"
 
 
 def test_train_report_has_every_wheel_in_interchange_form(client):
