@@ -53,6 +53,16 @@ def simulate(scenario: Scenario, layout: Layout) -> list[SimulatedPassage]:
     return passages
 
 
+POLYGON_DB = 15.0  # a harmonic at or above this level (order >= 4) makes a wheel polygonal
+MIN_POLYGON_ORDER = 4  # orders 1-3 are eccentricity and ovality, part of healthy background
+
+
 def truth_of(truth: PassageTruth) -> dict[tuple[int, str], list]:
-    """(axle, side) -> the polygon harmonics the simulator put on that wheel."""
-    return {(a.index, w.side): w.polygon for a in truth.axles for w in a.wheels}
+    """(axle, side) -> the wheel's polygon harmonics (order >= 4, >= 15 dB), strongest first;
+    empty for a healthy wheel (background roughness only)."""
+    out = {}
+    for a in truth.axles:
+        for w in a.wheels:
+            strong = [p for p in w.polygon if p.order >= MIN_POLYGON_ORDER and p.level_db >= POLYGON_DB]
+            out[(a.index, w.side)] = sorted(strong, key=lambda p: -p.level_db)
+    return out
