@@ -1,0 +1,46 @@
+"""The API ingesting from a real Zenoh hub on loopback: what detectors publish shows up in
+the alarm list, malformed messages are counted, and /readyz reports the connection."""
+
+import time
+
+from fastapi.testclient import TestClient
+
+from schemas import keys
+from schemas.messages import dumps
+from services.api.app import create_app
+from services.transport import open_session
+from tests.services.test_api_fixtures import make_alarm, make_passage, wheels
+
+
+def _wait_for(predicate, timeout_s=10.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_messages_published_on_the_bus_reach_the_alarm_list(tmp_path, loopback_endpoint):
+    hub = open_session("router", listen=[loopback_endpoint])
+    publisher = open_session("client", connect=[loopback_endpoint])
+    try:
+        with TestClient(create_app(tmp_path / "s.sqlite", connect=[loopback_endpoint])) as c:
+            assert _wait_for(lambda: c.get("/readyz").status_code == 200)
+            assert c.get("/readyz").json()["zenoh"] == "connected"
+            p = make_passage()
+            pkey = keys.passage_key(p.passage_id)
+            verdicts = wheels(p, {(2, "left"): ("maintenance", 0.15)})
+            publisher.put(keys.passage(p.site, pkey), dumps(p))
+            for v in verdicts:
+                publisher.put(keys.verdict(p.site, pkey, v.axle_index, v.side), dumps(v))
+            publisher.put(keys.alarm(p.site, pkey, 2, "left"), dumps(make_alarm(verdicts[2])))
+            publisher.put(keys.alarm(p.site, pkey, 1, "left"), b"garbage")
+            assert _wait_for(lambda: c.get("/api/v1/alarms").json() != [])
+            [alarm] = c.get("/api/v1/alarms").json()
+            assert (alarm["axle_index"], alarm["side"], alarm["vehicle"]) == (2, "left", "EMU-0420-1")
+            assert _wait_for(lambda: 'trackside_api_malformed_total{stage="alarm"} 1' in c.get("/metrics").text)
+            assert c.get("/readyz").json()["detector_last_heard_s_ago"] is not None
+    finally:
+        publisher.close()
+        hub.close()
