@@ -81,8 +81,17 @@ class TrainPassage:
         self.consist = consist
         self.offsets_m = consist.axle_offsets_m()
         n_axles = len(self.offsets_m)
+        wheels = {(a, s): spec.wheels.get(f"{a + 1}/{SIDES[s]}")
+                  for a in range(n_axles) for s in range(2)}
+        # Per wheel (axle, side): static load (kN) and rolling radius (m), from the consist
+        # unless the scenario gives the wheel its own.
         self.loads_kn = np.repeat(consist.wheel_loads_kN()[:, None], 2, axis=1)
-        self.radius_m = consist.wheel_diameter_m / 2
+        self.radius_m = np.full((n_axles, 2), consist.wheel_diameter_m / 2)
+        for (a, s), w in wheels.items():
+            if w is not None and w.static_load_kN is not None:
+                self.loads_kn[a, s] = w.static_load_kN
+            if w is not None and w.diameter_m is not None:
+                self.radius_m[a, s] = w.diameter_m / 2
         self.unsprung_kg = physics.unsprung_mass_kg or consist.unsprung_mass_kg
         self.sign = 1.0 if spec.direction == "+x" else -1.0
         self.rail_of_side = np.array([side_rail["left"], side_rail["right"]])
@@ -97,8 +106,6 @@ class TrainPassage:
         self.t_truth_s = self.t_leave_s + TRUTH_DELAY_S
         self.s_mid_m = self.sign * (geometry.x_mid_m - self.x_entry_m) + self.offsets_m
 
-        wheels = {(a, s): spec.wheels.get(f"{a + 1}/{SIDES[s]}")
-                  for a in range(n_axles) for s in range(2)}
         # Per polygonal wheel: orders, amplitudes (m), phases (rad) and its force model
         # (shared between wheels of equal load).
         self.polygons = {}
@@ -150,10 +157,11 @@ class TrainPassage:
         row = {a: i for i, a in enumerate(chosen.tolist())}
         for a, s in wanted:
             orders, amp_m, phase, model = self.polygons[(a, s)]
-            theta = (distance_m - self.s_mid_m[a]) / self.radius_m
+            radius = self.radius_m[a, s]
+            theta = (distance_m - self.s_mid_m[a]) / radius
             # At constant speed H is one value per order; otherwise it follows the speed.
             speeds = speed[:1] if np.ptp(speed) == 0 else speed
-            h_re, h_im = model.force_per_m(orders[:, None] * speeds[None] / (2 * np.pi * self.radius_m))
+            h_re, h_im = model.force_per_m(orders[:, None] * speeds[None] / (2 * np.pi * radius))
             coeff = amp_m[:, None] * (h_re + 1j * h_im) * np.exp(1j * phase)[:, None]
             # exp(i n theta) for n = 1..max order by repeated multiplication (cheaper than trig).
             rotor = np.exp(1j * theta)
@@ -166,7 +174,6 @@ class TrainPassage:
 
     # -- truth and flat hits -----------------------------------------------------------------
     def _build_truth(self, wheels, physics: PhysicsSpec, dynamics: ImpulseResponses) -> PassageTruth:
-        circumference = 2 * np.pi * self.radius_m
         t_mid = self.t_enter_s + self.motion.time_at_distance(self.s_mid_m)
         v_mid = self.motion.speed_mps(t_mid - self.t_enter_s)
         rail_names = ("north", "south")
@@ -177,14 +184,14 @@ class TrainPassage:
                 spec = wheels[(a, s)]
                 flats = []
                 for flat in (spec.flats if spec else []):
-                    flats.append(self._flat_truth(a, s, flat, circumference, physics, dynamics))
+                    flats.append(self._flat_truth(a, s, flat, physics, dynamics))
                 polygon = [PolygonTruth(order=p.order, level_db=p.level_db, phase_deg=p.phase_deg)
                            for p in (spec.polygon if spec else [])]
                 defective = bool(flats) or any(p.level_db >= POLYGON_DEFECT_DB and p.order >= 2
                                                for p in polygon)
                 wheel_truths.append(WheelTruth(
                     side=SIDES[s], rail=rail_names[self.rail_of_side[s]],
-                    static_load_kN=float(self.loads_kn[a, s]), diameter_m=2 * self.radius_m,
+                    static_load_kN=float(self.loads_kn[a, s]), diameter_m=2 * float(self.radius_m[a, s]),
                     flats=flats, polygon=polygon, defective=defective))
             axles.append(AxleTruth(index=a + 1, t_s=float(t_mid[a]),
                                    speed_kmh=float(v_mid[a] * 3.6), wheels=wheel_truths))
@@ -193,10 +200,12 @@ class TrainPassage:
                             t_first_axle_s=float(t_mid[0]), t_last_axle_s=float(t_mid[-1]),
                             axles=axles)
 
-    def _flat_truth(self, a: int, s: int, flat, circumference: float, physics: PhysicsSpec,
+    def _flat_truth(self, a: int, s: int, flat, physics: PhysicsSpec,
                     dynamics: ImpulseResponses) -> FlatTruth:
         g = self.geometry
-        length_m = flat_length_mm(flat.depth_mm, flat.kind, 2 * self.radius_m) / 1000
+        radius = float(self.radius_m[a, s])
+        circumference = 2 * np.pi * radius
+        length_m = flat_length_mm(flat.depth_mm, flat.kind, 2 * radius) / 1000
         first_arc = flat.position_deg / 360 * circumference
         # Hit k is at travelled distance s_mid + first_arc + k C; keep those near the array.
         s_lo = self.sign * (g.x_lo_m - HIT_REACH_M - self.x_entry_m) if self.sign > 0 else \
@@ -215,7 +224,7 @@ class TrainPassage:
             x_hit = float(self.x_entry_m + self.sign * (s_hit - self.offsets_m[a]))
             bay = dynamics.nearest(x_hit, g.sleepers_x_m[0])
             force = flat_impact(t_hit, v, self.loads_kn[a, s] * 1e3, self.unsprung_kg,
-                                self.radius_m, flat.kind, flat.depth_mm / 1000, length_m,
+                                radius, flat.kind, flat.depth_mm / 1000, length_m,
                                 dynamics.point[bay], physics.flat_gain)
             self.events.append(FlatEvent(a, s, x_hit, bay, force))
             hits.append(FlatHit(t_s=t_hit, x_m=x_hit, peak_force_kN=force.peak_force_n / 1e3,

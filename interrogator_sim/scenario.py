@@ -17,7 +17,8 @@ Format (every key but ``schema`` and ``seed`` optional; defaults shown)::
         "wheels": {"3/right": {                # axle from 1 at the front, side in travel direction
             "flats": [{"depth_mm": 0.2, "kind": "fresh" | "rounded", "position_deg": 0,
                        "length_mm": null}],    # length, if given, must match the depth
-            "polygon": [{"order": 20, "level_db": 26, "phase_deg": 0}]}}}],
+            "polygon": [{"order": 20, "level_db": 26, "phase_deg": 0}],
+            "diameter_m": null, "static_load_kN": null}}}],   # per-wheel overrides
      "endless": null | {"gap_min_s": 20, "gap_max_s": 60, "consists": [...],
                         "speed_min_kmh": 20, "speed_max_kmh": 80,
                         "defective_train_fraction": 0.6},
@@ -99,6 +100,10 @@ class PolygonSpec(_Model):
 class WheelSpec(_Model):
     flats: list[FlatSpec] = Field(default_factory=list)
     polygon: list[PolygonSpec] = Field(default_factory=list)
+    diameter_m: float | None = Field(default=None, ge=0.6, le=1.3,
+                                     description="rolling diameter (worn wheel); default the consist's")
+    static_load_kN: float | None = Field(default=None, gt=0, le=250,
+                                         description="default the consist's")
 
 
 class TrainSpec(_Model):
@@ -151,7 +156,7 @@ class TrainSpec(_Model):
                 raise ValueError(f"wheels: key {key!r} must be '<axle>/<left|right>'")
             if int(match.group(1)) > n_axles:
                 raise ValueError(f"wheels.{key}: this train has only {n_axles} axles")
-            _check_flats(key, wheel.flats, consist.wheel_diameter_m)
+            _check_flats(key, wheel.flats, wheel.diameter_m or consist.wheel_diameter_m)
         return self
 
     def consist_data(self):

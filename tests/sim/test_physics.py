@@ -192,3 +192,15 @@ def test_impact_strain_is_dynamic_and_decays_away_from_the_hit(layout):
     assert -150 < at_hit.min() < -95 and 70 < at_hit.max() < 120
     assert 0.45 < np.abs(next_to).max() / np.abs(at_hit).max() < 0.8
     assert 0.2 < np.abs(two_away).max() / np.abs(at_hit).max() < 0.5
+
+
+def test_worn_wheel_hits_once_per_its_own_revolution():
+    wheels = {"1/left": {"diameter_m": 0.86, "static_load_kN": 80.0,
+                         "flats": [{"depth_mm": 0.2, "kind": "fresh", "position_deg": 0}]}}
+    _, truths, _ = run(scenario_dict([one_car(50, wheels)], readout=QUIET_READOUT))
+    wheel = truths[0].axles[0].wheels[0]
+    assert wheel.diameter_m == 0.86 and wheel.static_load_kN == 80.0
+    assert truths[0].axles[0].wheels[1].diameter_m == 0.92
+    period = np.diff([h.t_s for h in wheel.flats[0].hits])
+    assert np.allclose(period, np.pi * 0.86 / (50 / 3.6), atol=1e-4)
+    assert wheel.flats[0].length_mm == pytest.approx(np.sqrt(8 * 430 * 0.2))
