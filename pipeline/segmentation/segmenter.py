@@ -342,7 +342,7 @@ class Segmenter:
         prm = self.params
         foot = self._foot
         t_trigger = foot.stream.time_of(trigger_index)
-        t_start = t_trigger - prm.pre_trigger_s
+        t_start = max(t_trigger - prm.pre_trigger_s, foot.stream.first_time_s)
         self._n_passages += 1
         self._counters["passages"] += 1
         pid = make_passage_id(self.layout.site, t_start)

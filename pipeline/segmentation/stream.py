@@ -69,6 +69,7 @@ class GroupStream:
         self._ring = np.full((self.ring_len, n_sensors), np.nan)
         self._filled = np.zeros(self.ring_len, dtype=bool)
         self._anchors: list[tuple[int, float]] = []  # (sample index, time) where the clock was set
+        self.first_time_s = -np.inf  # time of the stream's first sample
         self.next_block: int | None = None  # start index of the next block to process
         self.received_end: int | None = None  # one past the newest sample received
 
@@ -176,6 +177,7 @@ class GroupStream:
         self.received_end = None
 
     def _start(self, first: int, t0_s: float) -> None:
+        self.first_time_s = float(t0_s)
         self._anchors = [(first, float(t0_s))]
         self.next_block = first - first % self.block_len
         self.received_end = first  # the block's samples before ``first`` stay empty

@@ -124,7 +124,8 @@ def test_stream_faults_are_counted_and_flag_the_passage(layout):
     blocks, truths = simulate(scenario([train("emu8", 60, "+x", 1)],
                                        faults={"lost_peak_fraction": 0.2,
                                                "dropped_batches_per_min": 60.0,
-                                               "clock_jitter_s": 5e-5}))
+                                               "clock_jitter_s": 5e-5,
+                                               "stuck_sensors": ["SF03"]}))
     seg = Segmenter(layout)
     events = []
     for k, b in enumerate(blocks):
@@ -138,6 +139,9 @@ def test_stream_faults_are_counted_and_flag_the_passage(layout):
     assert c["foot.duplicate_batches"] > 0 and c["foot.gaps"] > 0
     assert c["foot.clock_jumps"] == 0  # 50 us jitter is not a clock jump
     assert any("lost peaks" in note for note in records[0].degraded)
+    health = {h.sensor_id: h.status for h in records[0].sensor_health}
+    assert health["SF03"] == "stuck" and health["SF04"] == "ok"
+    assert all("SF03" not in w.header.groups[0].sensor_ids for w in windows)
 
 
 def test_train_json_sets_id_diameter_and_vehicle_grouping(layout):
@@ -170,3 +174,35 @@ def test_a_never_ending_passage_is_capped_and_the_trigger_recovers(layout):
     assert len(records) == 2
     assert "cap" in " ".join(records[0].degraded) and records[0].axle_count == 0
     assert records[1].axle_count == 4  # the real train after the step is still found
+
+
+def test_swapped_batches_are_put_back_in_order(layout):
+    blocks, _ = simulate(scenario([train("metro6", 60, "+x", 1)]))
+    in_order = feed_blocks(Segmenter(layout), blocks)
+    swapped = list(blocks)
+    for k in range(40, len(swapped) - 3, 40):  # every 40th pair of same-group batches swapped
+        swapped[k], swapped[k + 2] = swapped[k + 2], swapped[k]
+    seg = Segmenter(layout)
+    events = feed_blocks(seg, swapped)
+    assert seg.counters["foot.gaps"] > 0 and seg.counters["foot.late_batches"] == 0
+    assert [e.encode() for e in events if isinstance(e, WheelWindow)] == [
+        e.encode() for e in in_order if isinstance(e, WheelWindow)]
+
+
+def test_a_nan_storm_inside_a_passage_is_survived_and_reported(layout):
+    blocks, truths = simulate(scenario([train("emu8", 60, "+x", 1)]))
+    t_storm = truths[0].axles[1].t_s + 0.2  # between the bogies
+    stormy = []
+    for b in blocks:
+        values = b.wavelengths_nm
+        if t_storm <= b.t0_s < t_storm + 0.3:
+            values = np.full_like(values, np.nan)
+        stormy.append((b.group, b.first_sample_index, b.t0_s, values))
+    seg = Segmenter(layout)
+    events = []
+    for item in stormy:
+        events += seg.feed(*item)
+    _, _, records = split(events + seg.flush())
+    assert len(records) == 1 and records[0].axle_count == 4
+    assert any("lost peaks" in note for note in records[0].degraded)
+    assert seg.counters["foot.nan_samples"] > 0.3 * 5000 * 42
