@@ -243,3 +243,14 @@ def test_the_page_and_its_scripts_are_served(client):
     page = client.get("/")
     assert page.status_code == 200 and "Trackside control room" in page.text
     assert client.get("/static/app.js").status_code == 200
+
+
+def test_an_unreadable_recording_is_a_clear_409_not_a_traceback(fleet):
+    c, passages = fleet
+    pid = passages[0].passage_id
+    path = c.app.state.store.recording(pid)["path"]
+    with open(path, "r+b") as f:
+        f.write(b"garbage!" * 64)
+    r = c.get(f"/api/v1/trains/{pid}/wheels/1/left/evidence")
+    assert r.status_code == 409
+    assert "not readable" in r.json()["detail"] and "Traceback" not in r.text
