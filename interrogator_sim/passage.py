@@ -47,6 +47,8 @@ class FlatEvent:
     bay_index : int
         Index of the impulse-response bay offset nearest to the hit.
     force : ImpactForce
+    hit : FlatHit
+        Its entry in the truth (the simulator fills in ``seen_by``).
     """
 
     axle: int
@@ -54,6 +56,7 @@ class FlatEvent:
     x_m: float
     bay_index: int
     force: ImpactForce
+    hit: FlatHit
 
 
 class TrainPassage:
@@ -226,10 +229,10 @@ class TrainPassage:
             force = flat_impact(t_hit, v, self.loads_kn[a, s] * 1e3, self.unsprung_kg,
                                 radius, flat.kind, flat.depth_mm / 1000, length_m,
                                 dynamics.point[bay], physics.flat_gain)
-            self.events.append(FlatEvent(a, s, x_hit, bay, force))
-            hits.append(FlatHit(t_s=t_hit, x_m=x_hit, peak_force_kN=force.peak_force_n / 1e3,
-                                min_force_kN=force.min_force_n / 1e3,
-                                contact_loss=force.contact_loss))
+            hit = FlatHit(t_s=t_hit, x_m=x_hit, peak_force_kN=force.peak_force_n / 1e3,
+                          min_force_kN=force.min_force_n / 1e3, contact_loss=force.contact_loss)
+            self.events.append(FlatEvent(a, s, x_hit, bay, force, hit))
+            hits.append(hit)
         return FlatTruth(kind=flat.kind, depth_mm=flat.depth_mm, length_mm=length_m * 1000,
                          depth_relation="L^2/(8R)" if flat.kind == "fresh" else "L^2/(16R)",
                          position_deg=flat.position_deg, hits=hits)

@@ -38,7 +38,7 @@ class Readout:
                  faults: FaultSpec):
         self._seed, self._group, self._rate = seed, group_index, rate_hz
         self._spec, self._faults = readout, faults
-        self._k = k_pm_per_ue
+        self.k_pm_per_ue = k_pm_per_ue
         n = len(sensor_ids)
         rng = np.random.default_rng([seed, group_index, 0xFB6])
         self.reference_nm = lambda0_nm + rng.uniform(-1, 1, n) * readout.temperature_offset_pm * 1e-3
@@ -107,7 +107,7 @@ class Readout:
         n = strain_ue.shape[0]
         t = (first_sample + np.arange(n)) / self._rate
         noise, lost = self._random_part(first_sample, n)
-        shift_pm = strain_ue * self._k + self.drift_pm(t) + noise
+        shift_pm = strain_ue * self.k_pm_per_ue + self.drift_pm(t) + noise
         out = quantise_nm(self.reference_nm + shift_pm * 1e-3)
         out[:, self._stuck] = quantise_nm(self.reference_nm[self._stuck])
         out[lost] = np.nan

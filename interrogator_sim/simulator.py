@@ -20,6 +20,7 @@ from schemas.layout import Layout, default_layout
 from schemas.truth import PassageTruth
 
 COMPUTE_CHUNK_S = 1.0  # strain is computed in chunks this long, then cut into blocks
+QUANTUM_PM = 0.01  # read-out resolution
 
 
 @dataclass(frozen=True, eq=False)
@@ -48,6 +49,7 @@ class _Group:
     name: str
     index: int
     rate_hz: float
+    sensor_ids: list[str]
     rails: np.ndarray  # shape (n_sensors,), 0 north / 1 south
     x_m: np.ndarray  # shape (n_sensors,)
     is_foot: np.ndarray  # shape (n_sensors,), bool
@@ -101,7 +103,8 @@ class Simulator:
             table = influence_table(layout, sensors)
             per_rail = tuple(InfluenceTable(table.x0_m, table.dx_m, table.ue_per_kn[rails == r])
                              for r in (0, 1))
-            self._groups.append(_Group(group.name, gi, float(group.rate_hz), rails,
+            self._groups.append(_Group(group.name, gi, float(group.rate_hz),
+                                       [s.id for s in sensors], rails,
                                        np.array([s.x_m for s in sensors]),
                                        np.array([s.mount == "foot" for s in sensors]), table,
                                        per_rail, readout))
@@ -119,8 +122,26 @@ class Simulator:
         for index, spec in enumerate(specs):
             passage = TrainPassage(spec, index, t_free + spec.gap_before_s, self.geometry,
                                    self._side_rail(spec.direction), sc.physics, self.dynamics)
+            self._mark_seen(passage)
             t_free = passage.t_exit_s
             yield passage
+
+    def _mark_seen(self, train: TrainPassage) -> None:
+        """Fill each flat hit's ``seen_by``: gratings whose strain change exceeds 3 sigma."""
+        threshold_pm = 3 * max(self.scenario.readout.noise_pm, QUANTUM_PM)
+        kappa = self.scenario.physics.opposite_wheel_fraction
+        for ev in train.events:
+            seen = []
+            t_event = ev.force.t0_s + IMPULSE_DT_S * np.arange(len(ev.force.delta_force_n))
+            for group in self._groups:
+                share = np.where(group.rails == train.rail_of_side[ev.side], 1.0, kappa)
+                g = group.influence.at(train.axle_x_m(t_event)[ev.axle])
+                change_ue = g * ev.force.delta_force_n[None] * 1e-3
+                if group.is_foot.any():
+                    change_ue += self._dynamic_foot_strain(group, ev)
+                peak_pm = np.abs(change_ue).max(1) * share * group.readout.k_pm_per_ue
+                seen += [sid for sid, p in zip(group.sensor_ids, peak_pm) if p > threshold_pm]
+            ev.hit.seen_by = seen
 
     def end_time_s(self) -> float | None:
         """End of a finite scenario, s (None when endless)."""

@@ -27,6 +27,9 @@ class FlatHit(_Model):
     peak_force_kN: float = Field(description="largest wheel-rail force during the hit")
     min_force_kN: float = Field(description="smallest wheel-rail force during the hit")
     contact_loss: bool = Field(description="the wheel left the rail during the hit")
+    seen_by: list[str] = Field(default_factory=list,
+                               description="gratings whose strain change from this hit exceeds "
+                                           "3x the read-out noise, layout order")
 
 
 class FlatTruth(_Model):

@@ -76,6 +76,10 @@ def test_each_flat_hit_is_seen_by_three_adjacent_foot_gratings(layout, speed_kmh
         runs = np.diff(np.concatenate([[0], seen.astype(int), [0]]))
         longest = (np.flatnonzero(runs == -1) - np.flatnonzero(runs == 1)).max()
         assert longest >= 3, f"hit at x={hit.x_m:.2f} m seen by only {longest} adjacent FBGs"
+        # The truth names the gratings that see the hit: those where the signal shows it.
+        foot_ids = [s.id for s in layout.sensors_in("foot")]
+        named = {foot_ids[i] for i in rows if foot_ids[i] in hit.seen_by}
+        assert named >= {foot_ids[rows[j]] for j in np.flatnonzero(seen)}
 
 
 def test_one_hit_per_revolution_at_50kmh(layout):
