@@ -50,15 +50,29 @@ def block_stats(values: np.ndarray, block_len: int) -> BlockStats:
 
 @dataclass(frozen=True)
 class ReferenceLine:
-    """``lambda_ref(t) = level + slope * (t - t_ref)`` per grating (nm, nm/s, s); shape (m,)."""
+    """``lambda_ref(i) = level + slope * (i - index_ref)`` per grating, on the sample index.
+
+    Indexing by sample rather than by time stamp keeps the strain independent of which
+    batch set the clock (a replay starts its clock at another batch than the live run).
+
+    Attributes
+    ----------
+    level_nm : np.ndarray
+        Shape (m,); NaN for a grating with no quiet data.
+    slope_nm_per_sample : np.ndarray
+        Shape (m,).
+    index_ref : np.ndarray
+        Shape (m,), sample index at which ``level_nm`` holds.
+    """
 
     level_nm: np.ndarray
-    slope_nm_per_s: np.ndarray
-    t_ref_s: float
+    slope_nm_per_sample: np.ndarray
+    index_ref: np.ndarray
 
-    def at(self, t_s: np.ndarray) -> np.ndarray:
-        """Reference at times ``t_s`` (shape (n,)), nm, shape (n, m)."""
-        return self.level_nm + np.multiply.outer(t_s - self.t_ref_s, self.slope_nm_per_s)
+    def at(self, index: np.ndarray, columns: np.ndarray | slice = slice(None)) -> np.ndarray:
+        """Reference at sample indices (shape (n,)) for ``columns``, nm, shape (n, c)."""
+        return self.level_nm[columns] + (np.subtract.outer(index, self.index_ref[columns])
+                                         * self.slope_nm_per_sample[columns])
 
 
 class BlockHistory:
@@ -77,15 +91,17 @@ class BlockHistory:
         self.capacity = capacity
         self.block_len = block_len
         self.t_mid = np.full(capacity, np.nan)
+        self.index_mid = np.zeros(capacity)
         self.mean = np.full((capacity, n_sensors), np.nan)
         self.ptp = np.full((capacity, n_sensors), np.nan)
         self.lost = np.zeros((capacity, n_sensors), dtype=np.int64)
         self._count = 0
 
-    def push(self, t_mid_s: np.ndarray, stats: BlockStats) -> None:
-        """Append a run of blocks (times shape (K,), K <= capacity)."""
+    def push(self, t_mid_s: np.ndarray, index_mid: np.ndarray, stats: BlockStats) -> None:
+        """Append a run of blocks (mid times and sample indices, shape (K,), K <= capacity)."""
         slots = (self._count + np.arange(t_mid_s.size)) % self.capacity
         self.t_mid[slots] = t_mid_s
+        self.index_mid[slots] = index_mid
         self.mean[slots] = stats.mean
         self.ptp[slots] = stats.maximum - stats.minimum
         self.lost[slots] = stats.lost
@@ -105,24 +121,24 @@ class BlockHistory:
                   exclude: list[tuple[float, float]]) -> ReferenceLine:
         """Line fitted per grating to quiet block means in ``[t_start - fit_s, t_start)``.
 
-        Blocks inside ``exclude`` intervals (earlier passages) are left out.  A grating with
-        fewer than two quiet blocks gets a flat line at its mean (NaN if it has none).
+        Blocks inside ``exclude`` intervals (earlier passages) are left out; the fit is
+        against the blocks' sample index.  A grating with fewer than two quiet blocks
+        gets a flat line at its mean (NaN if it has none).
         """
         rows = self._select(t_start_s - fit_s, t_start_s, exclude)
-        t = self.t_mid[rows][:, None]
+        i = self.index_mid[rows][:, None]
         y = self.mean[rows]
         w = ~np.isnan(y)
         n = w.sum(axis=0)
         y0 = np.where(w, y, 0.0)
         n_safe = np.maximum(n, 1)
-        t_bar = (w * t).sum(axis=0) / n_safe
+        i_bar = (w * i).sum(axis=0) / n_safe
         y_bar = y0.sum(axis=0) / n_safe
-        dt = np.where(w, t - t_bar, 0.0)
-        sxx = (dt * dt).sum(axis=0)
-        sxy = (dt * (y0 - y_bar)).sum(axis=0)
+        di = np.where(w, i - i_bar, 0.0)
+        sxx = (di * di).sum(axis=0)
+        sxy = (di * (y0 - y_bar)).sum(axis=0)
         slope = np.where((n >= 2) & (sxx > 0), sxy / np.where(sxx > 0, sxx, 1.0), 0.0)
-        level = np.where(n > 0, y_bar + slope * (t_start_s - t_bar), np.nan)
-        return ReferenceLine(level, slope, t_start_s)
+        return ReferenceLine(np.where(n > 0, y_bar, np.nan), slope, i_bar)
 
     def idle_reference(self, t_s: float, lag_s: float, avg_s: float,
                        exclude: list[tuple[float, float]]) -> np.ndarray | None:

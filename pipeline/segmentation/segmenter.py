@@ -97,7 +97,8 @@ class _Passage:
     start_status: dict[str, np.ndarray] = field(default_factory=dict)
     references: dict[str, ReferenceLine] = field(default_factory=dict)
     next_check: float | None = None
-    axles: list[AxlePass] = field(default_factory=list)
+    axles: list[AxlePass] = field(default_factory=list)  # times: seconds since the trigger
+    axle_times: list[float] = field(default_factory=list)  # when each axle passed the middle
     quiet_s: float = 0.0
     last_active: float = 0.0
     foot_lost: np.ndarray | None = None
@@ -259,7 +260,8 @@ class Segmenter:
         while (run := g.stream.next_ready_run(final)) is not None:
             stats = g.stats(run.values)
             starts = run.start_index + g.block_len * np.arange(stats.mean.shape[0])
-            g.history.push(g.stream.times_of(starts + 0.5 * g.block_len), stats)
+            mid = starts + 0.5 * g.block_len
+            g.history.push(g.stream.times_of(mid), mid, stats)
             if g is self._foot:
                 events += self._foot_run(run, stats)
             events += self._emit_ready(force=False)
@@ -355,7 +357,7 @@ class Segmenter:
         unknown = np.isnan(reference.level_nm) & ~np.isnan(idle)
         if unknown.any():  # no quiet track before this passage: hold the trigger's baseline
             reference = ReferenceLine(np.where(unknown, idle, reference.level_nm),
-                                      reference.slope_nm_per_s, reference.t_ref_s)
+                                      reference.slope_nm_per_sample, reference.index_ref)
         p = _Passage(key=self._n_passages, pid=pid, t_start=t_start, t_trigger=t_trigger,
                      trigger_index=trigger_index, exclude=exclude, tracker=tracker,
                      foot_reference=reference,
@@ -385,8 +387,7 @@ class Segmenter:
     def _foot_strain(self, index: np.ndarray, column: np.ndarray, values: np.ndarray) -> np.ndarray:
         """Strain of foot samples ``(index, column)`` with the passage reference, microstrain."""
         ref = self._passage.foot_reference
-        t = self._foot.stream.times_of(index)
-        return ((values - ref.level_nm[column] - ref.slope_nm_per_s[column] * (t - ref.t_ref_s))
+        return ((values - ref.level_nm[column] - ref.slope_nm_per_sample[column] * (index - ref.index_ref[column]))
                 * self._foot_scale[column])
 
     def _passage_run(self, start: int, values: np.ndarray,
@@ -409,8 +410,8 @@ class Segmenter:
         t_first = s.times_of(block_start)
         t_next = s.times_of(block_start + bl)
         ref = p.foot_reference
-        ref_a = ref.level_nm + np.multiply.outer(t_first - ref.t_ref_s, ref.slope_nm_per_s)
-        ref_b = ref.level_nm + np.multiply.outer(t_next - ref.t_ref_s, ref.slope_nm_per_s)
+        ref_a = ref.at(block_start)
+        ref_b = ref.at(block_start + bl)
         strain_hi = (stats.maximum - np.minimum(ref_a, ref_b)) * self._foot_scale
         strain_lo = (stats.minimum - np.maximum(ref_a, ref_b)) * self._foot_scale
         step, n_detect = foot.step, foot.detect_len
@@ -429,7 +430,9 @@ class Segmenter:
         spans = PulseSpan(grid.column, grid.start * step, grid.end * step)
         if spans.end.size:
             centroid, _ = pulse_centroids(spans, sample_strain, prm.pulse_off_ue)
-            pulse_time = s.times_of(centroid)
+            # the tracker works in seconds since the trigger, counted in samples, so speeds
+            # do not depend on which batch set the clock
+            pulse_time = (centroid - p.trigger_index) / foot.rate
             pulse_block = (spans.end - start) // bl
         else:
             pulse_time = pulse_block = np.empty(0)
@@ -445,14 +448,15 @@ class Segmenter:
         cut_l, t_next_l, t_first_l = cut.tolist(), t_next.tolist(), t_first.tolist()
         quiet_l = (active < prm.trigger_off_ue).tolist()
         all_lost_l, block_start_l = all_lost.tolist(), block_start.tolist()
+        rel_next_l = ((block_start + bl - p.trigger_index) / foot.rate).tolist()
         for k in range(n_blocks):
             a, b = cut_l[k], cut_l[k + 1]
             if b > a:
                 cols = spans.column[a:b]
                 p.tracker.add(foot.x[cols], pulse_time[a:b], cols, foot.rails[cols])
-            t_now = t_next_l[k]
-            if (b > a and p.next_check is None) or (p.next_check is not None and t_now >= p.next_check):
-                axles, p.next_check = p.tracker.update(t_now)
+            t_now, rel_now = t_next_l[k], rel_next_l[k]
+            if (b > a and p.next_check is None) or (p.next_check is not None and rel_now >= p.next_check):
+                axles, p.next_check = p.tracker.update(rel_now)
                 for axle in axles:
                     self._add_axle(p, axle)
             if not all_lost_l[k]:
@@ -462,7 +466,7 @@ class Segmenter:
                     p.quiet_s = 0.0
                     p.last_active = t_now
             if block_start_l[k] >= p.trigger_index:
-                if p.quiet_s >= prm.quiet_min_s and p.quiet_s >= self._quiet_needed(p, t_now):
+                if p.quiet_s >= prm.quiet_min_s and p.quiet_s >= self._quiet_needed(p, rel_now):
                     closed_at = block_start_l[k] + bl
                     reason = None if p.axles or p.tracker.pending else "no axle found (false trigger)"
                     break
@@ -484,7 +488,9 @@ class Segmenter:
         return closed_at, events
 
     def _quiet_needed(self, p: _Passage, t_now: float) -> float:
-        """Quiet track that ends the passage: ``end_gap_m`` at the predicted speed, s."""
+        """Quiet track that ends the passage: ``end_gap_m`` at the predicted speed, s.
+
+        ``t_now`` is on the axles' clock: seconds since the trigger."""
         prm = self.params
         if not p.axles:
             return prm.quiet_min_s
@@ -511,7 +517,9 @@ class Segmenter:
         if len(axle.rails) < 2:
             p.notes.append(f"axle {index} seen on the {axle.rails[0]} rail only")
         direction = "+x" if p.axles[0].velocity_mps > 0 else "-x"
-        t_lo, t_hi, clipped = window_span(axle.t_mid_s, axle.velocity_mps, self._half_span,
+        t_mid = self._foot.stream.time_of(p.trigger_index + axle.t_mid_s * self._foot.rate)
+        p.axle_times.append(t_mid)
+        t_lo, t_hi, clipped = window_span(t_mid, axle.velocity_mps, self._half_span,
                                           prm.window_margin_m, prm.max_window_s)
         if clipped:
             self._counters["windows_clipped"] += 2
@@ -520,7 +528,7 @@ class Segmenter:
         for side in ("left", "right"):
             self._windows.append(WindowPlan(
                 passage_key=p.key, axle_index=index, side=side,
-                rail=self.layout.side_rail(side, direction), t_center_s=axle.t_mid_s,
+                rail=self.layout.side_rail(side, direction), t_center_s=t_mid,
                 speed_kmh=abs(axle.velocity_mps) * 3.6, t_lo_s=t_lo, t_hi_s=t_hi))
             p.open_windows += 1
         p.last_window_end = max(p.last_window_end, t_hi)
@@ -580,9 +588,8 @@ class Segmenter:
         columns = np.flatnonzero((g.rails == plan.rail) & (status == "ok"))
         lo, hi = sample_range(plan.t_lo_s, plan.t_hi_s, s.index_of)
         values = s.read(lo, hi + 1, columns)
-        t = s.times_of(np.arange(lo, hi + 1))
-        return GroupPart(lo, float(t[0]), [g.ids[c] for c in columns],
-                         strain_of(values, t, reference, columns, g.k))
+        return GroupPart(lo, s.time_of(lo), [g.ids[c] for c in columns],
+                         strain_of(values, np.arange(lo, hi + 1), reference, columns, g.k))
 
     def _emit_ready(self, force: bool) -> list[tuple[float, int, Event]]:
         events: list[tuple[float, int, Event]] = []
@@ -651,7 +658,7 @@ class Segmenter:
         grouping = (group_axles(axle_positions_m(t, speed), prm.bogie_tolerance,
                                 self.train.axles_per_vehicle if self.train else None)
                     if axles else None)
-        records = [AxleRecord(index=i + 1, t_s=a.t_mid_s, speed_kmh=abs(a.velocity_mps) * 3.6,
+        records = [AxleRecord(index=i + 1, t_s=p.axle_times[i], speed_kmh=abs(a.velocity_mps) * 3.6,
                               vehicle=grouping[i][0] if grouping else None,
                               axle_in_vehicle=grouping[i][1] if grouping else None)
                    for i, a in enumerate(axles)]

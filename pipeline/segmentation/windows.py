@@ -78,16 +78,16 @@ def sample_range(t_lo_s: float, t_hi_s: float, index_of) -> tuple[int, int]:
     return lo, max(hi, lo)
 
 
-def strain_of(wavelengths_nm: np.ndarray, t_s: np.ndarray, reference: ReferenceLine,
+def strain_of(wavelengths_nm: np.ndarray, index: np.ndarray, reference: ReferenceLine,
               columns: np.ndarray, k_pm_per_ue: np.ndarray) -> np.ndarray:
-    """Microstrain ``(lambda - lambda_ref(t)) * 1000 / k`` of ``columns`` of a group.
+    """Microstrain ``(lambda - lambda_ref) * 1000 / k`` of ``columns`` of a group.
 
     Parameters
     ----------
     wavelengths_nm : np.ndarray
         Shape (n, c): the readings of ``columns``.
-    t_s : np.ndarray
-        Sample times, shape (n,).
+    index : np.ndarray
+        Sample indices of the rows, shape (n,).
     reference : ReferenceLine
         Unloaded reading of all m columns of the group.
     columns : np.ndarray
@@ -100,6 +100,4 @@ def strain_of(wavelengths_nm: np.ndarray, t_s: np.ndarray, reference: ReferenceL
     np.ndarray
         Shape (n, c).
     """
-    ref = reference.level_nm[columns] + np.multiply.outer(t_s - reference.t_ref_s,
-                                                          reference.slope_nm_per_s[columns])
-    return (wavelengths_nm - ref) * (1000.0 / k_pm_per_ue[columns])
+    return (wavelengths_nm - reference.at(index, columns)) * (1000.0 / k_pm_per_ue[columns])

@@ -206,3 +206,33 @@ def test_a_nan_storm_inside_a_passage_is_survived_and_reported(layout):
     assert len(records) == 1 and records[0].axle_count == 4
     assert any("lost peaks" in note for note in records[0].degraded)
     assert seg.counters["foot.nan_samples"] > 0.3 * 5000 * 42
+
+
+def test_a_replay_of_the_recorded_stretch_reproduces_the_live_windows(layout):
+    """The recorder keeps 14 s of raw data before a passage; replaying only that stretch
+    (its clock set by another batch than the live run's, on an epoch time scale) gives
+    the same strain, speeds and sample ranges."""
+    blocks, _ = simulate(scenario([{**train("emu8", 60, "+x", 1), "gap_before_s": 20.0}]))
+    start_ns = 1_765_600_000_123_456_789
+
+    def run(selected):
+        seg = Segmenter(layout)
+        events = []
+        for b, t0 in selected:
+            events += seg.feed(b.group, b.first_sample_index, t0, b.wavelengths_nm)
+        return split(events + seg.flush())
+
+    stamped = [(b, (start_ns + round(b.first_sample_index / layout.group(b.group).rate_hz * 1e9)) / 1e9)
+               for b in blocks]
+    _, live_windows, live_records = run(stamped)
+    t_start = live_records[0].t_start_s
+    _, replay_windows, replay_records = run([(b, t0) for b, t0 in stamped if t0 >= t_start - 14.0])
+    assert replay_records[0].passage_id == live_records[0].passage_id
+    assert len(replay_windows) == len(live_windows) == 8
+    for live, replay in zip(live_windows, replay_windows):
+        assert replay.header.speed_kmh == live.header.speed_kmh
+        for g_live, g_replay in zip(live.header.groups, replay.header.groups):
+            assert g_replay.first_sample_index == g_live.first_sample_index
+            assert abs(g_replay.t0_s - g_live.t0_s) < 1e-6  # one float step at epoch times
+        for group, strain in live.strain_ue.items():
+            assert np.array_equal(replay.strain_ue[group], strain, equal_nan=True)
