@@ -137,3 +137,20 @@ def decode(payload: bytes) -> FrameBatch:
         values = np.where(ints == _LOST, np.nan, ints / _UNITS_PER_NM)
     return FrameBatch(site=site, group=group, first_sample_index=first, t0_ns=t0_ns, rate_hz=rate,
                       layout_id=layout_id, wavelengths_nm=values)
+
+
+def mismatch_with_layout(batch: FrameBatch, layout) -> str | None:
+    """Why ``batch`` cannot belong to ``layout`` (a :class:`schemas.layout.Layout`), or None."""
+    if batch.site != layout.site:
+        return f"batch from site {batch.site!r}, expected {layout.site!r}"
+    if batch.layout_id != layout.layout_id():
+        return f"batch made for layout {batch.layout_id}, running layout {layout.layout_id()}"
+    names = [g.name for g in layout.groups]
+    if batch.group not in names:
+        return f"unknown group {batch.group!r} (layout has {names})"
+    expected = len(layout.sensors_in(batch.group))
+    if batch.sensor_count != expected:
+        return f"group {batch.group!r} batch has {batch.sensor_count} sensors, layout has {expected}"
+    if batch.rate_hz != layout.group(batch.group).rate_hz:
+        return f"group {batch.group!r} batch at {batch.rate_hz} Hz, layout says {layout.group(batch.group).rate_hz} Hz"
+    return None

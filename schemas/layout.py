@@ -13,7 +13,7 @@ import zlib
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
 
 LAYOUT_SCHEMA = "trackside.layout/1"
 
@@ -65,6 +65,7 @@ class Layout(BaseModel):
     left_rail_facing_plus_x: Rail
     groups: list[SamplingGroup] = Field(min_length=1)
     sensors: list[Sensor] = Field(min_length=1)
+    _layout_id: int | None = PrivateAttr(default=None)
 
     @model_validator(mode="after")
     def _consistent(self) -> Layout:
@@ -108,7 +109,9 @@ class Layout(BaseModel):
     def layout_id(self) -> int:
         """CRC-32 of the canonical JSON: frames and windows carry it so a worker can
         refuse data made against another layout version."""
-        return zlib.crc32(self.canonical_json().encode())
+        if self._layout_id is None:
+            self._layout_id = zlib.crc32(self.canonical_json().encode())
+        return self._layout_id
 
     def canonical_json(self) -> str:
         return json.dumps(self.model_dump(by_alias=True, mode="json"), sort_keys=True,

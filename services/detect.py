@@ -108,9 +108,10 @@ class DetectService:
 
     def _on_raw(self, payload: bytes) -> None:
         batch = frames.decode(payload)
-        if batch.site != self.layout.site or batch.layout_id != self.layout_id:
+        problem = frames.mismatch_with_layout(batch, self.layout)
+        if problem:
             self.counters.add("refused_raw")
-            self.throttled.warn("refused raw batch", f"site {batch.site!r} layout {batch.layout_id}")
+            self.throttled.warn("refused raw batch", problem)
             return
         stored = frames.encode_compact(batch)
         self.raw_buffer.append((batch.group, batch.t0_ns, stored))

@@ -26,19 +26,6 @@ class SegmentService:
         self.session = open_session("client", connect=connect)
         self.sub = self.session.declare_subscriber(keys.raw(layout.site, "*"), self.queue.callback)
         self.alive = declare_alive(self.session, layout.site, "segment")
-        self.expected_columns = {g.name: len(layout.sensors_in(g.name)) for g in layout.groups}
-
-    def _validate(self, batch: frames.FrameBatch) -> str | None:
-        if batch.site != self.layout.site:
-            return f"batch from site {batch.site!r}, this service serves {self.layout.site!r}"
-        if batch.layout_id != self.layout_id:
-            return f"batch made for layout {batch.layout_id}, this service runs layout {self.layout_id}"
-        if batch.group not in self.expected_columns:
-            return f"unknown group {batch.group!r}"
-        if batch.sensor_count != self.expected_columns[batch.group]:
-            return (f"group {batch.group!r} batch has {batch.sensor_count} sensors, "
-                    f"layout has {self.expected_columns[batch.group]}")
-        return None
 
     def handle(self, payload: bytes) -> None:
         try:
@@ -47,7 +34,7 @@ class SegmentService:
             self.counters.add("malformed_batches")
             self.throttled.warn("malformed frame batch", str(err))
             return
-        problem = self._validate(batch)
+        problem = frames.mismatch_with_layout(batch, self.layout)
         if problem:
             self.counters.add("refused_batches")
             self.throttled.warn("refused frame batch", problem)

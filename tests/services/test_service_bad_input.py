@@ -1,0 +1,106 @@
+"""Hostile input on the bus is counted and logged, and never stops a service."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from schemas import frames, keys
+from schemas.layout import default_layout
+from services.detect import DetectService
+from services.segment import SegmentService
+from services.transport import zenoh_config
+from tests.conftest import free_port
+
+
+@pytest.fixture
+def hub():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    session = zenoh.open(zenoh_config("router", listen=[endpoint]))
+    yield endpoint
+    session.close()
+
+
+def _garbage(rng, layout):
+    good = frames.FrameBatch(layout.site, "foot", 0, 0, 5000.0, layout.layout_id(), np.zeros((50, 42)))
+    wrong_count = frames.FrameBatch(layout.site, "foot", 0, 0, 5000.0, layout.layout_id(), np.zeros((50, 7)))
+    foreign = frames.FrameBatch("other-site", "foot", 0, 0, 5000.0, layout.layout_id(), np.zeros((50, 42)))
+    old_layout = frames.FrameBatch(layout.site, "foot", 0, 0, 5000.0, 12345, np.zeros((50, 42)))
+    payloads = [frames.encode(wrong_count), frames.encode(foreign), frames.encode(old_layout),
+                frames.encode(good)[:-3], b"", b"TSFB" + bytes(100)]
+    while len(payloads) < 300:
+        payloads.append(bytes(rng.integers(0, 256, int(rng.integers(0, 400)), dtype=np.uint8)))
+    return payloads
+
+
+def _publishers(hub, keys_):
+    """A client session with one publisher per key, returned once every key has a subscriber."""
+    session = zenoh.open(zenoh_config("client", connect=[hub]))
+    pubs = {k: session.declare_publisher(k) for k in keys_}
+    assert _wait(lambda: all(p.matching_status.matching for p in pubs.values()))
+    return session, pubs
+
+
+def _run(service):
+    stop = threading.Event()
+    thread = threading.Thread(target=service.run, args=(stop,), daemon=True)
+    thread.start()
+    return stop, thread
+
+
+def _wait(pred, timeout=20.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_segmentation_counts_hostile_frames_and_keeps_running(hub):
+    layout = default_layout()
+    service = SegmentService(layout, [hub])
+    stop, thread = _run(service)
+    raw_key = keys.raw(layout.site, "foot")
+    pub, pubs = _publishers(hub, [raw_key])
+    payloads = _garbage(np.random.default_rng(3), layout)
+    for p in payloads:
+        pubs[raw_key].put(p)
+    ok = _wait(lambda: sum(service.counters.snapshot().get(k, 0) for k in
+                           ("malformed_batches", "refused_batches")) == len(payloads))
+    c = service.counters.snapshot()
+    assert ok, (c, len(payloads), service.queue.dropped)
+    assert c["refused_batches"] >= 3 and c["malformed_batches"] >= 290
+    assert thread.is_alive()
+    stop.set()
+    thread.join(10)
+    pub.close()
+    assert not thread.is_alive()
+
+
+def test_detector_counts_hostile_windows_and_passages_and_keeps_running(hub, tmp_path):
+    layout = default_layout()
+    service = DetectService(layout, [hub], tmp_path)
+    stop, thread = _run(service)
+    targets = [keys.raw(layout.site, "foot"), keys.wheel(layout.site, "20260101T000000000Z", 1, "left"),
+               keys.passage(layout.site, "20260101T000000000Z"),
+               keys.passage_start(layout.site, "20260101T000000000Z")]
+    pub, pubs = _publishers(hub, targets)
+    rng = np.random.default_rng(4)
+    n = 0
+    for p in _garbage(rng, layout)[:100]:
+        for key in targets:
+            pubs[key].put(p)
+            n += 1
+    pubs[targets[2]].put(b'{"schema": "trackside.passage/9"}')
+    n += 1
+    counted = ("malformed_raw", "malformed_wheel", "malformed_passage", "refused_raw", "refused_foreign")
+    ok = _wait(lambda: sum(service.counters.snapshot().get(k, 0) for k in counted) == n)
+    assert ok, (service.counters.snapshot(), n)
+    assert thread.is_alive()
+    stop.set()
+    thread.join(10)
+    pub.close()
+    assert not list(tmp_path.rglob("*.mcap*")), "garbage must not open recordings"
