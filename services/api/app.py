@@ -11,6 +11,7 @@ use path converters, e.g. ``POST /api/v1/alarms/demo-site/2026-12-13T08:15:02.12
 
 from __future__ import annotations
 
+import asyncio
 import functools
 import sqlite3
 import time
@@ -43,6 +44,7 @@ from services.runtime import SOFTWARE_VERSION
 
 STATIC_DIR = Path(__file__).parent / "static"
 SSE_RETRY_MS = 2000
+SSE_LOG_PAGE = 1000  # events read from the store's log per query when a client resumes
 TOTAL_HEADER = "X-Total-Count"
 
 Limit = Annotated[int, Query(ge=1, le=1000, description="page size")]
@@ -59,7 +61,7 @@ _AUTH = {401: {"model": Problem, "description": "API key missing or wrong"},
 def create_app(store_path: Path, connect: list[str] | None = None, *, data_dir: Path | None = None,
                api_key: SecretStr | str | None = None, protect_reads: bool = False,
                detector_silence_s: float | None = None, policy: AlarmPolicy | None = None,
-               sse_queue_size: int = 256) -> FastAPI:
+               sse_queue_size: int = 256, sse_stream_s: float = 15.0) -> FastAPI:
     """Build the API.
 
     Parameters
@@ -73,6 +75,8 @@ def create_app(store_path: Path, connect: list[str] | None = None, *, data_dir: 
         long (``None``: reported, not enforced, since trains can be hours apart).
     policy : repeat-offender and damage-score rules applied on ingest.
     sse_queue_size : events buffered per live client before it is dropped and told to resume.
+    sse_stream_s : an event stream ends after this long and the client resumes with
+        ``Last-Event-ID``; this bounds how long a server shutdown waits for open streams.
     """
     data_dir = Path(data_dir) if data_dir is not None else Path(store_path).parent
     keys_ = KeyCheck(api_key, protect_reads)
@@ -325,25 +329,30 @@ def create_app(store_path: Path, connect: list[str] | None = None, *, data_dir: 
     async def events(last_event_id: Annotated[str | None, Header(max_length=100)] = None) -> AsyncIterator[ServerSentEvent]:
         """Server-sent events ``passage``, ``alarm`` and ``ack`` (data: JSON), in order.  Send
         ``Last-Event-ID`` to resume after a given event.  A client that reads too slowly gets
-        an ``overflow`` event and the stream ends: reconnect with ``Last-Event-ID``."""
+        an ``overflow`` event and the stream ends: reconnect with ``Last-Event-ID``.  Streams also
+        end after ``sse_stream_s`` (browsers reconnect on their own, resuming where they were)."""
         sub = broker.subscribe()  # before reading the log, so nothing falls between the two
         try:
             yield ServerSentEvent(comment="trackside events", retry=SSE_RETRY_MS)
             last_seq = -1
             cursor = last_event_id
             while True:
-                batch = await run_in_threadpool(store.events_after, cursor)
+                batch = await run_in_threadpool(store.events_after, cursor, SSE_LOG_PAGE)
                 for e in batch:
                     last_seq = store.event_seq(e)
                     yield ServerSentEvent(data=e.data, event=e.kind, id=e.id)
-                if len(batch) < 1000 or not batch:
+                if len(batch) < SSE_LOG_PAGE:
                     break
                 cursor = batch[-1].id
             if last_seq < 0 and last_event_id is not None:
                 epoch, _, seq = last_event_id.partition(":")
                 last_seq = int(seq) if epoch == store.epoch and seq.isdigit() else -1
-            while True:
-                e = await sub.queue.get()
+            ends = time.monotonic() + sse_stream_s
+            while (left_s := ends - time.monotonic()) > 0:
+                try:
+                    e = await asyncio.wait_for(sub.queue.get(), timeout=left_s)
+                except TimeoutError:
+                    return
                 if e is OVERFLOW:
                     yield ServerSentEvent(event="overflow", data={
                         "detail": "this client fell behind and was dropped; reconnect with Last-Event-ID",

@@ -108,3 +108,19 @@ def test_an_unknown_last_event_id_gets_the_recent_backlog(tmp_path, bad_id):
     app = create_app(tmp_path / "s.sqlite")
     publish(app.state.ingestor, *_train(0))
     assert [e.kind for e in app.state.store.events_after(bad_id)] == ["passage", "alarm"]
+
+
+def test_a_stream_ends_after_its_lifetime_and_the_client_resumes(tmp_path):
+    app = create_app(tmp_path / "s.sqlite", sse_stream_s=0.3)
+    publish(app.state.ingestor, *_train(0))
+    with live_server(app) as base, httpx.Client(base_url=base, timeout=10) as http:
+        with http.stream("GET", "/api/v1/events") as r:
+            lines = r.iter_lines()
+            first = _events(lines, 2)
+            t0 = time.monotonic()
+            assert list(lines) == []  # ended by the server, not by us
+            assert time.monotonic() - t0 < 5
+        later, verdicts = _train(1)
+        publish(app.state.ingestor, later, verdicts)
+        with http.stream("GET", "/api/v1/events", headers={"Last-Event-ID": first[-1]["id"]}) as r:
+            assert {json.loads(e["data"])["passage_id"] for e in _events(r.iter_lines(), 2)} == {later.passage_id}
