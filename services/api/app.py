@@ -28,14 +28,14 @@ from fastapi.staticfiles import StaticFiles
 from pydantic import SecretStr
 
 from pipeline.alarm_policy import AlarmPolicy
-from schemas.messages import AlarmTier, PassageRecord, Side, build_report
+from schemas.messages import AlarmTier, PassageRecord, ReportPassage, Side, build_report
 from services.api import metrics
 from services.api.auth import KeyCheck
 from services.api.events import OVERFLOW, Broker
 from services.api.history import wheel_trend
 from services.api.ingest import Ingestor, ZenohIngest
-from services.api.models import (AckRequest, AlarmOut, ConfigVersion, Problem, RecordingOut, TrainReport,
-                                 WheelHistory)
+from services.api.models import (AckRequest, AlarmOut, ConfigVersion, Problem, Readiness, RecordingOut,
+                                 TrainReport, WheelEvidence, WheelHistory)
 from services.api.rebuild import open_store
 from services.api.recordings import OutsideDataDir, resolve_recording, strain_around, wheel_evidence
 from services.api.report import report_csv, train_report
@@ -122,24 +122,26 @@ def create_app(store_path: Path, connect: list[str] | None = None, *, data_dir: 
         """The process is up and answering."""
         return {"status": "ok"}
 
-    @app.get("/readyz", tags=["health"], responses={503: {"description": "not ready, with the reasons"}})
+    @app.get("/readyz", tags=["health"], response_model=Readiness,
+             responses={503: {"model": Readiness, "description": "not ready, with the reasons"}})
     def readyz() -> JSONResponse:
         """Ready when the store is writable, Zenoh (if configured) is connected, and detectors
         were heard recently enough (if ``detector_silence_s`` is configured)."""
         problems = []
         if not store.writable():
             problems.append("store is not writable")
-        if connect and not ("zenoh" in bus and bus["zenoh"].connected()):
-            problems.append("not connected to the Zenoh hub")
+        zenoh = "not configured"
+        if connect:
+            zenoh = "connected" if "zenoh" in bus and bus["zenoh"].connected() else "disconnected"
+            if zenoh == "disconnected":
+                problems.append("not connected to the Zenoh hub")
         last = ingestor.last_detector_message
         silent_s = time.monotonic() - (last if last is not None else started)
         if detector_silence_s is not None and silent_s > detector_silence_s:
             problems.append(f"no detector message for {silent_s:.0f} s (limit {detector_silence_s:.0f} s)")
-        body = {"status": "not ready" if problems else "ready", "problems": problems,
-                "zenoh": "connected" if connect and not any("Zenoh" in p for p in problems) else
-                         ("disconnected" if connect else "not configured"),
-                "detector_last_heard_s_ago": None if last is None else round(time.monotonic() - last, 1)}
-        return JSONResponse(body, status_code=503 if problems else 200)
+        body = Readiness(status="not ready" if problems else "ready", problems=problems, zenoh=zenoh,
+                         detector_last_heard_s_ago=None if last is None else round(time.monotonic() - last, 1))
+        return JSONResponse(body.model_dump(), status_code=503 if problems else 200)
 
     @app.get("/metrics", tags=["health"], response_class=PlainTextResponse)
     def prometheus_metrics() -> PlainTextResponse:
@@ -246,7 +248,8 @@ def create_app(store_path: Path, connect: list[str] | None = None, *, data_dir: 
         return report
 
     @app.get("/api/v1/trains/{passage_id:path}/wheels/{axle}/{side}/evidence", tags=["trains"],
-             dependencies=read, responses={**_NOT_FOUND, 409: {"description": "recording not readable"}})
+             dependencies=read, response_model=WheelEvidence,
+             responses={**_NOT_FOUND, 409: {"model": Problem, "description": "recording not readable"}})
     def wheel_detail(passage_id: str, axle: Axle, side: Side) -> dict:
         """The detector's evidence for one wheel (flat hits, polygon spectrum) and the rail-foot
         strain around each hit, from the passage's recording."""
@@ -264,8 +267,8 @@ def create_app(store_path: Path, connect: list[str] | None = None, *, data_dir: 
                 "verdict": verdict.model_dump(mode="json", by_alias=True), "evidence": evidence,
                 "strain_around_hits": strain}
 
-    @app.get("/api/v1/trains/{passage_id:path}", tags=["trains"], dependencies=read,
-             responses={**_NOT_FOUND, 409: {"description": "verdicts not complete yet"}})
+    @app.get("/api/v1/trains/{passage_id:path}", tags=["trains"], dependencies=read, response_model=ReportPassage,
+             responses={**_NOT_FOUND, 409: {"model": Problem, "description": "verdicts not complete yet"}})
     def interchange_report(passage_id: str) -> dict:
         """Per-wheel report of one passage in the interchange form (``trackside.report/1`` passage entry)."""
         passage = _passage(passage_id)

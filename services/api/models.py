@@ -182,3 +182,32 @@ class ConfigVersion(BaseModel):
 
 class Problem(BaseModel):
     detail: str = Field(examples=["no passage 'demo-site/1999-01-01T00:00:00.000Z'"])
+
+
+class Readiness(BaseModel):
+    status: Literal["ready", "not ready"]
+    problems: list[str] = Field(description="why not ready, in words")
+    zenoh: Literal["connected", "disconnected", "not configured"]
+    detector_last_heard_s_ago: float | None = Field(description="since the last verdict or recording index")
+
+    model_config = ConfigDict(json_schema_extra={"examples": [
+        {"status": "ready", "problems": [], "zenoh": "connected", "detector_last_heard_s_ago": 42.0}]})
+
+
+class WheelEvidence(BaseModel):
+    passage_id: str
+    axle_index: int
+    side: Side
+    rail: Rail
+    verdict: dict = Field(description="the wheel's trackside.verdict/1")
+    evidence: dict | None = Field(description="trackside.evidence/1 entry: flat hits and limits, polygon "
+                                              "spectrum (PI per order and channel, round-wheel reference)")
+    strain_around_hits: list[dict] = Field(
+        description="per flat hit: t_s, t_rel_ms (n), gratings (ids), strain_ue (n x gratings, microstrain)")
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "passage_id": PID_EXAMPLE, "axle_index": 1, "side": "left", "rail": "north", "verdict": {"alarm": "urgent"},
+        "evidence": {"axle_index": 1, "side": "left", "flat": {"hits": [{"t_s": 1797149703.37, "peak_ue": 100.0}]},
+                     "polygon_spectrum": {"orders": [1, 2], "layouts": {}}},
+        "strain_around_hits": [{"t_s": 1797149703.37, "t_rel_ms": [-0.2, 0.0, 0.2], "gratings": ["NF01"],
+                                "strain_ue": [[98.1], [100.0], [98.1]]}]}]})

@@ -254,3 +254,14 @@ def test_an_unreadable_recording_is_a_clear_409_not_a_traceback(fleet):
     r = c.get(f"/api/v1/trains/{pid}/wheels/1/left/evidence")
     assert r.status_code == 409
     assert "not readable" in r.json()["detail"] and "Traceback" not in r.text
+
+
+def test_every_operation_is_documented_with_a_response_schema(client):
+    spec = client.get("/openapi.json").json()
+    for path, methods in spec["paths"].items():
+        for method, op in methods.items():
+            assert op.get("description") or op.get("summary"), f"{method} {path} has no description"
+            ok = next(v for k, v in op["responses"].items() if k.startswith("2"))
+            assert ok.get("content"), f"{method} {path}: no documented 2xx body"
+    examples = spec["components"]["schemas"]["AlarmOut"].get("examples")
+    assert examples and examples[0]["alarm_id"].count("/") == 3
