@@ -96,14 +96,18 @@ def flat_impact(t_hit_s: float, speed_mps: float, static_load_n: float, unsprung
     z = zd = 0.0
     # Explicit stepping: the rail deflection comes from past forces only (kernel[0] = 0).
     # The convolution is split: within a block step by step, older blocks vectorised.
+    eta_list = eta.tolist()  # Python floats: scalar numpy arithmetic is slow in this loop
+    step_per_n = dt / unsprung_mass_kg
     for b0 in range(0, n, CONVOLUTION_BLOCK):
         b1 = min(b0 + CONVOLUTION_BLOCK, n)
+        past = from_past_blocks[b0:b1].tolist()
         for i in range(b0, b1):
-            w = from_past_blocks[i] + float(np.dot(dforce[b0:i], kernel[i - b0:0:-1]))
-            penetration = delta0 + z - w - eta[i]
+            w = past[i - b0] + (float(np.dot(dforce[b0:i], kernel[i - b0:0:-1])) if i > b0 else 0.0)
+            penetration = delta0 + z - w - eta_list[i]
             force = HERTZ_CONSTANT * penetration**1.5 if penetration > 0 else 0.0
-            dforce[i] = force - static_load_n
-            zd -= dforce[i] / unsprung_mass_kg * dt
+            change = force - static_load_n
+            dforce[i] = change
+            zd -= change * step_per_n
             z += zd * dt
         later = np.convolve(dforce[b0:b1], kernel)[b1 - b0:n - b0]
         from_past_blocks[b1:b1 + len(later)] += later
