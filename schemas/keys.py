@@ -56,6 +56,11 @@ def alive(site: str, role: str, instance: str) -> str:
     return f"{ROOT}/{_site(site)}/alive/{role}/{instance}"
 
 
+def metrics(site: str, role: str, instance: str) -> str:
+    """Periodic JSON snapshot of a service instance's counters (for the API's /metrics)."""
+    return f"{ROOT}/{_site(site)}/metrics/{role}/{instance}"
+
+
 def alive_prefix(site: str) -> str:
     return f"{ROOT}/{_site(site)}/alive/**"
 

@@ -25,7 +25,7 @@ from schemas.layout import Layout
 from schemas.messages import PassageRecord, PassageStarted, WheelWindow, dumps
 from services.recorder import PassageRecorder, recover_unfinished
 from services.runtime import SOFTWARE_VERSION, Counters, ThrottledLog
-from services.transport import SampleQueue, declare_alive, open_session
+from services.transport import CounterPublisher, SampleQueue, declare_alive, open_session
 
 logger = logging.getLogger(__name__)
 
@@ -72,6 +72,7 @@ class DetectService:
         self.subs = [self.session.declare_subscriber(f"{keys.ROOT}/{site}/{stage}/**", self.queue.callback)
                      for stage in ("raw", "wheel", "passage")]
         self.alive = declare_alive(self.session, site, "detect")
+        self.metrics = CounterPublisher(self.session, site, "detect", self.snapshot)
 
     # -- state -------------------------------------------------------------------------------
     def _load_state(self) -> SiteState | None:
@@ -221,6 +222,10 @@ class DetectService:
                     len(result.verdicts), len(result.alarms), 1e3 * (time.perf_counter() - t0), path)
 
     # -- loop --------------------------------------------------------------------------------
+    def snapshot(self) -> dict[str, int]:
+        return {**self.counters.snapshot(), "queue_dropped": self.queue.dropped,
+                "queue_depth": self.queue.qsize(), "open_passages": len(self.open)}
+
     def run(self, stop: threading.Event) -> None:
         logger.info("detector for site %s (config %s), data in %s", self.layout.site,
                     self.config.version(), self.data_dir)
@@ -228,6 +233,7 @@ class DetectService:
             item = self.queue.get(timeout=0.2)
             if item is not None:
                 self.handle(item.key, item.payload)
+            self.metrics.maybe_publish(time.monotonic(), time.time())
         self.close()
 
     def close(self) -> None:

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 
 from pipeline.segmentation import Segmenter
 from schemas import frames, keys
 from schemas.layout import Layout
 from schemas.messages import PassageRecord, PassageStarted, WheelWindow, dumps
 from services.runtime import Counters, ThrottledLog
-from services.transport import SampleQueue, declare_alive, open_session
+from services.transport import CounterPublisher, SampleQueue, declare_alive, open_session
 
 logger = logging.getLogger(__name__)
 
@@ -26,6 +27,7 @@ class SegmentService:
         self.session = open_session("client", connect=connect)
         self.sub = self.session.declare_subscriber(keys.raw(layout.site, "*"), self.queue.callback)
         self.alive = declare_alive(self.session, layout.site, "segment")
+        self.metrics = CounterPublisher(self.session, layout.site, "segment", self.snapshot)
 
     def handle(self, payload: bytes) -> None:
         try:
@@ -66,12 +68,17 @@ class SegmentService:
                 logger.info("passage %s ended: %d axles, direction %s%s", ev.passage_id, ev.axle_count,
                             ev.direction, f", degraded: {ev.degraded}" if ev.degraded else "")
 
+    def snapshot(self) -> dict[str, int]:
+        return {**self.counters.snapshot(), **{f"segmenter_{k}": v for k, v in self.segmenter.counters.items()},
+                "queue_dropped": self.queue.dropped, "queue_depth": self.queue.qsize()}
+
     def run(self, stop: threading.Event) -> None:
         logger.info("segmenting site %s (layout %d) ", self.layout.site, self.layout_id)
         while not stop.is_set():
             item = self.queue.get(timeout=0.2)
             if item is not None:
                 self.handle(item.payload)
+            self.metrics.maybe_publish(time.monotonic(), time.time())
         self.publish(self.segmenter.flush())
         self.close()
 

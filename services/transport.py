@@ -112,10 +112,33 @@ class SampleQueue:
         return self._q.qsize()
 
 
+def instance_name() -> str:
+    """This process's name in liveliness and metrics keys: host and pid."""
+    return f"{socket.gethostname()}-{os.getpid()}".lower().replace(".", "-")
+
+
 def declare_alive(session: zenoh.Session, site: str, role: str) -> zenoh.LivelinessToken:
     """Announce this process as a live ``role`` of ``site`` for as long as the token lives."""
-    instance = f"{socket.gethostname()}-{os.getpid()}".lower().replace(".", "-")
-    return session.liveliness().declare_token(keys.alive(site, role, instance))
+    return session.liveliness().declare_token(keys.alive(site, role, instance_name()))
+
+
+class CounterPublisher:
+    """Publishes a service's counters every ``interval_s`` (called from its own loop)."""
+
+    def __init__(self, session: zenoh.Session, site: str, role: str, snapshot, interval_s: float = 5.0):
+        self.key = keys.metrics(site, role, instance_name())
+        self.session = session
+        self.site, self.role = site, role
+        self.snapshot = snapshot
+        self.interval_s = interval_s
+        self._next = 0.0
+
+    def maybe_publish(self, now_s: float, wall_s: float) -> None:
+        if now_s >= self._next:
+            self._next = now_s + self.interval_s
+            self.session.put(self.key, json.dumps({
+                "site": self.site, "role": self.role, "instance": instance_name(), "t_s": wall_s,
+                "counters": self.snapshot()}))
 
 
 def alive_roles(session: zenoh.Session, site: str, timeout_s: float = 1.0) -> set[str]:
