@@ -69,17 +69,18 @@ def cmd_sim(args) -> int:
     layout = _layout(settings)
     try:
         scenario = load_scenario(Path(args.scenario) if args.scenario else _default_scenario())
+        if args.out:
+            write_recording(scenario, layout, Path(args.out))
+            log.info("wrote recording folder %s", args.out)
+            return 0
+        from services.sim_service import SimService
+        stop = stop_on_signals()
+        service = SimService(scenario, layout, settings.connect, realtime=not args.as_fast_as_possible,
+                             wait_for=args.wait_for)
     except ScenarioError as err:
         print(f"trackside sim: {err}", file=sys.stderr)
         return 2
-    if args.out:
-        write_recording(scenario, layout, Path(args.out))
-        log.info("wrote recording folder %s", args.out)
-        return 0
-    from services.sim_service import SimService
-    stop = stop_on_signals()
-    SimService(scenario, layout, settings.connect, realtime=not args.as_fast_as_possible,
-               wait_for=args.wait_for).run(stop)
+    service.run(stop)
     return 0
 
 
