@@ -79,13 +79,18 @@ class Ingestor:
 
 
 class ZenohIngest:
-    """Subscribes to ``trackside/*/{passage,verdict,alarm,recording}/**`` and feeds an Ingestor."""
+    """Subscribes to ``trackside/*/{passage,verdict,alarm,recording}/**`` and feeds an Ingestor.
+
+    The session is opened on the worker thread: a client session waits for its hub for as
+    long as it takes, and the API keeps serving (``/readyz`` says "disconnected") meanwhile.
+    """
 
     def __init__(self, ingestor: Ingestor, connect: list[str], queue_size: int = 50_000):
         self.ingestor = ingestor
+        self.connect = connect
         self.queue: queue.Queue[tuple[str, bytes, float]] = queue.Queue(queue_size)
-        self.session = open_session("client", connect=connect)
-        self.subs = [self.session.declare_subscriber(keys.all_sites(stage), self._on_sample) for stage in STAGES]
+        self.session = None
+        self.subs: list = []
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, name="ingest", daemon=True)
         self.thread.start()
@@ -97,20 +102,25 @@ class ZenohIngest:
             self.ingestor.counters.add("ingest_dropped")
 
     def _run(self) -> None:
+        session = open_session("client", connect=self.connect)
+        self.subs = [session.declare_subscriber(keys.all_sites(stage), self._on_sample) for stage in STAGES]
+        self.session = session
         while not self.stop.is_set():
             try:
                 key, payload, received = self.queue.get(timeout=0.2)
             except queue.Empty:
                 continue
             self.ingestor.handle(key, payload, received)
+        for s in self.subs:
+            s.undeclare()
+        session.close()
 
     def connected(self) -> bool:
         """The session has a router (hub) to talk to and the worker is alive."""
-        return self.thread.is_alive() and bool(list(self.session.info.routers_zid()))
+        return (self.thread.is_alive() and self.session is not None
+                and bool(list(self.session.info.routers_zid())))
 
     def close(self) -> None:
+        """Stop ingesting; a worker still waiting for its hub is left to die with the process."""
         self.stop.set()
-        self.thread.join(timeout=2)
-        for s in self.subs:
-            s.undeclare()
-        self.session.close()
+        self.thread.join(timeout=3)

@@ -44,3 +44,15 @@ def test_messages_published_on_the_bus_reach_the_alarm_list(tmp_path, loopback_e
     finally:
         publisher.close()
         hub.close()
+
+
+def test_the_api_serves_while_its_hub_is_down_and_connects_when_it_comes(tmp_path, loopback_endpoint):
+    with TestClient(create_app(tmp_path / "s.sqlite", connect=[loopback_endpoint])) as c:
+        assert c.get("/healthz").status_code == 200
+        waiting = c.get("/readyz")
+        assert waiting.status_code == 503 and waiting.json()["problems"] == ["not connected to the Zenoh hub"]
+        hub = open_session("router", listen=[loopback_endpoint])
+        try:
+            assert _wait_for(lambda: c.get("/readyz").status_code == 200, timeout_s=20)
+        finally:
+            hub.close()
