@@ -162,16 +162,20 @@ class PulseFinder:
         return PulseSpan(column[order], start[order], end[order])
 
 
-def pulse_centroids(span: PulseSpan, strain_of_samples, off_ue: float) -> tuple[np.ndarray, np.ndarray]:
-    """Centroid index and peak strain of every pulse.
+def pulse_centroids(span: PulseSpan, strain_of_samples, off_ue: float,
+                    step: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Centroid index and peak strain of every pulse, from every ``step``-th sample.
 
     Parameters
     ----------
     span : PulseSpan
+        Pulses in absolute sample indices (starts on the ``step`` grid).
     strain_of_samples : callable
         ``strain_of_samples(index, column)`` -> strain, microstrain, of those samples
         (1-D arrays of equal length).
     off_ue : float
+    step : int
+        Sample spacing of the grid the centroid is taken on.
 
     Returns
     -------
@@ -180,13 +184,13 @@ def pulse_centroids(span: PulseSpan, strain_of_samples, off_ue: float) -> tuple[
     peak_ue : np.ndarray
         Shape (p,).
     """
-    lengths = span.end - span.start
+    lengths = (span.end - span.start + step - 1) // step
     seg = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-    offset = np.arange(lengths.sum()) - np.repeat(seg, lengths)
+    offset = (np.arange(lengths.sum()) - np.repeat(seg, lengths)) * step
     strain = strain_of_samples(np.repeat(span.start, lengths) + offset, np.repeat(span.column, lengths))
     weight = np.where(strain > off_ue, strain - off_ue, 0.0)
     w = np.add.reduceat(weight, seg)
     wi = np.add.reduceat(weight * offset, seg)
     peak = np.maximum.reduceat(np.where(np.isnan(strain), -np.inf, strain), seg)
-    centroid = span.start + np.where(w > 0, wi / np.where(w > 0, w, 1.0), 0.5 * lengths)
+    centroid = span.start + np.where(w > 0, wi / np.where(w > 0, w, 1.0), 0.5 * (span.end - span.start))
     return centroid, peak

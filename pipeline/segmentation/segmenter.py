@@ -429,7 +429,7 @@ class Segmenter:
                                 p.foot_enabled, cell_strain)
         spans = PulseSpan(grid.column, grid.start * step, grid.end * step)
         if spans.end.size:
-            centroid, _ = pulse_centroids(spans, sample_strain, prm.pulse_off_ue)
+            centroid, _ = pulse_centroids(spans, sample_strain, prm.pulse_off_ue, step)
             # the tracker works in seconds since the trigger, counted in samples, so speeds
             # do not depend on which batch set the clock
             pulse_time = (centroid - p.trigger_index) / foot.rate

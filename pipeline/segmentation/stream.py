@@ -247,12 +247,16 @@ class GroupStream:
             Shape (hi - lo, len(columns)).
         """
         keep_lo = max(lo, self.received_end - self.ring_len)
-        keep_hi = min(hi, self.received_end)
-        slots = np.arange(keep_lo, max(keep_lo, keep_hi)) % self.ring_len
-        rows = self._ring.take(slots, axis=0)
-        if columns is not None:
-            rows = rows[:, columns]
-        filled = self._filled[slots]
+        keep_hi = max(keep_lo, min(hi, self.received_end))
+        cols = slice(None) if columns is None else columns
+        a, b = keep_lo % self.ring_len, keep_lo % self.ring_len + keep_hi - keep_lo
+        if b <= self.ring_len:  # one contiguous piece of the ring
+            rows, filled = self._ring[a:b, cols], self._filled[a:b]
+            if columns is None:
+                rows = rows.copy()
+        else:
+            slots = np.arange(keep_lo, keep_hi) % self.ring_len
+            rows, filled = self._ring.take(slots, axis=0)[:, cols], self._filled[slots]
         if not filled.all():
             rows[~filled] = np.nan
         if keep_lo == lo and keep_hi == hi:

@@ -100,4 +100,10 @@ def strain_of(wavelengths_nm: np.ndarray, index: np.ndarray, reference: Referenc
     np.ndarray
         Shape (n, c).
     """
-    return (wavelengths_nm - reference.at(index, columns)) * (1000.0 / k_pm_per_ue[columns])
+    # in place: window arrays are large and fresh allocations cost page faults
+    out = np.subtract.outer(index.astype(np.float64), reference.index_ref[columns])
+    out *= reference.slope_nm_per_sample[columns]
+    out += reference.level_nm[columns]
+    np.subtract(wavelengths_nm, out, out=out)
+    out *= 1000.0 / k_pm_per_ue[columns]
+    return out
