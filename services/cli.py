@@ -63,24 +63,19 @@ def cmd_hub(args) -> int:
 
 
 def cmd_sim(args) -> int:
-    from interrogator_sim import ScenarioError, load_scenario, write_recording
+    from interrogator_sim import load_scenario, write_recording
     log = setup_logging("sim")
     settings = _settings(args)
     layout = _layout(settings)
-    try:
-        scenario = load_scenario(Path(args.scenario) if args.scenario else _default_scenario())
-        if args.out:
-            write_recording(scenario, layout, Path(args.out))
-            log.info("wrote recording folder %s", args.out)
-            return 0
-        from services.sim_service import SimService
-        stop = stop_on_signals()
-        service = SimService(scenario, layout, settings.connect, realtime=not args.as_fast_as_possible,
-                             wait_for=args.wait_for)
-    except ScenarioError as err:
-        print(f"trackside sim: {err}", file=sys.stderr)
-        return 2
-    service.run(stop)
+    scenario = load_scenario(Path(args.scenario) if args.scenario else _default_scenario())
+    if args.out:
+        write_recording(scenario, layout, Path(args.out))
+        log.info("wrote recording folder %s", args.out)
+        return 0
+    from services.sim_service import SimService
+    stop = stop_on_signals()
+    SimService(scenario, layout, settings.connect, realtime=not args.as_fast_as_possible,
+               wait_for=args.wait_for).run(stop)
     return 0
 
 
@@ -175,15 +170,9 @@ def _stop_children(children: dict[str, subprocess.Popen], log, grace_s: float = 
 # --------------------------------------------------------------------------- offline tools
 def cmd_analyze(args) -> int:
     from schemas.messages import report_json
-    from services.interchange import InputError
     from services.offline import analyze_dir
     setup_logging("analyze")
-    try:
-        report = analyze_dir(Path(args.recording_dir), SOFTWARE_VERSION)
-    except InputError as err:
-        print(f"trackside analyze: {err}", file=sys.stderr)
-        return 2
-    text = report_json(report)
+    text = report_json(analyze_dir(Path(args.recording_dir), SOFTWARE_VERSION))
     if args.out:
         Path(args.out).write_text(text + "\n")
     else:
@@ -193,40 +182,23 @@ def cmd_analyze(args) -> int:
 
 def cmd_import(args) -> int:
     from services.convert import import_dir
-    from services.interchange import InputError
     setup_logging("import")
-    try:
-        path = import_dir(Path(args.recording_dir), Path(args.out))
-    except InputError as err:
-        print(f"trackside import: {err}", file=sys.stderr)
-        return 2
-    print(path)
+    print(import_dir(Path(args.recording_dir), Path(args.out)))
     return 0
 
 
 def cmd_export(args) -> int:
     from services.convert import export_file
-    from services.recorder import RecordingError
     setup_logging("export")
-    try:
-        out = export_file(Path(args.file), Path(args.out))
-    except RecordingError as err:
-        print(f"trackside export: {err}", file=sys.stderr)
-        return 2
-    print(out)
+    print(export_file(Path(args.file), Path(args.out)))
     return 0
 
 
 def cmd_replay(args) -> int:
-    from services.recorder import RecordingError
     from services.replay import replay_file
     setup_logging("replay")
-    try:
-        diff = replay_file(Path(args.file), config_path=Path(args.config) if args.config else None,
-                           start_s=args.start, end_s=args.end)
-    except RecordingError as err:
-        print(f"trackside replay: {err}", file=sys.stderr)
-        return 2
+    diff = replay_file(Path(args.file), config_path=Path(args.config) if args.config else None,
+                       start_s=args.start, end_s=args.end)
     sys.stdout.write(diff.render() + "\n")
     return 0 if diff.identical or args.config else 1
 
@@ -301,11 +273,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from interrogator_sim import ScenarioError
     from schemas.layout import LayoutError
+    from services.interchange import InputError
+    from services.recorder import RecordingError
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (LayoutError, SettingsError) as err:
+    except (LayoutError, SettingsError, InputError, RecordingError, ScenarioError) as err:
+        # Unusable input is the user's to fix: one line, exit 2, no traceback.
         print(f"trackside {args.command}: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
