@@ -9,8 +9,9 @@ Steps, per passage:
    (:mod:`.proximity`, :mod:`.posterior`);
 4. per wheel and grating: Chauvenet limits from the posterior predictive, anomaly masks
    (:mod:`.chauvenet`); hits = at least 3 gratings together (:mod:`.confirmation`);
-5. drop hits not under their own wheel, too weak, or echoes of a stronger coincident hit
-   on another wheel (the axle-mate, a bogie neighbour; :mod:`.opposite`);
+5. drop hits not under their own wheel, too weak, echoes of a stronger coincident hit on
+   another wheel (the axle-mate, a bogie neighbour; :mod:`.opposite`), or ringing of another
+   wheel's detected defect striking the rail outside the array one revolution away;
 6. per wheel: group hits one revolution apart into defects, estimate size and force.
 """
 
@@ -169,19 +170,78 @@ def _judge_wheel(wheel: PreparedWheel, y: np.ndarray, posteriors: dict[str, Grat
     return _Judged(wheel, used, hits, summaries, peaks, limits, rejected)
 
 
+def _mark_side_lobes(j: _Judged, params: FlatParams) -> None:
+    """Reject hits that sit just before or after a clearly stronger hit of the same wheel.
+
+    The stronger hit may itself be rejected (e.g. a neighbour's impact): its lobes are still
+    not a defect of this wheel.
+    """
+    for i, hit in enumerate(j.summaries):
+        if i in j.rejected:
+            continue
+        for k, other in enumerate(j.summaries):
+            if (k != i
+                    and abs(other.t_s - hit.t_s) * j.wheel.speed_mps <= params.side_lobe_m
+                    and hit.peak_ue < params.side_lobe_ratio * other.peak_ue):
+                j.rejected[i] = f"side lobe of the hit at {other.t_s:.4f} s"
+                break
+
+
 def _mark_echoes(judged: dict[WheelKey, _Judged], params: FlatParams) -> None:
     """Reject hits that are a weaker copy of a coincident hit on another wheel."""
-    candidates = [j.summaries[i] for j in judged.values() for i in range(len(j.hits))
-                  if i not in j.rejected]
+    kept = [(j.wheel.rail, j.summaries[i]) for j in judged.values() for i in range(len(j.hits))
+            if i not in j.rejected]
     for j in judged.values():
         coincidence_s = params.opposite_coincidence_m / j.wheel.speed_mps
+        same_rail = [h for rail, h in kept if rail == j.wheel.rail]
+        other_rail = [h for rail, h in kept if rail != j.wheel.rail]
         for i, hit in enumerate(j.summaries):
             if i in j.rejected:
                 continue
-            source = echo_source(hit, candidates, coincidence_s, params.opposite_ratio)
+            source = (echo_source(hit, same_rail, coincidence_s, params.ringing_ratio)
+                      or echo_source(hit, other_rail, coincidence_s, params.opposite_ratio))
             if source is not None:
                 j.rejected[i] = (f"echo of the impact on axle {source.wheel[0]} {source.wheel[1]} "
                                  f"({source.peak_ue:.1f} ue)")
+
+
+def _rolled_m(j: _Judged, i: int) -> float:
+    """Distance (m) the wheel has rolled since the array middle at hit ``i``."""
+    return j.wheel.speed_mps * (j.summaries[i].t_s - j.wheel.t_mid_s)
+
+
+def _mark_ringing(judged: dict[WheelKey, _Judged], diameters: dict[WheelKey, float],
+                  params: FlatParams) -> None:
+    """Reject hits that coincide with another wheel's defect striking outside the array.
+
+    A defect seen once under the array strikes the rail again every circumference; those
+    strikes fall outside the gratings' reach of their own wheel, but their ringing reaches
+    the gratings under the neighbouring wheels of the bogie.
+    """
+    strikes = []  # (source wheel, time s, peak ue)
+    for key, j in judged.items():
+        kept = [i for i in range(len(j.hits)) if i not in j.rejected]
+        circumference = np.pi * diameters[key]
+        rolled = np.array([_rolled_m(j, i) for i in kept])
+        for group in group_by_revolution(rolled, circumference, params.revolution_tolerance_m):
+            members = [kept[g] for g in group]
+            strongest = max(members, key=lambda i: j.summaries[i].peak_ue)
+            for turns in (-2, -1, 1, 2):
+                s = _rolled_m(j, strongest) + turns * circumference
+                if all(abs(s - _rolled_m(j, i)) > params.revolution_tolerance_m for i in members):
+                    strikes.append((key, j.wheel.t_mid_s + s / j.wheel.speed_mps,
+                                    j.summaries[strongest].peak_ue))
+    for key, j in judged.items():
+        tolerance_s = params.revolution_tolerance_m / j.wheel.speed_mps
+        for i, hit in enumerate(j.summaries):
+            if i in j.rejected:
+                continue
+            for source, t_strike, peak in strikes:
+                if (source != key and hit.t_start_s - tolerance_s <= t_strike <= hit.t_stop_s + tolerance_s
+                        and hit.peak_ue <= params.ringing_ratio * peak):
+                    j.rejected[i] = (f"ringing of the defect of axle {source[0]} {source[1]} "
+                                     f"striking outside the array at {t_strike:.3f} s")
+                    break
 
 
 def _wheel_result(j: _Judged, diameter_m: float, outliers: dict[str, int],
@@ -299,12 +359,14 @@ def detect_flats(layout: Layout, passage: PassageRecord, windows: list[WheelWind
 
     posteriors, outliers = _update_posteriors(_datasets_by_grating(normalised, wheels), state, params)
     judged = {key: _judge_wheel(wheels[key], normalised[key], posteriors, params) for key in sorted(wheels)}
+    for j in judged.values():
+        _mark_side_lobes(j, params)
     _mark_echoes(judged, params)
+    diameters = {key: by_key[key].header.wheel_diameter_m or params.nominal_wheel_diameter_m
+                 for key in judged}
+    _mark_ringing(judged, diameters, params)
 
-    results = {}
-    for key in sorted(judged):
-        diameter = by_key[key].header.wheel_diameter_m or params.nominal_wheel_diameter_m
-        results[key] = _wheel_result(judged[key], diameter, outliers, params)
+    results = {key: _wheel_result(judged[key], diameters[key], outliers, params) for key in sorted(judged)}
     new_state = FlatSiteState(site=state.site, layout_id=layout_id, passages=state.passages + 1,
                               posteriors=dict(sorted(posteriors.items())))
     return results, new_state

@@ -24,6 +24,10 @@ class FlatParams(BaseModel):
         description="a grating's samples are judged for a wheel only while that wheel is within "
                     "this distance (m) of the grating; below half the shortest axle spacing "
                     "(2.5 m bogie) so an anomaly is never charged to the neighbouring wheel")
+    min_speed_kmh: float = Field(
+        default=3.0, gt=0,
+        description="wheels slower than this are not judged (insufficient data): a flat barely "
+                    "loads the rail at walking pace and the high-pass would need ~1e12 passes")
     nominal_wheel_diameter_m: float = Field(
         default=0.92, gt=0.3, lt=1.5,
         description="rolling diameter (m) used when the window header has none")
@@ -43,10 +47,17 @@ class FlatParams(BaseModel):
         description="half-width (s) of the neighbourhood added to every exceedance; a flat's "
                     "anomaly is long at low speed by itself, so this only bridges single samples")
     hit_merge_m: float = Field(
-        default=0.35, ge=0,
+        default=0.06, ge=0,
         description="confirmed stretches closer than this rolled distance (m) are one hit: the "
-                    "impacts at the two edges of one flat, its ringing, and the side lobes the "
-                    "high-pass leaves about one cut-off wavelength before and after a big hit")
+                    "impacts at the two edges of one flat")
+    side_lobe_m: float = Field(
+        default=0.35, ge=0,
+        description="a hit on the same wheel within this rolled distance (m) of a stronger one "
+                    "is that hit's side lobe or ringing when weaker than side_lobe_ratio of it; "
+                    "the high-pass leaves lobes about one cut-off wavelength before and after "
+                    "a big hit")
+    side_lobe_ratio: float = Field(
+        default=0.5, gt=0, le=1, description="see side_lobe_m")
     hit_merge_min_s: float = Field(default=0.003, ge=0, description="lower bound (s) of that gap")
     revolution_tolerance_m: float = Field(
         default=0.15, gt=0,
@@ -72,9 +83,17 @@ class FlatParams(BaseModel):
                     "impact")
     opposite_ratio: float = Field(
         default=0.6, gt=0, le=1,
-        description="of coincident hits on different wheels (the axle-mate, a bogie neighbour), "
-                    "one whose peak anomaly is below this fraction of another's is that impact's "
-                    "echo and not a defect of its own wheel")
+        description="of coincident hits on the two rails (the axle-mate), one whose peak anomaly "
+                    "is below this fraction of the other's is that impact's echo and not a defect "
+                    "of its own wheel")
+    ringing_ratio: float = Field(
+        default=1.0, gt=0,
+        description="a hit on one wheel at the moment another wheel of the same rail has a "
+                    "stronger hit, or another wheel's detected defect strikes the rail again "
+                    "outside the array (one or two revolutions before or after its observed hit), "
+                    "is that impact ringing through the rail unless its peak exceeds this "
+                    "multiple of the other's; the simulated rail carries an impact metres away "
+                    "at up to ~80 % of its strength")
     max_lost_fraction: float = Field(
         default=0.3, ge=0, lt=1,
         description="a grating that lost more than this fraction of its samples near the wheel "

@@ -102,7 +102,9 @@ def repeated_savgol_periodic(signal: np.ndarray, passes: int, axis: int = 0) -> 
     if n < 5:
         raise ValueError(f"need at least 5 samples along axis {axis}, got {n}")
     omega = 2.0 * np.pi * np.arange(n // 2 + 1) / n
-    gain = np.power(savgol_response(omega), passes)
+    response = savgol_response(omega)
+    # |H| <= 1 exactly; clip the rounding above 1 at w ~ 0 that huge m would blow up.
+    gain = np.sign(response) ** (passes % 2) * np.power(np.minimum(np.abs(response), 1.0), passes)
     shape = [1] * x.ndim
     shape[axis] = gain.size
     spectrum = scipy.fft.rfft(x, axis=axis) * gain.reshape(shape)

@@ -29,6 +29,9 @@ from pipeline.flat.smoothing import impulse_response_half_length, passes_for_wav
 FOOT_GROUP = "foot"
 CROSSING_SEARCH_M = 0.08
 """How far (m) the fitted crossing may lie from the one the window header predicts."""
+MAX_SPEED_MISMATCH = 0.1
+"""Largest relative difference between fitted and header speed; beyond it the peaks are
+not the wheel's crossings (a neighbouring wheel, a stuck grating) and the header is used."""
 
 
 @dataclass(frozen=True)
@@ -210,8 +213,10 @@ def prepare_wheel(layout: Layout, window: WheelWindow, unusable: dict[str, str],
 
     # Segments centred on the crossings the header predicts, long enough for the own zone,
     # the crossing search and the filter's impulse response on both sides.
-    passes = passes_for_wavelength(speed0, rate, params.cutoff_wavelength_m)
-    zone = int(np.ceil((params.own_zone_m + CROSSING_SEARCH_M) * rate / speed0))
+    passes = passes_for_wavelength(max(speed0, params.min_speed_kmh / 3.6), rate,
+                                   params.cutoff_wavelength_m)
+    zone = int(np.ceil((params.own_zone_m + CROSSING_SEARCH_M) * rate
+                       / max(speed0, params.min_speed_kmh / 3.6)))
     pad = impulse_response_half_length(passes)
     half = zone + pad
     centres = np.rint((header.t_center_s + direction * (x_g - x_mid) / speed0 - group.t0_s) * rate).astype(int)
@@ -233,6 +238,10 @@ def prepare_wheel(layout: Layout, window: WheelWindow, unusable: dict[str, str],
     keep &= ~flat_line
     ids = tuple(group.sensor_ids[c] for c, k in zip(columns, keep) if k)
     x_g, raw, lost, start = x_g[keep], raw[:, keep], lost[:, keep], start[keep]
+    if header.speed_kmh < params.min_speed_kmh:
+        excluded.update({g: f"wheel speed {header.speed_kmh:.1f} km/h is below "
+                            f"{params.min_speed_kmh} km/h" for g in ids})
+        ids = ()
     if not ids:
         empty = np.zeros((2 * zone + 1, 0))
         return PreparedWheel((header.axle_index, header.side), header.rail, ids, x_g, direction, x_mid,
@@ -248,14 +257,17 @@ def prepare_wheel(layout: Layout, window: WheelWindow, unusable: dict[str, str],
     search = int(np.ceil(CROSSING_SEARCH_M * rate / speed0))
     t_peaks = (start + zone + _peak_offsets(smooth, zone, search)) / rate + group.t0_s
     found = np.isfinite(t_peaks)
+    slope = np.nan
     if found.sum() >= 3:
         slope, intercept = np.polyfit(x_g[found], t_peaks[found], 1)
         misfit = np.abs(t_peaks - (intercept + slope * x_g))
         good = found & (misfit <= max(5.0 * np.median(misfit[found]), 2.0 / rate))
         if good.sum() >= 3:
             slope, intercept = np.polyfit(x_g[good], t_peaks[good], 1)
-    else:
-        warnings.warn(f"axle {header.axle_index} {header.side}: fewer than 3 crossing peaks; "
+    consistent = (found.sum() >= 3 and slope * direction > 0
+                  and abs(abs(slope) * speed0 - 1.0) <= MAX_SPEED_MISMATCH)
+    if not consistent:
+        warnings.warn(f"axle {header.axle_index} {header.side}: no consistent crossing peaks; "
                       "using the window header's timing", stacklevel=2)
         slope, intercept = direction / speed0, header.t_center_s - direction * x_mid / speed0
     speed = 1.0 / abs(slope)
