@@ -37,7 +37,6 @@ moment the wheel passes the array middle: 0 deg hits the rail at the array middl
 
 from __future__ import annotations
 
-import json
 import math
 import re
 from pathlib import Path
@@ -46,6 +45,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from interrogator_sim.consists import CONSISTS
+from schemas.validation import describe, read_json_object
 
 SCENARIO_SCHEMA = "trackside.scenario/1"
 MAX_FLAT_DEPTH_MM = 3.0  # the shallow-flat contact model (d << R) holds up to a few mm
@@ -260,12 +260,6 @@ class Scenario(_Model):
         return self
 
 
-def _format_error(source: str, err: ValidationError) -> str:
-    first = err.errors()[0]
-    where = ".".join(str(p) for p in first["loc"]) or "(top level)"
-    return f"{source}: {where}: {first['msg']}"
-
-
 def load_scenario(path_or_dict: str | Path | dict) -> Scenario:
     """Read and validate a scenario.
 
@@ -286,19 +280,8 @@ def load_scenario(path_or_dict: str | Path | dict) -> Scenario:
     if isinstance(path_or_dict, dict):
         data, source = path_or_dict, "scenario"
     else:
-        path = Path(path_or_dict)
-        source = str(path)
-        try:
-            data = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise ScenarioError(f"{path}: no such file") from None
-        except (OSError, UnicodeDecodeError) as err:
-            raise ScenarioError(f"{path}: cannot read: {err}") from None
-        except json.JSONDecodeError as err:
-            raise ScenarioError(f"{path}: not valid JSON: {err.msg} at line {err.lineno}") from None
-        if not isinstance(data, dict):
-            raise ScenarioError(f"{path}: top level must be a JSON object")
+        data, source = read_json_object(Path(path_or_dict), ScenarioError), str(path_or_dict)
     try:
         return Scenario.model_validate(data)
     except ValidationError as err:
-        raise ScenarioError(_format_error(source, err)) from None
+        raise ScenarioError(describe(source, err)) from None

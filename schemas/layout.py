@@ -15,6 +15,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
 
+from schemas.validation import describe, read_json_object
+
 LAYOUT_SCHEMA = "trackside.layout/1"
 
 Rail = Literal["north", "south"]
@@ -118,33 +120,16 @@ class Layout(BaseModel):
                           separators=(",", ":"))
 
 
-def _format_validation_error(source: str, err: ValidationError) -> str:
-    first = err.errors()[0]
-    where = ".".join(str(p) for p in first["loc"]) or "(top level)"
-    return f"{source}: {where}: {first['msg']}"
-
-
 def parse_layout(data: dict, source: str = "layout") -> Layout:
     try:
         return Layout.model_validate(data)
     except ValidationError as err:
-        raise LayoutError(_format_validation_error(source, err)) from None
+        raise LayoutError(describe(source, err)) from None
 
 
 def load_layout(path: str | Path) -> Layout:
     """Read and validate a ``layout.json``; raise :class:`LayoutError` naming the field."""
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise LayoutError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise LayoutError(f"{path}: cannot read: {err}") from None
-    except json.JSONDecodeError as err:
-        raise LayoutError(f"{path}: not valid JSON: {err.msg} at line {err.lineno}") from None
-    if not isinstance(data, dict):
-        raise LayoutError(f"{path}: top level must be a JSON object")
-    return parse_layout(data, str(path))
+    return parse_layout(read_json_object(Path(path), LayoutError), str(path))
 
 
 DEFAULT_LAYOUT_PATH = Path(__file__).with_name("data") / "layout.json"

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import gzip
 import io
-import json
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from schemas.layout import Layout, LayoutError, load_layout
+from schemas.validation import read_json_object
 
 
 class InputError(Exception):
@@ -108,13 +108,8 @@ def read_recording_dir(directory: Path) -> tuple[Layout, dict[str, GroupSamples]
 
 def read_train(path: Path) -> dict:
     """Optional ``train.json`` (``trackside.train/1``): facts a site knows from outside."""
-    try:
-        train = json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise InputError(f"{path}: not valid JSON: {err}") from None
-    if not isinstance(train, dict) or train.get("schema") != "trackside.train/1":
+    train = read_json_object(Path(path), InputError)
+    if train.get("schema") != "trackside.train/1":
         raise InputError(f"{path}: schema must be 'trackside.train/1'")
     return train
 
