@@ -8,10 +8,10 @@ influence line is symmetric about the load, so the centroid is when the wheel is
 grating, and a narrow impact spike barely moves it.
 
 The finder counts samples on whatever grid it is given (the segmenter gives it every
-5th foot sample, 1 kHz).  For speed the trigger runs per (block, grating) cell: block minimum and maximum decide
-most cells at once (all below ``off``, all above ``on``, all in between), and only the
-cells that may hold a transition are looked at sample by sample.  The result is exactly
-the sample-by-sample trigger, whatever the run length.
+5th foot sample, 1 kHz).  For speed the trigger runs per (block, grating) cell: block
+minimum and maximum decide most cells at once (all below ``off``, all above ``on``, all
+in between), and only the cells that may hold a transition are looked at sample by
+sample.  The result is exactly the sample-by-sample trigger, whatever the run length.
 """
 
 from __future__ import annotations

@@ -5,9 +5,9 @@ computed on runs of consecutive blocks at once:
 
 * every group: block statistics into a :class:`BlockHistory` (baseline fits, health);
 * foot group, quiet track: the trigger compares the ``trigger_rank``-largest foot strain
-  (block maxima) against the idle baseline of the block's epoch; on a trigger the passage's unloaded reference is fixed by a
-  line fit to the quiet blocks before the passage start, and the pulse detector replays
-  the pre-trigger margin from the ring buffer;
+  (block maxima) with the idle baseline of the block's epoch; on a trigger the passage's
+  unloaded reference is fixed by a line fit to the quiet blocks before the passage start,
+  and the pulse finder replays the pre-trigger margin from the ring buffer;
 * foot group, inside a passage: wheel pulses -> :class:`AxleTracker` -> axles; each
   completed axle plans two wheel windows; the passage ends after quiet track long enough
   for the train's speed (``end_gap_m / v``), or at the ``max_passage_s`` cap;
@@ -28,16 +28,16 @@ import numpy as np
 
 from pipeline.segmentation.axles import AxlePass, AxleTracker
 from pipeline.segmentation.baseline import BlockHistory, BlockStats, ReferenceLine, block_stats
-from pipeline.segmentation.grouping import axle_positions_m, group_axles
 from pipeline.segmentation.health import grating_status
 from pipeline.segmentation.params import SegmentationParams, parse_train
 from pipeline.segmentation.pulses import PulseFinder, PulseSpan, pulse_centroids
+from pipeline.segmentation.records import (axle_records, direction_of, passage_record, sensor_health,
+                                           wheel_window)
 from pipeline.segmentation.stream import GroupStream, Run
 from pipeline.segmentation.windows import GroupPart, WindowPlan, sample_range, strain_of, window_span
 from schemas.keys import passage_id as make_passage_id
 from schemas.layout import Layout
-from schemas.messages import (AxleRecord, GroupWindowHeader, PassageRecord, PassageStarted,
-                              SensorHealth, WheelWindow, WindowHeader)
+from schemas.messages import PassageRecord, PassageStarted, WheelWindow
 
 Event = PassageStarted | WheelWindow | PassageRecord
 _GROUP_COUNTERS = ("batches", "samples", "late_batches", "duplicate_batches", "duplicate_samples",
@@ -129,6 +129,13 @@ class Segmenter:
     Feed the groups interleaved in time (as the interrogator sends them).  A wheel window
     is published once every group has delivered data past its end, so a group that lags
     only delays windows; a group fed much later than ``ring_s`` loses its part of them.
+
+    Events of one call come sorted by time (trigger, window end, passage end); a window
+    or record that waited for another group can follow a later event of an earlier call.
+    A trigger without axles (a knock, a step in the readings) still gets its
+    :class:`PassageRecord` (``axle_count`` 0, ``degraded`` says why) so that whoever opened
+    something on :class:`PassageStarted` can close it.  The trigger arms once 1.5 s of
+    quiet track have been seen.  After :meth:`flush` the segmenter is spent.
     """
 
     def __init__(self, layout: Layout, params: SegmentationParams | None = None,
@@ -387,8 +394,8 @@ class Segmenter:
     def _foot_strain(self, index: np.ndarray, column: np.ndarray, values: np.ndarray) -> np.ndarray:
         """Strain of foot samples ``(index, column)`` with the passage reference, microstrain."""
         ref = self._passage.foot_reference
-        return ((values - ref.level_nm[column] - ref.slope_nm_per_sample[column] * (index - ref.index_ref[column]))
-                * self._foot_scale[column])
+        drift = ref.slope_nm_per_sample[column] * (index - ref.index_ref[column])
+        return (values - ref.level_nm[column] - drift) * self._foot_scale[column]
 
     def _passage_run(self, start: int, values: np.ndarray,
                      stats: BlockStats) -> tuple[int | None, list[tuple[float, int, Event]]]:
@@ -516,7 +523,7 @@ class Segmenter:
         index = len(p.axles)
         if len(axle.rails) < 2:
             p.notes.append(f"axle {index} seen on the {axle.rails[0]} rail only")
-        direction = "+x" if p.axles[0].velocity_mps > 0 else "-x"
+        direction = direction_of(p.axles)
         t_mid = self._foot.stream.time_of(p.trigger_index + axle.t_mid_s * self._foot.rate)
         p.axle_times.append(t_mid)
         t_lo, t_hi, clipped = window_span(t_mid, axle.velocity_mps, self._half_span,
@@ -622,25 +629,29 @@ class Segmenter:
         p = self._passage_by_key(plan.passage_key)
         p.open_windows -= 1
         self._counters["windows"] += 1
-        groups = []
-        for g in self._groups.values():
-            part = plan.parts[g.name]
-            groups.append(GroupWindowHeader(group=g.name, rate_hz=g.rate, first_sample_index=part.first_index,
-                                            t0_s=part.t0_s, sensor_ids=part.sensor_ids,
-                                            frame_count=part.strain_ue.shape[0]))
-        direction = "+x" if p.axles[0].velocity_mps > 0 else "-x"
-        header = WindowHeader(passage_id=p.pid, site=self.layout.site, layout_id=self._layout_id,
-                              axle_index=plan.axle_index, side=plan.side, rail=plan.rail,
-                              direction=direction, t_center_s=plan.t_center_s,
-                              speed_kmh=plan.speed_kmh,
-                              wheel_diameter_m=self.train.wheel_diameter_m if self.train else None,
-                              groups=groups)
-        return WheelWindow(header=header, strain_ue={g: part.strain_ue for g, part in plan.parts.items()})
+        fields = dict(passage_id=p.pid, site=self.layout.site, layout_id=self._layout_id,
+                      axle_index=plan.axle_index, side=plan.side, rail=plan.rail,
+                      direction=direction_of(p.axles), t_center_s=plan.t_center_s,
+                      speed_kmh=plan.speed_kmh,
+                      wheel_diameter_m=self.train.wheel_diameter_m if self.train else None)
+        parts = {name: plan.parts[name] for name in self._groups}
+        return wheel_window(fields, parts, {name: g.rate for name, g in self._groups.items()})
 
     def _record(self, p: _Passage) -> PassageRecord:
         prm = self.params
         notes = list(p.notes)
-        health = self._health(p, notes)
+        health = []
+        for g in self._groups.values():
+            if g is self._foot and p.foot_samples:
+                lost = p.foot_lost / p.foot_samples
+                ptp = np.where(np.isfinite(p.foot_ptp), p.foot_ptp, np.nan)
+            else:
+                lost = g.history.lost_fraction(p.t_start, p.t_end)
+                ptp = g.history.max_ptp(p.t_start, p.t_end)
+            group_health, group_notes = sensor_health(g.ids, lost, ptp, g.faulty, p.start_status.get(g.name),
+                                                      prm.dead_lost_fraction, prm.stuck_pm * 1e-3)
+            health += group_health
+            notes += group_notes
         for name in self._groups:
             for what in ("gaps", "clock_jumps", "late_batches", "duplicate_batches"):
                 key = f"{name}.{what}"
@@ -651,41 +662,9 @@ class Segmenter:
             lost = p.foot_lost[self._foot_usable].sum() / (p.foot_samples * self._foot_usable.sum())
             if lost > prm.degraded_lost_fraction:
                 notes.append(f"lost peaks: {100 * lost:.1f} % of foot samples")
-        axles = p.axles
-        t = np.array([a.t_mid_s for a in axles])
-        speed = np.abs([a.velocity_mps for a in axles])
-        accel = float(np.polyfit(t - t[0], speed, 1)[0]) if len(axles) >= 2 and np.ptp(t) > 0 else 0.0
-        grouping = (group_axles(axle_positions_m(t, speed), prm.bogie_tolerance,
-                                self.train.axles_per_vehicle if self.train else None)
-                    if axles else None)
-        records = [AxleRecord(index=i + 1, t_s=p.axle_times[i], speed_kmh=abs(a.velocity_mps) * 3.6,
-                              vehicle=grouping[i][0] if grouping else None,
-                              axle_in_vehicle=grouping[i][1] if grouping else None)
-                   for i, a in enumerate(axles)]
-        return PassageRecord(passage_id=p.pid, site=self.layout.site, layout_id=self._layout_id,
-                             t_start_s=p.t_start, t_end_s=p.t_end,
-                             direction="-x" if axles and axles[0].velocity_mps < 0 else "+x",
-                             axle_count=len(axles), axles=records, acceleration_mps2=accel,
-                             train_id=self.train.train_id if self.train else None,
-                             degraded=notes, sensor_health=health)
-
-    def _health(self, p: _Passage, notes: list[str]) -> list[SensorHealth]:
-        prm = self.params
-        out = []
-        for g in self._groups.values():
-            if g is self._foot and p.foot_samples:
-                lost = p.foot_lost / p.foot_samples
-                ptp = np.where(np.isfinite(p.foot_ptp), p.foot_ptp, np.nan)
-            else:
-                lost = g.history.lost_fraction(p.t_start, p.t_end)
-                ptp = g.history.max_ptp(p.t_start, p.t_end)
-            status = grating_status(lost, ptp, g.faulty, prm.dead_lost_fraction, prm.stuck_pm * 1e-3)
-            at_start = p.start_status.get(g.name)
-            if at_start is not None:
-                status = np.where((at_start != "ok") & (status == "ok"), at_start, status)
-            for i, sid in enumerate(g.ids):
-                if status[i] in ("dead", "stuck"):
-                    notes.append(f"grating {sid} {status[i]}, excluded")
-                out.append(SensorHealth(sensor_id=sid, status=status[i],
-                                        lost_fraction=float(np.clip(np.nan_to_num(lost[i], nan=1.0), 0, 1))))
-        return out
+        axles, accel = axle_records(p.axles, p.axle_times, prm.bogie_tolerance,
+                                    self.train.axles_per_vehicle if self.train else None)
+        fields = dict(passage_id=p.pid, site=self.layout.site, layout_id=self._layout_id,
+                      t_start_s=p.t_start, t_end_s=p.t_end, direction=direction_of(p.axles),
+                      train_id=self.train.train_id if self.train else None)
+        return passage_record(fields, axles, accel, health, notes)
