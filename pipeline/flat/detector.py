@@ -27,7 +27,7 @@ from schemas.messages import FlatDefect, FlatResult, PassageRecord, WheelWindow
 
 from pipeline.flat.chauvenet import anomaly_mask, chauvenet_limits
 from pipeline.flat.confirmation import Hit, confirm_hits, group_by_revolution
-from pipeline.flat.estimates import depth_mm, impact_kN, rounded_length_mm
+from pipeline.flat.estimates import chord_length_mm, depth_mm, impact_kN
 from pipeline.flat.normalise import fuse_ideal_responses, normalised_strain
 from pipeline.flat.opposite import HitSummary, echo_source
 from pipeline.flat.params import FlatParams
@@ -263,7 +263,7 @@ def _wheel_result(j: _Judged, diameter_m: float, outliers: dict[str, int],
         defects.append(FlatDefect(
             t_hit_s=j.summaries[first].t_s,
             depth_mm=depth,
-            length_mm=rounded_length_mm(depth, diameter_m),
+            length_mm=chord_length_mm(depth, diameter_m),
             impact_kN=impact_kN(static, peak, params) if static is not None else None,
             tread_position_deg=float((360.0 * s_first / circumference) % 360.0),
             gratings=sorted({g for i in members for g in j.peaks_by_grating[i]})))

@@ -99,16 +99,16 @@ class FlatParams(BaseModel):
         description="a grating that lost more than this fraction of its samples near the wheel "
                     "is not used for that wheel")
     influence_peak_ue_per_kN: list[tuple[float, float]] = Field(
-        default=[(0.0, 1.81), (0.15, 2.09), (0.30, 2.21)],
+        default=[(0.0, 1.721), (0.15, 1.995), (0.30, 2.095)],
         description="foot strain (microstrain) per kN of wheel load with the wheel right over "
                     "the grating, against the grating's distance (m) from the nearest sleeper; "
                     "fitted to the simulator's rail model (bench/flat_calibrate.py)")
     depth_coefficients: tuple[float, float, float] = Field(
-        default=(-2.0, 0.75, -0.5),
+        default=(-5.4937, 1.228, -0.5193),
         description="log depth model: ln d_mm = c0 + c1 ln A + c2 ln v, A = peak anomaly "
                     "(microstrain) of the hit, v in m/s; fitted by bench/flat_calibrate.py")
     impact_coefficients: tuple[float, float] = Field(
-        default=(0.0, 1.0),
+        default=(-0.188, 0.905),
         description="impact force increment model: P_max - P_static = k0 + k1 A (kN, A in "
                     "microstrain); fitted by bench/flat_calibrate.py")
 

@@ -210,6 +210,10 @@ def prepare_wheel(layout: Layout, window: WheelWindow, unusable: dict[str, str],
             continue
         columns.append(j)
     x_g = np.array([sensors[group.sensor_ids[j]].x_m for j in columns])
+    in_window = set(group.sensor_ids)
+    for s in layout.sensors:
+        if s.rail == header.rail and s.mount == "foot" and s.id not in in_window:
+            excluded[s.id] = unusable.get(s.id, "not in the window")
 
     # Segments centred on the crossings the header predicts, long enough for the own zone,
     # the crossing search and the filter's impulse response on both sides.
