@@ -25,7 +25,8 @@ def endless_trains(seed: int, spec: EndlessSpec) -> Iterator[TrainSpec]:
         n_axles = len(CONSISTS[consist].truncated(vehicles).axle_offsets_m()) if vehicles \
             else len(CONSISTS[consist].axle_offsets_m())
         wheels: dict[str, dict] = {}
-        if rng.random() < spec.defective_train_fraction:
+        defective = rng.random() < spec.defective_train_fraction
+        if defective or (index == 0 and spec.first_train_defective):
             for _ in range(int(rng.integers(1, 3))):
                 key = f"{int(rng.integers(1, n_axles + 1))}/{rng.choice(['left', 'right'])}"
                 wheels.setdefault(key, {"flats": [], "polygon": []})
@@ -39,10 +40,13 @@ def endless_trains(seed: int, spec: EndlessSpec) -> Iterator[TrainSpec]:
                     wheels[key]["polygon"] = [{"order": int(rng.integers(15, 26)),
                                                "level_db": round(float(rng.uniform(18, 30)), 1),
                                                "phase_deg": round(float(rng.uniform(0, 360)), 1) % 360}]
+        gap_s = round(float(rng.uniform(spec.gap_min_s, spec.gap_max_s)), 2)
+        if index == 0 and spec.first_train_gap_s is not None:
+            gap_s = spec.first_train_gap_s
         yield TrainSpec.model_validate({
             "consist": consist, "vehicles": vehicles,
             "speed_kmh": round(float(rng.uniform(spec.speed_min_kmh, spec.speed_max_kmh)), 1),
             "direction": str(rng.choice(["+x", "-x"])),
-            "gap_before_s": round(float(rng.uniform(spec.gap_min_s, spec.gap_max_s)), 2),
+            "gap_before_s": gap_s,
             "wheels": wheels})
         index += 1

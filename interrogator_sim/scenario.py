@@ -229,6 +229,10 @@ class EndlessSpec(_Model):
     speed_min_kmh: float = Field(default=20.0, ge=5, le=350)
     speed_max_kmh: float = Field(default=80.0, ge=5, le=350)
     defective_train_fraction: float = Field(default=0.6, ge=0, le=1)
+    first_train_gap_s: float | None = Field(
+        default=None, ge=0, description="gap before the first train (default: drawn like the others); "
+                                        "the demo sets a short one so a new user sees a train at once")
+    first_train_defective: bool = Field(default=False, description="the first train always has a defect")
 
     @model_validator(mode="after")
     def _ranges(self) -> EndlessSpec:
