@@ -16,13 +16,27 @@ import scipy.special
 from pipeline.flat.posterior import GratingPosterior
 
 
+def chauvenet_half_widths(df: np.ndarray, scale: np.ndarray, sample_count: np.ndarray) -> np.ndarray:
+    """Distance (microstrain) of both Chauvenet limits from the predictive location.
+
+    Parameters
+    ----------
+    df, scale : ndarray, shape (n,)
+        Student-t degrees of freedom and scale (microstrain) of n predictives.
+    sample_count : ndarray of int, shape (n,)
+        Samples N of each judged dataset (>= 1).
+    """
+    count = np.asarray(sample_count)
+    if np.any(count < 1):
+        raise ValueError(f"sample counts must be >= 1, got {count.min()}")
+    # stdtrit is the Student-t quantile; the t is symmetric, so one quantile gives both limits.
+    return np.asarray(scale) * scipy.special.stdtrit(df, 1.0 - 0.25 / count)
+
+
 def chauvenet_limits(posterior: GratingPosterior, sample_count: int) -> tuple[float, float]:
     """Lower and upper Chauvenet limits (microstrain) for a dataset of ``sample_count`` samples."""
-    if sample_count < 1:
-        raise ValueError(f"sample_count must be >= 1, got {sample_count}")
     df, loc, scale = posterior.predictive()
-    # stdtrit is the Student-t quantile; the t is symmetric, so one quantile gives both limits.
-    half_width = scale * float(scipy.special.stdtrit(df, 1.0 - 0.25 / sample_count))
+    half_width = float(chauvenet_half_widths(np.array([df]), np.array([scale]), np.array([sample_count]))[0])
     return loc - half_width, loc + half_width
 
 

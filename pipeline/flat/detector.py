@@ -25,7 +25,7 @@ import numpy as np
 from schemas.layout import Layout
 from schemas.messages import FlatDefect, FlatResult, PassageRecord, WheelWindow
 
-from pipeline.flat.chauvenet import anomaly_mask, chauvenet_limits
+from pipeline.flat.chauvenet import anomaly_mask, chauvenet_half_widths
 from pipeline.flat.confirmation import Hit, confirm_hits, group_by_revolution
 from pipeline.flat.estimates import chord_length_mm, depth_mm, impact_kN
 from pipeline.flat.normalise import fuse_ideal_responses, normalised_strain
@@ -127,10 +127,10 @@ def _judge_wheel(wheel: PreparedWheel, y: np.ndarray, posteriors: dict[str, Grat
     used = [wheel.grating_ids[j] for j in columns]
     if len(used) < params.min_gratings:
         return _Judged(wheel, used, [], [], [], {})
-    bounds = np.array([chauvenet_limits(posteriors[g], int(counts[j])) for g, j in zip(used, columns)])
-    loc, scales = np.array([posteriors[g].predictive()[1:] for g in used]).T
+    df, loc, scales = np.array([posteriors[g].predictive() for g in used]).T
+    half_widths = chauvenet_half_widths(df, scales, counts[columns])
+    bounds = np.column_stack([loc - half_widths, loc + half_widths])
     limits = {g: (float(lo), float(hi)) for g, (lo, hi) in zip(used, bounds)}
-    half_widths = 0.5 * (bounds[:, 1] - bounds[:, 0])
     series = y[:, columns].T
     masks = anomaly_mask(series, bounds[:, :1], bounds[:, 1:], neighbourhood)
     centred_arr = series - loc[:, None]

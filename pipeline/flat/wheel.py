@@ -19,6 +19,7 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.fft
 
 from schemas.layout import Layout
 from schemas.messages import WheelWindow
@@ -127,19 +128,27 @@ def _fill_lost(strain: np.ndarray) -> np.ndarray:
     return filled
 
 
-def _segments(values: np.ndarray, centres: np.ndarray, half: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per column j, ``values[centres[j] - half : centres[j] + half + 1, j]``, mirrored past the ends.
+def _segments(values: np.ndarray, centres: np.ndarray, before: int, length: int
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Per column j, ``values[centres[j] - before : centres[j] - before + length, j]``, mirrored past the ends.
 
-    Returns the (2 half + 1, n_g) segments and the (n_g,) window index of their first row.
+    Returns the (length, n_g) segments and the (n_g,) window index of their first row.
     """
     n = values.shape[0]
-    start = centres - half
-    rows = start[None, :] + np.arange(2 * half + 1)[:, None]
+    start = centres - before
+    rows = start[None, :] + np.arange(length)[:, None]
     # Even reflection keeps the quasi-static curve smooth where a segment leaves the window.
     period = 2 * n
     rows_mod = np.mod(rows, period)
     rows_in = np.where(rows_mod < n, rows_mod, period - 1 - rows_mod)
     return values[rows_in, np.arange(values.shape[1])[None, :]], start
+
+
+def _line(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """Least-squares slope and intercept of y against x (closed form; >= 2 distinct x)."""
+    dx = x - x.mean()
+    slope = float(np.dot(dx, y - y.mean()) / np.dot(dx, dx))
+    return slope, float(y.mean() - slope * x.mean())
 
 
 def _peak_offsets(smooth: np.ndarray, centre_row: int, half_width: int) -> np.ndarray:
@@ -224,7 +233,9 @@ def prepare_wheel(layout: Layout, window: WheelWindow, unusable: dict[str, str],
     pad = impulse_response_half_length(passes)
     half = zone + pad
     centres = np.rint((header.t_center_s + direction * (x_g - x_mid) / speed0 - group.t0_s) * rate).astype(int)
-    raw, start = _segments(strain[:, columns], centres, half)
+    # A 5-smooth segment length keeps the FFT fast (a prime length costs 5x).
+    raw, start = _segments(strain[:, columns], centres, half,
+                           scipy.fft.next_fast_len(2 * half + 1, real=True))
     lost = np.isnan(raw)
     judged_rows = slice(pad, pad + 2 * zone + 1)
 
@@ -263,11 +274,11 @@ def prepare_wheel(layout: Layout, window: WheelWindow, unusable: dict[str, str],
     found = np.isfinite(t_peaks)
     slope = np.nan
     if found.sum() >= 3:
-        slope, intercept = np.polyfit(x_g[found], t_peaks[found], 1)
+        slope, intercept = _line(x_g[found], t_peaks[found])
         misfit = np.abs(t_peaks - (intercept + slope * x_g))
         good = found & (misfit <= max(5.0 * np.median(misfit[found]), 2.0 / rate))
         if good.sum() >= 3:
-            slope, intercept = np.polyfit(x_g[good], t_peaks[good], 1)
+            slope, intercept = _line(x_g[good], t_peaks[good])
     consistent = (found.sum() >= 3 and slope * direction > 0
                   and abs(abs(slope) * speed0 - 1.0) <= MAX_SPEED_MISMATCH)
     if not consistent:
