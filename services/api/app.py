@@ -60,7 +60,7 @@ _AUTH = {401: {"model": Problem, "description": "API key missing or wrong"},
 
 def create_app(store_path: Path, connect: list[str] | None = None, *, data_dir: Path | None = None,
                api_key: SecretStr | str | None = None, protect_reads: bool = False,
-               detector_silence_s: float | None = None, policy: AlarmPolicy | None = None,
+               detector_silence_s: float | None = 30.0, policy: AlarmPolicy | None = None,
                sse_queue_size: int = 256, sse_stream_s: float = 15.0) -> FastAPI:
     """Build the API.
 
@@ -71,8 +71,9 @@ def create_app(store_path: Path, connect: list[str] | None = None, *, data_dir: 
     data_dir : holds ``recordings/``; served files must lie inside it.  Default: the store's folder.
     api_key : the key writes (and protected reads) need; ``None``: writes are refused.
     protect_reads : reads need the key too.
-    detector_silence_s : ``/readyz`` fails when no verdict or recording was heard for this
-        long (``None``: reported, not enforced, since trains can be hours apart).
+    detector_silence_s : with Zenoh configured, ``/readyz`` fails when no detector was heard
+        (counter report every 5 s, verdict or recording index) for this long since start or
+        since its last message; ``None``: reported, not enforced.
     policy : repeat-offender and damage-score rules applied on ingest.
     sse_queue_size : events buffered per live client before it is dropped and told to resume.
     sse_stream_s : an event stream ends after this long and the client resumes with
@@ -137,7 +138,7 @@ def create_app(store_path: Path, connect: list[str] | None = None, *, data_dir: 
                 problems.append("not connected to the Zenoh hub")
         last = ingestor.last_detector_message
         silent_s = time.monotonic() - (last if last is not None else started)
-        if detector_silence_s is not None and silent_s > detector_silence_s:
+        if connect and detector_silence_s is not None and silent_s > detector_silence_s:
             problems.append(f"no detector message for {silent_s:.0f} s (limit {detector_silence_s:.0f} s)")
         body = Readiness(status="not ready" if problems else "ready", problems=problems, zenoh=zenoh,
                          detector_last_heard_s_ago=None if last is None else round(time.monotonic() - last, 1))
@@ -165,6 +166,16 @@ def create_app(store_path: Path, connect: list[str] | None = None, *, data_dir: 
                                 {"": broker.clients()})
         lines += metrics.family("trackside_api_sse_dropped_clients_total", "counter",
                                 "event-stream clients dropped for reading too slowly", {"": broker.dropped_clients})
+        reports = ingestor.service_reports()
+        now = time.monotonic()
+        lines += metrics.labelled("trackside_service_counter", "gauge",
+                                  "latest counters each service instance published on trackside/<site>/metrics/**",
+                                  {(("site", s), ("role", r), ("instance", i), ("counter", k)): v
+                                   for (s, r, i), rep in reports.items() for k, v in rep.counters.items()})
+        lines += metrics.labelled("trackside_service_last_heard_seconds", "gauge",
+                                  "seconds since each service instance last published its counters",
+                                  {(("site", s), ("role", r), ("instance", i)): round(now - rep.received, 3)
+                                   for (s, r, i), rep in reports.items()})
         lines += ingestor.latency_s.lines("trackside_api_ingest_latency_seconds",
                                           "from receipt of a message to its commit in the store")
         return PlainTextResponse("\n".join(lines) + "\n", media_type="text/plain; version=0.0.4")

@@ -13,6 +13,7 @@ import queue
 import sqlite3
 import threading
 import time
+from dataclasses import dataclass
 
 from pydantic import ValidationError
 
@@ -27,7 +28,15 @@ from services.transport import open_session
 
 logger = logging.getLogger(__name__)
 
-STAGES = ("passage", "verdict", "alarm", "recording")
+STAGES = ("passage", "verdict", "alarm", "recording", "metrics")
+
+
+@dataclass(frozen=True)
+class ServiceReport:
+    """The latest counter snapshot a service instance published on ``trackside/<site>/metrics/<role>/<instance>``."""
+
+    received: float  # time.monotonic()
+    counters: dict[str, float]
 
 
 class Ingestor:
@@ -42,7 +51,9 @@ class Ingestor:
         self.broker = broker
         self.counters = Counters()
         self.latency_s = Histogram()
-        self.last_detector_message: float | None = None  # time.monotonic() of the last verdict/recording
+        self.last_detector_message: float | None = None  # time.monotonic() of the last verdict/recording/report
+        self._services: dict[tuple[str, str, str], ServiceReport] = {}
+        self._services_lock = threading.Lock()
         self._throttled = ThrottledLog(logger)
 
     def handle(self, key: str, payload: bytes, received: float | None = None) -> None:
@@ -61,6 +72,8 @@ class Ingestor:
                 events = self.store.add_alarm(Alarm.model_validate_json(payload))
             elif stage == "recording":
                 events = self.store.add_recording(RecordingIndex.model_validate_json(payload))
+            elif stage == "metrics":
+                events = self._service_report(parts, payload)
             else:
                 raise ValueError(f"not a stage the API ingests (key {key!r})")
         except (ValidationError, ValueError, json.JSONDecodeError) as err:
@@ -71,15 +84,34 @@ class Ingestor:
             self.counters.add(f"store_error_{stage}")
             self._throttled.warn("store write failed", f"{key}: {err}")
             return
-        if stage in ("verdict", "recording"):
+        if stage in ("verdict", "recording") or (stage == "metrics" and parts[3] == "detect"):
             self.last_detector_message = time.monotonic()
         self.counters.add(f"ingested_{stage}")
         self.latency_s.observe(time.monotonic() - received)
         self.broker.publish(events)
 
 
+    def _service_report(self, parts: list[str], payload: bytes) -> list:
+        """Keep a service's counter snapshot (``{"counters": {name: number}, ...}``); no events."""
+        if len(parts) != 5:
+            raise ValueError("metrics key must be trackside/<site>/metrics/<role>/<instance>")
+        report = json.loads(payload)
+        counters = report.get("counters") if isinstance(report, dict) else None
+        if not isinstance(counters, dict) or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) for v in counters.values()):
+            raise ValueError("metrics payload needs 'counters': {name: number}")
+        with self._services_lock:
+            self._services[(parts[1], parts[3], parts[4])] = ServiceReport(time.monotonic(), counters)
+        return []
+
+    def service_reports(self) -> dict[tuple[str, str, str], ServiceReport]:
+        """``(site, role, instance) -> latest report`` of every service heard."""
+        with self._services_lock:
+            return dict(self._services)
+
+
 class ZenohIngest:
-    """Subscribes to ``trackside/*/{passage,verdict,alarm,recording}/**`` and feeds an Ingestor.
+    """Subscribes to ``trackside/*/{passage,verdict,alarm,recording,metrics}/**`` and feeds an Ingestor.
 
     The session is opened on the worker thread: a client session waits for its hub for as
     long as it takes, and the API keeps serving (``/readyz`` says "disconnected") meanwhile.

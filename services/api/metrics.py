@@ -36,10 +36,19 @@ class Histogram:
         return out
 
 
+def _escape(value: str) -> str:
+    return value.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n")
+
+
 def family(name: str, kind: str, help_text: str, samples: dict[str, float], label: str | None = None) -> list[str]:
     """One metric family; ``samples`` maps a label value (or ``""`` without label) to a value."""
+    return labelled(name, kind, help_text, {((label, v),) if label else (): x for v, x in samples.items()})
+
+
+def labelled(name: str, kind: str, help_text: str, samples: dict[tuple[tuple[str, str], ...], float]) -> list[str]:
+    """One metric family; ``samples`` maps ``((label, value), ...)`` to a value."""
     out = [f"# HELP {name} {help_text}", f"# TYPE {name} {kind}"]
-    for value_label, value in sorted(samples.items()):
-        labels = f'{{{label}="{value_label}"}}' if label else ""
-        out.append(f"{name}{labels} {value}")
+    for labels, value in sorted(samples.items()):
+        text = ",".join(f'{k}="{_escape(str(v))}"' for k, v in labels)
+        out.append(f"{name}{{{text}}} {value}" if text else f"{name} {value}")
     return out

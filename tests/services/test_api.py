@@ -233,12 +233,6 @@ def test_metrics_count_ingested_and_malformed_messages(fleet):
     assert "trackside_api_ingest_latency_seconds_count 21" in text
 
 
-def test_readyz_fails_when_detectors_are_silent_too_long(tmp_path):
-    with TestClient(create_app(tmp_path / "s.sqlite", detector_silence_s=0.0)) as c:
-        r = c.get("/readyz")
-    assert r.status_code == 503 and "no detector message" in r.json()["problems"][0]
-
-
 def test_the_page_and_its_scripts_are_served(client):
     page = client.get("/")
     assert page.status_code == 200 and "Trackside control room" in page.text

@@ -1,6 +1,7 @@
 """The API ingesting from a real Zenoh hub on loopback: what detectors publish shows up in
 the alarm list, malformed messages are counted, and /readyz reports the connection."""
 
+import json
 import time
 
 from fastapi.testclient import TestClient
@@ -56,3 +57,25 @@ def test_the_api_serves_while_its_hub_is_down_and_connects_when_it_comes(tmp_pat
             assert _wait_for(lambda: c.get("/readyz").status_code == 200, timeout_s=20)
         finally:
             hub.close()
+
+
+def test_readiness_follows_the_detectors_counter_reports(tmp_path, loopback_endpoint):
+    hub = open_session("router", listen=[loopback_endpoint])
+    detector = open_session("client", connect=[loopback_endpoint])
+    try:
+        app = create_app(tmp_path / "s.sqlite", connect=[loopback_endpoint], detector_silence_s=0.5)
+        with TestClient(app) as c:
+            assert _wait_for(lambda: c.get("/readyz").json()["zenoh"] == "connected")
+            time.sleep(0.6)
+            silent = c.get("/readyz")
+            assert silent.status_code == 503 and "no detector message" in silent.json()["problems"][0]
+            report = {"site": "demo-site", "role": "detect", "instance": "host-1", "t_s": time.time(),
+                      "counters": {"verdicts": 8, "alarms": 1}}
+            detector.put(keys.metrics("demo-site", "detect", "host-1"), json.dumps(report))
+            assert _wait_for(lambda: c.get("/readyz").status_code == 200)
+            text = c.get("/metrics").text
+            assert ('trackside_service_counter{site="demo-site",role="detect",instance="host-1",'
+                    'counter="verdicts"} 8') in text
+    finally:
+        detector.close()
+        hub.close()
