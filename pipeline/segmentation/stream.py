@@ -127,8 +127,7 @@ class GroupStream:
             self._start(first, t0_s)
         end = first + n
         if end <= self.next_block:
-            older_than_ring = end <= self.received_end - self.ring_len
-            if older_than_ring and t0_s > self.time_of(self.received_end) + self.clock_tol_s:
+            if t0_s > self.time_of(self.received_end) + self.clock_tol_s:
                 return "restart"  # index reset by the interrogator while time goes on
             c[f"{self.name}.late_batches"] += 1
             return None

@@ -12,6 +12,7 @@ from pipeline.segmentation.axles import fit_line
 from pipeline.segmentation.grouping import axle_positions_m, group_axles
 from pipeline.segmentation.pulses import PulseFinder, pulse_centroids
 from pipeline.segmentation.stream import GroupStream
+from schemas.layout import hybrid_layout, parse_layout
 from schemas.messages import PassageRecord, PassageStarted, WheelWindow
 
 
@@ -124,10 +125,15 @@ def test_stream_counts_duplicates_late_batches_gaps_and_clock_jumps():
     assert s.time_of(50) == pytest.approx(0.050)
 
 
-def test_stream_reports_a_restart_for_a_huge_index_jump():
+def test_stream_reports_a_restart_for_a_huge_index_jump_or_an_index_reset():
     s = stream(Counter())
     s.write(0, 0.0, np.ones((10, 2)))
     assert s.write(10_000_000, 1e4, np.ones((10, 2))) == "restart"
+    s = stream(Counter())
+    s.write(500, 0.5, np.ones((100, 2)))
+    drain(s)
+    assert s.write(0, 0.7, np.ones((10, 2))) == "restart"  # index back to 0, time went on
+    assert s.write(500, 0.5, np.ones((10, 2))) is None  # an old batch replayed by the network
 
 
 # ----------------------------------------------------------------------------- axles
@@ -230,7 +236,10 @@ def test_temperature_drift_alone_never_triggers(layout):
     assert feed_foot_only(layout, foot) == []
 
 
-def test_a_train_on_drifting_rails_is_found_with_its_speed_and_direction(layout):
+def test_a_train_on_drifting_rails_is_found_with_its_speed_and_direction():
+    data = hybrid_layout()
+    next(s for s in data["sensors"] if s["id"] == "SF10")["faulty"] = True
+    layout = parse_layout(data)
     bogie = [0.0, 2.5, 18.0, 20.5]
     foot = synthetic_foot(layout, 20.0, [(4.0, 12.0, bogie), (13.0, -20.0, bogie)],
                           drift_pm_per_s=1.0)
@@ -244,8 +253,12 @@ def test_a_train_on_drifting_rails_is_found_with_its_speed_and_direction(layout)
             assert a.speed_kmh == pytest.approx(v * 3.6, rel=0.01)
     windows = [e for e in events if isinstance(e, WheelWindow)]
     assert len(windows) == 16
+    health = {h.sensor_id: h.status for h in records[0].sensor_health}
+    assert health["SF10"] == "excluded" and health["SF09"] == "ok"
+    for w in windows:  # the layout's faulty grating is left out of the south rail's windows
+        ids = w.header.groups[0].sensor_ids
+        assert len(ids) == (21 if w.header.rail == "north" else 20) and "SF10" not in ids
     foot_part = windows[0].strain_ue["foot"]
-    assert foot_part.shape[1] == 21
     # baseline removed: the strain before the wheel arrives is near zero, the peak near 120 ue
     assert abs(np.nanmedian(foot_part[:20])) < 3
     assert 100 < np.nanmax(foot_part) < 140
