@@ -172,3 +172,25 @@ def test_hits_one_circumference_apart_are_one_defect():
     rolled = np.array([0.10, 1.35, 0.10 + circumference + 0.04, 1.35 + circumference - 0.3])
     groups = group_by_revolution(rolled, circumference, tolerance_m=0.15)
     assert groups == [[0, 2], [1], [3]]
+
+
+# --------------------------------------------------------------------------- discrimination, estimates
+def test_weaker_coincident_hit_is_the_echo_of_the_stronger():
+    from pipeline.flat.opposite import HitSummary, echo_source
+    flat = HitSummary(wheel=(3, "right"), t_s=1.000, t_start_s=0.998, t_stop_s=1.004, peak_ue=60.0)
+    mate = HitSummary(wheel=(3, "left"), t_s=1.001, t_start_s=0.999, t_stop_s=1.003, peak_ue=18.0)
+    later = HitSummary(wheel=(4, "left"), t_s=1.100, t_start_s=1.098, t_stop_s=1.102, peak_ue=5.0)
+    hits = [flat, mate, later]
+    assert echo_source(mate, hits, coincidence_s=0.002, ratio=0.6) is flat
+    assert echo_source(flat, hits, coincidence_s=0.002, ratio=0.6) is None
+    assert echo_source(later, hits, coincidence_s=0.002, ratio=0.6) is None
+    # similar strength on both wheels: both kept
+    twin = HitSummary(wheel=(3, "left"), t_s=1.0, t_start_s=0.998, t_stop_s=1.004, peak_ue=50.0)
+    assert echo_source(twin, [flat, twin], coincidence_s=0.002, ratio=0.6) is None
+
+
+def test_chord_length_is_the_exact_chord():
+    from pipeline.flat.estimates import chord_length_mm
+    # R = 460 mm, d = 0.2 mm: L = 2 sqrt(2 R d - d^2) = 27.127 mm (simulator truth 27.129 mm)
+    assert chord_length_mm(0.2, 0.92) == pytest.approx(2 * np.sqrt(2 * 460 * 0.2 - 0.04), rel=1e-12)
+    assert chord_length_mm(460.0, 0.92) == pytest.approx(920.0)
