@@ -40,11 +40,16 @@ def block_stats(values: np.ndarray, block_len: int) -> BlockStats:
     block_len : int
     """
     blocks = values.reshape(-1, block_len, values.shape[1])
-    lost_mask = np.isnan(blocks)
-    lost = lost_mask.sum(axis=1)
+    mean = blocks.sum(axis=1)
+    lost = np.zeros(mean.shape, dtype=np.int64)
+    holed = np.isnan(mean)  # only these cells need their NaN counted
+    if holed.any():
+        cells = blocks.transpose(0, 2, 1)[holed]  # (h, block_len)
+        lost_mask = np.isnan(cells)
+        lost[holed] = lost_mask.sum(axis=1)
+        mean[holed] = np.where(lost_mask, 0.0, cells).sum(axis=1)
     valid = block_len - lost
-    total = np.where(lost_mask, 0.0, blocks).sum(axis=1)
-    mean = np.where(valid > 0, total / np.maximum(valid, 1), np.nan)
+    mean = np.where(valid > 0, mean / np.maximum(valid, 1), np.nan)
     return BlockStats(mean, np.fmax.reduce(blocks, axis=1), np.fmin.reduce(blocks, axis=1), lost)
 
 

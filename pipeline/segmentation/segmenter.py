@@ -322,7 +322,6 @@ class Segmenter:
         foot = self._foot
         bl = foot.block_len
         n_blocks = stats.maximum.shape[0]
-        run_end = run.start_index + n_blocks * bl
         events: list[tuple[float, int, Event]] = []
         pos = 0
         while pos < n_blocks:
@@ -332,14 +331,14 @@ class Segmenter:
                     break
                 events += self._open(run.start_index + hit * bl)
                 lo = self._passage_replay_start()
-                values = foot.stream.read(lo, run_end)
-                closed_at, more = self._passage_run(lo, values, foot.stats(values))
-            else:
-                lo = run.start_index + pos * bl
-                closed_at, more = self._passage_run(lo, run.values[pos * bl:],
-                                                    BlockStats(*(a[pos:] for a in (
-                                                        stats.mean, stats.maximum, stats.minimum,
-                                                        stats.lost))))
+                pos = max(0, (lo - run.start_index) // bl)
+                if lo < run.start_index:  # the margin before this run comes from the ring
+                    before = foot.stream.read(lo, run.start_index)
+                    # no end check runs before the trigger block, so this cannot close
+                    _, more = self._passage_run(lo, before, foot.stats(before))
+                    events += more
+            rest = BlockStats(*(a[pos:] for a in (stats.mean, stats.maximum, stats.minimum, stats.lost)))
+            closed_at, more = self._passage_run(run.start_index + pos * bl, run.values[pos * bl:], rest)
             events += more
             if closed_at is None:
                 break

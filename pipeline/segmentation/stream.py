@@ -24,7 +24,7 @@ class Run:
         Absolute sample index of the first row (a multiple of the block length).
     values : np.ndarray
         Wavelengths, nm, shape (n_blocks * block_len, n_sensors); NaN where lost or
-        never received.
+        never received.  May be a view into the ring buffer: valid until the next write.
     """
 
     start_index: int
@@ -219,16 +219,20 @@ class GroupStream:
         n_ready = int(waiting[0]) if waiting.size else n_blocks
         if n_ready == 0:
             return None
-        slots = slots[: n_ready * bl]
         start = self.next_block
-        received = min(n_ready * bl, self.received_end - start)
-        self.counters[f"{self.name}.lost_samples"] += int((~self._filled[slots[:received]]).sum())
-        values = self._ring.take(slots, axis=0)
-        filled = self._filled[slots]
-        if not filled.all():
+        n = n_ready * bl
+        received = min(n, self.received_end - start)
+        a = start % self.ring_len
+        filled = self._filled[a:a + n] if a + n <= self.ring_len else self._filled[slots[:n]]
+        complete = received == n and filled.all()
+        if complete and a + n <= self.ring_len:
+            values = self._ring[a:a + n]  # a view: used before the ring moves on
+        else:
+            values = self._ring.take(slots[:n], axis=0)
             values[~filled] = np.nan
-        values[received:] = np.nan  # padding of a final partial block
-        self.next_block = start + n_ready * bl
+            values[received:] = np.nan  # padding of a final partial block
+            self.counters[f"{self.name}.lost_samples"] += int((~filled[:received]).sum())
+        self.next_block = start + n
         return Run(start, values)
 
     def read_samples(self, index: np.ndarray, column: np.ndarray) -> np.ndarray:
