@@ -209,7 +209,7 @@ class Segmenter:
         values = self._checked(g, first_sample_index, t0_s, wavelengths_nm)
         self._counters[f"{g.name}.batches"] += 1
         self._counters[f"{g.name}.samples"] += values.shape[0]
-        self._counters[f"{g.name}.nan_samples"] += int(np.isnan(values).sum())
+        self._counters[f"{g.name}.nan_samples"] += int(np.count_nonzero(np.isnan(values)))
         events: list[tuple[float, int, Event]] = []
         piece = max(g.block_len, (g.stream.ring_len // 4) // g.block_len * g.block_len)
         first = int(first_sample_index)
