@@ -36,12 +36,19 @@ def _train(settings: Settings) -> dict | None:
         raise SettingsError(str(err)) from None
 
 
-def _add_common(p: argparse.ArgumentParser, data_dir: bool = False, train: bool = False) -> None:
+def _add_common(p: argparse.ArgumentParser, data_dir: bool = False, train: bool = False,
+                many_sites: bool = False) -> None:
     p.add_argument("--config", type=Path, metavar="FILE",
                    help="TOML configuration file (env TRACKSIDE_CONFIG); TRACKSIDE_* variables and flags override it")
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help=f"Zenoh endpoint of the hub to connect to (default {DEFAULT_HUB}; env TRACKSIDE_CONNECT)")
-    p.add_argument("--layout", type=Path, help="layout.json of the site (default: the packaged 66-FBG hybrid layout)")
+    if many_sites:
+        p.add_argument("--layout", type=Path, action="append",
+                       help="layout.json of a site this worker serves; repeat for several sites "
+                            "(default: the packaged 66-FBG hybrid layout)")
+    else:
+        p.add_argument("--layout", type=Path,
+                       help="layout.json of the site (default: the packaged 66-FBG hybrid layout)")
     if data_dir:
         p.add_argument("--data-dir", type=Path, help="recordings, store and learned state (default ./data)")
     if train:
@@ -94,11 +101,21 @@ def cmd_segment(args) -> int:
 
 
 def cmd_detect(args) -> int:
+    from schemas.layout import load_layout
     from services.detect import DetectService
     setup_logging("detect")
+    # --layout may be given once per site; the first goes through the settings (file, env).
+    layout_files = args.layout or []
+    args.layout = layout_files[0] if layout_files else None
     settings = _settings(args)
+    layouts = [_layout(settings)] + [load_layout(f) for f in layout_files[1:]]
     stop = stop_on_signals()
-    DetectService(_layout(settings), settings.connect, settings.data_dir, train=_train(settings)).run(stop)
+    try:
+        service = DetectService(layouts, settings.connect, settings.data_dir, train=_train(settings),
+                                instance=args.instance, max_passage_s=args.max_passage_s)
+    except ValueError as err:
+        raise SettingsError(str(err)) from None
+    service.run(stop)
     return 0
 
 
@@ -237,7 +254,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_segment)
 
     p = sub.add_parser("detect", help="detector worker: flat and polygon verdicts, alarms, MCAP per passage")
-    _add_common(p, data_dir=True, train=True)
+    _add_common(p, data_dir=True, train=True, many_sites=True)
+    p.add_argument("--instance", help="this worker's name on the bus, unique (default: host-pid)")
+    p.add_argument("--max-passage-s", type=float, default=120.0,
+                   help="finish a passage without verdicts when its end has not come this long after "
+                        "its start (default 120 s)")
     p.set_defaults(func=cmd_detect)
 
     p = sub.add_parser("api", help="REST API: alarms, per-train wheel reports, recordings")

@@ -1,14 +1,19 @@
 """Detector worker: per-wheel windows in, verdicts and alarms out, one MCAP file per passage.
 
-The worker also subscribes to the raw frames so that each passage's file holds the raw
-data of both groups (with the pre-trigger margin, kept in a short ring buffer) beside the
-windows, the segmentation result, the verdicts with their evidence and the alarms.
+A worker serves one or more sites (one layout each).  Several workers may serve the same
+sites: every worker buffers every open passage (windows, and the raw frames of both groups
+from the pre-trigger margin on, kept in a short ring buffer before the start), but only the
+passage's *owner* (rendezvous hashing over the workers that claim it, services/workers.py)
+writes the MCAP file, runs the detectors and publishes.  When the owner dies, another
+claimant becomes owner and finishes the passage from its own buffers.  The recording index
+message marks a passage done for everyone.  See docs/distributed.md.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import struct
 import threading
 import time
 import warnings
@@ -17,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 from pipeline.detect import DetectorConfig, SiteState, detect_passage
 from schemas import frames, keys
@@ -25,7 +31,9 @@ from schemas.layout import Layout
 from schemas.messages import PassageRecord, PassageStarted, WheelWindow, dumps
 from services.recorder import PassageRecorder, recover_unfinished
 from services.runtime import SOFTWARE_VERSION, Counters, ThrottledLog
-from services.transport import CounterPublisher, SampleQueue, declare_alive, open_session
+from services.transport import CounterPublisher, SampleQueue, instance_name, open_session
+from services.workers import (ClaimBook, claim_key, claim_prefix, live_detect_instances,
+                              recover_dead_spools, rendezvous_owner)
 
 logger = logging.getLogger(__name__)
 
@@ -34,215 +42,508 @@ logger = logging.getLogger(__name__)
 # needs that stretch to reproduce the windows exactly.
 PRE_BUFFER_S = 15.0
 RECORDED_BEFORE_START_S = 14.0
+# Wall time after a start before anyone decides ownership: the other workers' claims
+# reach every worker within milliseconds on one bus, so the decision is taken once.
+CLAIM_SETTLE_S = 0.5
+# A buffered passage whose owner neither finished it nor died is dropped after this long.
+DONE_GRACE_S = 60.0
+# Finished passages whose results are published again when the API's subscription comes
+# back (an API restart loses what was published while it was down); the store upserts.
+REPUBLISHED_PASSAGES = 256
+# Passage keys remembered as done, so late messages of a finished passage are not errors.
+REMEMBERED_DONE = 1024
+META_INCOMPLETE = "trackside.incomplete"
+HOUSEKEEPING_S = 0.2
+# Results are few and each one matters: wait for room rather than drop.
+_RELIABLE = {"congestion_control": zenoh.CongestionControl.BLOCK}
 
 
 @dataclass
-class OpenPassage:
+class TrackedPassage:
+    """One open passage as every claimant buffers it (bounded by ``max_passage_s``)."""
+
     started: PassageStarted
-    recorder: PassageRecorder
-    preview_baseline_nm: dict[str, np.ndarray]
+    pkey: str
+    claim: zenoh.LivelinessToken
+    opened_mono: float
+    raw: list[tuple[str, int, bytes]]  # (group, t0 ns, compact batch) from the recorded margin on
     windows: list[WheelWindow] = field(default_factory=list)
+    record: PassageRecord | None = None
+    recorder: PassageRecorder | None = None  # only while this worker owns the passage
+    preview_baseline_nm: dict[str, np.ndarray] | None = None
+    last_raw_ns: int = 0
+    ended_mono: float | None = None
+
+
+@dataclass
+class SiteContext:
+    """Everything a worker keeps for one site."""
+
+    layout: Layout
+    layout_id: int
+    state_path: Path
+    site_state: SiteState | None
+    counters: Counters
+    raw_ring: deque = field(default_factory=deque)  # (group, t0 ns, compact batch), PRE_BUFFER_S long
+    passages: dict[str, TrackedPassage] = field(default_factory=dict)  # by passage key
+    done: deque = field(default_factory=lambda: deque(maxlen=REMEMBERED_DONE))
+    published: deque = field(default_factory=lambda: deque(maxlen=REPUBLISHED_PASSAGES))
+    listener_probe: zenoh.Publisher | None = None
+    api_listening: bool = False
+    metrics: CounterPublisher | None = None
+
+    @property
+    def site(self) -> str:
+        return self.layout.site
+
+
+def state_key(site: str) -> str:
+    """Where the owner of a passage publishes the site's learned state for the other workers."""
+    return f"{keys.ROOT}/{site}/state/detect"
 
 
 def recording_path(data_dir: Path, site: str, passage_id: str) -> Path:
-    pkey = keys.passage_key(passage_id)
+    return _recording_path(data_dir, site, keys.passage_key(passage_id))
+
+
+def _recording_path(data_dir: Path, site: str, pkey: str) -> Path:
     return data_dir / "recordings" / site / pkey[:8] / f"{site}_{pkey}.mcap"
 
 
+def _window_problem(window: WheelWindow, layout: Layout) -> str | None:
+    """Why a window cannot come from this layout's segmentation (``None``: it can)."""
+    groups = {g.name: g for g in layout.groups}
+    for g in window.header.groups:
+        if g.group not in groups:
+            return f"window group {g.group!r} is not in layout {layout.site}"
+        if g.rate_hz != groups[g.group].rate_hz:
+            return f"window group {g.group} at {g.rate_hz} Hz, layout says {groups[g.group].rate_hz} Hz"
+        known = {s.id for s in layout.sensors_in(g.group)}
+        if not set(g.sensor_ids) <= known or len(set(g.sensor_ids)) != len(g.sensor_ids):
+            return f"window group {g.group} names gratings that are not in the layout (or twice)"
+    return None
+
+
 class DetectService:
-    def __init__(self, layout: Layout, connect: list[str], data_dir: Path,
-                 config: DetectorConfig | None = None, train: dict | None = None):
-        self.layout = layout
-        self.layout_id = layout.layout_id()
+    """A detector worker on the bus.
+
+    Parameters
+    ----------
+    layouts : the layout of each site this worker serves (one, or a list; site names unique).
+    connect : Zenoh endpoints of the hub.
+    data_dir : ``recordings/``, ``state/<site>.json`` and ``spool/<instance>/``; workers on
+        one machine share it.
+    instance : this worker's name in liveliness keys (default host-pid); unique on the bus.
+    max_passage_s : a passage whose end has not arrived this long (data time or wall time)
+        after its start is finished without verdicts, its raw data kept.
+    """
+
+    def __init__(self, layouts: Layout | list[Layout], connect: list[str], data_dir: Path,
+                 config: DetectorConfig | None = None, train: dict | None = None,
+                 instance: str | None = None, max_passage_s: float = 120.0):
+        layouts = [layouts] if isinstance(layouts, Layout) else list(layouts)
+        sites = [lay.site for lay in layouts]
+        if not layouts or len(set(sites)) != len(sites):
+            raise ValueError(f"a detector worker needs one layout per site, got sites {sites}")
+        if max_passage_s <= 0:
+            raise ValueError(f"max_passage_s must be positive, got {max_passage_s}")
         self.config = config or DetectorConfig()
         self.train = train
         self.data_dir = Path(data_dir)
-        self.state_path = self.data_dir / "state" / f"{layout.site}.json"
-        self.site_state = self._load_state()
-        self.counters = Counters()
+        self.instance = instance or instance_name()
+        keys.alive(sites[0], "detect", self.instance)  # validates the instance name as a key chunk
+        self.max_passage_s = max_passage_s
+        self.spool_dir = self.data_dir / "spool" / self.instance
         self.throttled = ThrottledLog(logger)
-        self.raw_buffer: deque[tuple[str, int, bytes]] = deque()
-        self.open: dict[str, OpenPassage] = {}
-        for path in recover_unfinished(self.data_dir / "recordings"):
-            self.counters.add("recordings_recovered")
-            logger.warning("recovered %s", path)
+        self.claims = ClaimBook()
+        self._claims_seen = -1
+        self.sites: dict[str, SiteContext] = {}
+        for layout in layouts:
+            state_path = self.data_dir / "state" / f"{layout.site}.json"
+            self.sites[layout.site] = SiteContext(layout, layout.layout_id(), state_path,
+                                                  self._load_state(state_path), Counters())
         self.queue = SampleQueue(maxsize=50_000)
         self.session = open_session("client", connect=connect)
-        site = layout.site
-        self.subs = [self.session.declare_subscriber(f"{keys.ROOT}/{site}/{stage}/**", self.queue.callback)
-                     for stage in ("raw", "wheel", "passage")]
-        self.alive = declare_alive(self.session, site, "detect")
-        self.metrics = CounterPublisher(self.session, site, "detect", self.snapshot)
+        self._recover()
+        self.subs = []
+        self.tokens = []
+        for ctx in self.sites.values():
+            site = ctx.site
+            self.subs += [self.session.declare_subscriber(f"{keys.ROOT}/{site}/{stage}/**", self.queue.callback)
+                          for stage in ("raw", "wheel", "passage", "recording")]
+            self.subs.append(self.session.declare_subscriber(state_key(site), self.queue.callback))
+            self.subs.append(self.session.liveliness().declare_subscriber(
+                claim_prefix(site), self.claims.callback, history=True))
+            ctx.listener_probe = self.session.declare_publisher(f"{keys.ROOT}/{site}/verdict/listener-probe")
+            ctx.metrics = CounterPublisher(self.session, site, "detect", self._snapshot_of(ctx))
+            ctx.metrics.key = keys.metrics(site, "detect", self.instance)
+            self.tokens.append(self.session.liveliness().declare_token(keys.alive(site, "detect", self.instance)))
+
+    def _recover(self) -> None:
+        """Finish the files of crashed predecessors before taking part."""
+        live = live_detect_instances(self.session)
+        if self.instance in live:
+            raise ValueError(f"detector instance name {self.instance!r} is already alive on the bus")
+        for path in recover_unfinished(self.data_dir / "recordings"):  # files of single-worker versions
+            self._count_recovered("recordings_recovered", path)
+        for path in recover_dead_spools(self.data_dir / "spool", self.data_dir / "recordings", live,
+                                        self._final_path_of_spool):
+            self._count_recovered("recordings_recovered", path)
+
+    def _count_recovered(self, name: str, path: Path) -> None:
+        site = path.name.rsplit("_", 1)[0]
+        ctx = self.sites.get(site) or next(iter(self.sites.values()))
+        ctx.counters.add(name)
+        logger.warning("recovered %s", path)
+
+    def _final_path_of_spool(self, name: str) -> Path:
+        site, pkey = name[: -len(".mcap")].rsplit("_", 1)
+        return _recording_path(self.data_dir, site, pkey)
 
     # -- state -------------------------------------------------------------------------------
-    def _load_state(self) -> SiteState | None:
+    @staticmethod
+    def _load_state(path: Path) -> SiteState | None:
         try:
-            return SiteState.from_json(json.loads(self.state_path.read_text()))
+            return SiteState.from_json(json.loads(path.read_text()))
         except FileNotFoundError:
             return None
         except (ValueError, KeyError, TypeError) as err:
-            logger.warning("site state %s unreadable (%s): starting without learned priors",
-                           self.state_path, err)
+            logger.warning("site state %s unreadable (%s): starting without learned priors", path, err)
             return None
 
-    def _save_state(self) -> None:
-        self.state_path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.state_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(self.site_state.to_json()))
-        tmp.replace(self.state_path)
+    @staticmethod
+    def _save_state(ctx: SiteContext) -> None:
+        ctx.state_path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = ctx.state_path.with_name(f"{ctx.state_path.name}.{id(ctx)}.tmp")
+        tmp.write_text(json.dumps(ctx.site_state.to_json()))
+        tmp.replace(ctx.state_path)
 
     # -- messages ----------------------------------------------------------------------------
     def handle(self, key: str, payload: bytes) -> None:
-        stage = key.split("/")[2]
+        parts = key.split("/")
+        ctx = self.sites[parts[1]]
+        stage = parts[2]
         try:
             if stage == "raw":
-                self._on_raw(payload)
+                self._on_raw(ctx, payload)
             elif stage == "wheel":
-                self._on_window(WheelWindow.decode(payload))
+                self._on_window(ctx, WheelWindow.decode(payload))
+            elif stage == "recording":
+                self._on_done(ctx, json.loads(payload)["passage_id"])
+            elif stage == "state":
+                ctx.site_state = SiteState.from_json(json.loads(payload))
+                self._save_state(ctx)
             elif key.endswith("/start"):
-                self._on_start(PassageStarted.model_validate_json(payload))
+                self._on_start(ctx, PassageStarted.model_validate_json(payload))
             else:
-                self._on_passage(PassageRecord.model_validate_json(payload))
-        except (ValueError, frames.FrameFormatError) as err:
-            self.counters.add(f"malformed_{stage}")
-            self.throttled.warn(f"malformed {stage} message", f"{key}: {err}")
+                self._on_passage(ctx, PassageRecord.model_validate_json(payload))
+        except (ValueError, KeyError, TypeError, AttributeError, struct.error) as err:
+            # ValueError covers pydantic, JSON and frame-format errors; the others are what
+            # JSON of the wrong shape raises on indexing.
+            ctx.counters.add(f"malformed_{stage}")
+            self.throttled.warn(f"malformed {stage} message", f"{key}: {type(err).__name__}: {err}")
 
-    def _on_raw(self, payload: bytes) -> None:
+    def _on_raw(self, ctx: SiteContext, payload: bytes) -> None:
         batch = frames.decode(payload)
-        problem = frames.mismatch_with_layout(batch, self.layout)
+        problem = frames.mismatch_with_layout(batch, ctx.layout)
         if problem:
-            self.counters.add("refused_raw")
+            ctx.counters.add("refused_raw")
             self.throttled.warn("refused raw batch", problem)
             return
         stored = frames.encode_compact(batch)
-        self.raw_buffer.append((batch.group, batch.t0_ns, stored))
-        while self.raw_buffer and self.raw_buffer[0][1] < batch.t0_ns - PRE_BUFFER_S * 1e9:
-            self.raw_buffer.popleft()
-        for p in self.open.values():
-            self._record_raw(p, batch, stored)
+        ctx.raw_ring.append((batch.group, batch.t0_ns, stored))
+        while ctx.raw_ring and ctx.raw_ring[0][1] < batch.t0_ns - PRE_BUFFER_S * 1e9:
+            ctx.raw_ring.popleft()
+        for p in ctx.passages.values():
+            if p.record is None:
+                p.raw.append((batch.group, batch.t0_ns, stored))
+                p.last_raw_ns = max(p.last_raw_ns, batch.t0_ns)
+                if p.recorder is not None:
+                    self._record_raw(ctx, p, batch, stored)
 
-    def _refuse_foreign(self, site: str, layout_id: int, what: str) -> bool:
-        if site != self.layout.site or layout_id != self.layout_id:
-            self.counters.add("refused_foreign")
-            self.throttled.warn("refused message", f"{what} from site {site!r} layout {layout_id}")
+    def _refuse_foreign(self, ctx: SiteContext, site: str, layout_id: int, what: str) -> bool:
+        if site != ctx.site or layout_id != ctx.layout_id:
+            ctx.counters.add("refused_foreign")
+            self.throttled.warn("refused message", f"{what} from site {site!r} layout {layout_id} "
+                                f"on the keys of site {ctx.site!r} (layout {ctx.layout_id})")
             return True
         return False
 
-    def _on_start(self, started: PassageStarted) -> None:
-        if self._refuse_foreign(started.site, started.layout_id, "passage start"):
+    def _on_start(self, ctx: SiteContext, started: PassageStarted) -> None:
+        if self._refuse_foreign(ctx, started.site, started.layout_id, "passage start"):
             return
-        if started.passage_id in self.open:
+        pkey = keys.passage_key(started.passage_id)
+        if pkey in ctx.passages or pkey in ctx.done:
             return
-        path = recording_path(self.data_dir, self.layout.site, started.passage_id)
-        recorder = PassageRecorder(path, {
-            rec.META_LAYOUT: {"layout": self.layout.model_dump(by_alias=True, mode="json")},
+        t_from_ns = int(started.t_start_s * 1e9) - RECORDED_BEFORE_START_S * 1e9
+        earlier = [b for b in ctx.raw_ring if b[1] >= t_from_ns]
+        claim = self.session.liveliness().declare_token(claim_key(ctx.site, pkey, self.instance))
+        ctx.passages[pkey] = TrackedPassage(started, pkey, claim, time.monotonic(), earlier,
+                                            last_raw_ns=max((b[1] for b in earlier), default=0))
+        ctx.counters.add("passages_claimed")
+
+    def _on_window(self, ctx: SiteContext, window: WheelWindow) -> None:
+        h = window.header
+        if self._refuse_foreign(ctx, h.site, h.layout_id, "window"):
+            return
+        problem = _window_problem(window, ctx.layout)
+        if problem:
+            ctx.counters.add("refused_window")
+            self.throttled.warn("refused window", problem)
+            return
+        pkey = keys.passage_key(h.passage_id)
+        p = ctx.passages.get(pkey)
+        if p is None or p.record is not None:
+            ctx.counters.add("late_windows" if pkey in ctx.done else "windows_without_passage")
+            self.throttled.warn("window for a passage not open here", h.passage_id)
+            return
+        p.windows.append(window)
+        if p.recorder is not None:
+            p.recorder.add_model(rec.TOPIC_WINDOW, int(h.t_center_s * 1e9), h)
+
+    def _on_passage(self, ctx: SiteContext, passage: PassageRecord) -> None:
+        if self._refuse_foreign(ctx, passage.site, passage.layout_id, "passage"):
+            return
+        pkey = keys.passage_key(passage.passage_id)
+        p = ctx.passages.get(pkey)
+        if p is None:
+            ctx.counters.add("late_passages" if pkey in ctx.done else "passages_without_start")
+            self.throttled.warn("passage record without a start here", passage.passage_id)
+            return
+        p.record = passage
+        p.ended_mono = time.monotonic()
+        if p.recorder is not None:
+            self._finish(ctx, p)
+
+    def _on_done(self, ctx: SiteContext, passage_id: str) -> None:
+        """Another worker (or this one) finished the passage: stop buffering it."""
+        p = ctx.passages.get(keys.passage_key(passage_id))
+        if p is None:
+            return
+        if p.recorder is not None:
+            # Two owners can only happen when claims changed mid-decision; the first file wins.
+            self._abandon_file(p)
+            ctx.counters.add("passages_finished_twice")
+        self._drop(ctx, p)
+
+    # -- ownership -----------------------------------------------------------------------------
+    def _owns(self, ctx: SiteContext, p: TrackedPassage) -> bool:
+        holders = self.claims.holders(ctx.site, p.pkey) | {self.instance}
+        return rendezvous_owner(p.started.passage_id, holders) == self.instance
+
+    def _review(self, now: float) -> None:
+        """Owners open files and finish ended passages; timeouts close the rest."""
+        for ctx in self.sites.values():
+            for p in list(ctx.passages.values()):
+                settled = now - p.opened_mono >= CLAIM_SETTLE_S
+                owner = settled and self._owns(ctx, p)
+                if owner and p.recorder is None:
+                    self._open_file(ctx, p)
+                    ctx.counters.add("passages_owned")
+                elif not owner and p.recorder is not None:
+                    self._abandon_file(p)
+                if p.record is not None:
+                    if owner:
+                        self._finish(ctx, p)
+                    elif now - p.ended_mono > DONE_GRACE_S:
+                        ctx.counters.add("passages_dropped_unconfirmed")
+                        logger.error("passage %s ended %.0f s ago and nobody finished it: buffers dropped",
+                                     p.started.passage_id, DONE_GRACE_S)
+                        self._drop(ctx, p)
+                elif self._overdue(p, now):
+                    if owner:
+                        self._finish_incomplete(ctx, p, f"no passage end within {self.max_passage_s:g} s "
+                                                        "of its start (segmentation lost?)")
+                    else:
+                        self._drop(ctx, p)
+
+    def _overdue(self, p: TrackedPassage, now: float) -> bool:
+        data_s = p.last_raw_ns / 1e9 - p.started.t_start_s
+        return max(data_s, now - p.opened_mono) > self.max_passage_s
+
+    # -- files -----------------------------------------------------------------------------------
+    def _open_file(self, ctx: SiteContext, p: TrackedPassage) -> None:
+        self.spool_dir.mkdir(parents=True, exist_ok=True)
+        p.recorder = PassageRecorder(self.spool_dir / f"{ctx.site}_{p.pkey}.mcap", {
+            rec.META_LAYOUT: {"layout": ctx.layout.model_dump(by_alias=True, mode="json")},
             rec.META_CONFIG: {"version": self.config.version(), "config": self.config.model_dump(mode="json"),
                               "train": self.train or {}},
-            rec.META_SOFTWARE: {"version": SOFTWARE_VERSION},
+            rec.META_SOFTWARE: {"version": SOFTWARE_VERSION, "worker": self.instance},
         })
-        t_start_ns = int(started.t_start_s * 1e9)
-        earlier = [(g, t, b) for g, t, b in self.raw_buffer if t >= t_start_ns - RECORDED_BEFORE_START_S * 1e9]
-        p = OpenPassage(started, recorder, self._quiet_baseline(earlier))
-        for _group, _t0_ns, stored in earlier:
-            self._record_raw(p, frames.decode(stored), stored)
-        recorder.add_model(rec.TOPIC_PASSAGE_START, t_start_ns, started)
-        self.open[started.passage_id] = p
+        p.preview_baseline_nm = self._quiet_baseline(ctx.layout, p.raw)
+        for _group, _t0_ns, stored in p.raw:
+            self._record_raw(ctx, p, frames.decode(stored), stored)
+        p.recorder.add_model(rec.TOPIC_PASSAGE_START, int(p.started.t_start_s * 1e9), p.started)
+        for w in p.windows:
+            p.recorder.add_model(rec.TOPIC_WINDOW, int(w.header.t_center_s * 1e9), w.header)
 
-    def _quiet_baseline(self, batches: list[tuple[str, int, bytes]]) -> dict[str, np.ndarray]:
+    @staticmethod
+    def _quiet_baseline(layout: Layout, batches: list[tuple[str, int, bytes]]) -> dict[str, np.ndarray]:
         """Per group, the median reading over the first second of the file: the zero of the
         strain preview (the detectors use the segmentation's own baseline, not this)."""
         out = {}
-        for g in self.layout.groups:
-            first = [frames.decode(b).wavelengths_nm for grp, _t, b in batches if grp == g.name]
+        for g in layout.groups:
             n = max(1, round(g.rate_hz / 100))  # batches of 10 ms in one second
-            lam0 = np.array([s.lambda0_nm for s in self.layout.sensors_in(g.name)])
+            first = [frames.decode(b).wavelengths_nm for grp, _t, b in batches if grp == g.name][:n]
+            lam0 = np.array([s.lambda0_nm for s in layout.sensors_in(g.name)])
             if first:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN column: dead grating
-                    base = np.nanmedian(np.vstack(first[:n]), axis=0)
+                    base = np.nanmedian(np.vstack(first), axis=0)
                 out[g.name] = np.where(np.isnan(base), lam0, base)
             else:
                 out[g.name] = lam0
         return out
 
-    def _record_raw(self, p: OpenPassage, batch: frames.FrameBatch, stored: bytes) -> None:
+    def _record_raw(self, ctx: SiteContext, p: TrackedPassage, batch: frames.FrameBatch, stored: bytes) -> None:
         p.recorder.add_raw(batch.group, batch.t0_ns, stored)
-        sensors = self.layout.sensors_in(batch.group)
+        sensors = ctx.layout.sensors_in(batch.group)
         p.recorder.add_strain_preview(batch, [s.id for s in sensors], p.preview_baseline_nm[batch.group],
                                       np.array([s.k_pm_per_ue for s in sensors]))
 
-    def _on_window(self, window: WheelWindow) -> None:
-        h = window.header
-        if self._refuse_foreign(h.site, h.layout_id, "window"):
-            return
-        p = self.open.get(h.passage_id)
-        if p is None:
-            self.counters.add("windows_without_passage")
-            self.throttled.warn("window for an unknown passage", h.passage_id)
-            return
-        p.windows.append(window)
-        p.recorder.add_model(rec.TOPIC_WINDOW, int(h.t_center_s * 1e9), h)
+    def _abandon_file(self, p: TrackedPassage) -> None:
+        p.recorder.finish().unlink(missing_ok=True)
+        p.recorder = None
 
-    def _on_passage(self, passage: PassageRecord) -> None:
-        if self._refuse_foreign(passage.site, passage.layout_id, "passage"):
-            return
-        p = self.open.pop(passage.passage_id, None)
-        if p is None:
-            self.counters.add("passages_without_start")
-            self.throttled.warn("passage record without a start", passage.passage_id)
-            return
+    def _place(self, ctx: SiteContext, p: TrackedPassage) -> Path:
+        """Finish the spool file and move it where the passage's recording belongs."""
+        final = _recording_path(self.data_dir, ctx.site, p.pkey)
+        final.parent.mkdir(parents=True, exist_ok=True)
+        p.recorder.finish().replace(final)
+        return final
+
+    def _finish(self, ctx: SiteContext, p: TrackedPassage) -> None:
+        passage = p.record
         t0 = time.perf_counter()
-        result = detect_passage(self.layout, passage, p.windows, self.config, self.site_state,
-                                SOFTWARE_VERSION, train=self.train)
-        self.site_state = result.site_state
-        self.counters.add("verdicts", len(result.verdicts))
-        self.counters.add("alarms", len(result.alarms))
-        t_end_ns = int(passage.t_end_s * 1e9)
+        try:
+            result = detect_passage(ctx.layout, passage, p.windows, self.config, ctx.site_state,
+                                    SOFTWARE_VERSION, train=self.train)
+        except (ValueError, IndexError) as err:
+            ctx.counters.add("detection_failed")
+            logger.error("passage %s: detectors failed (%s); raw data and windows kept", passage.passage_id, err)
+            p.recorder.add_model(rec.TOPIC_PASSAGE, int(passage.t_end_s * 1e9), passage)
+            self._finish_incomplete(ctx, p, f"detectors failed: {err}")
+            return
+        ctx.site_state = result.site_state
+        ctx.counters.add("verdicts", len(result.verdicts))
+        ctx.counters.add("alarms", len(result.alarms))
         r = p.recorder
-        r.add_model(rec.TOPIC_PASSAGE, t_end_ns, passage)
+        r.add_model(rec.TOPIC_PASSAGE, int(passage.t_end_s * 1e9), passage)
         for v in result.verdicts:
             r.add_model(rec.TOPIC_VERDICT, int(v.t_s * 1e9), v)
             r.add_json(rec.TOPIC_EVIDENCE, int(v.t_s * 1e9), "trackside.evidence/1",
                        {"axle_index": v.axle_index, "side": v.side, **result.evidence[(v.axle_index, v.side)]})
         for a in result.alarms:
             r.add_model(rec.TOPIC_ALARM, int(a.t_s * 1e9), a)
-        path = r.finish()
-        site, pkey = self.layout.site, keys.passage_key(passage.passage_id)
-        for v in result.verdicts:
-            self.session.put(keys.verdict(site, pkey, v.axle_index, v.side), dumps(v))
-        for a in result.alarms:
-            self.session.put(keys.alarm(site, pkey, a.axle_index, a.side), dumps(a))
-        self.session.put(keys.recording(site, pkey), json.dumps({
-            "passage_id": passage.passage_id, "site": site, "path": str(path),
-            "t_start_s": passage.t_start_s, "t_end_s": passage.t_end_s,
-            "axle_count": passage.axle_count, "alarms": len(result.alarms),
-            "train_id": passage.train_id}).encode())
-        self._save_state()
+        path = self._place(ctx, p)
+        messages = [(keys.verdict(ctx.site, p.pkey, v.axle_index, v.side), dumps(v)) for v in result.verdicts]
+        messages += [(keys.alarm(ctx.site, p.pkey, a.axle_index, a.side), dumps(a)) for a in result.alarms]
+        messages.append(self._index_message(ctx, p, path, passage.t_end_s, passage.axle_count,
+                                            len(result.alarms), passage.train_id))
+        self._publish(ctx, messages)
+        self._save_state(ctx)
+        self.session.put(state_key(ctx.site), json.dumps(ctx.site_state.to_json()))
+        ctx.counters.add("passages_finished")
         logger.info("passage %s: %d verdicts, %d alarms in %.0f ms, recorded %s", passage.passage_id,
                     len(result.verdicts), len(result.alarms), 1e3 * (time.perf_counter() - t0), path)
+        self._drop(ctx, p)
+
+    def _finish_incomplete(self, ctx: SiteContext, p: TrackedPassage, reason: str) -> None:
+        """Keep the raw data of a passage that cannot get verdicts, and say why in the file."""
+        # PassageRecorder takes its metadata at creation; this reason is only known now.
+        p.recorder._writer.add_metadata(META_INCOMPLETE, {"reason": reason, "verdicts": "none"})
+        path = self._place(ctx, p)
+        t_end_s = max(p.last_raw_ns / 1e9, p.started.t_start_s)
+        self._publish(ctx, [self._index_message(ctx, p, path, t_end_s, 0, 0, None)])
+        ctx.counters.add("passages_incomplete")
+        logger.warning("passage %s: %s; raw data kept in %s, no verdicts", p.started.passage_id, reason, path)
+        self._drop(ctx, p)
+
+    @staticmethod
+    def _index_message(ctx: SiteContext, p: TrackedPassage, path: Path, t_end_s: float, axle_count: int,
+                       alarms: int, train_id: str | None) -> tuple[str, bytes]:
+        return keys.recording(ctx.site, p.pkey), json.dumps({
+            "passage_id": p.started.passage_id, "site": ctx.site, "path": str(path),
+            "t_start_s": p.started.t_start_s, "t_end_s": t_end_s, "axle_count": axle_count,
+            "alarms": alarms, "train_id": train_id}).encode()
+
+    def _publish(self, ctx: SiteContext, messages: list[tuple[str, bytes]]) -> None:
+        for key, payload in messages:
+            self.session.put(key, payload, **_RELIABLE)
+        ctx.published.append(messages)
+
+    def _drop(self, ctx: SiteContext, p: TrackedPassage) -> None:
+        p.claim.undeclare()
+        ctx.passages.pop(p.pkey, None)
+        ctx.done.append(p.pkey)
+
+    def _republish_when_api_returns(self, ctx: SiteContext) -> None:
+        listening = ctx.listener_probe.matching_status.matching
+        if listening and not ctx.api_listening:
+            for messages in ctx.published:
+                for key, payload in messages:
+                    self.session.put(key, payload, **_RELIABLE)
+            if ctx.published:
+                ctx.counters.add("republished_passages", len(ctx.published))
+                logger.info("results subscriber of site %s (re)appeared: published the last %d passages again",
+                            ctx.site, len(ctx.published))
+        ctx.api_listening = listening
 
     # -- loop --------------------------------------------------------------------------------
+    def _snapshot_of(self, ctx: SiteContext):
+        def snapshot() -> dict[str, int]:
+            return {**ctx.counters.snapshot(), "queue_dropped": self.queue.dropped,
+                    "queue_depth": self.queue.qsize(), "open_passages": len(ctx.passages),
+                    "owned_passages": sum(p.recorder is not None for p in ctx.passages.values())}
+        return snapshot
+
     def snapshot(self) -> dict[str, int]:
-        return {**self.counters.snapshot(), "queue_dropped": self.queue.dropped,
-                "queue_depth": self.queue.qsize(), "open_passages": len(self.open)}
+        """Counters of every site summed, with the queue's."""
+        total: dict[str, int] = {}
+        for ctx in self.sites.values():
+            for k, v in self._snapshot_of(ctx)().items():
+                total[k] = total.get(k, 0) + v
+        total["queue_dropped"], total["queue_depth"] = self.queue.dropped, self.queue.qsize()
+        return total
+
+    @property
+    def counters(self) -> Counters:
+        """The counters of a single-site worker."""
+        if len(self.sites) != 1:
+            raise AttributeError("a multi-site worker has counters per site: use sites[site].counters")
+        return next(iter(self.sites.values())).counters
 
     def run(self, stop: threading.Event) -> None:
-        logger.info("detector for site %s (config %s), data in %s", self.layout.site,
-                    self.config.version(), self.data_dir)
+        logger.info("detector worker %s for site(s) %s (config %s), data in %s", self.instance,
+                    ", ".join(self.sites), self.config.version(), self.data_dir)
+        next_review = 0.0
         while not stop.is_set():
-            item = self.queue.get(timeout=0.2)
+            item = self.queue.get(timeout=HOUSEKEEPING_S)
             if item is not None:
                 self.handle(item.key, item.payload)
-            self.metrics.maybe_publish(time.monotonic(), time.time())
+            now = time.monotonic()
+            if now >= next_review:
+                next_review = now + HOUSEKEEPING_S
+                self._review(now)
+                for ctx in self.sites.values():
+                    self._republish_when_api_returns(ctx)
+                    ctx.metrics.maybe_publish(now, time.time())
         self.close()
 
     def close(self) -> None:
-        for p in self.open.values():
-            path = p.recorder.finish()
-            logger.warning("shutdown during passage %s: raw data kept in %s, no verdicts",
-                           p.started.passage_id, path)
-        self.open.clear()
-        self.alive.undeclare()
+        for ctx in self.sites.values():
+            for p in list(ctx.passages.values()):
+                if self.claims.holders(ctx.site, p.pkey) - {self.instance}:
+                    # Another claimant takes the passage over when our claim goes.
+                    if p.recorder is not None:
+                        self._abandon_file(p)
+                    self._drop(ctx, p)
+                    continue
+                if p.recorder is None:
+                    self._open_file(ctx, p)
+                self._finish_incomplete(ctx, p, "detector shut down during the passage")
+        for t in self.tokens:
+            t.undeclare()
         for s in self.subs:
             s.undeclare()
         self.session.close()

@@ -6,6 +6,8 @@ import logging
 import threading
 import time
 
+import zenoh
+
 from pipeline.segmentation import Segmenter
 from schemas import frames, keys
 from schemas.layout import Layout
@@ -14,6 +16,9 @@ from services.runtime import Counters, ThrottledLog
 from services.transport import CounterPublisher, SampleQueue, declare_alive, open_session
 
 logger = logging.getLogger(__name__)
+
+# Passages and windows are few and each one matters: wait for room rather than drop.
+_RELIABLE = {"congestion_control": zenoh.CongestionControl.BLOCK}
 
 
 class SegmentService:
@@ -55,15 +60,15 @@ class SegmentService:
         site = self.layout.site
         for ev in events:
             if isinstance(ev, PassageStarted):
-                self.session.put(keys.passage_start(site, keys.passage_key(ev.passage_id)), dumps(ev))
+                self.session.put(keys.passage_start(site, keys.passage_key(ev.passage_id)), dumps(ev), **_RELIABLE)
                 logger.info("passage %s started", ev.passage_id)
             elif isinstance(ev, WheelWindow):
                 h = ev.header
                 self.session.put(keys.wheel(site, keys.passage_key(h.passage_id), h.axle_index, h.side),
-                                 ev.encode())
+                                 ev.encode(), **_RELIABLE)
                 self.counters.add("windows")
             elif isinstance(ev, PassageRecord):
-                self.session.put(keys.passage(site, keys.passage_key(ev.passage_id)), dumps(ev))
+                self.session.put(keys.passage(site, keys.passage_key(ev.passage_id)), dumps(ev), **_RELIABLE)
                 self.counters.add("passages")
                 logger.info("passage %s ended: %d axles, direction %s%s", ev.passage_id, ev.axle_count,
                             ev.direction, f", degraded: {ev.degraded}" if ev.degraded else "")
