@@ -14,6 +14,14 @@ a rounded flat hit of length L lasts L / v (13.6 ms for 38 mm at 10 km/h, conten
 cut-off in *space*: the round-wheel response and the flat's hit are both shapes along the
 rail (influence line ~1 m, flat 15-50 mm) that a passing wheel turns into time at speed v,
 so a cut-off at f = v / lambda_c keeps the same part of both at every speed.
+
+The detector's lambda_c = 0.25 m (``FlatParams.cutoff_wavelength_m``) lies between the two
+scales: the influence line's main lobe is ~1.1 m between zero crossings, a flat and its
+impact pulse span 15-50 mm of rolling.  It gives m = 2.1e8 passes (11 Hz) at 10 km/h and
+3.4e5 passes (56 Hz) at 50 km/h, both at 5 kHz: the residual keeps nearly all of a flat's
+hit at every speed, and the part of the round-wheel response the high-pass lets through
+(the kink under the wheel) is the same shape along the rail for every wheel and is removed
+by the fused ideal response (:mod:`pipeline.flat.normalise`).
 """
 
 from __future__ import annotations
