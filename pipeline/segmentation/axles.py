@@ -116,7 +116,7 @@ class AxleTracker:
         self._x = np.empty(0)
         self._t = np.empty(0)
         self._col = np.empty(0, dtype=np.int64)
-        self._rail = np.empty(0, dtype=object)
+        self._rail = np.empty(0, dtype="<U5")
         self._queued: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
 
     def add(self, x_m: np.ndarray, t_s: np.ndarray, column: np.ndarray, rail: np.ndarray) -> None:
@@ -167,8 +167,10 @@ class AxleTracker:
             members = self._first_cluster(self._clip(hint))
             fit = self._fit(members)
             if fit is not None:
-                members = self._first_cluster(self._clip(fit[1]))
-                fit = self._fit(members)
+                own = self._first_cluster(self._clip(fit[1]))
+                if not np.array_equal(own, members):  # the axle's own speed splits differently
+                    members = own
+                    fit = self._fit(members)
             horizon = self._exit_time(members, fit, hint)
             if not final and t_now_s < horizon:
                 return out, horizon
