@@ -60,6 +60,11 @@ def zenoh_config(mode: Mode = "client", listen: list[str] | None = None,
     # Always set listen explicitly: the default is every interface.
     conf.insert_json5("listen/endpoints", json.dumps(listen))
     conf.insert_json5("connect/endpoints", json.dumps(connect))
+    # Zenoh drops puts under load by default; nothing Trackside publishes may be dropped
+    # silently (a lost frame batch is a hole in a recording), so every publication blocks.
+    # Subscribers never slow a publisher down: their callbacks only enqueue (SampleQueue).
+    conf.insert_json5("qos/publication", json.dumps(
+        [{"key_exprs": [f"{keys.ROOT}/**"], "config": {"congestion_control": "block"}}]))
     # A client keeps retrying its hub forever instead of giving up at start.
     if mode == "client":
         conf.insert_json5("connect/exit_on_failure", "false")

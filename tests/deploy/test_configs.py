@@ -31,3 +31,8 @@ def test_service_configs_name_explicit_loopback_endpoints_only():
     assert conf.get_json("scouting/multicast/enabled") == "false"
     assert conf.get_json("scouting/gossip/enabled") == "false"
     assert conf.get_json("listen/endpoints") == "[]"
+
+
+def test_every_trackside_publication_blocks_instead_of_dropping():
+    conf = zenoh_config("client", connect=["tcp/127.0.0.1:7447"])
+    assert '"congestion_control":"block"' in conf.get_json("qos/publication")
