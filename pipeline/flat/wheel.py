@@ -282,8 +282,9 @@ def prepare_wheel(layout: Layout, window: WheelWindow, unusable: dict[str, str],
     consistent = (found.sum() >= 3 and slope * direction > 0
                   and abs(abs(slope) * speed0 - 1.0) <= MAX_SPEED_MISMATCH)
     if not consistent:
-        warnings.warn(f"axle {header.axle_index} {header.side}: no consistent crossing peaks; "
-                      "using the window header's timing", stacklevel=2)
+        if len(ids) >= 3:  # with fewer the wheel is not judged anyway, and says so
+            warnings.warn(f"axle {header.axle_index} {header.side}: no consistent crossing peaks; "
+                          "using the window header's timing", stacklevel=2)
         slope, intercept = direction / speed0, header.t_center_s - direction * x_mid / speed0
     speed = 1.0 / abs(slope)
     t_cross = intercept + slope * x_g
