@@ -64,6 +64,7 @@ def detect_passage(layout: Layout, passage: PassageRecord, windows: list[WheelWi
     polygons, polygon_state = detect_polygons(layout, passage, windows, config.polygon,
                                               state.polygon, train=train)
     config_version = config.version()
+    policy = config.alarm_policy.for_context(passage.site, (train or {}).get("vehicle_type"))
     verdicts: list[WheelVerdict] = []
     alarms: list[Alarm] = []
     evidence: dict[tuple[int, str], dict] = {}
@@ -71,7 +72,7 @@ def detect_passage(layout: Layout, passage: PassageRecord, windows: list[WheelWi
         key = (w.header.axle_index, w.header.side)
         f = flats[key]
         p = polygons[key]
-        tier, reason = wheel_tier(f.flat, p.polygon, config.alarm_policy)
+        tier, reason = wheel_tier(f.flat, p.polygon, policy)
         axle = next(a for a in passage.axles if a.index == w.header.axle_index)
         verdicts.append(WheelVerdict(
             passage_id=passage.passage_id, site=passage.site, axle_index=w.header.axle_index,

@@ -125,8 +125,12 @@ def cmd_api(args) -> int:
     from services.api.app import create_app
     setup_logging("api")
     settings = _settings(args)
-    app = create_app(settings.data_dir / "trackside.sqlite", connect=settings.connect)
-    uvicorn.run(app, host=settings.api_host, port=settings.api_port, log_level="warning")
+    app = create_app(settings.data_dir / "trackside.sqlite", connect=settings.connect,
+                     data_dir=settings.data_dir, api_key=settings.api_key,
+                     protect_reads=settings.api_protect_reads)
+    # Live-event streams would otherwise hold a shutdown open.
+    uvicorn.run(app, host=settings.api_host, port=settings.api_port, log_level="warning",
+                timeout_graceful_shutdown=2)
     return 0
 
 
