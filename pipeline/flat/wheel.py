@@ -118,14 +118,24 @@ def sleeper_offsets(x_m: np.ndarray, sleepers_x_m: list[float]) -> np.ndarray:
 
 
 def _fill_lost(strain: np.ndarray) -> np.ndarray:
-    """Linear interpolation over NaN along time, per column (ends held)."""
-    filled = strain.copy()
-    index = np.arange(strain.shape[0])
-    for j in range(strain.shape[1]):
-        lost = np.isnan(strain[:, j])
-        if lost.any():
-            filled[lost, j] = np.interp(index[lost], index[~lost], strain[~lost, j])
-    return filled
+    """Linear interpolation over NaN along time, per column (ends held); every column needs a finite sample."""
+    lost = np.isnan(strain)
+    if not lost.any():
+        return strain
+    n = strain.shape[0]
+    index = np.arange(n)[:, None]
+    # Index of the last finite sample at or before each row, and of the next one at or after.
+    before = np.maximum.accumulate(np.where(lost, -1, index), axis=0)
+    after = np.minimum.accumulate(np.where(lost, n, index)[::-1], axis=0)[::-1]
+    first_ok = np.argmax(~lost, axis=0)
+    last_ok = n - 1 - np.argmax(~lost[::-1], axis=0)
+    before = np.where(before < 0, first_ok[None, :], before)
+    after = np.where(after >= n, last_ok[None, :], after)
+    cols = np.arange(strain.shape[1])[None, :]
+    y0, y1 = strain[before, cols], strain[after, cols]
+    span = np.maximum(after - before, 1)
+    filled = y0 + (y1 - y0) * (index - before) / span
+    return np.where(lost, filled, strain)
 
 
 def _segments(values: np.ndarray, centres: np.ndarray, before: int, length: int

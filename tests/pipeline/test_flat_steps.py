@@ -194,3 +194,16 @@ def test_chord_length_is_the_exact_chord():
     # R = 460 mm, d = 0.2 mm: L = 2 sqrt(2 R d - d^2) = 27.127 mm (simulator truth 27.129 mm)
     assert chord_length_mm(0.2, 0.92) == pytest.approx(2 * np.sqrt(2 * 460 * 0.2 - 0.04), rel=1e-12)
     assert chord_length_mm(460.0, 0.92) == pytest.approx(920.0)
+
+
+def test_lost_samples_are_filled_like_np_interp():
+    from pipeline.flat.wheel import _fill_lost
+    rng = np.random.default_rng(8)
+    x = rng.normal(size=(60, 4))
+    x[rng.random(x.shape) < 0.3] = np.nan
+    x[0, 1] = x[-1, 2] = np.nan  # lost at the ends: held at the nearest sample
+    filled = _fill_lost(x)
+    rows = np.arange(60)
+    for j in range(4):
+        ok = np.isfinite(x[:, j])
+        np.testing.assert_allclose(filled[:, j], np.interp(rows, rows[ok], x[ok, j]), rtol=1e-12)
