@@ -268,8 +268,9 @@ def _wheel_result(j: _Judged, diameter_m: float, outliers: dict[str, int],
             tread_position_deg=float((360.0 * s_first / circumference) % 360.0),
             gratings=sorted({g for i in members for g in j.peaks_by_grating[i]})))
     crossing = wheel.crossing_loads_kN[np.isfinite(wheel.crossing_loads_kN)]
-    peak_dynamic = max([float(crossing.max())] if crossing.size else []
-                       + [d.impact_kN for d in defects if d.impact_kN is not None], default=None)
+    candidates = ([float(crossing.max())] if crossing.size else []) + [
+        d.impact_kN for d in defects if d.impact_kN is not None]
+    peak_dynamic = max(candidates, default=None)
     evidence = {
         "speed_mps": wheel.speed_mps,
         "t_mid_s": wheel.t_mid_s,

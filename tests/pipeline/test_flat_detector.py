@@ -41,8 +41,15 @@ def test_flat_wheel_detected_and_its_axle_mate_not(layout, flat_passage):
     assert len(results) == 8
     detected = sorted(k for k, r in results.items() if r.flat.detected)
     assert detected == [(3, "right")]
-    defect = results[(3, "right")].flat.defects[0]
+    flat_wheel = results[(3, "right")]
+    defect = flat_wheel.flat.defects[0]
     assert 0.1 < defect.depth_mm < 0.4 and len(defect.gratings) >= 3
+    # the simulator's 0.2 mm fresh flat at 40 km/h strikes with ~132 kN on a ~61 kN wheel
+    assert 100 < defect.impact_kN < 170
+    assert flat_wheel.peak_dynamic_load_kN == defect.impact_kN
+    assert flat_wheel.dynamic_ratio == pytest.approx(defect.impact_kN / flat_wheel.static_load_kN)
+    healthy = results[(1, "left")]
+    assert 0.95 < healthy.dynamic_ratio < 1.1
     # the axle-mate felt the impact, and the detector says so instead of flagging it
     mate_hits = results[(3, "left")].evidence["hits"]
     assert any(h["rejected"] and "echo" in h["rejected"] for h in mate_hits)
@@ -119,12 +126,13 @@ def test_window_of_another_passage_is_refused(layout, flat_passage):
         detect_flats(layout, other, windows, FlatParams(), None)
 
 
-def test_healthy_train_no_detection(layout):
-    passages, _ = _passages(layout, _one_vehicle(30, seed=23))
-    state = None
-    for passage, windows in passages:
-        results, state = detect_flats(layout, passage, windows, FlatParams(), state)
-        assert len(results) == 8
-        assert not [k for k, r in results.items() if r.flat.detected]
-        loads = [r.static_load_kN for r in results.values()]
-        assert all(50 < p < 75 for p in loads)  # emu8 wheels carry ~61 kN
+def test_healthy_train_no_detection_and_true_static_loads(layout):
+    passages, truths = _passages(layout, _one_vehicle(30, seed=23))
+    assert len(passages) == 1
+    passage, windows = passages[0]
+    results, _ = detect_flats(layout, passage, windows, FlatParams(), None)
+    assert len(results) == 8
+    assert not [k for k, r in results.items() if r.flat.detected]
+    true_loads = {(a.index, w.side): w.static_load_kN for a in truths[0].axles for w in a.wheels}
+    for key, r in results.items():
+        assert r.static_load_kN == pytest.approx(true_loads[key], rel=0.03)
