@@ -54,6 +54,8 @@ REPUBLISHED_PASSAGES = 256
 REMEMBERED_DONE = 1024
 META_INCOMPLETE = "trackside.incomplete"
 HOUSEKEEPING_S = 0.2
+# How long a restarted worker waits for the tokens of its dead namesake to vanish.
+INSTANCE_RELEASE_S = 10.0
 # Results are few and each one matters: wait for room rather than drop.
 _RELIABLE = {"congestion_control": zenoh.CongestionControl.BLOCK}
 
@@ -182,6 +184,10 @@ class DetectService:
     def _recover(self) -> None:
         """Finish the files of crashed predecessors before taking part."""
         live = live_detect_instances(self.session)
+        deadline = time.monotonic() + INSTANCE_RELEASE_S
+        while self.instance in live and time.monotonic() < deadline:
+            time.sleep(0.5)  # a killed predecessor of the same name: the router drops its tokens soon
+            live = live_detect_instances(self.session)
         if self.instance in live:
             raise ValueError(f"detector instance name {self.instance!r} is already alive on the bus")
         for path in recover_unfinished(self.data_dir / "recordings"):  # files of single-worker versions
