@@ -6,7 +6,9 @@ train's speed, ``tau = t - (x - x_mid) / v``, puts the pulses of one axle togeth
 those of the next axle at least one wheelbase (>= 1.83 m) away, so a 1-D split in
 ``tau`` separates axles; the split is redone with the axle's own fitted speed so a
 braking train is not cut into pieces.  An axle is complete once its own line says it
-is ``finalize_m`` past the far end of the array.
+is ``finalize_m`` past the far end of the array.  Only the earliest pulse of each
+grating in a group is taken for the axle, so two axles lumped together by a wrong speed
+come apart again.
 """
 
 from __future__ import annotations
@@ -70,7 +72,33 @@ def fit_line(x_m: np.ndarray, t_s: np.ndarray, x_mid_m: float) -> tuple[float, f
             break
         inliers = keep
     t_mid = t_bar + (x_mid_m - x_bar) / v if v != 0 else t_bar
-    return float(t_mid), float(v), inliers
+    t_mid, v = _with_curvature(x_m[inliers], t_s[inliers], x_mid_m, float(t_mid), float(v))
+    return t_mid, v, inliers
+
+
+def _with_curvature(x_m: np.ndarray, t_s: np.ndarray, x_mid_m: float, t_mid: float,
+                    v: float) -> tuple[float, float]:
+    """Refine the middle time and speed with a quadratic ``x(t)``.
+
+    A train that speeds up or brakes hard changes speed while it crosses the 3 m; the
+    quadratic gives the speed when the axle is at the middle instead of the mean speed.
+    The line's answer is kept when the quadratic is ill-posed or disagrees wildly.
+    """
+    if x_m.size < 6 or v == 0:
+        return t_mid, v
+    tau = t_s - t_mid
+    c2, c1, c0 = np.polyfit(tau, x_m - x_mid_m, 2)
+    if c2 == 0:
+        return t_mid, v
+    disc = c1 * c1 - 4 * c2 * c0
+    if disc < 0:
+        return t_mid, v
+    roots = (-c1 + np.array([1.0, -1.0]) * np.sqrt(disc)) / (2 * c2)
+    root = float(roots[np.argmin(np.abs(roots))])
+    v_mid = float(c1 + 2 * c2 * root)
+    if np.sign(v_mid) != np.sign(v) or abs(v_mid - v) > 0.5 * abs(v) or abs(root) > np.ptp(tau):
+        return t_mid, v
+    return t_mid + root, v_mid
 
 
 def leading_velocity(x_m: np.ndarray, t_s: np.ndarray, column: np.ndarray) -> float | None:
@@ -164,10 +192,10 @@ class AxleTracker:
                         self.dropped_clusters += 1
                         self._drop(np.arange(self._t.size))
                     return out, None
-            members = self._first_cluster(self._clip(hint))
+            members = self._leading(self._first_cluster(self._clip(hint)))
             fit = self._fit(members)
             if fit is not None:
-                own = self._first_cluster(self._clip(fit[1]))
+                own = self._leading(self._first_cluster(self._clip(fit[1])))
                 if not np.array_equal(own, members):  # the axle's own speed splits differently
                     members = own
                     fit = self._fit(members)
@@ -185,6 +213,17 @@ class AxleTracker:
             self.velocity_hint = v
             self._drop(members)
         return out, None
+
+    def _leading(self, members: np.ndarray) -> np.ndarray:
+        """The earliest pulse of every grating among ``members``.
+
+        Axles cross every grating in train order, so when a wrong speed has lumped two
+        axles together (a train that speeds up hard), the first pulse per grating is the
+        front one; the rest stay in the pool for the next axle.
+        """
+        order = members[np.lexsort((self._t[members], self._col[members]))]
+        first = np.concatenate([[True], np.diff(self._col[order]) != 0])
+        return np.sort(order[first])
 
     def _distinct(self, members: np.ndarray) -> int:
         """Number of distinct gratings among pulses ``members``."""

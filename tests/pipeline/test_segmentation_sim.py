@@ -236,3 +236,22 @@ def test_a_replay_of_the_recorded_stretch_reproduces_the_live_windows(layout):
             assert abs(g_replay.t0_s - g_live.t0_s) < 1e-6  # one float step at epoch times
         for group, strain in live.strain_ue.items():
             assert np.array_equal(replay.strain_ue[group], strain, equal_nan=True)
+
+
+def test_a_train_tripling_its_speed_between_bogies_keeps_every_axle(layout):
+    # 10 km/h over the first bogie, about 35 km/h at the next one 13 m behind: the previous
+    # axle's speed lumps the next two axles together unless each grating's first pulse leads
+    accelerating = {"consist": "metro6", "vehicles": 2, "direction": "+x", "gap_before_s": 1.0,
+                    "speed_profile": [[0, 20], [2, 10], [5, 60]]}
+    blocks, truths = simulate(scenario([accelerating]))
+    _, windows, records = split(feed_blocks(Segmenter(layout), blocks))
+    truth = truths[0]
+    assert len(records) == 1 and records[0].axle_count == len(truth.axles) == 8
+    speeds = [a.speed_kmh for a in truth.axles]
+    assert max(speeds) > 2.5 * min(speeds)
+    # axle 1 crosses at the profile's kink (braking turns into 4.6 m/s2 of acceleration
+    # at once): its speed is the crossing's, not the kink's
+    assert records[0].axles[0].speed_kmh == pytest.approx(truth.axles[0].speed_kmh, rel=0.15)
+    for got, want in zip(records[0].axles[1:], truth.axles[1:]):
+        assert got.speed_kmh == pytest.approx(want.speed_kmh, rel=0.01)
+    assert records[0].acceleration_mps2 > 1.0
