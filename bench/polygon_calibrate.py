@@ -1,10 +1,10 @@
 """Derive the polygon level calibration from the simulator and write it into the package.
 
 For each speed of a grid, five 8-car EMU passages each carry polygons of eight different
-orders (one wheel per car, right side, 26 dB) so that orders 3..40 are all covered while
-every order stays rare enough for the train's healthy median.  The detector's PI spectra
-give, per channel class, the triplet excess at the true order; divided by the RMS roughness
-(10^(L/20) um) that is the gain ``level_db`` inverts.
+orders (one wheel per car, right side, 26 dB, otherwise round wheels) so that orders 3..40
+are all covered while every order stays rare enough for the train's healthy median.  The
+detector's wheel-force spectrum gives the PI excess ``sqrt(PI^2 - PI_ref^2)`` at the true
+order; divided by the RMS roughness (10^(L/20) um) that is the gain the detector inverts.
 
     .venv/bin/python bench/polygon_calibrate.py [--speeds 15,20,...] [--out pipeline/polygon/calibration_data.py]
 """
@@ -28,7 +28,6 @@ from polygon_harness import simulate, truth_of  # noqa: E402
 from interrogator_sim import load_scenario  # noqa: E402
 from pipeline.polygon import PolygonParams, detect_polygons  # noqa: E402
 from pipeline.polygon.calibration import LevelCalibration  # noqa: E402
-from pipeline.polygon.channels import rail_channels  # noqa: E402
 from schemas.layout import default_layout  # noqa: E402
 
 SPEEDS_KMH = (15, 20, 30, 45, 60, 90, 120, 160)
@@ -36,6 +35,7 @@ LEVEL_DB = 26.0
 TRAINS_PER_SPEED = 5
 POLYGON_AXLES = (3, 7, 11, 15, 19, 23, 27, 31)
 MAX_ORDER = 40
+WHEEL_FORCE = "wheel_force"  # the calibrated channel class
 
 
 def scenario(speed_kmh: float, train: int) -> dict:
@@ -52,12 +52,9 @@ def scenario(speed_kmh: float, train: int) -> dict:
                         "wheels": wheels}]}
 
 
-def triplet_excess(pi: list, ref: list, order: int) -> float | None:
-    values = []
-    for j in (order - 1, order, order + 1):
-        if 1 <= j <= len(pi) and pi[j - 1] is not None and ref[j - 1] is not None:
-            values.append(max(pi[j - 1] ** 2 - ref[j - 1] ** 2, 0.0))
-    return float(np.sqrt(sum(values))) if values else None
+def excess(pi: list, ref: list, order: int) -> float | None:
+    p, r = pi[order - 1], ref[order - 1]
+    return None if p is None or r is None or p <= r else float(np.sqrt(p ** 2 - r ** 2))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -69,8 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     speeds = [float(s) for s in args.speeds.split(",")]
     layout = default_layout()
     params = PolygonParams()
-    classes = {c.key: c.position_class for rail in ("north", "south") for c in rail_channels(layout, rail)}
-    gains: dict[tuple[str, int, float], list[float]] = defaultdict(list)
+    gains: dict[tuple[int, float], list[float]] = defaultdict(list)
     rms_um = 10 ** (LEVEL_DB / 20)
     started = time.time()
     for speed in speeds:
@@ -78,20 +74,17 @@ def main(argv: list[str] | None = None) -> int:
             for sp in simulate(load_scenario(scenario(speed, train)), layout):
                 results, _ = detect_polygons(layout, sp.passage, sp.windows, params, None)
                 for key, harmonics in truth_of(sp.truth).items():
-                    if not harmonics or key not in results:
+                    force = results[key].spectrum["wheel_force"] if key in results else None
+                    if not harmonics or force is None:
                         continue
                     order = harmonics[0].order
-                    for layout_name, channels in results[key].spectrum["layouts"].items():
-                        for name, data in channels.items():
-                            excess = triplet_excess(data["pi"], data["reference_pi"], order)
-                            if excess:
-                                gains[(classes[f"{layout_name}/{name}"], order, speed)].append(excess / rms_um)
+                    value = excess(force["pi"], force["reference_pi"], order)
+                    if value:
+                        gains[(order, speed)].append(value / rms_um)
         print(f"{speed:5.0f} km/h done ({time.time() - started:.0f} s)", file=sys.stderr)
     orders = list(range(1, MAX_ORDER + 1))
-    table = {}
-    for cls in sorted(set(classes.values())):
-        table[cls] = [[round(float(np.log10(np.median(gains[(cls, h, v)]))), 4) if gains.get((cls, h, v))
-                       else None for h in orders] for v in speeds]
+    table = {WHEEL_FORCE: [[round(float(np.log10(np.median(gains[(h, v)]))), 4) if gains.get((h, v)) else None
+                            for h in orders] for v in speeds]}
     calibration = LevelCalibration(
         version=f"bench/polygon_calibrate.py: emu8, {LEVEL_DB:g} dB, {TRAINS_PER_SPEED} trains per speed, "
                 f"speeds {','.join(f'{v:g}' for v in speeds)} km/h",

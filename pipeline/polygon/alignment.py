@@ -79,27 +79,45 @@ def _longest_run(mask: np.ndarray) -> int:
     return int((edges[1::2] - edges[::2]).max()) if edges.size else 0
 
 
-def _peak_time(t: np.ndarray, strain: np.ndarray, t_pred: float, speed_mps: float) -> float | None:
-    near = np.abs(t - t_pred) <= _PEAK_SEARCH_M / speed_mps
-    if near.sum() < 5:
-        return None
-    tn, sn = t[near], strain[near]
-    if -sn.min() > sn.max():
-        sn = -sn
-    k = int(np.argmax(sn))
-    half = int((_PEAK_FIT_M / speed_mps) / (tn[1] - tn[0]))
-    if half < 1 or k < half or k + half >= len(tn):
-        return None
+def _peak_times(t0_s: float, rate_hz: float, strain: np.ndarray, t_pred_s: np.ndarray,
+                speed_mps: float) -> np.ndarray:
+    """Time of each grating's strain peak near its predicted time, NaN where unclear.
+
+    ``strain``: shape (n, n_gratings), sampled at ``t0_s + k / rate_hz``; ``t_pred_s``:
+    shape (n_gratings,).  The peak (of ``-strain`` for a mostly compressive column) is the
+    vertex of a least-squares parabola through the samples within ``_PEAK_FIT_M`` of travel
+    of the largest sample.
+    """
+    n, n_gratings = strain.shape
+    search = int(_PEAK_SEARCH_M / speed_mps * rate_hz)
+    half = int(_PEAK_FIT_M / speed_mps * rate_hz)
+    if half < 1 or n < 5:
+        return np.full(n_gratings, np.nan)
+    centre = np.rint((t_pred_s - t0_s) * rate_hz).astype(int)
+    index = centre[:, None] + np.arange(-search, search + 1)  # (n_gratings, n_search)
+    inside = (index >= 0) & (index < n)
+    columns = np.arange(n_gratings)[:, None]
+    segment = np.where(inside, strain[np.clip(index, 0, n - 1), columns], np.nan)
+    if np.isnan(segment).all():
+        return np.full(n_gratings, np.nan)
+    with warnings.catch_warnings():  # a grating with no sample in its search range is all-NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        flip = -np.nanmin(segment, axis=1) > np.nanmax(segment, axis=1)
+    segment = np.where(flip[:, None], -segment, segment)
+    k = np.argmax(np.nan_to_num(segment, nan=-np.inf), axis=1)
     # Least-squares parabola over equally spaced samples u = -half..half, in closed form.
     u = np.arange(-half, half + 1, dtype=float)
-    y = sn[k - half:k + half + 1]
+    near = np.clip(k[:, None] + u.astype(int), 0, segment.shape[1] - 1)
+    y = segment[columns, near]
     centred = u ** 2 - np.mean(u ** 2)
-    a = np.dot(centred, y) / np.dot(centred, centred)
-    b = np.dot(u, y) / np.dot(u, u)
-    if a >= 0:
-        return None
-    vertex = -b / (2 * a)
-    return float(tn[k] + vertex * (tn[1] - tn[0])) if abs(vertex) <= half else None
+    a = y @ centred / np.dot(centred, centred)
+    b = y @ u / np.dot(u, u)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        vertex = -b / (2 * a)
+    ok = ((k >= half) & (k + half < segment.shape[1]) & np.isfinite(y).all(axis=1) & (a < 0)
+          & (np.abs(vertex) <= half) & inside[columns[:, 0], k])
+    times = t0_s + (index[columns[:, 0], k] + vertex) / rate_hz
+    return np.where(ok, times, np.nan)
 
 
 def wheel_track(layout: Layout, window: WheelWindow, foot: dict[str, np.ndarray],
@@ -119,17 +137,17 @@ def wheel_track(layout: Layout, window: WheelWindow, foot: dict[str, np.ndarray]
     header_track = WheelTrack(h.t_center_s, x_mid, speed, sign, "header")
     if not foot:
         return header_track
-    t = foot_times_s
-    xs, ts = [], []
-    for sid, column in foot.items():
-        if sid in foot_x:
-            tp = _peak_time(t, column, header_track.time_over(foot_x[sid]), speed)
-            if tp is not None:
-                xs.append(foot_x[sid])
-                ts.append(tp)
-    if len(xs) < 3:
+    ids = [sid for sid in foot if sid in foot_x]
+    if not ids:
         return header_track
-    xs_a, ts_a = np.array(xs), np.array(ts)
+    x_g = np.array([foot_x[sid] for sid in ids])
+    rate = 1.0 / (foot_times_s[1] - foot_times_s[0])
+    peaks = _peak_times(float(foot_times_s[0]), rate, np.column_stack([foot[sid] for sid in ids]),
+                        header_track.time_over(x_g), speed)
+    found = np.isfinite(peaks)
+    if found.sum() < 3:
+        return header_track
+    xs_a, ts_a = x_g[found], peaks[found]
     keep = np.ones(len(xs_a), bool)
     for _ in range(2):  # refit once without peaks that a neighbouring axle pulled aside
         slope, intercept = np.polyfit(xs_a[keep], ts_a[keep], 1)

@@ -12,6 +12,7 @@ so a lost grating on one face leaves the channel usable from the other face.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,18 +45,25 @@ class Channel:
         return f"{self.layout}/{self.name}"
 
     def combine(self, columns: dict[str, np.ndarray]) -> np.ndarray | None:
-        """Channel signal from usable grating columns (id -> (n,) strain); None if a part has
-        no usable member."""
+        """Channel signal from grating columns (id -> strain of any shape, NaN = lost).
+
+        Lost gratings of a part are skipped (the part is the mean of its usable members);
+        NaN where a part has no usable member, None if the layout lacks a part's gratings.
+        """
         total = None
         for coefficient, members in self.parts:
-            usable = [m for m in members if all(sid in columns for sid, _ in m)]
-            if not usable:
+            signals = [sum(c * columns[sid] for sid, c in m) for m in members
+                       if all(sid in columns for sid, _ in m)]
+            if not signals:
                 return None
-            signals = [sum(c * columns[sid] for sid, c in m) for m in usable]
-            part = signals[0] if len(signals) == 1 else np.mean(signals, axis=0)
+            if len(signals) == 1:
+                part = signals[0]
+            else:
+                with warnings.catch_warnings():  # every member lost: NaN, as marked
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    part = np.nanmean(np.stack(signals), axis=0)
             total = coefficient * part if total is None else total + coefficient * part
         return total
-
 
 def _bay_of(layout: Layout, x_m: float) -> tuple[float, float]:
     sleepers = layout.sleepers_x_m

@@ -1,12 +1,18 @@
-"""The decision rule: a wheel against the healthy wheels of its train and of its site.
+"""The decision rule: a wheel's per-order roughness level against the healthy wheels.
 
 Per channel and order, the reference is the robust location and spread of ``log10 PI`` over
 the train's wheels on that rail, blended with the site's baseline for the speed bin (weights
-= wheel counts, the site's capped).  A (channel, order) is flagged when it exceeds the
-reference by ``z_threshold`` spreads and by a factor ``ratio_threshold``.  A wheel is
-polygonal at order ``h`` when, in one layout, at least ``min_agreeing[layout]`` channels
-flag an order within ``h +- order_tolerance``; the dominant order maximises the flagged
-excess energy in that neighbourhood.
+= wheel counts, the site's capped).
+
+The verdict comes from the wheel-force channel (``pipeline/polygon/force.py``): its PI
+excess over the reference, ``sqrt(PI^2 - PI_ref^2)``, divided by the calibrated gain, is a
+roughness level in dB re 1 um per order.  An order is flagged when that level reaches
+``min_level_db`` and PI is at least ``ratio_threshold`` times the reference; the dominant
+order is the flagged order standing out most from its reference.  A threshold in dB is a statement about the
+wheel (healthy treads carry a few dB of roughness at every order), not about the train.
+
+The layout channels (rosette, vertical, rail base) are flagged the thesis way (z and ratio
+against the reference) for the evidence shown with the verdict.
 """
 
 from __future__ import annotations
@@ -36,12 +42,6 @@ class ChannelEvidence:
     @property
     def judgeable(self) -> np.ndarray:
         return np.isfinite(self.log_pi) & np.isfinite(self.mu)
-
-    def excess_squared(self) -> np.ndarray:
-        """PI^2 - PI_ref^2 where positive, else 0; NaN where not judgeable."""
-        pi, ref = 10.0 ** self.log_pi, 10.0 ** self.mu
-        out = np.maximum(pi ** 2 - ref ** 2, 0.0)
-        return np.where(self.judgeable, out, np.nan)
 
 
 def train_statistics(log_pi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -94,52 +94,70 @@ def flag_orders(log_pi: np.ndarray, mu: np.ndarray, sigma: np.ndarray, z_thresho
 
 
 @dataclass(frozen=True)
+class ForceEvidence:
+    """The wheel-force channel of one wheel; arrays of shape (n_orders,), index 0 = order 1.
+
+    ``level_db``: roughness level (dB re 1 um RMS) of the PI excess, NaN where the order is
+    not judgeable, not calibrated, or shows no excess.
+    """
+
+    key: str
+    log_pi: np.ndarray
+    mu: np.ndarray
+    sigma: np.ndarray
+    level_db: np.ndarray
+    flags: np.ndarray
+
+    @property
+    def judgeable(self) -> np.ndarray:
+        return np.isfinite(self.log_pi) & np.isfinite(self.mu)
+
+    def excess_squared(self) -> np.ndarray:
+        """PI^2 - PI_ref^2 where positive, else 0; NaN where not judgeable."""
+        out = np.maximum(10.0 ** (2 * self.log_pi) - 10.0 ** (2 * self.mu), 0.0)
+        return np.where(self.judgeable, out, np.nan)
+
+
+def excess_level_db(log_pi: np.ndarray, mu: np.ndarray, gain: np.ndarray) -> np.ndarray:
+    """Roughness level, dB re 1 um RMS, of the PI excess over the reference.
+
+    ``gain``: PI per um RMS roughness per order (NaN = not calibrated).  NaN where there is
+    no excess or no gain.
+    """
+    with np.errstate(invalid="ignore", divide="ignore"):
+        excess = np.sqrt(np.maximum(10.0 ** (2 * log_pi) - 10.0 ** (2 * mu), 0.0))
+        level = 20 * np.log10(excess / gain)
+    return np.where(np.isfinite(level), level, np.nan)
+
+
+def flag_levels(log_pi: np.ndarray, mu: np.ndarray, level_db: np.ndarray, orders: np.ndarray,
+                min_order: int, min_level_db: float, ratio_threshold: float) -> np.ndarray:
+    """Orders (>= ``min_order``) whose level and PI ratio both reach their thresholds."""
+    with np.errstate(invalid="ignore"):
+        return ((orders >= min_order) & (level_db >= min_level_db)
+                & (log_pi - mu >= np.log10(ratio_threshold)))
+
+
+@dataclass(frozen=True)
 class WheelDecision:
     detected: bool
     order: int | None
-    agreeing: dict[str, list[str]]
+    level_db: float | None
     uncovered_orders: list[int]
-    energy: float = 0.0  # flagged PI excess energy around the dominant order (sum of PI^2 - ref^2)
+    energy: float = 0.0  # PI excess energy at the dominant order (PI^2 - ref^2)
 
 
-def decide(evidence: list[ChannelEvidence], min_agreeing: dict[str, int], order_tolerance: int,
-           min_order_judged: int, n_orders: int) -> WheelDecision:
-    """Wheel-level verdict from its channels' flags."""
+def decide(force: ForceEvidence | None, min_order_judged: int, n_orders: int) -> WheelDecision:
+    """Wheel-level verdict from the wheel-force channel's flags."""
     orders = np.arange(1, n_orders + 1)
-    kernel = np.ones(2 * order_tolerance + 1)
-    support: dict[str, np.ndarray] = {}
-    coverage = np.zeros(n_orders, bool)
-    for layout, needed in min_agreeing.items():
-        members = [e for e in evidence if e.channel.layout == layout]
-        if not members:
-            continue
-        near = np.array([np.convolve(e.flags, kernel, mode="same") > 0 for e in members])
-        support[layout] = near.sum(axis=0)
-        coverage |= np.array([e.judgeable for e in members]).sum(axis=0) >= needed
-        support[layout] = np.where(support[layout] >= needed, support[layout], 0)
-    candidate = np.zeros(n_orders, bool)
-    for s in support.values():
-        candidate |= s > 0
-    candidate &= orders >= min_order_judged
-    uncovered = [int(h) for h in orders[(orders >= min_order_judged) & ~coverage]]
-    if not candidate.any():
-        return WheelDecision(False, None, {}, uncovered)
-    energy = np.zeros(n_orders)
-    for e in evidence:
-        if e.channel.layout in support and (support[e.channel.layout] > 0).any():
-            energy += np.where(e.flags, np.nan_to_num(e.excess_squared()), 0.0)
-    score = np.convolve(energy, kernel, mode="same")
-    score[~candidate] = -np.inf
-    peak = int(np.argmax(score))
-    # The rail base splits order h into h-1 and h+1: the energy centroid around the best
-    # neighbourhood recovers h where the argmax alone would pick a sideband.
-    around = slice(max(peak - order_tolerance - 1, 0), peak + order_tolerance + 2)
-    centroid = np.sum(orders[around] * energy[around]) / np.sum(energy[around])
-    best = int(np.clip(np.rint(centroid), 1, n_orders)) - 1
-    if not candidate[best]:
-        best = peak
-    window = slice(max(best - order_tolerance, 0), best + order_tolerance + 1)
-    agreeing = {layout: [e.channel.name for e in evidence
-                         if e.channel.layout == layout and e.flags[window].any()]
-                for layout, s in support.items() if s[best] > 0}
-    return WheelDecision(True, best + 1, agreeing, uncovered, float(score[peak]))
+    wanted = orders >= min_order_judged
+    if force is None:
+        return WheelDecision(False, None, None, [int(h) for h in orders[wanted]])
+    uncovered = [int(h) for h in orders[wanted & ~force.judgeable]]
+    if not force.flags.any():
+        return WheelDecision(False, None, None, uncovered)
+    # The order standing out most from its healthy floor: low orders at low speed have a high
+    # floor (little force per um), where a modest ratio already reads as many dB.
+    best = int(np.argmax(np.where(force.flags, force.log_pi - force.mu, -np.inf)))
+    return WheelDecision(True, best + 1, float(force.level_db[best]), uncovered,
+                         float(force.excess_squared()[best]))

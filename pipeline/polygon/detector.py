@@ -1,9 +1,12 @@
 """Polygon detector for one passage: windows in, one polygon verdict per wheel out.
 
-Steps (thesis section 5.3, notes section 4): per rail and channel, cut every wheel's window
-by position, remove the round-wheel template, compute PI for orders 1..max_order; compare
-each wheel with its train and the site baseline; decide, name the dominant order, estimate
-the level from the calibration; merge the healthy wheels into the site baseline.
+Steps (thesis section 5.3, notes section 4), per rail: resample every wheel's window onto a
+shared wheel-position grid; per grating and channel, fit the round-wheel template of alike
+wheels and keep the dynamic residual; combine the foot gratings' residuals into the wheel's
+dynamic force along the array (``force.py``) and take its PI per order; judge that against
+the train and the site baseline as a calibrated roughness level (``decision.py``); the
+rosette, vertical and rail-base channels' thesis PI go with the verdict as evidence.
+Healthy wheels are merged into the site baseline.
 """
 
 from __future__ import annotations
@@ -14,17 +17,20 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.polygon.alignment import WheelTrack, group_times, usable_columns, wheel_track
-from pipeline.polygon.bands import order_band_edges_hz, polygonisation_index
-from pipeline.polygon.channels import LAYOUTS, Channel, rail_channels
-from pipeline.polygon.decision import (ChannelEvidence, WheelDecision, decide, flag_orders, reference,
-                                       train_statistics)
+from pipeline.polygon.bands import band_rms, order_band_edges_per_m, polygonisation_index
+from pipeline.polygon.channels import LAYOUTS, rail_channels
+from pipeline.polygon.decision import (ChannelEvidence, ForceEvidence, WheelDecision, decide,
+                                       excess_level_db, flag_levels, flag_orders, reference, train_statistics)
+from pipeline.polygon.force import dynamic_force_fraction
+from pipeline.polygon.grid import RailGrid, position_grid, resample_group
 from pipeline.polygon.params import PolygonParams
-from pipeline.polygon.quasi_static import ChannelWindow, build_template, cut_window, fit_template
+from pipeline.polygon.quasi_static import fit_channel
 from pipeline.polygon.state import PolygonSiteState, speed_bin
 from schemas.layout import Layout
 from schemas.messages import PassageRecord, PolygonResult, WheelWindow
 
 WheelKey = tuple[int, str]
+FORCE_LAYOUT = "wheel_force"
 
 
 @dataclass(frozen=True)
@@ -84,58 +90,6 @@ def _prepare(layout: Layout, passage: PassageRecord, window: WheelWindow, train:
     return _Wheel(window, diameter, source, track, columns, times, rates)
 
 
-def _channel_window(wheel: _Wheel, channel: Channel, params: PolygonParams) -> ChannelWindow | None:
-    if wheel.track is None:
-        return None
-    signal = channel.combine(wheel.columns.get(channel.group, {}))
-    if signal is None:
-        return None
-    return cut_window(wheel.times_s[channel.group], signal, wheel.track.time_over(channel.x_m),
-                      wheel.track.speed_mps, wheel.rates_hz[channel.group], params.half_window_m)
-
-
-def _judgeable_orders(wheel: _Wheel, rate_hz: float, params: PolygonParams) -> tuple[np.ndarray, np.ndarray]:
-    orders = np.arange(1, params.max_order + 1)
-    edges = order_band_edges_hz(orders, wheel.track.speed_mps, wheel.diameter_m)
-    cycles = 2 * params.half_window_m * (orders - 0.5) / (np.pi * wheel.diameter_m)
-    ok = (edges[:, 1] <= params.max_band_fraction_of_rate * rate_hz) & (cycles >= params.min_cycles_in_window)
-    return edges, ok
-
-
-def _channel_log_pi(wheels: list[_Wheel], groups: list[list[int]], channel: Channel, params: PolygonParams
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """log10 PI (n_wheels, n_orders), NaN where not measurable, and quasi-static peaks (n_wheels,).
-
-    ``groups``: indices of wheels with the same neighbouring axles, which share a template.
-    """
-    log_pi = np.full((len(wheels), params.max_order), np.nan)
-    peaks = np.full(len(wheels), np.nan)
-    cut = [_channel_window(w, channel, params) for w in wheels]
-    limit = params.half_window_m / 10
-    for group in groups:
-        present = [i for i in group if cut[i] is not None]
-        if len(present) < params.min_template_wheels:
-            continue
-        windows = [cut[i] for i in present]
-        template = build_template(windows)
-        if template is None:
-            continue
-        # Second pass: rebuild the template with each wheel's residual misalignment removed.
-        shifts = np.array([fit_template(w, template)[2] for w in windows])
-        template = build_template(windows, np.clip(shifts, -limit, limit))
-        for i, w in zip(present, windows):
-            residual, peak, _ = fit_template(w, template)
-            if not peak > 0:
-                continue
-            edges, ok = _judgeable_orders(wheels[i], w.rate_hz, params)
-            pi = polygonisation_index(residual, w.rate_hz, edges, peak, params.dft_pad,
-                                      params.edge_taper_fraction)
-            with np.errstate(divide="ignore"):
-                log_pi[i] = np.where(ok & (pi > 0), np.log10(pi), np.nan)
-            peaks[i] = peak
-    return log_pi, peaks
-
-
 def _neighbour_groups(wheels: list[_Wheel], passage: PassageRecord, params: PolygonParams) -> list[list[int]]:
     """Wheels whose neighbouring axles (within reach of the window) sit at the same distances.
 
@@ -164,6 +118,116 @@ def _neighbour_groups(wheels: list[_Wheel], passage: PassageRecord, params: Poly
         else:
             groups.append((signature, [i]))
     return [members for _, members in groups]
+
+
+def _rail_grid(layout: Layout, rail: str, wheels: list[_Wheel], params: PolygonParams) -> RailGrid:
+    foot_x = [s.x_m for s in layout.sensors if s.rail == rail and s.mount == "foot"]
+    all_x = [s.x_m for s in layout.sensors if s.rail == rail]
+    lo, hi = min(all_x), max(all_x)
+    if foot_x:
+        lo = min(lo, min(foot_x) - params.force_span_margin_m - params.force_fit_half_window_m)
+        hi = max(hi, max(foot_x) + params.force_span_margin_m + params.force_fit_half_window_m)
+    x = position_grid(lo - params.half_window_m, hi + params.half_window_m, params.grid_spacing_m)
+    strain, ids = {}, {}
+    for group in {s.group for s in layout.sensors if s.rail == rail}:
+        rate = layout.group(group).rate_hz
+        ids[group] = [s.id for s in layout.sensors if s.rail == rail and s.group == group]
+        t0 = np.array([w.times_s.get(group, np.array([np.nan]))[0] for w in wheels])
+        strain[group] = resample_group(x, [w.track for w in wheels], t0, rate,
+                                       [w.columns.get(group, {}) for w in wheels], ids[group])
+    return RailGrid(x, strain, ids)
+
+
+def _judgeable(wheels: list[_Wheel], length_m: float, rate_hz: float, params: PolygonParams
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Band edges per m (n_wheels, n_orders, 2) and which orders a record of ``length_m`` of
+    travel sampled at ``rate_hz`` can judge (n_wheels, n_orders)."""
+    orders = np.arange(1, params.max_order + 1)
+    diameters = np.array([w.diameter_m for w in wheels])
+    speeds = np.array([w.track.speed_mps for w in wheels])
+    edges = order_band_edges_per_m(orders, diameters)
+    cycles = length_m * (orders[None] - 0.5) / (np.pi * diameters[:, None])
+    upper_hz = edges[..., 1] * speeds[:, None]
+    return edges, (upper_hz <= params.max_band_fraction_of_rate * rate_hz) & (cycles >= params.min_cycles_in_window)
+
+
+def _log10(values: np.ndarray) -> np.ndarray:
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(values > 0, np.log10(values), np.nan)
+
+
+def _references(wheels: list[_Wheel], log_pi: np.ndarray, key: str, state: PolygonSiteState,
+                params: PolygonParams) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per wheel the (mu, sigma) reference of its speed bin, train blended with site."""
+    stats = train_statistics(log_pi)
+    cache: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    out = []
+    for wheel in wheels:
+        label = speed_bin(wheel.speed_kmh, params.speed_bin_ratio)
+        if label not in cache:
+            cache[label] = reference(stats, state.lookup(key, label, params.max_order),
+                                     params.min_reference_wheels, params.site_memory_wheels,
+                                     params.min_log_spread)
+        out.append(cache[label])
+    return out
+
+
+def _layout_evidence(layout: Layout, rail: str, wheels: list[_Wheel], grid: RailGrid,
+                     groups: list[list[int]], state: PolygonSiteState, params: PolygonParams
+                     ) -> tuple[list[list[ChannelEvidence]], list[dict[str, float]]]:
+    """Thesis PI of the rosette, vertical and rail-base channels of every wheel."""
+    evidence: list[list[ChannelEvidence]] = [[] for _ in wheels]
+    peaks: list[dict[str, float]] = [{} for _ in wheels]
+    rate_per_m = 1.0 / grid.spacing_m
+    for channel in rail_channels(layout, rail, params.rail_base_bay_m):
+        signal = channel.combine(grid.columns(channel.group))
+        if signal is None:
+            continue
+        fit = fit_channel(signal, grid.x_m, channel.x_m, params.half_window_m, groups,
+                          params.min_template_wheels)
+        edges, ok = _judgeable(wheels, 2 * params.half_window_m, layout.group(channel.group).rate_hz, params)
+        pi = polygonisation_index(np.nan_to_num(fit.residual_ue.T), rate_per_m, edges, fit.peak_ue,
+                                  params.dft_pad, params.edge_taper_fraction).T
+        log_pi = np.where(ok & np.isfinite(fit.peak_ue)[:, None], _log10(pi), np.nan)
+        for i, (mu, sigma) in enumerate(_references(wheels, log_pi, channel.key, state, params)):
+            flags = flag_orders(log_pi[i], mu, sigma, params.z_threshold, params.ratio_threshold)
+            evidence[i].append(ChannelEvidence(channel, log_pi[i], mu, sigma, flags))
+            if np.isfinite(fit.peak_ue[i]):
+                peaks[i][channel.key] = float(fit.peak_ue[i])
+    return evidence, peaks
+
+
+def _force_evidence(layout: Layout, rail: str, wheels: list[_Wheel], grid: RailGrid,
+                    groups: list[list[int]], state: PolygonSiteState, params: PolygonParams
+                    ) -> list[ForceEvidence | None]:
+    """Wheel-force channel of every wheel (None where the foot array cannot give it)."""
+    foot = sorted((s for s in layout.sensors if s.rail == rail and s.mount == "foot"), key=lambda s: s.x_m)
+    if not foot:
+        return [None] * len(wheels)
+    columns = grid.columns(foot[0].group)
+    fits = [fit_channel(columns[s.id], grid.x_m, s.x_m, params.force_fit_half_window_m, groups,
+                        params.min_template_wheels) for s in foot]
+    x_lo, x_hi = foot[0].x_m - params.force_span_margin_m, foot[-1].x_m + params.force_span_margin_m
+    inside = np.flatnonzero((grid.x_m >= x_lo - 1e-9) & (grid.x_m <= x_hi + 1e-9))
+    span = slice(int(inside[0]), int(inside[-1]) + 1)
+    force = dynamic_force_fraction(fits, np.array([s.x_m for s in foot]), grid.x_m, params.force_reach_m,
+                                   span, params.force_min_weight_fraction)
+    edges, ok = _judgeable(wheels, x_hi - x_lo, layout.group(foot[0].group).rate_hz, params)
+    pi = band_rms(np.nan_to_num(force.T), 1.0 / grid.spacing_m, edges, params.dft_pad).T
+    log_pi = np.where(ok & np.isfinite(force).all(axis=1)[:, None], _log10(pi), np.nan)
+    key = f"{FORCE_LAYOUT}/{rail}"
+    orders = np.arange(1, params.max_order + 1)
+    gains = params.calibration.gains(FORCE_LAYOUT, np.array([w.speed_kmh for w in wheels]), params.max_order)
+    out: list[ForceEvidence | None] = []
+    for i, (mu, sigma) in enumerate(_references(wheels, log_pi, key, state, params)):
+        if not np.isfinite(log_pi[i]).any():
+            out.append(None)
+            continue
+        level = excess_level_db(log_pi[i], mu, gains[i])
+        flags = flag_levels(log_pi[i], mu, level, orders, params.min_order_judged, params.min_level_db,
+                            params.force_ratio_threshold)
+        out.append(ForceEvidence(key, log_pi[i], mu, sigma, level, flags))
+    return out
 
 
 def detect_polygons(layout: Layout, passage: PassageRecord, windows: list[WheelWindow],
@@ -197,46 +261,38 @@ def detect_polygons(layout: Layout, passage: PassageRecord, windows: list[WheelW
               for w in sorted(windows, key=lambda w: (w.header.axle_index, w.header.side))]
     evidence: dict[WheelKey, list[ChannelEvidence]] = {w.key: [] for w in wheels}
     peaks: dict[WheelKey, dict[str, float]] = {w.key: {} for w in wheels}
-    observations: dict[tuple[str, str], list[np.ndarray]] = {}
+    force: dict[WheelKey, ForceEvidence | None] = {w.key: None for w in wheels}
     for rail in sorted({w.window.header.rail for w in wheels}):
-        on_rail = [w for w in wheels if w.window.header.rail == rail]
+        on_rail = [w for w in wheels if w.window.header.rail == rail and w.track is not None]
+        if not on_rail:
+            continue
         groups = _neighbour_groups(on_rail, passage, params)
-        for channel in rail_channels(layout, rail, params.rail_base_bay_m):
-            log_pi, channel_peaks = _channel_log_pi(on_rail, groups, channel, params)
-            stats = train_statistics(log_pi)
-            references: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-            for i, wheel in enumerate(on_rail):
-                if wheel.track is None:
-                    continue
-                bin_label = speed_bin(wheel.speed_kmh, params.speed_bin_ratio)
-                if bin_label not in references:
-                    references[bin_label] = reference(
-                        stats, state.lookup(channel.key, bin_label, params.max_order),
-                        params.min_reference_wheels, params.site_memory_wheels, params.min_log_spread)
-                mu, sigma = references[bin_label]
-                flags = flag_orders(log_pi[i], mu, sigma, params.z_threshold, params.ratio_threshold)
-                evidence[wheel.key].append(ChannelEvidence(channel, log_pi[i], mu, sigma, flags))
-                if np.isfinite(channel_peaks[i]):
-                    peaks[wheel.key][channel.key] = float(channel_peaks[i])
+        grid = _rail_grid(layout, rail, on_rail, params)
+        layout_evidence, layout_peaks = _layout_evidence(layout, rail, on_rail, grid, groups, state, params)
+        wheel_force = _force_evidence(layout, rail, on_rail, grid, groups, state, params)
+        for w, e, p, f in zip(on_rail, layout_evidence, layout_peaks, wheel_force):
+            evidence[w.key], peaks[w.key], force[w.key] = e, p, f
 
-    decisions = {w.key: decide(evidence[w.key], params.min_agreeing, params.order_tolerance,
-                               params.min_order_judged, params.max_order) if w.track else None
+    decisions = {w.key: decide(force[w.key], params.min_order_judged, params.max_order) if w.track else None
                  for w in wheels}
     leaks = _neighbour_leaks(wheels, decisions, params)
     results: dict[WheelKey, PolygonWheelResult] = {}
+    observations: dict[tuple[str, str], list[np.ndarray]] = {}
     for wheel in wheels:
         decision = decisions[wheel.key]
         if wheel.key in leaks:
             polygon = PolygonResult(status="judged", detected=False, diameter_source=wheel.diameter_source,
                                     reason=leaks[wheel.key])
         else:
-            polygon = _verdict(wheel, decision, evidence[wheel.key], params)
-        results[wheel.key] = PolygonWheelResult(polygon, _spectrum(wheel, evidence[wheel.key],
-                                                                   peaks[wheel.key], decision, params))
+            polygon = _verdict(wheel, decision, params)
+        results[wheel.key] = PolygonWheelResult(polygon, _spectrum(wheel, evidence[wheel.key], force[wheel.key],
+                                                                   peaks[wheel.key], params))
         if polygon.status == "judged" and not polygon.detected:
             bin_label = speed_bin(wheel.speed_kmh, params.speed_bin_ratio)
-            for e in evidence[wheel.key]:
-                observations.setdefault((e.channel.key, bin_label), []).append(e.log_pi)
+            channels = [(e.channel.key, e.log_pi) for e in evidence[wheel.key]]
+            channels.append((force[wheel.key].key, force[wheel.key].log_pi))
+            for key, log_pi in channels:
+                observations.setdefault((key, bin_label), []).append(log_pi)
     new_state = state.merged({k: np.array(v) for k, v in observations.items()}, params.site_memory_wheels)
     return results, new_state
 
@@ -268,64 +324,46 @@ def _neighbour_leaks(wheels: list[_Wheel], decisions: dict[WheelKey, WheelDecisi
     return out
 
 
-def _verdict(wheel: _Wheel, decision: WheelDecision | None, evidence: list[ChannelEvidence],
-             params: PolygonParams) -> PolygonResult:
+def _verdict(wheel: _Wheel, decision: WheelDecision | None, params: PolygonParams) -> PolygonResult:
     source = wheel.diameter_source
     if decision is None:
         return PolygonResult(status="insufficient_data", detected=False, diameter_source=source,
                              reason="wheel speed unknown")
     if decision.detected:
-        level, reason = _level(wheel, decision, evidence, params)
-        return PolygonResult(status="judged", detected=True, order=decision.order, level_db=level,
-                             diameter_source=source, reason=reason)
+        return PolygonResult(status="judged", detected=True, order=decision.order,
+                             level_db=round(decision.level_db, 1), diameter_source=source,
+                             reason=f"order {decision.order} at {decision.level_db:.1f} dB re 1 um on the "
+                                    f"wheel force from the foot array ({wheel.speed_kmh:.0f} km/h)")
     if decision.uncovered_orders:
+        orders = decision.uncovered_orders
+        span = f"{orders[0]}-{orders[-1]}" if len(orders) > 1 else str(orders[0])
         return PolygonResult(status="insufficient_data", detected=False, diameter_source=source,
-                             reason=_uncovered_reason(decision.uncovered_orders, evidence))
+                             reason=f"orders {span} not judged: wheel force not measurable (lost foot "
+                                    f"gratings, short window, or too few comparable wheels at this speed)")
     return PolygonResult(status="judged", detected=False, diameter_source=source)
 
 
-def _level(wheel: _Wheel, decision: WheelDecision, evidence: list[ChannelEvidence],
-           params: PolygonParams) -> tuple[float | None, str]:
-    h = decision.order
-    levels = []
-    for e in evidence:
-        if e.channel.name not in decision.agreeing.get(e.channel.layout, []):
-            continue
-        triplet = e.excess_squared()[max(h - 2, 0):h + 1]
-        if not np.isfinite(triplet).any():
-            continue
-        level = params.calibration.level_db(e.channel.position_class, h, wheel.speed_kmh,
-                                            float(np.sqrt(np.nansum(triplet))))
-        if level is not None:
-            levels.append(level)
-    agreeing = "; ".join(f"{layout}: {', '.join(names)}" for layout, names in decision.agreeing.items())
-    if not levels:
-        return None, f"order {h} on {agreeing}; level not calibrated at {wheel.speed_kmh:.0f} km/h"
-    return float(np.median(levels)), f"order {h} on {agreeing}"
+def _listed(values: np.ndarray, digits: int = 6) -> list[float | None]:
+    rounded = np.round(values, digits).tolist()
+    return [v if math.isfinite(v) else None for v in rounded]
 
 
-def _uncovered_reason(orders: list[int], evidence: list[ChannelEvidence]) -> str:
-    span = f"{orders[0]}-{orders[-1]}" if len(orders) > 1 else str(orders[0])
-    if not evidence or not any(np.isfinite(e.log_pi).any() for e in evidence):
-        return f"orders {span} not judged: no usable channel (lost gratings, short window or too few wheels)"
-    return (f"orders {span} not judged: too few usable channels or comparable wheels at this speed "
-            f"and sample rate")
-
-
-def _spectrum(wheel: _Wheel, evidence: list[ChannelEvidence], peaks: dict[str, float],
-              decision: WheelDecision | None, params: PolygonParams) -> dict:
-    def listed(values: np.ndarray, digits: int = 6) -> list[float | None]:
-        rounded = np.round(values, digits).tolist()
-        return [v if math.isfinite(v) else None for v in rounded]
-
+def _spectrum(wheel: _Wheel, evidence: list[ChannelEvidence], force: ForceEvidence | None,
+              peaks: dict[str, float], params: PolygonParams) -> dict:
     layouts: dict[str, dict] = {name: {} for name in LAYOUTS}
     for e in evidence:
         layouts[e.channel.layout][e.channel.name] = {
-            "pi": listed(np.where(e.judgeable, 10.0 ** e.log_pi, np.nan), 7),
-            "reference_pi": listed(10.0 ** e.mu, 7),
+            "pi": _listed(np.where(e.judgeable, 10.0 ** e.log_pi, np.nan), 7),
+            "reference_pi": _listed(10.0 ** e.mu, 7),
             "flagged_orders": [int(h) + 1 for h in np.flatnonzero(e.flags)],
             "quasi_static_peak_ue": peaks.get(e.channel.key),
         }
+    wheel_force = None if force is None else {
+        "pi": _listed(np.where(force.judgeable, 10.0 ** force.log_pi, np.nan), 7),
+        "reference_pi": _listed(10.0 ** force.mu, 7),
+        "level_db": _listed(force.level_db, 2),
+        "flagged_orders": [int(h) + 1 for h in np.flatnonzero(force.flags)],
+    }
     return {
         "orders": list(range(1, params.max_order + 1)),
         "speed_kmh": None if wheel.speed_kmh is None else round(wheel.speed_kmh, 3),
@@ -333,6 +371,6 @@ def _spectrum(wheel: _Wheel, evidence: list[ChannelEvidence], peaks: dict[str, f
         "diameter_source": wheel.diameter_source,
         "alignment": None if wheel.track is None else wheel.track.source,
         "calibration": params.calibration.version,
-        "agreeing": {} if decision is None else decision.agreeing,
+        "wheel_force": wheel_force,
         "layouts": layouts,
     }

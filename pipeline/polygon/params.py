@@ -60,15 +60,29 @@ class PolygonParams(BaseModel):
                                "the healthy reference by this many robust spreads ...")
     ratio_threshold: float = Field(1.8, gt=1, description="... and PI is at least this multiple of the "
                                    "healthy median PI")
-    order_tolerance: int = Field(1, ge=0, le=3, description="flags within +-this many orders of h count for "
-                                 "h (the rail-base strain splits order h into h-1 and h+1 sidebands)")
-    min_agreeing: dict[str, int] = Field(
-        default_factory=lambda: {"rail_base": 2, "vertical": 2, "rosette": 2},
-        description="per layout, how many of its channels must flag the same order (+-order_tolerance) "
-        "for a detection; the rosette layout has one channel, so 2 keeps it from deciding alone (one "
-        "channel's noise outlier among 40 orders x 64 wheels is too likely)")
-    min_order_judged: int = Field(3, ge=1, description="a wheel is 'judged' only if every order from this "
-                                  "one to max_order could be judged on some layout")
+    order_tolerance: int = Field(1, ge=0, le=3, description="two wheels' detections within +-this many orders "
+                                 "count as the same order (neighbour leak check)")
+    grid_spacing_m: float = Field(0.005, gt=0, le=0.02, description="spacing of the wheel-position grid the "
+                                  "windows are resampled on, m (order 40 of a 0.92 m wheel is 72 mm long)")
+    force_fit_half_window_m: float = Field(
+        1.0, gt=0.2, le=2.5, description="half window of the round-wheel fits of the foot gratings that feed "
+        "the wheel-force channel, m (the outer gratings' windows must lie inside the wheel window)")
+    force_reach_m: float = Field(0.5, gt=0.1, le=1.5, description="foot gratings within this distance of "
+                                 "the wheel weigh into its force estimate, m (main lobe of the bending "
+                                 "influence line; the bogie mate 2.5 m away stays out)")
+    force_span_margin_m: float = Field(0.15, ge=0, le=0.5, description="the wheel force is estimated from "
+                                       "this far before the first to this far past the last foot grating, m")
+    force_min_weight_fraction: float = Field(
+        0.15, gt=0, lt=1, description="a wheel's force estimate needs at least this fraction of its usual "
+        "grating weight everywhere along the span (lost gratings), else the wheel is not judged")
+    min_level_db: float = Field(
+        15.0, description="an order is a polygon when its calibrated roughness level reaches this, dB re 1 um "
+        "RMS; healthy treads carry about -5..8 dB at orders >= 4 (thesis Fig. 4.5)")
+    force_ratio_threshold: float = Field(3.0, gt=1, description="... and the wheel-force PI is at least this "
+                                         "multiple of the healthy reference at that order")
+    min_order_judged: int = Field(4, ge=1, description="lowest order judged for a polygon; a wheel is "
+                                  "'judged' only if every order from this one to max_order could be judged "
+                                  "(orders 1-3 are eccentricity and ovality, 10-20 dB on healthy wheels)")
     site_memory_wheels: int = Field(256, ge=1, description="weight cap of the site baseline, in wheels: older "
                                     "trains fade out as new ones arrive")
     speed_bin_ratio: float = Field(1.25, gt=1.01, description="site baselines are kept per speed bin; bin "
@@ -81,9 +95,6 @@ class PolygonParams(BaseModel):
     def _check(self) -> PolygonParams:
         if self.rail_base_bay_m is not None and self.rail_base_bay_m[1] <= self.rail_base_bay_m[0]:
             raise ValueError("rail_base_bay_m: end must be greater than start")
-        unknown = set(self.min_agreeing) - {"rail_base", "vertical", "rosette"}
-        if unknown:
-            raise ValueError(f"min_agreeing: unknown layout {sorted(unknown)[0]!r}")
         if self.min_order_judged > self.max_order:
             raise ValueError("min_order_judged must not exceed max_order")
         return self

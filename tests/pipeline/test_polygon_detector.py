@@ -16,6 +16,19 @@ LAYOUT = default_layout()
 POLYGON_WHEEL = (6, "right")
 
 
+def _background(seed: int, axles: int) -> dict:
+    """Healthy treads (thesis Fig. 4.5-like): orders 1-3 at 10-20 dB, 4-40 at -5..8 dB."""
+    rng = np.random.default_rng(seed)
+    wheels = {}
+    for axle in range(1, axles + 1):
+        for side in ("left", "right"):
+            levels = np.concatenate([rng.uniform(10, 20, 3), rng.uniform(-5, 8, 37)])
+            wheels[f"{axle}/{side}"] = {"polygon": [
+                {"order": n + 1, "level_db": round(float(levels[n]), 1),
+                 "phase_deg": round(float(rng.uniform(0, 360)), 1)} for n in range(40)]}
+    return wheels
+
+
 def _passage(wheels: dict, speed_kmh: float, seed: int) -> tuple[PassageRecord, list[WheelWindow]]:
     scenario = load_scenario({
         "schema": "trackside.scenario/1", "seed": seed, "quiet_before_s": 1.0, "quiet_after_s": 1.0,
@@ -41,6 +54,28 @@ def healthy():
 def polygonal():
     return _passage({f"{POLYGON_WHEEL[0]}/{POLYGON_WHEEL[1]}": {"polygon": [
         {"order": 20, "level_db": 26.0, "phase_deg": 40.0}]}}, 60.0, seed=42)
+
+
+@pytest.fixture(scope="module")
+def rough():
+    """Every wheel with healthy background roughness, one with an 18 dB 20th-order polygon, at
+    the thesis's blind-test speed."""
+    wheels = _background(5, 12)
+    key = f"{POLYGON_WHEEL[0]}/{POLYGON_WHEEL[1]}"
+    wheels[key]["polygon"] = [p for p in wheels[key]["polygon"] if p["order"] != 20] + [
+        {"order": 20, "level_db": 18.0, "phase_deg": 200.0}]
+    return _passage(wheels, 20.0, seed=43)
+
+
+def test_an_18_db_polygon_stands_out_from_healthy_roughness_at_20_kmh(rough):
+    passage, windows = rough
+    results, _ = detect_polygons(LAYOUT, passage, windows, PolygonParams(), None)
+    assert [k for k, r in results.items() if r.polygon.detected] == [POLYGON_WHEEL]
+    verdict = results[POLYGON_WHEEL].polygon
+    assert abs(verdict.order - 20) <= 1
+    assert verdict.level_db == pytest.approx(18.0, abs=3.0)
+    levels = results[(POLYGON_WHEEL[0] + 1, POLYGON_WHEEL[1])].spectrum["wheel_force"]["level_db"]
+    assert max(v for v in levels[3:] if v is not None) < PolygonParams().min_level_db
 
 
 def test_a_healthy_train_gives_no_detection_and_every_wheel_is_judged(healthy):
@@ -118,7 +153,7 @@ def test_diameter_comes_from_train_json_then_consist_default(healthy):
 def test_params_are_json_and_bad_values_name_the_field():
     params = PolygonParams()
     assert PolygonParams.model_validate_json(params.model_dump_json()) == params
-    with pytest.raises(ValidationError, match="min_agreeing"):
-        PolygonParams(min_agreeing={"rail_bass": 2})
+    with pytest.raises(ValidationError, match="force_reach_m"):
+        PolygonParams(force_reach_m=0.0)
     with pytest.raises(ValidationError, match="dft_pad"):
         PolygonParams(dft_pad=0)

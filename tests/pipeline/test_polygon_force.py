@@ -1,0 +1,115 @@
+"""Wheel-force reconstruction, position grid, calibration lookup and the level rule, on
+hand-made arrays with closed-form answers."""
+
+import numpy as np
+import pytest
+
+from pipeline.polygon.alignment import WheelTrack
+from pipeline.polygon.calibration import LevelCalibration
+from pipeline.polygon.decision import ForceEvidence, decide, excess_level_db, flag_levels
+from pipeline.polygon.force import dynamic_force_fraction
+from pipeline.polygon.grid import position_grid, resample_group
+from pipeline.polygon.quasi_static import ChannelFit, analysis_window, fit_channel
+
+BETA = 1.394  # 1/m, rail-on-foundation wavenumber of the notes' track
+GRATINGS = np.arange(21) * 0.15
+DIAMETER = 0.92
+
+
+def _bending_line(xi: np.ndarray) -> np.ndarray:
+    """Unit-peak rail-foot bending influence line of a beam on elastic foundation."""
+    u = BETA * np.abs(xi)
+    return np.exp(-u) * (np.cos(u) - np.sin(u))
+
+
+def _fits(x: np.ndarray, force_fraction: np.ndarray, mate_fraction: np.ndarray, half_window: float):
+    """Per grating: the quasi-static response of one wheel and the dynamic residual of it and
+    its bogie mate 2.5 m ahead, as the round-wheel fit would leave them."""
+    fits = []
+    for x_s in GRATINGS:
+        window = analysis_window(x, x_s, half_window)
+        xi = x[window] - x_s
+        own, mate = 150.0 * _bending_line(xi), 150.0 * _bending_line(xi + 2.5)
+        residual = force_fraction[None, window] * own + mate_fraction[None, window] * mate
+        fits.append(ChannelFit(window, residual, own[None], np.array([150.0])))
+    return fits
+
+
+def test_force_of_a_polygon_is_recovered_along_the_array_without_sidebands():
+    x = position_grid(-1.2, 4.2, 0.005)
+    order = 20
+    wavenumber = order / (np.pi * DIAMETER)
+    force = 0.02 * np.cos(2 * np.pi * wavenumber * x + 0.3)
+    mate = 0.02 * np.cos(2 * np.pi * 19 / (np.pi * DIAMETER) * x)
+    span = analysis_window(x, 1.5, 1.65)
+    alone = dynamic_force_fraction(_fits(x, force, 0 * mate, 1.0), GRATINGS, x, 0.5, span, 0.15)[0]
+    np.testing.assert_allclose(alone, force[span], atol=1e-12)
+    # The bogie mate's polygon leaks in only through the tail of the influence line (-8 %).
+    with_mate = dynamic_force_fraction(_fits(x, force, mate, 1.0), GRATINGS, x, 0.5, span, 0.15)[0]
+    np.testing.assert_allclose(with_mate, force[span], atol=0.02 * 0.1)
+
+
+def test_a_wheel_with_lost_gratings_everywhere_has_no_force():
+    x = position_grid(-1.2, 4.2, 0.005)
+    fits = _fits(x, np.zeros_like(x), np.zeros_like(x), 1.0)
+    lost = [ChannelFit(f.window, np.full_like(f.residual_ue, np.nan), f.quasi_static_ue, f.peak_ue)
+            if 6 <= i <= 12 else f for i, f in enumerate(fits)]
+    estimate = dynamic_force_fraction(lost, GRATINGS, x, 0.5, analysis_window(x, 1.5, 1.65), 0.15)
+    assert np.isnan(estimate).all()
+
+
+def test_round_wheel_fit_removes_load_shift_and_offset():
+    x = position_grid(-1.0, 1.0, 0.005)
+    loads = np.array([140.0, 150.0, 160.0, 155.0, 145.0])
+    shifts = np.array([0.0, 0.001, -0.001, 0.0005, -0.0005])  # m; a shift of the cusp is fitted by T'
+
+    signal = loads[:, None] * _bending_line(x[None] - shifts[:, None]) + 2.0
+    fit = fit_channel(signal, x, 0.0, 1.0, [list(range(5))], min_template_wheels=4)
+    assert np.abs(fit.residual_ue).max() < 1.0  # of ~150 ue peaks
+    np.testing.assert_allclose(fit.peak_ue, loads, rtol=0.02)
+    too_few = fit_channel(signal, x, 0.0, 1.0, [[0, 1, 2]], min_template_wheels=4)
+    assert np.isnan(too_few.peak_ue).all()
+
+
+def test_resampling_puts_each_sample_at_the_wheel_position():
+    rate, speed = 5000.0, 20 / 3.6
+    t = np.arange(10000) / rate
+    tracks = [WheelTrack(t_ref_s=1.0, x_ref_m=1.5, speed_mps=speed, sign=1.0, source="test"),
+              WheelTrack(t_ref_s=1.0, x_ref_m=1.5, speed_mps=speed, sign=-1.0, source="test")]
+    # A grating whose strain is the wheel's travel since t = 1 s reads back x - 1.5 (or 1.5 - x).
+    columns = [{"A": speed * (t - 1.0)}, {"A": speed * (t - 1.0)}]
+    x = position_grid(0.0, 3.0, 0.01)
+    out = resample_group(x, tracks, np.zeros(2), rate, columns, ["A", "B"])
+    np.testing.assert_allclose(out[0, :, 0], x - 1.5, atol=1e-9)
+    np.testing.assert_allclose(out[1, :, 0], 1.5 - x, atol=1e-9)
+    assert np.isnan(out[:, :, 1]).all()  # B is not among the usable gratings
+
+
+def test_gains_interpolate_in_log_speed_and_are_nan_outside():
+    calibration = LevelCalibration(version="test", speeds_kmh=[10.0, 40.0], orders=[4, 5],
+                                   log10_gain={"wheel_force": [[-4.0, None], [-2.0, -3.0]]})
+    gains = calibration.gains("wheel_force", np.array([20.0, 5.0, 40.0]), 6)
+    assert gains.shape == (3, 6)
+    assert gains[0, 3] == pytest.approx(10 ** -3.0)  # 20 km/h is half way between 10 and 40 in log speed
+    assert gains[0, 4] == pytest.approx(10 ** -3.0)  # only one speed known: that value
+    assert np.isnan(gains[1]).all() and np.isnan(gains[:, :3]).all()
+    assert np.isnan(calibration.gains("rosette", np.array([20.0]), 6)).all()
+
+
+def test_level_rule_flags_a_polygon_and_names_its_order_and_level():
+    orders = np.arange(1, 41)
+    mu = np.full(40, -3.0)  # healthy PI 1e-3 at every order
+    gain = np.full(40, 1e-3)  # PI per um RMS
+    pi = np.full(40, 1e-3)
+    pi[19] = np.sqrt(1e-3 ** 2 + (1e-3 * 10 ** (18 / 20)) ** 2)  # 18 dB at order 20
+    pi[24] = 2.0e-3  # twice the healthy PI: 5 dB of excess, below both thresholds
+    pi[1] = 1e-1  # order 2 is never judged
+    log_pi = np.log10(pi)
+    level = excess_level_db(log_pi, mu, gain)
+    assert level[19] == pytest.approx(18.0)
+    assert np.isnan(level[0])  # no excess
+    flags = flag_levels(log_pi, mu, level, orders, min_order=4, min_level_db=14.0, ratio_threshold=2.5)
+    assert np.flatnonzero(flags).tolist() == [19]
+    decision = decide(ForceEvidence("wheel_force/south", log_pi, mu, np.full(40, 0.1), level, flags), 4, 40)
+    assert decision.detected and decision.order == 20 and decision.level_db == pytest.approx(18.0)
+    assert decide(None, 4, 40).uncovered_orders == list(range(4, 41))
