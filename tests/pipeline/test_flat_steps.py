@@ -9,8 +9,8 @@ from pipeline.flat.chauvenet import anomaly_mask, chauvenet_limits
 from pipeline.flat.confirmation import confirm_hits, group_by_revolution
 from pipeline.flat.posterior import GratingPosterior
 from pipeline.flat.proximity import outlier_mask, similarity_matrix
-from pipeline.flat.smoothing import (half_gain_frequency_hz, passes_for_cutoff, passes_for_wavelength,
-                                     repeated_savgol, repeated_savgol_periodic, savgol_response)
+from pipeline.flat.smoothing import (half_gain_frequency_hz, impulse_response_half_length, passes_for_cutoff,
+                                     passes_for_wavelength, repeated_savgol_periodic, savgol_response)
 
 
 # --------------------------------------------------------------------------- smoothing
@@ -26,11 +26,19 @@ def test_composed_savgol_equals_iterated_wrap_passes():
     np.testing.assert_allclose(repeated_savgol_periodic(x, 200), expected, atol=1e-10, rtol=0)
 
 
-def test_mirrored_savgol_equals_iterated_passes_in_the_interior():
+def test_circular_filter_of_a_segment_is_exact_away_from_its_ends():
+    # The detector filters segments circularly and uses only rows further than the
+    # impulse response from the ends: there it matches the plain iterated passes.
     x = np.random.default_rng(2).normal(size=1500).cumsum()
-    expected = _iterated_savgol(x, 300, "interp")
-    got = repeated_savgol(x, 300)
-    np.testing.assert_allclose(got[150:-150], expected[150:-150], atol=1e-8, rtol=0)
+    passes = 300
+    expected = _iterated_savgol(x, passes, "interp")
+    got = repeated_savgol_periodic(x, passes)
+    half = impulse_response_half_length(passes)
+    jump = abs(x[-1] - x[0])  # the wrap joins the two ends with this step
+    judged = slice(half, -half)
+    assert np.abs(got[judged] - expected[judged]).max() < 0.01 * jump
+    deep = slice(half + 60, -half - 60)
+    np.testing.assert_allclose(got[deep], expected[deep], atol=1e-9 * jump, rtol=0)
 
 
 def test_one_pass_response_is_the_kernel_spectrum():
