@@ -3,8 +3,9 @@
 Only a short stretch of each grating's record matters for a wheel: while the wheel is
 within ``own_zone_m`` of the grating.  Each grating gets its own segment of the window,
 centred on the wheel's crossing, so the filtering and everything after it touch about a
-quarter of the window's samples (this is what makes the detector several hundred times
-faster than real time).
+quarter of the window's samples.  Segments are high-passed circularly in one FFT pair;
+the rows judged start :func:`~pipeline.flat.smoothing.impulse_response_half_length` from
+either end, where the wrap-around no longer reaches.
 
 The wheel's position is fitted from the data: with the wheel right over a grating the
 quasi-static foot strain peaks, so the peak times of the low-passed strain against the
