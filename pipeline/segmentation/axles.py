@@ -87,7 +87,21 @@ def _with_curvature(x_m: np.ndarray, t_s: np.ndarray, x_mid_m: float, t_mid: flo
     if x_m.size < 6 or v == 0:
         return t_mid, v
     tau = t_s - t_mid
-    c2, c1, c0 = np.polyfit(tau, x_m - x_mid_m, 2)
+    scale = max(float(np.abs(tau).max()), 1e-9)  # normal equations in a well-scaled variable
+    u = tau / scale
+    u2 = u * u
+    y = x_m - x_mid_m
+    s1, s2, s3, s4 = float(u.sum()), float(u2.sum()), float(u2 @ u), float(u2 @ u2)
+    b0, b1, b2 = float(y.sum()), float(u @ y), float(u2 @ y)
+    n = float(u.size)
+    # Cramer's rule on the 3x3 normal equations [[n, s1, s2], [s1, s2, s3], [s2, s3, s4]]
+    det = n * (s2 * s4 - s3 * s3) - s1 * (s1 * s4 - s3 * s2) + s2 * (s1 * s3 - s2 * s2)
+    if abs(det) < 1e-12 * max(1.0, n * s2 * s4):
+        return t_mid, v
+    c0 = (b0 * (s2 * s4 - s3 * s3) - s1 * (b1 * s4 - s3 * b2) + s2 * (b1 * s3 - s2 * b2)) / det
+    c1 = (n * (b1 * s4 - s3 * b2) - b0 * (s1 * s4 - s3 * s2) + s2 * (s1 * b2 - b1 * s2)) / det
+    c2 = (n * (s2 * b2 - b1 * s3) - s1 * (s1 * b2 - b1 * s2) + b0 * (s1 * s3 - s2 * s2)) / det
+    c1, c2 = c1 / scale, c2 / (scale * scale)
     if c2 == 0:
         return t_mid, v
     disc = c1 * c1 - 4 * c2 * c0
