@@ -1,8 +1,10 @@
 """Trigger and segmentation: frame batches in, passages and per-wheel windows out.
 
->>> seg = Segmenter(layout, params=SegmentationParams(), train=None)
->>> events = seg.feed("foot", first_sample_index, t0_s, wavelengths_nm)
->>> events += seg.flush()
+Usage::
+
+    seg = Segmenter(layout, params=SegmentationParams(), train=None)
+    events = seg.feed("foot", first_sample_index, t0_s, wavelengths_nm)
+    events += seg.flush()
 
 ``events`` are :class:`PassageStarted`, :class:`~schemas.messages.WheelWindow` and
 :class:`~schemas.messages.PassageRecord`, in time order; any split of the same samples
