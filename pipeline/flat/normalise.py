@@ -11,8 +11,6 @@ wheel's own load, leaves the normalised strain of thesis Eq. 5.1.
 
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
 
 from pipeline.flat.wheel import PreparedWheel
@@ -39,6 +37,16 @@ def _sample_columns(values: np.ndarray, rows: np.ndarray) -> np.ndarray:
     cols = np.arange(values.shape[1])[None, :]
     out = values[i0, cols] * (1.0 - frac) + values[i0 + 1, cols] * frac
     return np.where(inside, out, np.nan)
+
+
+def _nan_median_first_axis(stack: np.ndarray) -> np.ndarray:
+    """Median over axis 0 ignoring NaN (NaN where all are NaN); a sort, faster than nanmedian."""
+    ordered = np.sort(stack, axis=0)  # NaN sort last
+    count = np.isfinite(stack).sum(axis=0)
+    low = np.clip((count - 1) // 2, 0, None)
+    high = np.clip(count // 2, 0, None)
+    pick = lambda k: np.take_along_axis(ordered, k[None], axis=0)[0]  # noqa: E731
+    return np.where(count > 0, 0.5 * (pick(low) + pick(high)), np.nan)
 
 
 def fuse_ideal_responses(wheels: list[PreparedWheel], own_zone_m: float,
@@ -74,9 +82,7 @@ def fuse_ideal_responses(wheels: list[PreparedWheel], own_zone_m: float,
         stack[k][:, [column_of[g] for g in w.grating_ids]] = _sample_columns(
             w.residual_ue / w.static_load_kN, rows)
     seen_by = np.isfinite(stack).any(axis=1).sum(axis=0)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN grid points stay NaN
-        median = np.nanmedian(stack, axis=0)
+    median = _nan_median_first_axis(stack)
     return {g: (grid, median[:, i]) for g, i in column_of.items() if seen_by[i] >= min_wheels}
 
 

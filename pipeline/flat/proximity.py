@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.special
 
-_GRID_POINTS = 256
+_GRID_POINTS = 128
 
 
 def _student_t_pdf(x: np.ndarray, df: np.ndarray, loc: np.ndarray, scale: np.ndarray) -> np.ndarray:
@@ -44,9 +44,9 @@ def dataset_pdfs(datasets: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
 
     Returns
     -------
-    grid : ndarray, shape (256,)
+    grid : ndarray, shape (128,)
         Strain values (microstrain).
-    pdfs : ndarray, shape (len(datasets), 256)
+    pdfs : ndarray, shape (len(datasets), 128)
         PDF values (1/microstrain).
     """
     counts = np.array([np.asarray(y).size for y in datasets])

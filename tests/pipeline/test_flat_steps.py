@@ -215,3 +215,17 @@ def test_lost_samples_are_filled_like_np_interp():
     for j in range(4):
         ok = np.isfinite(x[:, j])
         np.testing.assert_allclose(filled[:, j], np.interp(rows, rows[ok], x[ok, j]), rtol=1e-12)
+
+
+def test_fused_median_ignores_lost_samples_like_nanmedian():
+    import warnings
+
+    from pipeline.flat.normalise import _nan_median_first_axis
+    rng = np.random.default_rng(9)
+    stack = rng.normal(size=(7, 30, 5))
+    stack[rng.random(stack.shape) < 0.3] = np.nan
+    stack[:, 0, 0] = np.nan
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # nanmedian of the all-NaN column
+        expected = np.nanmedian(stack, axis=0)
+    np.testing.assert_allclose(_nan_median_first_axis(stack), expected, equal_nan=True)
