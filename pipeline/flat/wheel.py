@@ -148,6 +148,8 @@ def _segments(values: np.ndarray, centres: np.ndarray, before: int, length: int
     n = values.shape[0]
     start = centres - before
     rows = start[None, :] + np.arange(length)[:, None]
+    if start.min() >= 0 and start.max() + length <= n:
+        return values[rows, np.arange(values.shape[1])[None, :]], start
     # Even reflection keeps the quasi-static curve smooth where a segment leaves the window.
     period = 2 * n
     rows_mod = np.mod(rows, period)
