@@ -523,10 +523,17 @@ class Segmenter:
         if len(axle.rails) < 2:
             p.notes.append(f"axle {index} seen on the {axle.rails[0]} rail only")
         direction = direction_of(p.axles)
-        t_mid = self._foot.stream.time_of(p.trigger_index + axle.t_mid_s * self._foot.rate)
+        foot = self._foot
+        # the foot sample range comes from sample counts since the trigger, so it does not
+        # depend on which batch set the clock; other groups map through time
+        rel_lo, rel_hi, clipped = window_span(axle.t_mid_s, axle.velocity_mps, self._half_span,
+                                              prm.window_margin_m, prm.max_window_s)
+        foot_range = (math.ceil(p.trigger_index + rel_lo * foot.rate - 1e-9),
+                      math.floor(p.trigger_index + rel_hi * foot.rate + 1e-9))
+        t_mid = foot.stream.time_of(p.trigger_index + axle.t_mid_s * foot.rate)
+        t_lo = foot.stream.time_of(p.trigger_index + rel_lo * foot.rate)
+        t_hi = foot.stream.time_of(p.trigger_index + rel_hi * foot.rate)
         p.axle_times.append(t_mid)
-        t_lo, t_hi, clipped = window_span(t_mid, axle.velocity_mps, self._half_span,
-                                          prm.window_margin_m, prm.max_window_s)
         if clipped:
             self._counters["windows_clipped"] += 2
             p.notes.append(f"axle {index}: wheel windows clipped to {prm.max_window_s:g} s "
@@ -535,7 +542,8 @@ class Segmenter:
             self._windows.append(WindowPlan(
                 passage_key=p.key, axle_index=index, side=side,
                 rail=self.layout.side_rail(side, direction), t_center_s=t_mid,
-                speed_kmh=abs(axle.velocity_mps) * 3.6, t_lo_s=t_lo, t_hi_s=t_hi))
+                speed_kmh=abs(axle.velocity_mps) * 3.6, t_lo_s=t_lo, t_hi_s=t_hi,
+                foot_range=foot_range))
             p.open_windows += 1
         p.last_window_end = max(p.last_window_end, t_hi)
 
@@ -592,7 +600,7 @@ class Segmenter:
             return GroupPart(0, plan.t_lo_s, [], np.empty((0, 0)))
         reference, status = self._group_state(p, g)
         columns = np.flatnonzero((g.rails == plan.rail) & (status == "ok"))
-        lo, hi = sample_range(plan.t_lo_s, plan.t_hi_s, s.index_of)
+        lo, hi = plan.foot_range if g is self._foot else sample_range(plan.t_lo_s, plan.t_hi_s, s.index_of)
         values = s.read(lo, hi + 1, columns)
         return GroupPart(lo, s.time_of(lo), [g.ids[c] for c in columns],
                          strain_of(values, np.arange(lo, hi + 1), reference, columns, g.k))
@@ -604,7 +612,9 @@ class Segmenter:
             plan = self._windows[0]
             forced = force or overflow > 0
             for g in self._groups.values():
-                if g.name not in plan.parts and (forced or g.processed_past(plan.t_hi_s)):
+                done = (g.stream.started and plan.foot_range[1] < g.stream.next_block if g is self._foot
+                        else g.processed_past(plan.t_hi_s))
+                if g.name not in plan.parts and (forced or done):
                     plan.parts[g.name] = self._cut(plan, g)
             if len(plan.parts) < len(self._groups):
                 break

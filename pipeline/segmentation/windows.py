@@ -42,8 +42,9 @@ class GroupPart:
 class WindowPlan:
     """A wheel window waiting for the data of every group.
 
-    ``t_lo_s``/``t_hi_s`` bound the window; ``parts`` fills in group by group as each
-    group's stream has processed past ``t_hi_s``.
+    ``t_lo_s``/``t_hi_s`` bound the window; ``foot_range`` holds the same bounds as
+    inclusive sample indices of the foot group; ``parts`` fills in group by group as each
+    group's stream has processed past the window's end.
     """
 
     passage_key: int
@@ -54,12 +55,14 @@ class WindowPlan:
     speed_kmh: float
     t_lo_s: float
     t_hi_s: float
+    foot_range: tuple[int, int]
     parts: dict[str, GroupPart] = field(default_factory=dict)
 
 
 def window_span(t_mid_s: float, speed_mps: float, half_span_m: float, margin_m: float,
                 max_window_s: float) -> tuple[float, float, bool]:
-    """Start and end time of a wheel window, s, and whether it was clipped to ``max_window_s``.
+    """Start and end time of a wheel window (on the clock of ``t_mid_s``), s, and whether
+    it was clipped to ``max_window_s``.
 
     The window is symmetric about ``t_mid_s`` because the array is: the wheel is
     ``half_span_m + margin_m`` from the middle at both ends.
