@@ -1,9 +1,22 @@
 """Wheel-flat detector: Bayesian-learned Chauvenet limits on normalised rail-foot strain.
 
+Thesis ch. 5.1-5.2 with these changes: the repeated Savitzky-Golay high-pass is one FFT
+filter whose cut-off is fixed along the rail (so slow flats survive at 10 km/h); the ideal
+round-wheel response is fused per grating over the passage's wheels against wheel
+position; outliers are found against the medoid of the PDF-overlap similarity matrix; the
+per-grating posterior is carried between passages (:class:`FlatSiteState`); hits must lie
+under their own wheel, and hits that are the axle-mate's echo, a bogie neighbour's impact
+or the ringing of another wheel's defect striking outside the array are dropped.
+
 Public API::
 
     from pipeline.flat import FlatParams, FlatSiteState, FlatWheelResult, detect_flats
     result, new_state = detect_flats(layout, passage, windows, params, state)
+
+Modules: :mod:`.smoothing` (H^m high-pass), :mod:`.wheel` (timing, residual, static load),
+:mod:`.normalise` (ideal response), :mod:`.posterior` (NIG), :mod:`.proximity` (outliers),
+:mod:`.chauvenet` (limits, masks), :mod:`.confirmation` (hits, revolutions),
+:mod:`.opposite` (echoes), :mod:`.estimates` (depth, length, force), :mod:`.detector`.
 """
 
 from pipeline.flat.detector import FlatWheelResult, detect_flats
