@@ -32,9 +32,9 @@ class PolygonParams(BaseModel):
     neighbour_tolerance_m: float = Field(0.15, gt=0, description="how far neighbour distances may differ "
                                          "for two wheels to share a template, m")
     neighbour_leak_energy_ratio: float = Field(
-        8.0, gt=1, description="a detection is withdrawn when a wheel on the same rail within reach is "
-        "detected at the same order with this many times its PI excess energy (a polygon leaks ~11 dB "
-        "down into its bogie mate's window; two real polygons 8 dB apart are still both reported)")
+        40.0, gt=1, description="a detection is withdrawn when a wheel on the same rail within reach is "
+        "detected at the same order with this many times its wheel-force excess energy (a polygon leaks "
+        "~20 dB down into its bogie mate's force; thesis wheels 9 and 10, 8 dB apart, are both reported)")
     dft_pad: int = Field(8, ge=1, le=64, description="zero-padding factor of the DFT; an order band is narrower "
                          "than one bin of the unpadded window")
     rail_base_bay_m: tuple[float, float] | None = Field(
