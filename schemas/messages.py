@@ -261,10 +261,14 @@ class Report(_Model):
 
 def build_report(passages: list[PassageRecord], verdicts: list[WheelVerdict],
                  software_version: str) -> Report:
-    """Assemble the interchange report from passage records and their wheel verdicts."""
+    """Assemble the interchange report from passage records and their wheel verdicts.
+
+    A trigger that found no axle (``axle_count == 0``) is not a train and is left out."""
     by_wheel = {(v.passage_id, v.axle_index, v.side): v for v in verdicts}
     out = []
     for p in passages:
+        if p.axle_count == 0:
+            continue
         axles = []
         for a in p.axles:
             wheels = []

@@ -114,10 +114,12 @@ def read_train(path: Path) -> dict:
     return train
 
 
-def interleaved_blocks(groups: dict[str, GroupSamples], block_s: float = 0.01
+def interleaved_blocks(groups: dict[str, GroupSamples], block_s: float = 1.0
                        ) -> Iterator[tuple[str, int, float, np.ndarray]]:
     """(group, first_sample_index, t0_s, wavelengths) blocks in time order, never spanning a
-    gap in a group's samples, as a live interrogator would send them."""
+    gap in a group's samples.  The segmenter's output does not depend on the block size
+    (it re-blocks on sample index); 1 s blocks only make the offline run faster than the
+    live 10 ms batches."""
     cursors = []
     for g in groups.values():
         idx = g.sample_index()

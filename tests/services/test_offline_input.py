@@ -83,7 +83,7 @@ def test_blocks_never_span_a_gap_and_come_in_time_order(tmp_path):
     rows = [[f"{x:.4f}"] + ["1527.0"] * len(ids) for x in t]
     _write_csv(tmp_path / "foot.csv", ["t_s"] + ids, rows)
     g = read_group_csv(tmp_path / "foot.csv", layout, "foot")
-    blocks = list(interleaved_blocks({"foot": g}))
+    blocks = list(interleaved_blocks({"foot": g}, block_s=0.01))
     firsts = [b[1] for b in blocks]
     assert firsts == [0, 50, 100, 200, 250]
     assert sum(b[3].shape[0] for b in blocks) == 180
