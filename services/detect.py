@@ -42,14 +42,20 @@ logger = logging.getLogger(__name__)
 # needs that stretch to reproduce the windows exactly.
 PRE_BUFFER_S = 15.0
 RECORDED_BEFORE_START_S = 14.0
-# Wall time after a start before anyone decides ownership: the other workers' claims
-# reach every worker within milliseconds on one bus, so the decision is taken once.
+# Ownership is decided only on a claim set unchanged for this long (wall time): the other
+# workers' claims reach every worker within milliseconds on one bus, so the decision is
+# taken once, and a finished passage's "done" message overtakes the owner's claim going.
 CLAIM_SETTLE_S = 0.5
+# A finished passage's claim outlives it this long, so that the others have read the
+# recording index (and stopped buffering) before the claim set changes under them.
+CLAIM_LINGER_S = 10.0
 # A buffered passage whose owner neither finished it nor died is dropped after this long.
 DONE_GRACE_S = 60.0
 # Finished passages whose results are published again when the API's subscription comes
 # back (an API restart loses what was published while it was down); the store upserts.
 REPUBLISHED_PASSAGES = 256
+# Attachment of results published again: the other workers ignore replayed passage records.
+REPLAY_ATTACHMENT = b"trackside-replay"
 # Passage keys remembered as done, so late messages of a finished passage are not errors.
 REMEMBERED_DONE = 1024
 META_INCOMPLETE = "trackside.incomplete"
@@ -66,7 +72,7 @@ class TrackedPassage:
 
     started: PassageStarted
     pkey: str
-    claim: zenoh.LivelinessToken
+    claim: zenoh.LivelinessToken | None  # None once handed to the lingering list
     opened_mono: float
     raw: list[tuple[str, int, bytes]]  # (group, t0 ns, compact batch) from the recorded margin on
     windows: list[WheelWindow] = field(default_factory=list)
@@ -75,6 +81,8 @@ class TrackedPassage:
     preview_baseline_nm: dict[str, np.ndarray] | None = None
     last_raw_ns: int = 0
     ended_mono: float | None = None
+    holders: frozenset[str] = frozenset()  # claimants as last seen
+    holders_since: float = 0.0  # time.monotonic() they were first seen so
 
 
 @dataclass
@@ -90,6 +98,8 @@ class SiteContext:
     passages: dict[str, TrackedPassage] = field(default_factory=dict)  # by passage key
     done: deque = field(default_factory=lambda: deque(maxlen=REMEMBERED_DONE))
     published: deque = field(default_factory=lambda: deque(maxlen=REPUBLISHED_PASSAGES))
+    published_lock: threading.Lock = field(default_factory=threading.Lock)  # queryable reads it
+    lingering: deque = field(default_factory=deque)  # (time.monotonic() to undeclare, claim token)
     listener_probe: zenoh.Publisher | None = None
     api_listening: bool = False
     metrics: CounterPublisher | None = None
@@ -172,10 +182,14 @@ class DetectService:
         for ctx in self.sites.values():
             site = ctx.site
             self.subs += [self.session.declare_subscriber(f"{keys.ROOT}/{site}/{stage}/**", self.queue.callback)
-                          for stage in ("raw", "wheel", "passage", "recording")]
+                          for stage in ("raw", "wheel", "recording")]
+            self.subs.append(self.session.declare_subscriber(f"{keys.ROOT}/{site}/passage/**",
+                                                             self._live_passage_messages))
             self.subs.append(self.session.declare_subscriber(state_key(site), self.queue.callback))
             self.subs.append(self.session.liveliness().declare_subscriber(
                 claim_prefix(site), self.claims.callback, history=True))
+            self.subs += [self.session.declare_queryable(f"{keys.ROOT}/{site}/{stage}/**", self._answer_query(ctx))
+                          for stage in ("passage", "verdict", "alarm", "recording")]
             ctx.listener_probe = self.session.declare_publisher(f"{keys.ROOT}/{site}/verdict/listener-probe")
             ctx.metrics = CounterPublisher(self.session, site, "detect", self._snapshot_of(ctx))
             ctx.metrics.key = keys.metrics(site, "detect", self.instance)
@@ -333,16 +347,24 @@ class DetectService:
         self._drop(ctx, p)
 
     # -- ownership -----------------------------------------------------------------------------
-    def _owns(self, ctx: SiteContext, p: TrackedPassage) -> bool:
-        holders = self.claims.holders(ctx.site, p.pkey) | {self.instance}
+    def _owns(self, ctx: SiteContext, p: TrackedPassage, now: float) -> bool | None:
+        """Whether this worker owns the passage; ``None`` while the claim set is changing."""
+        holders = frozenset(self.claims.holders(ctx.site, p.pkey) | {self.instance})
+        if holders != p.holders:
+            p.holders, p.holders_since = holders, now
+        if now - p.holders_since < CLAIM_SETTLE_S:
+            return None
         return rendezvous_owner(p.started.passage_id, holders) == self.instance
 
     def _review(self, now: float) -> None:
         """Owners open files and finish ended passages; timeouts close the rest."""
         for ctx in self.sites.values():
+            while ctx.lingering and ctx.lingering[0][0] <= now:
+                ctx.lingering.popleft()[1].undeclare()
             for p in list(ctx.passages.values()):
-                settled = now - p.opened_mono >= CLAIM_SETTLE_S
-                owner = settled and self._owns(ctx, p)
+                owner = self._owns(ctx, p, now)
+                if owner is None:
+                    continue
                 if owner and p.recorder is None:
                     self._open_file(ctx, p)
                     ctx.counters.add("passages_owned")
@@ -446,7 +468,7 @@ class DetectService:
         messages += [(keys.alarm(ctx.site, p.pkey, a.axle_index, a.side), dumps(a)) for a in result.alarms]
         messages.append(self._index_message(ctx, p, path, passage.t_end_s, passage.axle_count,
                                             len(result.alarms), passage.train_id))
-        self._publish(ctx, messages)
+        self._publish(ctx, p, messages, also_replayed=[(keys.passage(ctx.site, p.pkey), dumps(passage))])
         self._save_state(ctx)
         self.session.put(state_key(ctx.site), json.dumps(ctx.site_state.to_json()))
         ctx.counters.add("passages_finished")
@@ -460,7 +482,7 @@ class DetectService:
         p.recorder._writer.add_metadata(META_INCOMPLETE, {"reason": reason, "verdicts": "none"})
         path = self._place(ctx, p)
         t_end_s = max(p.last_raw_ns / 1e9, p.started.t_start_s)
-        self._publish(ctx, [self._index_message(ctx, p, path, t_end_s, 0, 0, None)])
+        self._publish(ctx, p, [self._index_message(ctx, p, path, t_end_s, 0, 0, None)])
         ctx.counters.add("passages_incomplete")
         logger.warning("passage %s: %s; raw data kept in %s, no verdicts", p.started.passage_id, reason, path)
         self._drop(ctx, p)
@@ -473,26 +495,52 @@ class DetectService:
             "t_start_s": p.started.t_start_s, "t_end_s": t_end_s, "axle_count": axle_count,
             "alarms": alarms, "train_id": train_id}).encode()
 
-    def _publish(self, ctx: SiteContext, messages: list[tuple[str, bytes]]) -> None:
+    def _publish(self, ctx: SiteContext, p: TrackedPassage, messages: list[tuple[str, bytes]],
+                 also_replayed: list[tuple[str, bytes]] = ()) -> None:
+        """Publish a finished passage's results and remember them, with ``also_replayed``
+        (the segmentation's passage record), for a results subscriber that comes back."""
         for key, payload in messages:
             self.session.put(key, payload, **_RELIABLE)
-        ctx.published.append(messages)
+        with ctx.published_lock:
+            ctx.published.append([*also_replayed, *messages])
+        # The claim stays a while: see CLAIM_LINGER_S.
+        ctx.lingering.append((time.monotonic() + CLAIM_LINGER_S, p.claim))
+        p.claim = None
 
     def _drop(self, ctx: SiteContext, p: TrackedPassage) -> None:
-        p.claim.undeclare()
+        if p.claim is not None:
+            p.claim.undeclare()
         ctx.passages.pop(p.pkey, None)
         ctx.done.append(p.pkey)
+
+    def _live_passage_messages(self, sample: zenoh.Sample) -> None:
+        """Subscriber callback: queue passage messages, except another worker's replays."""
+        if sample.attachment is None or sample.attachment.to_bytes() != REPLAY_ATTACHMENT:
+            self.queue.callback(sample)
+
+    def _answer_query(self, ctx: SiteContext):
+        """Queryable callback: the remembered results of recent passages whose keys match,
+        so a results subscriber (the API) can catch up with ``get`` after a restart."""
+        def answer(query: zenoh.Query) -> None:
+            with ctx.published_lock:
+                messages = [m for passage in ctx.published for m in passage]
+            for key, payload in messages:
+                if query.key_expr.intersects(zenoh.KeyExpr(key)):
+                    query.reply(key, payload)
+        return answer
 
     def _republish_when_api_returns(self, ctx: SiteContext) -> None:
         listening = ctx.listener_probe.matching_status.matching
         if listening and not ctx.api_listening:
-            for messages in ctx.published:
+            with ctx.published_lock:
+                replay = list(ctx.published)
+            for messages in replay:
                 for key, payload in messages:
-                    self.session.put(key, payload, **_RELIABLE)
-            if ctx.published:
-                ctx.counters.add("republished_passages", len(ctx.published))
+                    self.session.put(key, payload, attachment=REPLAY_ATTACHMENT, **_RELIABLE)
+            if replay:
+                ctx.counters.add("republished_passages", len(replay))
                 logger.info("results subscriber of site %s (re)appeared: published the last %d passages again",
-                            ctx.site, len(ctx.published))
+                            ctx.site, len(replay))
         ctx.api_listening = listening
 
     # -- loop --------------------------------------------------------------------------------
@@ -548,6 +596,9 @@ class DetectService:
                 if p.recorder is None:
                     self._open_file(ctx, p)
                 self._finish_incomplete(ctx, p, "detector shut down during the passage")
+        for ctx in self.sites.values():
+            for _due, token in ctx.lingering:
+                token.undeclare()
         for t in self.tokens:
             t.undeclare()
         for s in self.subs:

@@ -46,7 +46,9 @@ def wait_until(pred, timeout_s: float, poll_s: float = 0.25):
 class Bus:
     """Hub (router session) plus named service processes; logs in ``tmp/logs/<name>.log``."""
 
-    def __init__(self, tmp: Path):
+    def __init__(self, tmp: Path, watch_verdicts: bool = True):
+        """``watch_verdicts``: count verdict publications (a subscriber of the results keys
+        besides the API, so the detectors cannot tell from matching when the API is down)."""
         self.tmp = Path(tmp)
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         self.hub = zenoh.open(zenoh_config("router", listen=[self.endpoint]))
@@ -56,9 +58,12 @@ class Bus:
         self.api_port = free_port()
         self.seen: Counter[str] = Counter()
         self.starts: list[str] = []
+        self.recorded: list[dict] = []
         self._lock = threading.Lock()
-        self._subs = [self.hub.declare_subscriber("trackside/*/verdict/**", self._count),
-                      self.hub.declare_subscriber("trackside/*/passage/*/start", self._on_start)]
+        self._subs = [self.hub.declare_subscriber("trackside/*/passage/*/start", self._on_start),
+                      self.hub.declare_subscriber("trackside/*/recording/*", self._on_recording)]
+        if watch_verdicts:
+            self._subs.append(self.hub.declare_subscriber("trackside/*/verdict/**", self._count))
 
     def _count(self, sample: zenoh.Sample) -> None:
         with self._lock:
@@ -67,6 +72,15 @@ class Bus:
     def _on_start(self, sample: zenoh.Sample) -> None:
         with self._lock:
             self.starts.append(json.loads(sample.payload.to_bytes())["passage_id"])
+
+    def _on_recording(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            self.recorded.append(json.loads(sample.payload.to_bytes()))
+
+    def recording_index(self) -> list[dict]:
+        """Every recording index message heard, in order."""
+        with self._lock:
+            return list(self.recorded)
 
     def verdict_publications(self) -> Counter[str]:
         with self._lock:
