@@ -138,10 +138,18 @@ def read_messages(path: Path, topics: list[str] | None = None,
 
 
 def read_metadata(path: Path) -> dict[str, dict]:
+    """Metadata records of a Trackside recording; refuses other profiles and newer versions."""
     path = Path(path)
     try:
         with open(path, "rb") as f:
             reader = make_reader(f)
+            profile = reader.get_header().profile
+            if profile != rec.RECORDING_PROFILE:
+                family, _, version = profile.rpartition("/")
+                if family == rec.RECORDING_PROFILE.rpartition("/")[0]:
+                    raise RecordingError(f"{path}: recording format {profile} is newer than this software "
+                                         f"reads ({rec.RECORDING_PROFILE})")
+                raise RecordingError(f"{path}: not a Trackside recording (MCAP profile {profile!r})")
             out = {}
             for m in reader.iter_metadata():
                 out[m.name] = {k: _maybe_json(v) for k, v in m.metadata.items()}

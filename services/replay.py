@@ -25,13 +25,15 @@ class ReplayDiff:
     recorded: dict[tuple[int, str], WheelVerdict]
     replayed: dict[tuple[int, str], WheelVerdict]
     differences: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
 
     @property
     def identical(self) -> bool:
         return not self.differences
 
     def render(self) -> str:
-        head = (f"{self.file}: {len(self.recorded)} recorded verdicts, {len(self.replayed)} replayed")
+        head = "\n".join([f"{self.file}: {len(self.recorded)} recorded verdicts, {len(self.replayed)} replayed",
+                          *self.notes])
         if self.identical:
             return head + "\nidentical: every wheel gets the same verdict"
         return head + "\n" + "\n".join(self.differences)
@@ -46,15 +48,23 @@ def _raw_blocks(path: Path, groups: list[str], start_ns: int | None, end_ns: int
 def replay_file(path: Path, config_path: Path | None = None, start_s: float | None = None,
                 end_s: float | None = None) -> ReplayDiff:
     meta = read_metadata(path)
+    notes = []
     try:
         layout = parse_layout(meta[rec.META_LAYOUT]["layout"], f"{path} (recorded layout)")
-        recorded_config = DetectorConfig.model_validate(meta[rec.META_CONFIG]["config"])
-        train = meta[rec.META_CONFIG].get("train") or None
-    except KeyError as err:
-        raise RecordingError(f"{path}: missing metadata {err} (not a trackside.recording/1 file?)") from None
-    except (LayoutError, ValueError) as err:
-        raise RecordingError(f"{path}: recorded configuration unreadable: {err}") from None
-    config = recorded_config
+    except KeyError:
+        raise RecordingError(f"{path}: no recorded layout (metadata {rec.META_LAYOUT!r} missing)") from None
+    except LayoutError as err:
+        raise RecordingError(f"{path}: recorded layout unreadable: {err}") from None
+    recorded_meta = meta.get(rec.META_CONFIG, {})
+    train = recorded_meta.get("train") or None
+    if "config" in recorded_meta:
+        try:
+            config = DetectorConfig.model_validate(recorded_meta["config"])
+        except ValueError as err:
+            raise RecordingError(f"{path}: recorded configuration unreadable by this software: {err}") from None
+    else:
+        config = DetectorConfig()
+        notes.append("no detector configuration in the file (imported?): replayed under the current defaults")
     if config_path is not None:
         try:
             config = DetectorConfig.model_validate(json.loads(Path(config_path).read_text()))
@@ -69,7 +79,7 @@ def replay_file(path: Path, config_path: Path | None = None, start_s: float | No
     result = run_pipeline(layout, _raw_blocks(path, [g.name for g in layout.groups], start_ns, end_ns),
                           config, SOFTWARE_VERSION, train=train)
     replayed = {(v.axle_index, v.side): v for v in result.verdicts}
-    diff = ReplayDiff(Path(path), recorded, replayed)
+    diff = ReplayDiff(Path(path), recorded, replayed, notes=notes)
     for key in sorted(set(recorded) | set(replayed)):
         a, b = recorded.get(key), replayed.get(key)
         where = f"axle {key[0]} {key[1]}"
