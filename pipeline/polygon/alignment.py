@@ -35,42 +35,36 @@ class WheelTrack:
         return self.t_ref_s + self.sign * (x_m - self.x_ref_m) / self.speed_mps
 
 
-def group_times(window: WheelWindow, group: str) -> np.ndarray:
-    """Sample times, s, of one group of a window, shape (frame_count,)."""
-    g = next(g for g in window.header.groups if g.group == group)
-    return g.t0_s + np.arange(g.frame_count) / g.rate_hz
-
-
-def usable_columns(window: WheelWindow, group: str, excluded: set[str], max_lost_fraction: float,
-                   max_lost_run_s: float) -> dict[str, np.ndarray]:
-    """Strain of each usable grating of a group, lost peaks bridged by linear interpolation.
+def usable_strain(window: WheelWindow, group: str, excluded: set[str], max_lost_fraction: float,
+                  max_lost_run_s: float) -> np.ndarray | None:
+    """Strain of a group's gratings, lost peaks bridged by linear interpolation.
 
     Returns
     -------
-    dict
-        sensor id -> strain, microstrain, shape (frame_count,).  Gratings in ``excluded``,
-        or with too many or too long runs of lost peaks, are left out.
+    ndarray or None
+        Shape (frame_count, n_sensors) in the window's sensor order, microstrain; columns of
+        gratings in ``excluded``, or with too many or too long runs of lost peaks, are NaN.
+        None if the window lacks the group.
     """
     g = next((g for g in window.header.groups if g.group == group), None)
     if g is None or g.frame_count < 2:
-        return {}
+        return None
     data = np.asarray(window.strain_ue[group], dtype=float)
+    drop = np.array([sid in excluded for sid in g.sensor_ids])
+    lost_any = ~np.isfinite(data).all(axis=0)
+    if not (drop.any() or lost_any.any()):
+        return data
+    data = data.copy()
     max_run = int(np.floor(max_lost_run_s * g.rate_hz))
     index = np.arange(g.frame_count)
-    any_lost = ~np.isfinite(data).all(axis=0)
-    out: dict[str, np.ndarray] = {}
-    for j, sid in enumerate(g.sensor_ids):
-        if sid in excluded:
-            continue
-        column = data[:, j]
-        if not any_lost[j]:
-            out[sid] = column
-            continue
-        lost = ~np.isfinite(column)
+    for j in np.flatnonzero(lost_any & ~drop):
+        lost = ~np.isfinite(data[:, j])
         if lost.mean() > max_lost_fraction or lost.all() or _longest_run(lost) > max_run:
-            continue
-        out[sid] = np.interp(index, index[~lost], column[~lost])
-    return out
+            drop[j] = True
+        else:
+            data[:, j] = np.interp(index, index[~lost], data[~lost, j])
+    data[:, drop] = np.nan
+    return data
 
 
 def _longest_run(mask: np.ndarray) -> int:
@@ -120,12 +114,19 @@ def _peak_times(t0_s: float, rate_hz: float, strain: np.ndarray, t_pred_s: np.nd
     return np.where(ok, times, np.nan)
 
 
-def wheel_track(layout: Layout, window: WheelWindow, foot: dict[str, np.ndarray],
-                foot_times_s: np.ndarray) -> WheelTrack | None:
+def _line(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """Least-squares slope and intercept of y against x."""
+    xm, ym = x.mean(), y.mean()
+    slope = float(np.dot(x - xm, y - ym) / np.dot(x - xm, x - xm))
+    return slope, float(ym - slope * xm)
+
+
+def wheel_track(layout: Layout, window: WheelWindow, foot_strain: np.ndarray | None, foot_t0_s: float,
+                foot_rate_hz: float) -> WheelTrack | None:
     """Fit the wheel's position line from its foot-grating peaks.
 
-    ``foot`` holds the usable foot columns sampled at ``foot_times_s``.  Returns None when
-    the header has no usable speed.
+    ``foot_strain``: the foot group's usable strain (:func:`usable_strain`), sampled at
+    ``foot_t0_s + k / foot_rate_hz``.  Returns None when the header has no usable speed.
     """
     h = window.header
     if not (np.isfinite(h.speed_kmh) and h.speed_kmh > 0):
@@ -135,22 +136,21 @@ def wheel_track(layout: Layout, window: WheelWindow, foot: dict[str, np.ndarray]
     foot_x = {s.id: s.x_m for s in layout.sensors if s.rail == h.rail and s.mount == "foot"}
     x_mid = (min(foot_x.values()) + max(foot_x.values())) / 2 if foot_x else 0.0
     header_track = WheelTrack(h.t_center_s, x_mid, speed, sign, "header")
-    if not foot:
+    group = next((g for g in h.groups if g.sensor_ids and g.sensor_ids[0] in foot_x), None)
+    if foot_strain is None or group is None:
         return header_track
-    ids = [sid for sid in foot if sid in foot_x]
-    if not ids:
+    columns = [j for j, sid in enumerate(group.sensor_ids) if sid in foot_x and np.isfinite(foot_strain[0, j])]
+    if len(columns) < 3:
         return header_track
-    x_g = np.array([foot_x[sid] for sid in ids])
-    rate = 1.0 / (foot_times_s[1] - foot_times_s[0])
-    peaks = _peak_times(float(foot_times_s[0]), rate, np.column_stack([foot[sid] for sid in ids]),
-                        header_track.time_over(x_g), speed)
+    x_g = np.array([foot_x[group.sensor_ids[j]] for j in columns])
+    peaks = _peak_times(foot_t0_s, foot_rate_hz, foot_strain[:, columns], header_track.time_over(x_g), speed)
     found = np.isfinite(peaks)
     if found.sum() < 3:
         return header_track
     xs_a, ts_a = x_g[found], peaks[found]
     keep = np.ones(len(xs_a), bool)
     for _ in range(2):  # refit once without peaks that a neighbouring axle pulled aside
-        slope, intercept = np.polyfit(xs_a[keep], ts_a[keep], 1)
+        slope, intercept = _line(xs_a[keep], ts_a[keep])
         residual = np.abs(ts_a - (intercept + slope * xs_a))
         spread = max(1.4826 * np.median(residual[keep]), 1e-4)
         keep = residual <= 4 * spread

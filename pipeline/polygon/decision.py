@@ -17,7 +17,6 @@ against the reference) for the evidence shown with the verdict.
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,6 +43,32 @@ class ChannelEvidence:
         return np.isfinite(self.log_pi) & np.isfinite(self.mu)
 
 
+def robust_columns(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Median, spread (1.4826 MAD) and count of the finite values of each column.
+
+    Parameters
+    ----------
+    values : ndarray, shape (n_rows, n_columns)
+        NaN where not measured; all-NaN columns give NaN median and spread.
+    """
+    count = np.isfinite(values).sum(axis=0)
+    median = _nanmedian_columns(values, count)
+    spread = 1.4826 * _nanmedian_columns(np.abs(values - median), count)
+    return median, spread, count.astype(float)
+
+
+def _nanmedian_columns(values: np.ndarray, count: np.ndarray) -> np.ndarray:
+    # np.sort puts NaN last, so the finite values of a column are its first ``count`` rows.
+    ordered = np.sort(values, axis=0)
+    lower = np.clip((count - 1) // 2, 0, None)
+    upper = np.clip(count // 2, 0, None)
+    columns = np.arange(values.shape[1])
+    if values.shape[0] == 0:
+        return np.full(values.shape[1], np.nan)
+    median = 0.5 * (ordered[lower, columns] + ordered[upper, columns])
+    return np.where(count > 0, median, np.nan)
+
+
 def train_statistics(log_pi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Median, spread (1.4826 MAD) and count of each order over a train's wheels.
 
@@ -52,12 +77,7 @@ def train_statistics(log_pi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nda
     log_pi : ndarray, shape (n_wheels, n_orders)
         log10 PI, NaN where not measured.
     """
-    count = np.isfinite(log_pi).sum(axis=0).astype(float)
-    with warnings.catch_warnings():  # all-NaN orders are expected (too high for the rate)
-        warnings.simplefilter("ignore", RuntimeWarning)
-        median = np.nanmedian(log_pi, axis=0)
-        spread = 1.4826 * np.nanmedian(np.abs(log_pi - median), axis=0)
-    return median, spread, count
+    return robust_columns(log_pi)
 
 
 def reference(train: tuple[np.ndarray, np.ndarray, np.ndarray],

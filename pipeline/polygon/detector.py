@@ -11,12 +11,11 @@ Healthy wheels are merged into the site baseline.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.polygon.alignment import WheelTrack, group_times, usable_columns, wheel_track
+from pipeline.polygon.alignment import WheelTrack, usable_strain, wheel_track
 from pipeline.polygon.bands import band_rms, order_band_edges_per_m, polygonisation_index
 from pipeline.polygon.channels import LAYOUTS, rail_channels
 from pipeline.polygon.decision import (ChannelEvidence, ForceEvidence, WheelDecision, decide,
@@ -47,9 +46,9 @@ class _Wheel:
     diameter_m: float
     diameter_source: str
     track: WheelTrack | None
-    columns: dict[str, dict[str, np.ndarray]]
-    times_s: dict[str, np.ndarray]
-    rates_hz: dict[str, float]
+    strain_ue: dict[str, np.ndarray | None]  # group -> (frame_count, n_sensors), unusable gratings NaN
+    sensor_ids: dict[str, list[str]]
+    t0_s: dict[str, float]
 
     @property
     def key(self) -> WheelKey:
@@ -78,16 +77,15 @@ def _prepare(layout: Layout, passage: PassageRecord, window: WheelWindow, train:
     excluded = {h.sensor_id for h in passage.sensor_health if h.status != "ok"}
     excluded |= {s.id for s in layout.sensors if s.faulty}
     diameter, source = _diameter(window, train, params)
-    columns, times, rates = {}, {}, {}
+    strain, ids, t0 = {}, {}, {}
     for g in window.header.groups:
-        columns[g.group] = usable_columns(window, g.group, excluded, params.max_lost_fraction,
-                                          params.max_lost_run_s)
-        times[g.group] = group_times(window, g.group)
-        rates[g.group] = g.rate_hz
+        strain[g.group] = usable_strain(window, g.group, excluded, params.max_lost_fraction, params.max_lost_run_s)
+        ids[g.group] = list(g.sensor_ids)
+        t0[g.group] = g.t0_s
     foot_group = next((s.group for s in layout.sensors if s.mount == "foot"), None)
-    foot = columns.get(foot_group, {}) if foot_group else {}
-    track = wheel_track(layout, window, foot, times.get(foot_group, np.empty(0)))
-    return _Wheel(window, diameter, source, track, columns, times, rates)
+    rate = layout.group(foot_group).rate_hz if foot_group else 0.0
+    track = wheel_track(layout, window, strain.get(foot_group), t0.get(foot_group, 0.0), rate)
+    return _Wheel(window, diameter, source, track, strain, ids, t0)
 
 
 def _neighbour_groups(wheels: list[_Wheel], passage: PassageRecord, params: PolygonParams) -> list[list[int]]:
@@ -129,13 +127,25 @@ def _rail_grid(layout: Layout, rail: str, wheels: list[_Wheel], params: PolygonP
         hi = max(hi, max(foot_x) + params.force_span_margin_m + params.force_fit_half_window_m)
     x = position_grid(lo - params.half_window_m, hi + params.half_window_m, params.grid_spacing_m)
     strain, ids = {}, {}
-    for group in {s.group for s in layout.sensors if s.rail == rail}:
-        rate = layout.group(group).rate_hz
+    for group in sorted({s.group for s in layout.sensors if s.rail == rail}):
         ids[group] = [s.id for s in layout.sensors if s.rail == rail and s.group == group]
-        t0 = np.array([w.times_s.get(group, np.array([np.nan]))[0] for w in wheels])
-        strain[group] = resample_group(x, [w.track for w in wheels], t0, rate,
-                                       [w.columns.get(group, {}) for w in wheels], ids[group])
+        per_wheel = [_columns_in_order(w, group, ids[group]) for w in wheels]
+        t0 = np.array([w.t0_s.get(group, np.nan) for w in wheels])
+        strain[group] = resample_group(x, [w.track for w in wheels], t0, layout.group(group).rate_hz, per_wheel)
     return RailGrid(x, strain, ids)
+
+
+def _columns_in_order(wheel: _Wheel, group: str, ids: list[str]) -> np.ndarray | None:
+    """The wheel's strain of a group with columns in the order of ``ids`` (NaN if absent)."""
+    data = wheel.strain_ue.get(group)
+    if data is None or wheel.sensor_ids[group] == ids:
+        return data
+    position = {sid: j for j, sid in enumerate(wheel.sensor_ids[group])}
+    out = np.full((data.shape[0], len(ids)), np.nan)
+    for k, sid in enumerate(ids):
+        if sid in position:
+            out[:, k] = data[:, position[sid]]
+    return out
 
 
 def _judgeable(wheels: list[_Wheel], length_m: float, rate_hz: float, params: PolygonParams
@@ -344,8 +354,7 @@ def _verdict(wheel: _Wheel, decision: WheelDecision | None, params: PolygonParam
 
 
 def _listed(values: np.ndarray, digits: int = 6) -> list[float | None]:
-    rounded = np.round(values, digits).tolist()
-    return [v if math.isfinite(v) else None for v in rounded]
+    return np.where(np.isfinite(values), np.round(values, digits), None).tolist()
 
 
 def _spectrum(wheel: _Wheel, evidence: list[ChannelEvidence], force: ForceEvidence | None,

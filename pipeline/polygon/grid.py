@@ -46,7 +46,7 @@ def position_grid(x_lo_m: float, x_hi_m: float, spacing_m: float) -> np.ndarray:
 
 
 def resample_group(x_m: np.ndarray, tracks: list[WheelTrack], t0_s: np.ndarray, rate_hz: float,
-                   columns: list[dict[str, np.ndarray]], sensor_ids: list[str]) -> np.ndarray:
+                   strains: list[np.ndarray | None]) -> np.ndarray:
     """Strain of one sampling group of every wheel at the wheel positions ``x_m``.
 
     Parameters
@@ -59,26 +59,22 @@ def resample_group(x_m: np.ndarray, tracks: list[WheelTrack], t0_s: np.ndarray, 
         Time of each window's first sample of the group, s.
     rate_hz : float
         The group's sample rate, Hz.
-    columns : list of dict
-        Per wheel, sensor id -> usable strain column (frame_count,); absent ids are NaN.
-    sensor_ids : list of str
-        Sensors of the group, the output's last axis.
+    strains : list of ndarray or None
+        Per wheel, the group's strain, shape (frame_count, n_sensors), NaN columns for
+        gratings not to use; None if the wheel's window lacks the group.
 
     Returns
     -------
-    ndarray, shape (n_wheels, n_x, len(sensor_ids))
+    ndarray, shape (n_wheels, n_x, n_sensors)
     """
-    out = np.full((len(tracks), x_m.size, len(sensor_ids)), np.nan)
-    for i, (track, cols) in enumerate(zip(tracks, columns)):
-        present = [j for j, sid in enumerate(sensor_ids) if sid in cols]
-        if not present:
+    n_sensors = next((s.shape[1] for s in strains if s is not None), 0)
+    out = np.full((len(tracks), x_m.size, n_sensors), np.nan)
+    for i, (track, data) in enumerate(zip(tracks, strains)):
+        if data is None:
             continue
-        data = np.column_stack([cols[sensor_ids[j]] for j in present])
         position = (track.time_over(x_m) - t0_s[i]) * rate_hz  # fractional sample index
         inside = (position >= 0) & (position <= data.shape[0] - 1)
         k = np.minimum(np.floor(position[inside]).astype(int), data.shape[0] - 2)
         frac = (position[inside] - k)[:, None]
-        block = np.full((x_m.size, len(present)), np.nan)
-        block[inside] = data[k] * (1 - frac) + data[k + 1] * frac
-        out[i][:, present] = block
+        out[i, inside] = data[k] * (1 - frac) + data[k + 1] * frac
     return out

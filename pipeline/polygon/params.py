@@ -62,7 +62,7 @@ class PolygonParams(BaseModel):
                                    "healthy median PI")
     order_tolerance: int = Field(1, ge=0, le=3, description="two wheels' detections within +-this many orders "
                                  "count as the same order (neighbour leak check)")
-    grid_spacing_m: float = Field(0.005, gt=0, le=0.02, description="spacing of the wheel-position grid the "
+    grid_spacing_m: float = Field(0.01, gt=0, le=0.02, description="spacing of the wheel-position grid the "
                                   "windows are resampled on, m (order 40 of a 0.92 m wheel is 72 mm long)")
     force_fit_half_window_m: float = Field(
         1.0, gt=0.2, le=2.5, description="half window of the round-wheel fits of the foot gratings that feed "

@@ -9,10 +9,11 @@ wheel count, the state's weight capped so that old trains fade out.
 from __future__ import annotations
 
 import math
-import warnings
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+
+from pipeline.polygon.decision import robust_columns
 
 POLYGON_STATE_SCHEMA = "trackside.polygon_state/1"
 
@@ -79,11 +80,7 @@ class PolygonSiteState(BaseModel):
         baselines = {k: dict(v) for k, v in self.baselines.items()}
         for (key, speed_bin), values in sorted(observations.items()):
             n_orders = values.shape[1]
-            counts = np.isfinite(values).sum(axis=0).astype(float)
-            with warnings.catch_warnings():  # orders nobody judged give all-NaN slices
-                warnings.simplefilter("ignore", RuntimeWarning)
-                median = np.nanmedian(values, axis=0)
-                spread = 1.4826 * np.nanmedian(np.abs(values - median), axis=0)
+            median, spread, counts = robust_columns(values)
             old = self.lookup(key, speed_bin, n_orders)
             if old is not None:
                 old_median, old_spread, old_weight = old

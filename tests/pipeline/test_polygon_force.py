@@ -6,7 +6,7 @@ import pytest
 
 from pipeline.polygon.alignment import WheelTrack
 from pipeline.polygon.calibration import LevelCalibration
-from pipeline.polygon.decision import ForceEvidence, decide, excess_level_db, flag_levels
+from pipeline.polygon.decision import ForceEvidence, decide, excess_level_db, flag_levels, robust_columns
 from pipeline.polygon.force import dynamic_force_fraction
 from pipeline.polygon.grid import position_grid, resample_group
 from pipeline.polygon.quasi_static import ChannelFit, analysis_window, fit_channel
@@ -77,12 +77,15 @@ def test_resampling_puts_each_sample_at_the_wheel_position():
     tracks = [WheelTrack(t_ref_s=1.0, x_ref_m=1.5, speed_mps=speed, sign=1.0, source="test"),
               WheelTrack(t_ref_s=1.0, x_ref_m=1.5, speed_mps=speed, sign=-1.0, source="test")]
     # A grating whose strain is the wheel's travel since t = 1 s reads back x - 1.5 (or 1.5 - x).
-    columns = [{"A": speed * (t - 1.0)}, {"A": speed * (t - 1.0)}]
+    travel = speed * (t - 1.0)
+    strain = np.column_stack([travel, np.full_like(travel, np.nan)])  # grating B is not to be used
     x = position_grid(0.0, 3.0, 0.01)
-    out = resample_group(x, tracks, np.zeros(2), rate, columns, ["A", "B"])
+    out = resample_group(x, tracks, np.zeros(2), rate, [strain, strain])
     np.testing.assert_allclose(out[0, :, 0], x - 1.5, atol=1e-9)
     np.testing.assert_allclose(out[1, :, 0], 1.5 - x, atol=1e-9)
-    assert np.isnan(out[:, :, 1]).all()  # B is not among the usable gratings
+    assert np.isnan(out[:, :, 1]).all()
+    short = resample_group(np.array([-9.0, 1.5]), tracks[:1], np.zeros(1), rate, [strain])
+    assert np.isnan(short[0, 0, 0]) and short[0, 1, 0] == pytest.approx(0.0, abs=1e-9)  # outside the window
 
 
 def test_gains_interpolate_in_log_speed_and_are_nan_outside():
@@ -113,3 +116,17 @@ def test_level_rule_flags_a_polygon_and_names_its_order_and_level():
     decision = decide(ForceEvidence("wheel_force/south", log_pi, mu, np.full(40, 0.1), level, flags), 4, 40)
     assert decision.detected and decision.order == 20 and decision.level_db == pytest.approx(18.0)
     assert decide(None, 4, 40).uncovered_orders == list(range(4, 41))
+
+
+def test_robust_columns_match_nanmedian_and_mad():
+    rng = np.random.default_rng(3)
+    values = rng.normal(size=(31, 40))
+    values[rng.random(values.shape) < 0.3] = np.nan
+    values[:, 5] = np.nan  # an order nobody could judge
+    median, spread, count = robust_columns(values)
+    with np.errstate(all="ignore"), pytest.warns(RuntimeWarning):
+        expected = np.nanmedian(values, axis=0)
+        expected_spread = 1.4826 * np.nanmedian(np.abs(values - expected), axis=0)
+    np.testing.assert_allclose(median, expected, equal_nan=True)
+    np.testing.assert_allclose(spread, expected_spread, equal_nan=True)
+    assert count[5] == 0 and np.isnan(median[5])
