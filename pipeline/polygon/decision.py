@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.polygon.channels import Channel
+from pipeline.polygon.robust import robust_columns
 
 
 @dataclass(frozen=True)
@@ -41,32 +42,6 @@ class ChannelEvidence:
     @property
     def judgeable(self) -> np.ndarray:
         return np.isfinite(self.log_pi) & np.isfinite(self.mu)
-
-
-def robust_columns(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Median, spread (1.4826 MAD) and count of the finite values of each column.
-
-    Parameters
-    ----------
-    values : ndarray, shape (n_rows, n_columns)
-        NaN where not measured; all-NaN columns give NaN median and spread.
-    """
-    count = np.isfinite(values).sum(axis=0)
-    median = _nanmedian_columns(values, count)
-    spread = 1.4826 * _nanmedian_columns(np.abs(values - median), count)
-    return median, spread, count.astype(float)
-
-
-def _nanmedian_columns(values: np.ndarray, count: np.ndarray) -> np.ndarray:
-    # np.sort puts NaN last, so the finite values of a column are its first ``count`` rows.
-    ordered = np.sort(values, axis=0)
-    lower = np.clip((count - 1) // 2, 0, None)
-    upper = np.clip(count // 2, 0, None)
-    columns = np.arange(values.shape[1])
-    if values.shape[0] == 0:
-        return np.full(values.shape[1], np.nan)
-    median = 0.5 * (ordered[lower, columns] + ordered[upper, columns])
-    return np.where(count > 0, median, np.nan)
 
 
 def train_statistics(log_pi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -23,7 +23,7 @@ from pipeline.polygon.decision import (ChannelEvidence, ForceEvidence, WheelDeci
 from pipeline.polygon.force import dynamic_force_fraction
 from pipeline.polygon.grid import RailGrid, position_grid, resample_group
 from pipeline.polygon.params import PolygonParams
-from pipeline.polygon.quasi_static import fit_channel
+from pipeline.polygon.quasi_static import fit_channels
 from pipeline.polygon.state import PolygonSiteState, speed_bin
 from schemas.layout import Layout
 from schemas.messages import PassageRecord, PolygonResult, WheelWindow
@@ -189,12 +189,17 @@ def _layout_evidence(layout: Layout, rail: str, wheels: list[_Wheel], grid: Rail
     evidence: list[list[ChannelEvidence]] = [[] for _ in wheels]
     peaks: list[dict[str, float]] = [{} for _ in wheels]
     rate_per_m = 1.0 / grid.spacing_m
+    channels, signals = [], []
     for channel in rail_channels(layout, rail, params.rail_base_bay_m):
         signal = channel.combine(grid.columns(channel.group))
-        if signal is None:
-            continue
-        fit = fit_channel(signal, grid.x_m, channel.x_m, params.half_window_m, groups,
-                          params.min_template_wheels)
+        if signal is not None:
+            channels.append(channel)
+            signals.append(signal)
+    if not channels:
+        return evidence, peaks
+    fits = fit_channels(signals, grid.x_m, [c.x_m for c in channels], params.half_window_m, groups,
+                        params.min_template_wheels)
+    for channel, fit in zip(channels, fits):
         edges, ok = _judgeable(wheels, 2 * params.half_window_m, layout.group(channel.group).rate_hz, params)
         pi = polygonisation_index(np.nan_to_num(fit.residual_ue.T), rate_per_m, edges, fit.peak_ue,
                                   params.dft_pad, params.edge_taper_fraction).T
@@ -215,8 +220,8 @@ def _force_evidence(layout: Layout, rail: str, wheels: list[_Wheel], grid: RailG
     if not foot:
         return [None] * len(wheels)
     columns = grid.columns(foot[0].group)
-    fits = [fit_channel(columns[s.id], grid.x_m, s.x_m, params.force_fit_half_window_m, groups,
-                        params.min_template_wheels) for s in foot]
+    fits = fit_channels([columns[s.id] for s in foot], grid.x_m, [s.x_m for s in foot],
+                        params.force_fit_half_window_m, groups, params.min_template_wheels)
     x_lo, x_hi = foot[0].x_m - params.force_span_margin_m, foot[-1].x_m + params.force_span_margin_m
     inside = np.flatnonzero((grid.x_m >= x_lo - 1e-9) & (grid.x_m <= x_hi + 1e-9))
     span = slice(int(inside[0]), int(inside[-1]) + 1)

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.polygon.robust import nanmedian_columns
+
 _PEAK_ZONE_M = 0.1  # the quasi-static peak is looked for within this travel of the channel, m
 
 
@@ -38,49 +40,68 @@ def analysis_window(x_m: np.ndarray, channel_x_m: float, half_window_m: float) -
     return slice(int(inside[0]), int(inside[-1]) + 1)
 
 
-def fit_channel(signal_ue: np.ndarray, x_m: np.ndarray, channel_x_m: float, half_window_m: float,
-                groups: list[list[int]], min_template_wheels: int) -> ChannelFit:
-    """Template, fit and residual of one channel for every wheel.
+def fit_channels(signals_ue: list[np.ndarray], x_m: np.ndarray, channel_x_m: list[float], half_window_m: float,
+                 groups: list[list[int]], min_template_wheels: int) -> list[ChannelFit]:
+    """Template, fit and residual of several channels for every wheel, in one batch.
 
     Parameters
     ----------
-    signal_ue : ndarray, shape (n_wheels, n_x)
-        The channel's strain on the position grid, NaN where unknown.
+    signals_ue : list of ndarray, each shape (n_wheels, n_x)
+        Each channel's strain on the position grid, NaN where unknown.
     x_m : ndarray, shape (n_x,)
-        Position grid, m.
-    channel_x_m : float
-        Where the channel sits, m.
+        Position grid, m (uniform).
+    channel_x_m : list of float
+        Where each channel sits, m; its analysis window must lie on the grid.
     half_window_m : float
         Half length of the analysis window, m.
     groups : list of list of int
-        Rows of alike wheels; each set gets its own template.
+        Rows of alike wheels; each set gets its own template per channel.
     min_template_wheels : int
         Fewest wheels with a complete window for a template.
+
+    Returns
+    -------
+    list of ChannelFit
+        One per channel; rows of wheels without a fit (incomplete window, too few alike
+        wheels) are NaN.
     """
-    window = analysis_window(x_m, channel_x_m, half_window_m)
-    data = signal_ue[:, window]
-    xi = x_m[window] - channel_x_m
-    zone = np.abs(xi) <= _PEAK_ZONE_M
+    spacing = float(x_m[1] - x_m[0])
+    length = int(round(2 * half_window_m / spacing)) + 1
+    starts = np.array([analysis_window(x_m, x, half_window_m).start for x in channel_x_m])
+    if (starts + length > x_m.size).any():
+        raise ValueError("an analysis window runs past the position grid")
+    index = starts[:, None] + np.arange(length)  # (n_ch, n_win)
+    stack = np.stack(signals_ue, axis=1)  # (n_wheels, n_ch, n_x)
+    data = np.take_along_axis(stack, np.broadcast_to(index, (stack.shape[0],) + index.shape), axis=2)
+    xi = x_m[index] - np.asarray(channel_x_m)[:, None]
+    central = np.where(np.abs(xi) <= _PEAK_ZONE_M, np.nan_to_num(data), 0.0)
+    signed_peak = np.take_along_axis(central, np.argmax(np.abs(central), axis=2)[..., None], axis=2)[..., 0]
+    complete = np.isfinite(data).all(axis=2) & (signed_peak != 0)  # (n_wheels, n_ch)
     residual = np.full(data.shape, np.nan)
     quasi_static = np.full(data.shape, np.nan)
-    peak = np.full(data.shape[0], np.nan)
-    complete = np.isfinite(data).all(axis=1)
-    central = np.where(zone, np.nan_to_num(data), 0.0)
-    k = np.argmax(np.abs(central), axis=1)
-    signed_peak = central[np.arange(len(data)), k]
-    complete &= signed_peak != 0
-    spacing = float(x_m[1] - x_m[0])
+    peak = np.full(complete.shape, np.nan)
     for group in groups:
-        rows = np.array([i for i in group if complete[i]], dtype=int)
-        if rows.size < min_template_wheels:
+        rows = np.asarray(group, dtype=int)
+        ok = complete[rows]  # (n_rows, n_ch)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            unit = np.where(ok[..., None], data[rows] / signed_peak[rows, :, None], np.nan)
+        count = np.repeat(ok.sum(axis=0), length)
+        template = nanmedian_columns(unit.reshape(len(rows), -1), count).reshape(len(channel_x_m), length)
+        usable = ok & (ok.sum(axis=0) >= min_template_wheels)[None]
+        if not usable.any():
             continue
-        unit = data[rows] / signed_peak[rows, None]
-        template = np.median(unit, axis=0)
-        design = np.column_stack([template, np.gradient(template, spacing), np.ones_like(template)])
-        coefficients, *_ = np.linalg.lstsq(design, data[rows].T, rcond=None)  # (3, n_rows)
-        quasi = np.outer(coefficients[0], template)
-        residual[rows] = data[rows] - (design @ coefficients).T
-        quasi_static[rows] = quasi
-        peak[rows] = np.abs(coefficients[0]) * np.max(np.abs(template))
-    return ChannelFit(window, residual, quasi_static, peak)
+        template = np.nan_to_num(template)
+        design = np.stack([template, np.gradient(template, spacing, axis=1), np.ones_like(template)], axis=2)
+        normal = np.einsum("cli,clj->cij", design, design)  # (n_ch, 3, 3)
+        normal[~usable.any(axis=0)] = np.eye(3)  # channels without a template: any solvable system
+        y = np.where(usable[..., None], data[rows], 0.0)
+        coefficients = np.linalg.solve(normal[None], np.einsum("cli,rcl->rci", design, y)[..., None])[..., 0]
+        fitted = np.einsum("cli,rci->rcl", design, coefficients)
+        quasi = coefficients[..., :1] * template[None]
+        target = rows[:, None], np.arange(len(channel_x_m))[None]
+        residual[target] = np.where(usable[..., None], data[rows] - fitted, np.nan)
+        quasi_static[target] = np.where(usable[..., None], quasi, np.nan)
+        peak[target] = np.where(usable, np.abs(coefficients[..., 0]) * np.abs(template).max(axis=1)[None], np.nan)
+    return [ChannelFit(slice(int(a), int(a) + length), residual[:, c], quasi_static[:, c], peak[:, c])
+            for c, a in enumerate(starts)]
 

@@ -13,7 +13,7 @@ import math
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from pipeline.polygon.decision import robust_columns
+from pipeline.polygon.robust import robust_columns
 
 POLYGON_STATE_SCHEMA = "trackside.polygon_state/1"
 

@@ -6,10 +6,11 @@ import pytest
 
 from pipeline.polygon.alignment import WheelTrack
 from pipeline.polygon.calibration import LevelCalibration
-from pipeline.polygon.decision import ForceEvidence, decide, excess_level_db, flag_levels, robust_columns
+from pipeline.polygon.decision import ForceEvidence, decide, excess_level_db, flag_levels
 from pipeline.polygon.force import dynamic_force_fraction
 from pipeline.polygon.grid import position_grid, resample_group
-from pipeline.polygon.quasi_static import ChannelFit, analysis_window, fit_channel
+from pipeline.polygon.quasi_static import ChannelFit, analysis_window, fit_channels
+from pipeline.polygon.robust import robust_columns
 
 BETA = 1.394  # 1/m, rail-on-foundation wavenumber of the notes' track
 GRATINGS = np.arange(21) * 0.15
@@ -64,10 +65,10 @@ def test_round_wheel_fit_removes_load_shift_and_offset():
     shifts = np.array([0.0, 0.001, -0.001, 0.0005, -0.0005])  # m; a shift of the cusp is fitted by T'
 
     signal = loads[:, None] * _bending_line(x[None] - shifts[:, None]) + 2.0
-    fit = fit_channel(signal, x, 0.0, 1.0, [list(range(5))], min_template_wheels=4)
+    fit = fit_channels([signal], x, [0.0], 1.0, [list(range(5))], min_template_wheels=4)[0]
     assert np.abs(fit.residual_ue).max() < 1.0  # of ~150 ue peaks
     np.testing.assert_allclose(fit.peak_ue, loads, rtol=0.02)
-    too_few = fit_channel(signal, x, 0.0, 1.0, [[0, 1, 2]], min_template_wheels=4)
+    too_few = fit_channels([signal], x, [0.0], 1.0, [[0, 1, 2]], min_template_wheels=4)[0]
     assert np.isnan(too_few.peak_ue).all()
 
 
