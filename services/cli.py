@@ -36,6 +36,13 @@ def _train(settings: Settings) -> dict | None:
         raise SettingsError(str(err)) from None
 
 
+def _positive(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return value
+
+
 def _add_common(p: argparse.ArgumentParser, data_dir: bool = False, train: bool = False,
                 many_sites: bool = False) -> None:
     p.add_argument("--config", type=Path, metavar="FILE",
@@ -82,7 +89,7 @@ def cmd_sim(args) -> int:
     from services.sim_service import SimService
     stop = stop_on_signals()
     SimService(scenario, layout, settings.connect, realtime=not args.as_fast_as_possible,
-               wait_for=args.wait_for).run(stop)
+               wait_for=args.wait_for, speed=args.speed).run(stop)
     return 0
 
 
@@ -249,6 +256,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", help="scenario JSON (default: the endless demo)")
     p.add_argument("--out", help="write an interchange recording folder (layout, CSVs, truth.json) instead")
     p.add_argument("--as-fast-as-possible", action="store_true", help="do not pace in real time")
+    p.add_argument("--speed", type=_positive, default=1.0,
+                   help="pace at this many simulated seconds per second (default 1: real time)")
     p.add_argument("--wait-for", action="append", metavar="ROLE", default=[],
                    help="start streaming only when this service (segment, detect) of the site is alive")
     p.set_defaults(func=cmd_sim)
@@ -260,7 +269,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("detect", help="detector worker: flat and polygon verdicts, alarms, MCAP per passage")
     _add_common(p, data_dir=True, train=True, many_sites=True)
     p.add_argument("--instance", help="this worker's name on the bus, unique (default: host-pid)")
-    p.add_argument("--max-passage-s", type=float, default=120.0,
+    p.add_argument("--max-passage-s", type=_positive, default=120.0,
                    help="finish a passage without verdicts when its end has not come this long after "
                         "its start (default 120 s)")
     p.set_defaults(func=cmd_detect)

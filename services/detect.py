@@ -60,6 +60,9 @@ REPLAY_ATTACHMENT = b"trackside-replay"
 REMEMBERED_DONE = 1024
 META_INCOMPLETE = "trackside.incomplete"
 HOUSEKEEPING_S = 0.2
+# Messages queued between Zenoh and the worker, per site: 50 s of raw batches (~0.9 MB/s),
+# so a stalled worker drops (and counts) instead of growing without bound.
+QUEUE_PER_SITE = 5_000
 # How long a restarted worker waits for the tokens of its dead namesake to vanish.
 INSTANCE_RELEASE_S = 10.0
 # Results are few and each one matters: wait for room rather than drop.
@@ -174,7 +177,7 @@ class DetectService:
             state_path = self.data_dir / "state" / f"{layout.site}.json"
             self.sites[layout.site] = SiteContext(layout, layout.layout_id(), state_path,
                                                   self._load_state(state_path), Counters())
-        self.queue = SampleQueue(maxsize=50_000)
+        self.queue = SampleQueue(maxsize=QUEUE_PER_SITE * len(layouts))
         self.session = open_session("client", connect=connect)
         self._recover()
         self.subs = []

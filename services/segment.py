@@ -28,7 +28,8 @@ class SegmentService:
         self.segmenter = Segmenter(layout, train=train)
         self.counters = Counters()
         self.throttled = ThrottledLog(logger)
-        self.queue = SampleQueue(maxsize=20_000)
+        # 50 s of raw batches: a stalled segmenter drops and counts instead of growing.
+        self.queue = SampleQueue(maxsize=5_000)
         self.session = open_session("client", connect=connect)
         self.sub = self.session.declare_subscriber(keys.raw(layout.site, "*"), self.queue.callback)
         self.alive = declare_alive(self.session, layout.site, "segment")

@@ -19,7 +19,12 @@ logger = logging.getLogger(__name__)
 
 class SimService:
     def __init__(self, scenario, layout: Layout, connect: list[str], realtime: bool = True,
-                 block_s: float = 0.01, wait_for: list[str] | None = None):
+                 block_s: float = 0.01, wait_for: list[str] | None = None, speed: float = 1.0):
+        """``speed``: simulated seconds per wall second when paced (``realtime``); an
+        accelerated soak paces above 1 because unpaced output outruns any bounded queue."""
+        if not speed > 0:
+            raise ValueError(f"speed must be positive, got {speed}")
+        self.speed = speed
         self.wait_for = wait_for or []
         self.sim = Simulator(scenario, layout)
         self.layout = layout
@@ -41,14 +46,14 @@ class SimService:
         start_ns = time.time_ns()
         mono0 = time.monotonic()
         logger.info("simulator streaming site %s (%s)", self.layout.site,
-                    "paced in real time" if self.realtime else "as fast as possible")
+                    f"paced at {self.speed:g}x real time" if self.realtime else "as fast as possible")
         for item in self.sim.stream(block_s=self.block_s):
             if stop.is_set():
                 break
             if isinstance(item, SimBlock):
                 rate = self.layout.group(item.group).rate_hz
                 if self.realtime:
-                    due = mono0 + item.t0_s + item.wavelengths_nm.shape[0] / rate
+                    due = mono0 + (item.t0_s + item.wavelengths_nm.shape[0] / rate) / self.speed
                     delay = due - time.monotonic()
                     if delay > 0 and stop.wait(delay):
                         break

@@ -117,7 +117,9 @@ def test_ten_thousand_hostile_messages_are_counted_and_nothing_crashes(tmp_path)
         assert wait_until(lambda: all(p.matching_status.matching for p in pubs.values()), 20)
         payloads = [(raw_key, p) for p in _hostile_batches(rng, layout, MESSAGES_PER_KEY)]
         payloads += [(wheel_key, p) for p in _hostile_windows(rng, layout, MESSAGES_PER_KEY)]
-        for key, payload in payloads:
+        for i, (key, payload) in enumerate(payloads):
+            if i % 500 == 0:  # stay within the services' bounded queues: every message must be handled
+                assert wait_until(lambda: max(detect.queue.qsize(), segment.queue.qsize()) < 1000, 60, 0.02)
             pubs[key].put(payload)
 
         sent = len(payloads)
