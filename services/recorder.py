@@ -122,14 +122,16 @@ class RecordedMessage:
 
 
 def read_messages(path: Path, topics: list[str] | None = None,
-                  start_ns: int | None = None, end_ns: int | None = None) -> Iterator[RecordedMessage]:
-    """Messages of a finished file in log-time order (``[start_ns, end_ns)`` when given)."""
+                  start_ns: int | None = None, end_ns: int | None = None,
+                  log_time_order: bool = True) -> Iterator[RecordedMessage]:
+    """Messages of a finished file (``[start_ns, end_ns)`` when given), in log-time order or,
+    cheaper, in the order they were written."""
     path = Path(path)
     try:
         with open(path, "rb") as f:
             reader = make_reader(f)
             for _schema, channel, message in reader.iter_messages(
-                    topics=topics, starting_at=start_ns, ending_before=end_ns, log_time_order=True):
+                    topics=topics, starting_at=start_ns, ending_before=end_ns, log_time_order=log_time_order):
                 yield RecordedMessage(channel.topic, message.log_time, message.data)
     except FileNotFoundError:
         raise RecordingError(f"{path}: no such file") from None

@@ -7,6 +7,8 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from pipeline.detect import DetectorConfig
 from schemas import frames
 from schemas import recording as rec
@@ -39,10 +41,38 @@ class ReplayDiff:
         return head + "\n" + "\n".join(self.differences)
 
 
+MERGE_S = 1.0
+
+
 def _raw_blocks(path: Path, groups: list[str], start_ns: int | None, end_ns: int | None):
-    for m in read_messages(path, topics=[rec.raw_topic(g) for g in groups], start_ns=start_ns, end_ns=end_ns):
+    """Recorded batches, merged per group into blocks of up to ``MERGE_S`` wherever they
+    continue each other exactly (next sample index, nominal time): the segmenter gives the
+    same events for any blocking, and long blocks replay many times faster."""
+    pending: dict[str, list[frames.FrameBatch]] = {}
+    counts: dict[str, int] = {}
+
+    def flush(group: str):
+        parts = pending.pop(group)
+        counts.pop(group)
+        first = parts[0]
+        values = np.concatenate([b.wavelengths_nm for b in parts]) if len(parts) > 1 else first.wavelengths_nm
+        return group, first.first_sample_index, first.t0_ns / 1e9, values
+
+    # File order is each group's time order (the recorder writes batches as they come).
+    for m in read_messages(path, topics=[rec.raw_topic(g) for g in groups], start_ns=start_ns, end_ns=end_ns,
+                           log_time_order=False):
         batch = frames.decode(m.data)
-        yield batch.group, batch.first_sample_index, batch.t0_ns / 1e9, batch.wavelengths_nm
+        parts = pending.get(batch.group)
+        if parts:
+            head, n = parts[0], counts[batch.group]
+            continues = (batch.first_sample_index == head.first_sample_index + n and
+                         batch.t0_ns == head.t0_ns + round(n * 1e9 / head.rate_hz))
+            if not continues or n >= MERGE_S * head.rate_hz:
+                yield flush(batch.group)
+        pending.setdefault(batch.group, []).append(batch)
+        counts[batch.group] = counts.get(batch.group, 0) + batch.frame_count
+    for group in list(pending):
+        yield flush(group)
 
 
 def replay_file(path: Path, config_path: Path | None = None, start_s: float | None = None,
