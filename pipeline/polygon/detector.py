@@ -82,10 +82,7 @@ def _prepare(layout: Layout, passage: PassageRecord, window: WheelWindow, train:
         strain[g.group] = usable_strain(window, g.group, excluded, params.max_lost_fraction, params.max_lost_run_s)
         ids[g.group] = list(g.sensor_ids)
         t0[g.group] = g.t0_s
-    foot_group = next((s.group for s in layout.sensors if s.mount == "foot"), None)
-    rate = layout.group(foot_group).rate_hz if foot_group else 0.0
-    track = wheel_track(layout, window, strain.get(foot_group), t0.get(foot_group, 0.0), rate)
-    return _Wheel(window, diameter, source, track, strain, ids, t0)
+    return _Wheel(window, diameter, source, wheel_track(layout, window), strain, ids, t0)
 
 
 def _neighbour_groups(wheels: list[_Wheel], passage: PassageRecord, params: PolygonParams) -> list[list[int]]:
