@@ -88,6 +88,8 @@ def main() -> None:
               f"detect {svc.counter('detect', 'queue_dropped')}")
         print("peak RSS per service (VmHWM): " + ", ".join(
             f"{n} {kb / 1024:.0f} MiB" for n, kb in sorted(svc.peak_rss_kb.items())))
+        print("CPU per service, share of one core over the run: " + ", ".join(
+            f"{n} {cpu / args.duration_s:.0%}" for n, cpu in sorted(svc.cpu_s.items())))
 
 
 if __name__ == "__main__":

@@ -48,6 +48,7 @@ class Services:
         self.data_dir = data_dir
         self.procs: dict[str, subprocess.Popen] = {}
         self.peak_rss_kb: dict[str, int] = {}
+        self.cpu_s: dict[str, float] = {}
         self.counters: dict[str, dict] = {}
         self._lock = threading.Lock()
         self._metrics = self.hub.declare_subscriber("trackside/*/metrics/**", self._on_metrics)
@@ -69,13 +70,17 @@ class Services:
         log.close()
 
     def sample_rss(self) -> None:
+        """Peak RSS (VmHWM) and CPU time (user + system) of every running service."""
         for name, proc in self.procs.items():
             try:
                 status = Path(f"/proc/{proc.pid}/status").read_text()
+                stat = Path(f"/proc/{proc.pid}/stat").read_text()
             except OSError:
                 continue
             hwm = next(int(line.split()[1]) for line in status.splitlines() if line.startswith("VmHWM:"))
             self.peak_rss_kb[name] = max(self.peak_rss_kb.get(name, 0), hwm)
+            utime, stime = stat.rsplit(")", 1)[1].split()[11:13]  # fields 14 and 15 of proc(5)
+            self.cpu_s[name] = (int(utime) + int(stime)) / os.sysconf("SC_CLK_TCK")
 
     def close(self) -> None:
         self.sample_rss()
@@ -133,9 +138,9 @@ def main() -> None:
         print(f"dropped at queues: segment {svc.counter('segment', 'queue_dropped')}, "
               f"detect {svc.counter('detect', 'queue_dropped')}; refused raw: segment "
               f"{svc.counter('segment', 'refused_batches')}, detect {svc.counter('detect', 'refused_raw')}")
-        print("peak RSS per service (VmHWM):")
+        print("peak RSS per service (VmHWM), CPU as a share of one core over the run:")
         for name, kb in sorted(svc.peak_rss_kb.items()):
-            print(f"  {name:10s} {kb / 1024:7.1f} MiB")
+            print(f"  {name:10s} {kb / 1024:7.1f} MiB  {svc.cpu_s.get(name, 0.0) / wall_s:5.0%}")
 
 
 if __name__ == "__main__":
