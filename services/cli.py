@@ -132,9 +132,12 @@ def cmd_api(args) -> int:
     from services.api.app import create_app
     setup_logging("api")
     settings = _settings(args)
+    from services.retention import RetentionPolicy
+    retention = RetentionPolicy(max_age_days=settings.retention_max_age_days,
+                                max_total_gb=settings.retention_max_total_gb)
     app = create_app(settings.data_dir / "trackside.sqlite", connect=settings.connect,
                      data_dir=settings.data_dir, api_key=settings.api_key,
-                     protect_reads=settings.api_protect_reads)
+                     protect_reads=settings.api_protect_reads, retention=retention)
     # Live-event streams would otherwise hold a shutdown open.
     uvicorn.run(app, host=settings.api_host, port=settings.api_port, log_level="warning",
                 timeout_graceful_shutdown=2)
@@ -153,12 +156,11 @@ def cmd_up(args) -> int:
     bus = ["--connect", args.listen] + (["--layout", args.layout] if args.layout else [])
     data = ["--data-dir", str(args.data_dir)]
     sim = ["--scenario", args.scenario] if args.scenario else []
-    commands = {
-        "api": base + ["api", *bus, *data, "--host", "127.0.0.1", "--port", str(args.port)],
-        "detect": base + ["detect", *bus, *data],
-        "segment": base + ["segment", *bus],
-        "sim": base + ["sim", *bus, *sim, "--wait-for", "segment", "--wait-for", "detect"],
-    }
+    commands = {"api": base + ["api", *bus, *data, "--host", "127.0.0.1", "--port", str(args.port)]}
+    for i in range(1, args.workers + 1):
+        commands["detect" if args.workers == 1 else f"detect-{i}"] = base + ["detect", *bus, *data]
+    commands["segment"] = base + ["segment", *bus]
+    commands["sim"] = base + ["sim", *bus, *sim, "--wait-for", "segment", "--wait-for", "detect"]
     children: dict[str, subprocess.Popen] = {}
     for name, cmd in commands.items():
         children[name] = subprocess.Popen(cmd, preexec_fn=die_with_parent)
@@ -180,11 +182,11 @@ def cmd_up(args) -> int:
 
 
 def _stop_children(children: dict[str, subprocess.Popen], log, grace_s: float = 4.0) -> None:
-    # The simulator stops first so that the detector can finish the files it has open.
-    for name in ("sim", "segment", "detect", "api"):
-        c = children.get(name)
-        if c and c.poll() is None:
-            c.send_signal(signal.SIGTERM)
+    # The simulator stops first so that the detectors can finish the files they have open.
+    for role in ("sim", "segment", "detect", "api"):
+        for name, c in children.items():
+            if name.split("-")[0] == role and c.poll() is None:
+                c.send_signal(signal.SIGTERM)
     deadline = time.monotonic() + grace_s
     for name, c in children.items():
         try:
@@ -244,6 +246,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data-dir", type=Path, default=Path("data"), help="recordings and store (default ./data)")
     p.add_argument("--scenario", help="simulator scenario (default: the endless demo)")
     p.add_argument("--layout", help="layout.json (default: packaged hybrid layout)")
+    p.add_argument("--workers", type=int, default=1, choices=range(1, 9), metavar="N",
+                   help="detector workers sharing the passages (1-8, default 1)")
     p.set_defaults(func=cmd_up)
 
     p = sub.add_parser("hub", help="a Zenoh router on loopback for services on this machine")

@@ -38,6 +38,10 @@ class Settings(BaseModel):
     api_key: SecretStr | None = Field(default=None, min_length=16,
                                       description="key for API writes (acknowledgements); none: writes refused")
     api_protect_reads: bool = Field(default=False, description="reads need the API key too")
+    retention_max_age_days: float | None = Field(default=365.0, gt=0,
+                                                 description="recordings older than this are deleted (API)")
+    retention_max_total_gb: float | None = Field(default=100.0, gt=0,
+                                                 description="disk budget of the recordings (API)")
 
     @field_validator("connect")
     @classmethod

@@ -14,6 +14,7 @@ from __future__ import annotations
 import asyncio
 import functools
 import sqlite3
+import threading
 import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -40,6 +41,7 @@ from services.api.rebuild import open_store
 from services.api.recordings import OutsideDataDir, resolve_recording, strain_around, wheel_evidence
 from services.api.report import report_csv, train_report
 from services.recorder import RecordingError
+from services.retention import RetentionPolicy, StoredRecording, apply_deletions, plan_deletions
 from services.runtime import SOFTWARE_VERSION
 
 STATIC_DIR = Path(__file__).parent / "static"
@@ -61,7 +63,8 @@ _AUTH = {401: {"model": Problem, "description": "API key missing or wrong"},
 def create_app(store_path: Path, connect: list[str] | None = None, *, data_dir: Path | None = None,
                api_key: SecretStr | str | None = None, protect_reads: bool = False,
                detector_silence_s: float | None = 30.0, policy: AlarmPolicy | None = None,
-               sse_queue_size: int = 256, sse_stream_s: float = 15.0) -> FastAPI:
+               sse_queue_size: int = 256, sse_stream_s: float = 15.0,
+               retention: RetentionPolicy | None = None, retention_interval_s: float = 600.0) -> FastAPI:
     """Build the API.
 
     Parameters
@@ -78,6 +81,8 @@ def create_app(store_path: Path, connect: list[str] | None = None, *, data_dir: 
     sse_queue_size : events buffered per live client before it is dropped and told to resume.
     sse_stream_s : an event stream ends after this long and the client resumes with
         ``Last-Event-ID``; this bounds how long a server shutdown waits for open streams.
+    retention : age and disk budget of the recordings; applied every ``retention_interval_s``
+        and never to a recording with an open alarm; ``None``: recordings are kept.
     """
     data_dir = Path(data_dir) if data_dir is not None else Path(store_path).parent
     keys_ = KeyCheck(api_key, protect_reads)
@@ -87,11 +92,34 @@ def create_app(store_path: Path, connect: list[str] | None = None, *, data_dir: 
     bus: dict[str, ZenohIngest] = {}
     started = time.monotonic()
 
+    stop_retention = threading.Event()
+
+    def retention_pass() -> list[str]:
+        stored = []
+        for r in store.recordings_for_retention():
+            try:
+                path = resolve_recording(r["path"], data_dir)
+                size = path.stat().st_size
+            except (OutsideDataDir, OSError):
+                continue
+            stored.append(StoredRecording(r["passage_id"], path, r["t_end_s"], size, r["open_alarms"]))
+        deleted = apply_deletions(plan_deletions(stored, retention, time.time()))
+        for r in deleted:
+            store.forget_recording(r.passage_id)
+        return [r.passage_id for r in deleted]
+
+    def retention_loop() -> None:
+        while not stop_retention.wait(retention_interval_s):
+            retention_pass()
+
     @asynccontextmanager
     async def lifespan(_app: FastAPI):
         if connect:
             bus["zenoh"] = ZenohIngest(ingestor, connect)
+        if retention is not None:
+            threading.Thread(target=retention_loop, name="retention", daemon=True).start()
         yield
+        stop_retention.set()
         if "zenoh" in bus:
             bus.pop("zenoh").close()
 
@@ -103,6 +131,7 @@ def create_app(store_path: Path, connect: list[str] | None = None, *, data_dir: 
     app.state.store = store
     app.state.ingestor = ingestor
     app.state.broker = broker
+    app.state.retention_pass = retention_pass
     # Declared only when reads are protected, so the OpenAPI schema says which operations need the key.
     read = [Depends(keys_.require_key)] if protect_reads else []
 

@@ -384,6 +384,18 @@ class Store:
             out.append(d)
         return out, total
 
+    def recordings_for_retention(self) -> list[dict]:
+        """Every indexed recording with its count of alarms still open."""
+        rows = self.conn().execute(
+            "SELECT r.passage_id, r.path, r.t_end_s, (SELECT COUNT(*) FROM alarms a WHERE "
+            "a.passage_id = r.passage_id AND a.state = 'open') AS open_alarms FROM recordings r").fetchall()
+        return [dict(r) for r in rows]
+
+    def forget_recording(self, passage_id: str) -> None:
+        """The file is gone (retention): drop it from the index; passage and verdicts stay."""
+        with self.conn() as c:
+            c.execute("DELETE FROM recordings WHERE passage_id = ?", (passage_id,))
+
     def recording(self, passage_id: str) -> dict | None:
         row = self.conn().execute("SELECT * FROM recordings WHERE passage_id = ?", (passage_id,)).fetchone()
         return dict(row) if row else None
