@@ -94,18 +94,19 @@ def confirm_hits(masks: np.ndarray, standardised: np.ndarray, offsets: np.ndarra
     return hits
 
 
-def group_by_revolution(rolled_m: np.ndarray, circumference_m: float, tolerance_m: float) -> list[list[int]]:
+def group_by_revolution(rolled_m: np.ndarray, circumference_m: float | tuple[float, float],
+                        tolerance_m: float) -> list[list[int]]:
     """Group hits whose rolled distances differ by whole circumferences.
 
     Parameters
     ----------
     rolled_m : ndarray, shape (n_hits,)
         Distance (m) the wheel has rolled at each hit, from any fixed origin.
-    circumference_m : float
-        Rolling circumference pi * D (m).
+    circumference_m : float or (float, float)
+        Rolling circumference pi * D (m), or the (shortest, longest) it may be when the
+        diameter is not known.
     tolerance_m : float
-        Allowed deviation (m) from a whole number (>= 1) of circumferences; covers the
-        uncertainty of the diameter.
+        Allowed deviation (m) from a whole number (>= 1) of circumferences.
 
     Returns
     -------
@@ -113,6 +114,7 @@ def group_by_revolution(rolled_m: np.ndarray, circumference_m: float, tolerance_
         Hit indices of each defect, defects ordered by their first hit, indices ascending.
     """
     rolled = np.asarray(rolled_m, dtype=float)
+    shortest, longest = np.broadcast_to(np.asarray(circumference_m, dtype=float), (2,))
     n = rolled.size
     defect_of = list(range(n))
 
@@ -124,8 +126,8 @@ def group_by_revolution(rolled_m: np.ndarray, circumference_m: float, tolerance_
     for i in range(n):
         for j in range(i + 1, n):
             gap = abs(rolled[j] - rolled[i])
-            turns = round(gap / circumference_m)
-            if turns >= 1 and abs(gap - turns * circumference_m) <= tolerance_m:
+            turns = max(round(2.0 * gap / (shortest + longest)), 1)
+            if turns * shortest - tolerance_m <= gap <= turns * longest + tolerance_m:
                 a, b = sorted((root(i), root(j)))
                 defect_of[b] = a
     groups: dict[int, list[int]] = {}

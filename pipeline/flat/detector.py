@@ -210,48 +210,53 @@ def _rolled_m(j: _Judged, i: int) -> float:
     return j.wheel.speed_mps * (j.summaries[i].t_s - j.wheel.t_mid_s)
 
 
-def _mark_ringing(judged: dict[WheelKey, _Judged], diameters: dict[WheelKey, float],
+def _mark_ringing(judged: dict[WheelKey, _Judged], circumferences: dict[WheelKey, tuple[float, float]],
                   params: FlatParams) -> None:
     """Reject hits that coincide with another wheel's defect striking outside the array.
 
     A defect seen once under the array strikes the rail again every circumference; those
     strikes fall outside the gratings' reach of their own wheel, but their ringing reaches
-    the gratings under the neighbouring wheels of the bogie.
+    the gratings under the neighbouring wheels of the bogie.  Without a known diameter the
+    strike can be anywhere in the span the possible circumferences allow (0.17 s wide two
+    revolutions out at 20 km/h), so the whole span is taken.
     """
-    strikes = []  # (source wheel, time s, peak ue)
+    strikes = []  # (source wheel, earliest time s, latest time s, peak ue)
     for key, j in judged.items():
         kept = [i for i in range(len(j.hits)) if i not in j.rejected]
-        circumference = np.pi * diameters[key]
+        shortest, longest = circumferences[key]
         rolled = np.array([_rolled_m(j, i) for i in kept])
-        for group in group_by_revolution(rolled, circumference, params.revolution_tolerance_m):
+        for group in group_by_revolution(rolled, (shortest, longest), params.revolution_tolerance_m):
             members = [kept[g] for g in group]
             strongest = max(members, key=lambda i: j.summaries[i].peak_ue)
+            s0 = _rolled_m(j, strongest)
             for turns in (-2, -1, 1, 2):
-                s = _rolled_m(j, strongest) + turns * circumference
-                if all(abs(s - _rolled_m(j, i)) > params.revolution_tolerance_m for i in members):
-                    strikes.append((key, j.wheel.t_mid_s + s / j.wheel.speed_mps,
+                near, far = sorted((s0 + turns * shortest, s0 + turns * longest))
+                near -= params.revolution_tolerance_m
+                far += params.revolution_tolerance_m
+                if all(not near <= _rolled_m(j, i) <= far for i in members):
+                    strikes.append((key, j.wheel.t_mid_s + near / j.wheel.speed_mps,
+                                    j.wheel.t_mid_s + far / j.wheel.speed_mps,
                                     j.summaries[strongest].peak_ue))
     for key, j in judged.items():
-        tolerance_s = params.revolution_tolerance_m / j.wheel.speed_mps
         for i, hit in enumerate(j.summaries):
             if i in j.rejected:
                 continue
-            for source, t_strike, peak in strikes:
-                if (source != key and hit.t_start_s - tolerance_s <= t_strike <= hit.t_stop_s + tolerance_s
+            for source, earliest, latest, peak in strikes:
+                if (source != key and hit.t_start_s <= latest and earliest <= hit.t_stop_s
                         and hit.peak_ue <= params.ringing_ratio * peak):
                     j.rejected[i] = (f"ringing of the defect of axle {source[0]} {source[1]} "
-                                     f"striking outside the array at {t_strike:.3f} s")
+                                     f"striking outside the array at {earliest:.3f}-{latest:.3f} s")
                     break
 
 
-def _wheel_result(j: _Judged, diameter_m: float, outliers: dict[str, int],
-                  params: FlatParams) -> FlatWheelResult:
+def _wheel_result(j: _Judged, diameter_m: float, circumference_m: tuple[float, float],
+                  outliers: dict[str, int], params: FlatParams) -> FlatWheelResult:
     wheel = j.wheel
     static = wheel.static_load_kN if np.isfinite(wheel.static_load_kN) else None
     circumference = np.pi * diameter_m
     kept = [i for i in range(len(j.hits)) if i not in j.rejected]
     rolled = np.array([wheel.speed_mps * (j.summaries[i].t_s - wheel.t_mid_s) for i in kept])
-    groups = group_by_revolution(rolled, circumference, params.revolution_tolerance_m)
+    groups = group_by_revolution(rolled, circumference_m, params.revolution_tolerance_m)
     defects = []
     for group in groups:
         members = [kept[g] for g in group]
@@ -363,11 +368,14 @@ def detect_flats(layout: Layout, passage: PassageRecord, windows: list[WheelWind
     for j in judged.values():
         _mark_side_lobes(j, params)
     _mark_echoes(judged, params)
-    diameters = {key: by_key[key].header.wheel_diameter_m or params.nominal_wheel_diameter_m
-                 for key in judged}
-    _mark_ringing(judged, diameters, params)
+    diameters = {key: by_key[key].header.wheel_diameter_m for key in judged}
+    circumferences = {key: (np.pi * d, np.pi * d) if d else
+                      tuple(np.pi * np.array(params.unknown_diameter_range_m))
+                      for key, d in diameters.items()}
+    _mark_ringing(judged, circumferences, params)
 
-    results = {key: _wheel_result(judged[key], diameters[key], outliers, params) for key in sorted(judged)}
+    results = {key: _wheel_result(judged[key], diameters[key] or params.nominal_wheel_diameter_m,
+                                  circumferences[key], outliers, params) for key in sorted(judged)}
     new_state = FlatSiteState(site=state.site, layout_id=layout_id, passages=state.passages + 1,
                               posteriors=dict(sorted(posteriors.items())))
     return results, new_state

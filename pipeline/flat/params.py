@@ -31,6 +31,13 @@ class FlatParams(BaseModel):
     nominal_wheel_diameter_m: float = Field(
         default=0.92, gt=0.3, lt=1.5,
         description="rolling diameter (m) used when the window header has none")
+    unknown_diameter_range_m: tuple[float, float] = Field(
+        default=(0.76, 0.96),
+        description="rolling diameters (m) a wheel may have when the window header gives none "
+                    "(worn freight and metro 0.84 m to new EMU 0.92 m wheels); another wheel's "
+                    "defect is taken to strike the rail outside the array anywhere in the span "
+                    "of whole revolutions this range allows, so its ringing is not charged to "
+                    "the bogie neighbour")
     min_gratings: int = Field(
         default=3, ge=2, description="gratings that must be anomalous together to confirm a hit")
     outlier_proximity_fraction: float = Field(
@@ -114,6 +121,9 @@ class FlatParams(BaseModel):
 
     @model_validator(mode="after")
     def _influence_table(self) -> FlatParams:
+        low, high = self.unknown_diameter_range_m
+        if not 0.3 < low <= high < 1.5:
+            raise ValueError("unknown_diameter_range_m: need 0.3 < low <= high < 1.5 (m)")
         offsets = [o for o, _ in self.influence_peak_ue_per_kN]
         if len(offsets) < 1 or any(b <= a for a, b in zip(offsets, offsets[1:])):
             raise ValueError("influence_peak_ue_per_kN: offsets must be strictly increasing")

@@ -182,6 +182,15 @@ def test_hits_one_circumference_apart_are_one_defect():
     assert groups == [[0, 2], [1], [3]]
 
 
+def test_unknown_diameter_groups_hits_any_allowed_circumference_apart():
+    # A 0.84 m freight wheel judged without a header diameter: its hits 2.64 m apart are
+    # one defect although a 0.92 m wheel's circumference (2.89 m) is beyond the tolerance.
+    rolled = np.array([0.2, 0.2 + np.pi * 0.84, 1.4])
+    assert group_by_revolution(rolled, np.pi * 0.92, tolerance_m=0.15) == [[0], [2], [1]]
+    groups = group_by_revolution(rolled, (np.pi * 0.76, np.pi * 0.96), tolerance_m=0.15)
+    assert groups == [[0, 1], [2]]
+
+
 # --------------------------------------------------------------------------- discrimination, estimates
 def test_weaker_coincident_hit_is_the_echo_of_the_stronger():
     from pipeline.flat.opposite import HitSummary, echo_source
