@@ -133,7 +133,7 @@ def interleaved_blocks(groups: dict[str, GroupSamples], block_s: float = 1.0
         bounds = sorted(set(starts))
         cursors.append((g, idx, bounds))
     order = []
-    for gi, (g, idx, bounds) in enumerate(cursors):
+    for gi, (g, _idx, bounds) in enumerate(cursors):
         for a, b in zip(bounds, bounds[1:]):
             if b > a:
                 order.append((g.t_s[b - 1], gi, a, b))
