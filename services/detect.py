@@ -590,15 +590,15 @@ class DetectService:
     def close(self) -> None:
         for ctx in self.sites.values():
             for p in list(ctx.passages.values()):
-                if self.claims.holders(ctx.site, p.pkey) - {self.instance}:
-                    # Another claimant takes the passage over when our claim goes.
-                    if p.recorder is not None:
-                        self._abandon_file(p)
-                    self._drop(ctx, p)
-                    continue
-                if p.recorder is None:
+                alone = not (self.claims.holders(ctx.site, p.pkey) - {self.instance})
+                # The owner keeps what it has: workers stopped together would each leave the
+                # passage to the other.  A lone claimant that had not decided yet does too.
+                if p.recorder is None and alone:
                     self._open_file(ctx, p)
-                self._finish_incomplete(ctx, p, "detector shut down during the passage")
+                if p.recorder is not None:
+                    self._finish_incomplete(ctx, p, "detector shut down during the passage")
+                else:
+                    self._drop(ctx, p)
         for ctx in self.sites.values():
             for _due, token in ctx.lingering:
                 token.undeclare()
