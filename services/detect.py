@@ -171,7 +171,6 @@ class DetectService:
         self.spool_dir = self.data_dir / "spool" / self.instance
         self.throttled = ThrottledLog(logger)
         self.claims = ClaimBook()
-        self._claims_seen = -1
         self.sites: dict[str, SiteContext] = {}
         for layout in layouts:
             state_path = self.data_dir / "state" / f"{layout.site}.json"
@@ -195,7 +194,7 @@ class DetectService:
                           for stage in ("passage", "verdict", "alarm", "recording")]
             ctx.listener_probe = self.session.declare_publisher(f"{keys.ROOT}/{site}/verdict/listener-probe")
             ctx.metrics = CounterPublisher(self.session, site, "detect", self._snapshot_of(ctx))
-            ctx.metrics.key = keys.metrics(site, "detect", self.instance)
+            ctx.metrics.key = keys.metrics(site, "detect", self.instance)  # our name, not host-pid
             self.tokens.append(self.session.liveliness().declare_token(keys.alive(site, "detect", self.instance)))
 
     def _recover(self) -> None:
@@ -208,15 +207,15 @@ class DetectService:
         if self.instance in live:
             raise ValueError(f"detector instance name {self.instance!r} is already alive on the bus")
         for path in recover_unfinished(self.data_dir / "recordings"):  # files of single-worker versions
-            self._count_recovered("recordings_recovered", path)
+            self._count_recovered(path)
         for path in recover_dead_spools(self.data_dir / "spool", self.data_dir / "recordings", live,
                                         self._final_path_of_spool):
-            self._count_recovered("recordings_recovered", path)
+            self._count_recovered(path)
 
-    def _count_recovered(self, name: str, path: Path) -> None:
+    def _count_recovered(self, path: Path) -> None:
         site = path.name.rsplit("_", 1)[0]
-        ctx = self.sites.get(site) or next(iter(self.sites.values()))
-        ctx.counters.add(name)
+        ctx = self.sites.get(site) or next(iter(self.sites.values()))  # a site no longer served
+        ctx.counters.add("recordings_recovered")
         logger.warning("recovered %s", path)
 
     def _final_path_of_spool(self, name: str) -> Path:

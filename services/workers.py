@@ -59,14 +59,13 @@ def detect_instances_expr() -> str:
 class ClaimBook:
     """Live claims of every passage of the subscribed sites, kept from liveliness samples.
 
-    The liveliness callback (Zenoh's thread) only updates a dict under a lock and bumps
-    :attr:`version`; the worker's loop compares versions to know when to recompute owners.
+    The liveliness callback (Zenoh's thread) only updates a dict under a lock; the worker's
+    loop reads the claimants of its open passages at every review.
     """
 
     def __init__(self) -> None:
         self._claims: dict[tuple[str, str], set[str]] = {}
         self._lock = threading.Lock()
-        self.version = 0
 
     def callback(self, sample: zenoh.Sample) -> None:
         parts = str(sample.key_expr).split("/")
@@ -81,7 +80,6 @@ class ClaimBook:
                 holders.discard(instance)
                 if not holders:
                     del self._claims[(site, pkey)]
-            self.version += 1
 
     def holders(self, site: str, pkey: str) -> set[str]:
         with self._lock:
