@@ -116,13 +116,10 @@ def _neighbour_groups(wheels: list[_Wheel], passage: PassageRecord, params: Poly
 
 
 def _rail_grid(layout: Layout, rail: str, wheels: list[_Wheel], params: PolygonParams) -> RailGrid:
-    foot_x = [s.x_m for s in layout.sensors if s.rail == rail and s.mount == "foot"]
+    # Every analysis window of every grating of the rail lies on the grid.
     all_x = [s.x_m for s in layout.sensors if s.rail == rail]
-    lo, hi = min(all_x), max(all_x)
-    if foot_x:
-        lo = min(lo, min(foot_x) - params.force_span_margin_m - params.force_fit_half_window_m)
-        hi = max(hi, max(foot_x) + params.force_span_margin_m + params.force_fit_half_window_m)
-    x = position_grid(lo - params.half_window_m, hi + params.half_window_m, params.grid_spacing_m)
+    reach = max(params.half_window_m, params.force_fit_half_window_m)
+    x = position_grid(min(all_x) - reach, max(all_x) + reach, params.grid_spacing_m)
     strain, ids = {}, {}
     for group in sorted({s.group for s in layout.sensors if s.rail == rail}):
         ids[group] = [s.id for s in layout.sensors if s.rail == rail and s.group == group]
