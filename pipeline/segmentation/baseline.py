@@ -7,6 +7,9 @@ Both estimates come from per-block statistics kept in a :class:`BlockHistory`:
   (the pre-trigger margin) keeps the rail bending ahead of an approaching wheel out of it.
 * :meth:`BlockHistory.reference` fits a line (offset + drift) to the quiet blocks before
   a passage start: the ``lambda_ref(t)`` of that passage's strain, for every group alike.
+* :func:`refit_reference` refits that line inside a long passage from blocks during which
+  no axle was near a grating: temperature keeps drifting (up to ~0.5 ue/s), so a line
+  extrapolated over a minute-long slow passage ends up past the pulse threshold.
 """
 
 from __future__ import annotations
@@ -80,6 +83,47 @@ class ReferenceLine:
                                          * self.slope_nm_per_sample[columns])
 
 
+def refit_reference(reference: ReferenceLine, index_mid: np.ndarray, mean_nm: np.ndarray,
+                    quiet: np.ndarray, min_span_samples: float) -> ReferenceLine:
+    """Refit the reference of every column that has quiet blocks.
+
+    Parameters
+    ----------
+    reference : ReferenceLine
+        The current line; columns without a quiet block keep it.
+    index_mid : np.ndarray
+        Mid sample index of each block, shape (r,).
+    mean_nm : np.ndarray
+        Block means, nm, shape (r, m) (NaN: block all lost).
+    quiet : np.ndarray
+        bool, shape (r, m): the block is unloaded for that column.
+    min_span_samples : float
+        Quiet blocks spanning less than this fix only the level (with the current
+        slope): the slope of a short stretch is mostly noise.
+
+    Returns
+    -------
+    ReferenceLine
+    """
+    w = quiet & ~np.isnan(mean_nm)
+    n = w.sum(axis=0)
+    n_safe = np.maximum(n, 1)
+    i = index_mid[:, None]
+    y = np.where(w, mean_nm, 0.0)
+    i_bar = (w * i).sum(axis=0) / n_safe
+    y_bar = y.sum(axis=0) / n_safe
+    di = np.where(w, i - i_bar, 0.0)
+    sxx = (di * di).sum(axis=0)
+    span = np.where(w, i, -np.inf).max(axis=0) - np.where(w, i, np.inf).min(axis=0)
+    own_slope = (n >= 2) & (sxx > 0) & (span >= min_span_samples)
+    slope = np.where(own_slope, (di * (y - y_bar)).sum(axis=0) / np.where(sxx > 0, sxx, 1.0),
+                     reference.slope_nm_per_sample)
+    found = n > 0
+    return ReferenceLine(np.where(found, y_bar, reference.level_nm),
+                         np.where(found, slope, reference.slope_nm_per_sample),
+                         np.where(found, i_bar, reference.index_ref))
+
+
 class BlockHistory:
     """Ring of per-block statistics of one group.
 
@@ -116,7 +160,8 @@ class BlockHistory:
         self.t_mid[:] = np.nan
         self._count = 0
 
-    def _select(self, lo_s: float, hi_s: float, exclude: list[tuple[float, float]]) -> np.ndarray:
+    def rows_in(self, lo_s: float, hi_s: float, exclude: list[tuple[float, float]]) -> np.ndarray:
+        """Slots of the blocks with mid time in ``[lo_s, hi_s)`` outside ``exclude``."""
         mask = (self.t_mid >= lo_s) & (self.t_mid < hi_s)
         for a, b in exclude:
             mask &= ~((self.t_mid >= a) & (self.t_mid <= b))
@@ -130,7 +175,7 @@ class BlockHistory:
         against the blocks' sample index.  A grating with fewer than two quiet blocks
         gets a flat line at its mean (NaN if it has none).
         """
-        rows = self._select(t_start_s - fit_s, t_start_s, exclude)
+        rows = self.rows_in(t_start_s - fit_s, t_start_s, exclude)
         i = self.index_mid[rows][:, None]
         y = self.mean[rows]
         w = ~np.isnan(y)
@@ -151,23 +196,27 @@ class BlockHistory:
 
         Blocks inside ``exclude`` intervals are left out; None when no block is left.
         """
-        rows = self._select(t_s - lag_s - avg_s, t_s - lag_s, exclude)
+        rows = self.rows_in(t_s - lag_s - avg_s, t_s - lag_s, exclude)
         if rows.size == 0:
             return None
         y = self.mean[rows]
         n = (~np.isnan(y)).sum(axis=0)
         return np.where(n > 0, np.where(np.isnan(y), 0.0, y).sum(axis=0) / np.maximum(n, 1), np.nan)
 
+    def rows_from(self, index_lo: float) -> np.ndarray:
+        """Slots of the blocks whose mid sample index is >= ``index_lo``, shape (r,)."""
+        return np.flatnonzero(~np.isnan(self.t_mid) & (self.index_mid >= index_lo))
+
     def lost_fraction(self, lo_s: float, hi_s: float) -> np.ndarray:
         """Share of samples lost per grating over blocks in ``[lo_s, hi_s)``; NaN if none."""
-        rows = self._select(lo_s, hi_s, [])
+        rows = self.rows_in(lo_s, hi_s, [])
         if rows.size == 0:
             return np.full(self.mean.shape[1], np.nan)
         return self.lost[rows].sum(axis=0) / (rows.size * self.block_len)
 
     def max_ptp(self, lo_s: float, hi_s: float) -> np.ndarray:
         """Largest in-block wavelength range per grating over ``[lo_s, hi_s)``, nm; NaN if none."""
-        rows = self._select(lo_s, hi_s, [])
+        rows = self.rows_in(lo_s, hi_s, [])
         ptp = self.ptp[rows]
         if rows.size == 0:
             return np.full(self.mean.shape[1], np.nan)

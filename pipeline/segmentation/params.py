@@ -53,6 +53,11 @@ class SegmentationParams(BaseModel):
     baseline_fit_s: float = Field(default=10.0, gt=0,
                                   description="quiet data before a passage start fitted with a line "
                                               "(offset + temperature drift) as the unloaded reading")
+    anchor_clear_m: float = Field(default=3.0, gt=0,
+                                  description="inside a passage, a grating with no axle closer than "
+                                              "this reads its unloaded value (the foot influence "
+                                              "line is below 1 % of its peak beyond 3 m); such "
+                                              "stretches refit the drifting reference")
 
     detect_rate_hz: float = Field(default=1000.0, gt=0,
                                   description="block statistics, trigger and pulse finding look at "

@@ -58,6 +58,13 @@ class PulseFinder:
     def reset(self) -> None:
         self.active[:] = False
 
+    def snapshot(self) -> tuple[np.ndarray, np.ndarray]:
+        """Copy of the trigger state, to run the same stretch again from it."""
+        return self.active.copy(), self.open_start.copy()
+
+    def restore(self, state: tuple[np.ndarray, np.ndarray]) -> None:
+        self.active[:], self.open_start[:] = state
+
     def run(self, start_index: int, block_len: int, strain_lo: np.ndarray, strain_hi: np.ndarray,
             lost: np.ndarray, enabled: np.ndarray, cell_strain) -> PulseSpan:
         """Advance the trigger over K blocks.

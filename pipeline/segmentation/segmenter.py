@@ -27,7 +27,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.segmentation.axles import AxlePass, AxleTracker
-from pipeline.segmentation.baseline import BlockHistory, BlockStats, ReferenceLine, block_stats
+from pipeline.segmentation.baseline import (BlockHistory, BlockStats, ReferenceLine, block_stats,
+                                            refit_reference)
 from pipeline.segmentation.health import grating_status
 from pipeline.segmentation.params import SegmentationParams, parse_train
 from pipeline.segmentation.pulses import PulseFinder, PulseSpan, pulse_centroids
@@ -110,6 +111,9 @@ class _Passage:
     open_windows: int = 0
     last_window_end: float = -np.inf
     braking: tuple[int, float] = (0, 0.0)  # (axles seen, deceleration estimate m/s2)
+    # per foot column, sample ranges [lo, hi] with no axle near the grating
+    quiet_spans: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
+    reference_moved: bool = False
 
 
 class Segmenter:
@@ -157,6 +161,7 @@ class Segmenter:
         self._foot_scale = 1000.0 / foot.k
         x_foot = foot.x[foot.is_foot]
         self._x_span = (float(x_foot.min()), float(x_foot.max()))
+        self._x_mid = 0.5 * (self._x_span[0] + self._x_span[1])
         self._half_span = 0.5 * (self._x_span[1] - self._x_span[0])
         p = self.params
         # the trigger's idle baseline is fixed per epoch of this many blocks
@@ -390,9 +395,9 @@ class Segmenter:
         return grating_status(g.history.lost_fraction(lo, t_start), g.history.max_ptp(lo, t_start),
                               g.faulty, self.params.dead_lost_fraction, self.params.stuck_pm * 1e-3)
 
-    def _foot_strain(self, index: np.ndarray, column: np.ndarray, values: np.ndarray) -> np.ndarray:
-        """Strain of foot samples ``(index, column)`` with the passage reference, microstrain."""
-        ref = self._passage.foot_reference
+    def _foot_strain(self, index: np.ndarray, column: np.ndarray, values: np.ndarray,
+                     ref: ReferenceLine) -> np.ndarray:
+        """Strain of foot samples ``(index, column)`` against reference ``ref``, microstrain."""
         drift = ref.slope_nm_per_sample[column] * (index - ref.index_ref[column])
         return (values - ref.level_nm[column] - drift) * self._foot_scale[column]
 
@@ -400,10 +405,40 @@ class Segmenter:
                      stats: BlockStats) -> tuple[int | None, list[tuple[float, int, Event]]]:
         """Advance the open passage over a run of foot blocks.
 
+        The run is taken in stretches: a stretch ends after the block in which the
+        passage's reference was refitted, and the rest is looked at again with the new one.
+
         Returns
         -------
         closed_at : int or None
             Sample index just after the block in which the passage closed.
+        events : list
+        """
+        bl = self._foot.block_len
+        n_blocks = stats.maximum.shape[0]
+        events: list[tuple[float, int, Event]] = []
+        pos = 0
+        while pos < n_blocks:
+            stop_at, more = self._passage_stretch(
+                start + pos * bl, values[pos * bl:],
+                BlockStats(*(a[pos:] for a in (stats.mean, stats.maximum, stats.minimum, stats.lost))))
+            events += more
+            if stop_at is None:
+                break
+            if self._passage is None:
+                return stop_at, events
+            pos = (stop_at - start) // bl
+        return None, events
+
+    def _passage_stretch(self, start: int, values: np.ndarray,
+                         stats: BlockStats) -> tuple[int | None, list[tuple[float, int, Event]]]:
+        """Advance the open passage until it closes, its reference moves, or the run ends.
+
+        Returns
+        -------
+        stop_at : int or None
+            Sample index just after the block in which the passage closed or its reference
+            was refitted (None: the whole run was taken).
         events : list
         """
         p = self._passage
@@ -425,12 +460,13 @@ class Segmenter:
 
         def cell_strain(b: np.ndarray, c: np.ndarray) -> np.ndarray:
             index = block_start[b][:, None] + rows
-            return self._foot_strain(index, c[:, None], values[(b * bl)[:, None] + rows, c[:, None]])
+            return self._foot_strain(index, c[:, None], values[(b * bl)[:, None] + rows, c[:, None]], ref)
 
         def sample_strain(index: np.ndarray, column: np.ndarray) -> np.ndarray:
-            return self._foot_strain(index, column, s.read_samples(index, column))
+            return self._foot_strain(index, column, s.read_samples(index, column), ref)
 
         # the pulse finder counts on the detection grid; centroids use every sample
+        finder_state = self._pulses.snapshot()
         grid = self._pulses.run(start // step, n_detect, strain_lo, strain_hi, stats.lost,
                                 p.foot_enabled, cell_strain)
         spans = PulseSpan(grid.column, grid.start * step, grid.end * step)
@@ -449,6 +485,7 @@ class Segmenter:
         events: list[tuple[float, int, Event]] = []
         closed_at = None
         reason = None
+        stop_at = None
         k = 0
         # the per-block decisions run on plain Python numbers
         cut_l, t_next_l, t_first_l = cut.tolist(), t_next.tolist(), t_first.tolist()
@@ -465,6 +502,9 @@ class Segmenter:
                 axles, p.next_check = p.tracker.update(rel_now)
                 for axle in axles:
                     self._add_axle(p, axle)
+                if p.reference_moved:
+                    p.reference_moved = False
+                    stop_at = block_start_l[k] + bl
             if not all_lost_l[k]:
                 if quiet_l[k]:
                     p.quiet_s += block_s
@@ -481,6 +521,8 @@ class Segmenter:
                     reason = (f"passage longer than the {prm.max_passage_s:g} s cap: closed and the "
                               f"unloaded baseline relearned")
                     break
+            if stop_at is not None:
+                break
         counted = (t_first >= p.t_start) & (np.arange(n_blocks) <= k)
         p.foot_lost += stats.lost[counted].sum(axis=0)
         p.foot_samples += int(counted.sum()) * n_detect
@@ -491,7 +533,14 @@ class Segmenter:
             if capped:
                 self._counters["passages_capped"] += 1
             events += self._close(p.last_active if not capped else t_now, reason, capped=capped)
-        return closed_at, events
+            return closed_at, events
+        if stop_at is not None:
+            # the trigger state after this stretch's last block, from the old reference
+            self._pulses.restore(finder_state)
+            done = k + 1
+            self._pulses.run(start // step, n_detect, strain_lo[:done], strain_hi[:done],
+                             stats.lost[:done], p.foot_enabled, cell_strain)
+        return stop_at, events
 
     def _quiet_needed(self, p: _Passage, t_now: float) -> float:
         """Quiet track that ends the passage: ``end_gap_m`` at the predicted speed, s.
@@ -520,6 +569,7 @@ class Segmenter:
         p.axles.append(axle)
         self._counters["axles"] += 1
         index = len(p.axles)
+        self._refit_foot_reference(p)
         if len(axle.rails) < 2:
             p.notes.append(f"axle {index} seen on the {axle.rails[0]} rail only")
         direction = direction_of(p.axles)
@@ -543,9 +593,48 @@ class Segmenter:
                 passage_key=p.key, axle_index=index, side=side,
                 rail=self.layout.side_rail(side, direction), t_center_s=t_mid,
                 speed_kmh=abs(axle.velocity_mps) * 3.6, t_lo_s=t_lo, t_hi_s=t_hi,
-                foot_range=foot_range))
+                foot_range=foot_range, foot_reference=p.foot_reference))
             p.open_windows += 1
         p.last_window_end = max(p.last_window_end, t_hi)
+
+    def _refit_foot_reference(self, p: _Passage) -> None:
+        """Refit the foot reference from the gap between the last two axles.
+
+        Each grating is unloaded from when the earlier axle is ``anchor_clear_m`` past it
+        until the later one is that far before it (a car's bogie gap, a wagon's middle);
+        the line is fitted to such blocks of the last ``baseline_fit_s`` (and the quiet
+        track before the passage start when that is as recent).
+        """
+        if len(p.axles) < 2:
+            return
+        prev, new = p.axles[-2], p.axles[-1]
+        if np.sign(prev.velocity_mps) != np.sign(new.velocity_mps):
+            return
+        prm = self.params
+        foot = self._foot
+        dx = foot.x - self._x_mid
+        clear = prm.anchor_clear_m
+        lo = p.trigger_index + (prev.t_mid_s + (dx + math.copysign(clear, prev.velocity_mps))
+                                / prev.velocity_mps) * foot.rate
+        hi = p.trigger_index + (new.t_mid_s + (dx - math.copysign(clear, new.velocity_mps))
+                                / new.velocity_mps) * foot.rate
+        half_block = 0.5 * foot.block_len
+        if not (hi - lo >= 2 * half_block).any():
+            return
+        p.quiet_spans.append((lo, hi))
+        fit_len = prm.baseline_fit_s * foot.rate
+        h = foot.history
+        rows = h.rows_from(float(hi.max()) - fit_len)
+        index_mid = h.index_mid[rows]
+        quiet = np.isin(rows, h.rows_in(p.t_start - prm.baseline_fit_s, p.t_start, p.exclude))[:, None]
+        quiet = np.repeat(quiet, len(foot.ids), axis=1)
+        for span_lo, span_hi in p.quiet_spans:
+            if span_hi.max() >= index_mid.min(initial=np.inf):
+                quiet |= ((index_mid[:, None] - half_block >= span_lo)
+                          & (index_mid[:, None] + half_block <= span_hi))
+        p.foot_reference = refit_reference(p.foot_reference, index_mid, h.mean[rows], quiet,
+                                           0.25 * fit_len)
+        p.reference_moved = True
 
     def _close(self, last_active: float, reason: str | None,
                capped: bool = False) -> list[tuple[float, int, Event]]:
@@ -600,7 +689,11 @@ class Segmenter:
             return GroupPart(0, plan.t_lo_s, [], np.empty((0, 0)))
         reference, status = self._group_state(p, g)
         columns = np.flatnonzero((g.rails == plan.rail) & (status == "ok"))
-        lo, hi = plan.foot_range if g is self._foot else sample_range(plan.t_lo_s, plan.t_hi_s, s.index_of)
+        if g is self._foot:
+            reference = plan.foot_reference
+            lo, hi = plan.foot_range
+        else:
+            lo, hi = sample_range(plan.t_lo_s, plan.t_hi_s, s.index_of)
         values = s.read(lo, hi + 1, columns)
         return GroupPart(lo, s.time_of(lo), [g.ids[c] for c in columns],
                          strain_of(values, np.arange(lo, hi + 1), reference, columns, g.k))

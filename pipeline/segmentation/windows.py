@@ -43,7 +43,8 @@ class WindowPlan:
     """A wheel window waiting for the data of every group.
 
     ``t_lo_s``/``t_hi_s`` bound the window; ``foot_range`` holds the same bounds as
-    inclusive sample indices of the foot group; ``parts`` fills in group by group as each
+    inclusive sample indices of the foot group and ``foot_reference`` the passage's foot
+    reference when the axle was found (it is refitted along a long passage); ``parts`` fills in group by group as each
     group's stream has processed past the window's end.
     """
 
@@ -56,6 +57,7 @@ class WindowPlan:
     t_lo_s: float
     t_hi_s: float
     foot_range: tuple[int, int]
+    foot_reference: ReferenceLine
     parts: dict[str, GroupPart] = field(default_factory=dict)
 
 
