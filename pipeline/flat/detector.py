@@ -161,9 +161,14 @@ def _judge_wheel(wheel: PreparedWheel, y: np.ndarray, posteriors: dict[str, Grat
             continue
         strongest = max(per_grating, key=per_grating.get)
         g = used.index(strongest)
-        offset = abs(wheel.grating_x_m[columns[g]] - wheel.position_m(t_hit))
+        # At high speed two gratings either side of the impact can peak within a few per
+        # cent of each other; the nearer of those places the hit.
+        near_peak = [used.index(n) for n, v in per_grating.items()
+                     if v >= params.location_peak_fraction * per_grating[strongest]]
+        offset = min(abs(wheel.grating_x_m[columns[n]] - wheel.position_m(t_hit)) for n in near_peak)
         if offset > params.hit_location_tolerance_m:
-            rejected[i] = f"strongest grating {strongest} is {offset:.2f} m from the wheel"
+            rejected[i] = (f"gratings peaking within {params.location_peak_fraction:.0%} of the strongest "
+                           f"({strongest}) are >= {offset:.2f} m from the wheel")
         elif per_grating[strongest] < params.min_peak_over_limit * half_widths[g]:
             rejected[i] = (f"peak {per_grating[strongest]:.2f} ue is below {params.min_peak_over_limit} "
                            f"x the {strongest} limit")
@@ -194,12 +199,15 @@ def _mark_echoes(judged: dict[WheelKey, _Judged], params: FlatParams) -> None:
     for j in judged.values():
         coincidence_s = params.opposite_coincidence_m / j.wheel.speed_mps
         same_rail = [h for rail, h in kept if rail == j.wheel.rail]
-        other_rail = [h for rail, h in kept if rail != j.wheel.rail]
+        mate = [h for rail, h in kept if rail != j.wheel.rail and h.wheel[0] == j.wheel.key[0]]
+        # Another axle's impact reaches this rail only as its mate's echo ringing along the rail.
+        other_axles = [h for rail, h in kept if rail != j.wheel.rail and h.wheel[0] != j.wheel.key[0]]
         for i, hit in enumerate(j.summaries):
             if i in j.rejected:
                 continue
             source = (echo_source(hit, same_rail, coincidence_s, params.ringing_ratio)
-                      or echo_source(hit, other_rail, coincidence_s, params.opposite_ratio))
+                      or echo_source(hit, mate, coincidence_s, params.opposite_ratio)
+                      or echo_source(hit, other_axles, coincidence_s, params.cross_ringing_ratio))
             if source is not None:
                 j.rejected[i] = (f"echo of the impact on axle {source.wheel[0]} {source.wheel[1]} "
                                  f"({source.peak_ue:.1f} ue)")
@@ -220,7 +228,8 @@ def _mark_ringing(judged: dict[WheelKey, _Judged], circumferences: dict[WheelKey
     strike can be anywhere in the span the possible circumferences allow (0.17 s wide two
     revolutions out at 20 km/h), so the whole span is taken.
     """
-    strikes = []  # (source wheel, earliest time s, latest time s, peak ue)
+    # Strongest defects first: a hit that is itself ringing strikes nothing.
+    defects = []  # (peak ue, source wheel, hit index of its strongest hit, strike spans (s, s))
     for key, j in judged.items():
         kept = [i for i in range(len(j.hits)) if i not in j.rejected]
         shortest, longest = circumferences[key]
@@ -229,24 +238,29 @@ def _mark_ringing(judged: dict[WheelKey, _Judged], circumferences: dict[WheelKey
             members = [kept[g] for g in group]
             strongest = max(members, key=lambda i: j.summaries[i].peak_ue)
             s0 = _rolled_m(j, strongest)
+            spans = []
             for turns in (-2, -1, 1, 2):
                 near, far = sorted((s0 + turns * shortest, s0 + turns * longest))
                 near -= params.revolution_tolerance_m
                 far += params.revolution_tolerance_m
                 if all(not near <= _rolled_m(j, i) <= far for i in members):
-                    strikes.append((key, j.wheel.t_mid_s + near / j.wheel.speed_mps,
-                                    j.wheel.t_mid_s + far / j.wheel.speed_mps,
-                                    j.summaries[strongest].peak_ue))
-    for key, j in judged.items():
-        for i, hit in enumerate(j.summaries):
-            if i in j.rejected:
+                    spans.append((j.wheel.t_mid_s + near / j.wheel.speed_mps,
+                                   j.wheel.t_mid_s + far / j.wheel.speed_mps))
+            defects.append((j.summaries[strongest].peak_ue, key, strongest, spans))
+    for peak, source, strongest, spans in sorted(defects, key=lambda d: (-d[0], d[1])):
+        if strongest in judged[source].rejected:
+            continue
+        for key, j in judged.items():
+            if key == source:
                 continue
-            for source, earliest, latest, peak in strikes:
-                if (source != key and hit.t_start_s <= latest and earliest <= hit.t_stop_s
-                        and hit.peak_ue <= params.ringing_ratio * peak):
-                    j.rejected[i] = (f"ringing of the defect of axle {source[0]} {source[1]} "
-                                     f"striking outside the array at {earliest:.3f}-{latest:.3f} s")
-                    break
+            for i, hit in enumerate(j.summaries):
+                if i in j.rejected or hit.peak_ue > params.ringing_ratio * peak:
+                    continue
+                for earliest, latest in spans:
+                    if hit.t_start_s <= latest and earliest <= hit.t_stop_s:
+                        j.rejected[i] = (f"ringing of the defect of axle {source[0]} {source[1]} "
+                                         f"striking outside the array at {earliest:.3f}-{latest:.3f} s")
+                        break
 
 
 def _wheel_result(j: _Judged, diameter_m: float, circumference_m: tuple[float, float],
@@ -263,7 +277,7 @@ def _wheel_result(j: _Judged, diameter_m: float, circumference_m: tuple[float, f
         strongest = max(members, key=lambda i: j.summaries[i].peak_ue)
         first = min(members, key=lambda i: j.summaries[i].t_s)
         peak = j.summaries[strongest].peak_ue
-        depth = depth_mm(peak, wheel.speed_mps, params)
+        depth = depth_mm(peak, wheel.speed_mps, static, params)
         s_first = wheel.speed_mps * (j.summaries[first].t_s - wheel.t_mid_s)
         defects.append(FlatDefect(
             t_hit_s=j.summaries[first].t_s,

@@ -32,7 +32,7 @@ class FlatParams(BaseModel):
         default=0.92, gt=0.3, lt=1.5,
         description="rolling diameter (m) used when the window header has none")
     unknown_diameter_range_m: tuple[float, float] = Field(
-        default=(0.76, 0.96),
+        default=(0.80, 0.96),
         description="rolling diameters (m) a wheel may have when the window header gives none "
                     "(worn freight and metro 0.84 m to new EMU 0.92 m wheels); another wheel's "
                     "defect is taken to strike the rail outside the array anywhere in the span "
@@ -78,7 +78,13 @@ class FlatParams(BaseModel):
         default=0.15, gt=0,
         description="a hit belongs to the wheel only if its strongest grating is within this "
                     "distance (m) of the wheel at the hit time (one grating pitch); an impact of "
-                    "another wheel ringing through the rail peaks elsewhere")
+                    "another wheel ringing through the rail peaks elsewhere (see "
+                    "location_peak_fraction)")
+    location_peak_fraction: float = Field(
+        default=0.95, gt=0, le=1,
+        description="the hit's place is the grating nearest the wheel among those peaking at "
+                    "least this fraction of the strongest; at 100 km/h the two gratings either "
+                    "side of an impact peak within a few per cent of each other")
     min_peak_over_limit: float = Field(
         default=2.0, ge=1,
         description="a hit's strongest excursion must exceed this multiple of its grating's "
@@ -93,6 +99,12 @@ class FlatParams(BaseModel):
         description="of coincident hits on the two rails (the axle-mate), one whose peak anomaly "
                     "is below this fraction of the other's is that impact's echo and not a defect "
                     "of its own wheel")
+    cross_ringing_ratio: float = Field(
+        default=0.3, gt=0, le=1,
+        description="a hit coinciding with a hit of another axle on the other rail is that "
+                    "impact's echo only when weaker than this fraction of it: the impact reaches "
+                    "this rail through its axle-mate (~30 % of the force) ringing along the rail "
+                    "(<= ~80 %), so a hit stronger than that is this wheel's own")
     ringing_ratio: float = Field(
         default=1.0, gt=0,
         description="a hit on one wheel at the moment another wheel of the same rail has a "
@@ -112,8 +124,15 @@ class FlatParams(BaseModel):
                     "fitted to the simulator's rail model (bench/flat_calibrate.py)")
     depth_coefficients: tuple[float, float, float] = Field(
         default=(-5.4937, 1.228, -0.5193),
-        description="log depth model: ln d_mm = c0 + c1 ln A + c2 ln v, A = peak anomaly "
+        description="log depth model: ln d_mm = c0 + c1 ln A + c2 ln v (+ the load term), A = peak anomaly "
                     "(microstrain) of the hit, v in m/s; fitted by bench/flat_calibrate.py")
+    depth_load_exponent: float = Field(
+        default=0.0,
+        description="c3 of the log depth model: + c3 ln(P / depth_reference_load_kN), P the "
+                    "wheel's static load (kN); a lighter wheel strikes with less force for the "
+                    "same flat; fitted by bench/flat_calibrate.py")
+    depth_reference_load_kN: float = Field(
+        default=70.0, gt=0, description="reference static wheel load (kN) of the depth model")
     impact_coefficients: tuple[float, float] = Field(
         default=(-0.188, 0.905),
         description="impact force increment model: P_max - P_static = k0 + k1 A (kN, A in "
