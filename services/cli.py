@@ -273,9 +273,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("detect", help="detector worker: flat and polygon verdicts, alarms, MCAP per passage")
     _add_common(p, data_dir=True, train=True, many_sites=True)
     p.add_argument("--instance", help="this worker's name on the bus, unique (default: host-pid)")
-    p.add_argument("--max-passage-s", type=_positive, default=120.0,
+    p.add_argument("--max-passage-s", type=_positive, default=660.0,
                    help="finish a passage without verdicts when its end has not come this long after "
-                        "its start (default 120 s)")
+                        "its start (default 660 s, above the segmentation's own 600 s limit)")
     p.set_defaults(func=cmd_detect)
 
     p = sub.add_parser("api", help="REST API: alarms, per-train wheel reports, recordings")

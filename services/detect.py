@@ -19,6 +19,7 @@ import time
 import warnings
 from collections import deque
 from dataclasses import dataclass, field
+from itertools import islice
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +33,7 @@ from schemas.messages import PassageRecord, PassageStarted, WheelWindow, dumps
 from services.recorder import PassageRecorder, recover_unfinished
 from services.runtime import SOFTWARE_VERSION, Counters, ThrottledLog
 from services.transport import CounterPublisher, SampleQueue, instance_name, open_session
-from services.workers import (ClaimBook, claim_key, claim_prefix, live_detect_instances,
+from services.workers import (ClaimBook, RawSpool, claim_key, claim_prefix, live_detect_instances,
                               recover_dead_spools, rendezvous_owner)
 
 logger = logging.getLogger(__name__)
@@ -77,7 +78,7 @@ class TrackedPassage:
     pkey: str
     claim: zenoh.LivelinessToken | None  # None once handed to the lingering list
     opened_mono: float
-    raw: list[tuple[str, int, bytes]]  # (group, t0 ns, compact batch) from the recorded margin on
+    raw: RawSpool  # compact batches from the recorded margin on
     windows: list[WheelWindow] = field(default_factory=list)
     record: PassageRecord | None = None
     recorder: PassageRecorder | None = None  # only while this worker owns the passage
@@ -150,12 +151,13 @@ class DetectService:
         one machine share it.
     instance : this worker's name in liveliness keys (default host-pid); unique on the bus.
     max_passage_s : a passage whose end has not arrived this long (data time or wall time)
-        after its start is finished without verdicts, its raw data kept.
+        after its start is finished without verdicts, its raw data kept.  The default is
+        above the segmentation's own limit (600 s), which ends even a stopped train.
     """
 
     def __init__(self, layouts: Layout | list[Layout], connect: list[str], data_dir: Path,
                  config: DetectorConfig | None = None, train: dict | None = None,
-                 instance: str | None = None, max_passage_s: float = 120.0):
+                 instance: str | None = None, max_passage_s: float = 660.0):
         layouts = [layouts] if isinstance(layouts, Layout) else list(layouts)
         sites = [lay.site for lay in layouts]
         if not layouts or len(set(sites)) != len(sites):
@@ -278,7 +280,7 @@ class DetectService:
             ctx.raw_ring.popleft()
         for p in ctx.passages.values():
             if p.record is None:
-                p.raw.append((batch.group, batch.t0_ns, stored))
+                p.raw.append(stored)
                 p.last_raw_ns = max(p.last_raw_ns, batch.t0_ns)
                 if p.recorder is not None:
                     self._record_raw(ctx, p, batch, stored)
@@ -299,8 +301,11 @@ class DetectService:
             return
         t_from_ns = int(started.t_start_s * 1e9) - RECORDED_BEFORE_START_S * 1e9
         earlier = [b for b in ctx.raw_ring if b[1] >= t_from_ns]
+        spool = RawSpool(self.spool_dir / f"{ctx.site}_{pkey}.raw")
+        for _group, _t0_ns, stored in earlier:
+            spool.append(stored)
         claim = self.session.liveliness().declare_token(claim_key(ctx.site, pkey, self.instance))
-        ctx.passages[pkey] = TrackedPassage(started, pkey, claim, time.monotonic(), earlier,
+        ctx.passages[pkey] = TrackedPassage(started, pkey, claim, time.monotonic(), spool,
                                             last_raw_ns=max((b[1] for b in earlier), default=0))
         ctx.counters.add("passages_claimed")
 
@@ -400,21 +405,22 @@ class DetectService:
                               "train": self.train or {}},
             rec.META_SOFTWARE: {"version": SOFTWARE_VERSION, "worker": self.instance},
         })
-        p.preview_baseline_nm = self._quiet_baseline(ctx.layout, p.raw)
-        for _group, _t0_ns, stored in p.raw:
+        # The first 2 s of batches (both groups) hold the preview's quiet second.
+        p.preview_baseline_nm = self._quiet_baseline(ctx.layout, [frames.decode(b) for b in islice(p.raw, 400)])
+        for stored in p.raw:  # streamed from the spool: a long train is never all in memory
             self._record_raw(ctx, p, frames.decode(stored), stored)
         p.recorder.add_model(rec.TOPIC_PASSAGE_START, int(p.started.t_start_s * 1e9), p.started)
         for w in p.windows:
             p.recorder.add_model(rec.TOPIC_WINDOW, int(w.header.t_center_s * 1e9), w.header)
 
     @staticmethod
-    def _quiet_baseline(layout: Layout, batches: list[tuple[str, int, bytes]]) -> dict[str, np.ndarray]:
+    def _quiet_baseline(layout: Layout, batches: list[frames.FrameBatch]) -> dict[str, np.ndarray]:
         """Per group, the median reading over the first second of the file: the zero of the
         strain preview (the detectors use the segmentation's own baseline, not this)."""
         out = {}
         for g in layout.groups:
             n = max(1, round(g.rate_hz / 100))  # batches of 10 ms in one second
-            first = [frames.decode(b).wavelengths_nm for grp, _t, b in batches if grp == g.name][:n]
+            first = [b.wavelengths_nm for b in batches if b.group == g.name][:n]
             lam0 = np.array([s.lambda0_nm for s in layout.sensors_in(g.name)])
             if first:
                 with warnings.catch_warnings():
@@ -510,6 +516,7 @@ class DetectService:
         p.claim = None
 
     def _drop(self, ctx: SiteContext, p: TrackedPassage) -> None:
+        p.raw.delete()
         if p.claim is not None:
             p.claim.undeclare()
         ctx.passages.pop(p.pkey, None)

@@ -17,8 +17,9 @@ from __future__ import annotations
 import hashlib
 import logging
 import shutil
+import struct
 import threading
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import zenoh
@@ -110,6 +111,7 @@ def recover_dead_spools(spool_root: Path, recordings_root: Path, live: set[str],
     if not spool_root.is_dir():
         return moved
     for folder in sorted(p for p in spool_root.iterdir() if p.is_dir() and p.name not in live):
+        # Raw spools (*.raw) only mattered to the dead worker's possible takeovers.
         recover_unfinished(folder)
         for spooled in sorted(folder.glob("*.mcap")):
             final = final_path_of(spooled.name)
@@ -125,3 +127,38 @@ def recover_dead_spools(spool_root: Path, recordings_root: Path, live: set[str],
             moved.append(final)
         shutil.rmtree(folder, ignore_errors=True)
     return moved
+
+
+class RawSpool:
+    """The raw batches of one open passage, appended to a file instead of kept in memory.
+
+    Every claimant spools every batch of the passage (about 0.9 MB/s per site), so memory
+    does not grow with the length of a train, and whoever becomes owner can write the whole
+    passage's file from its own disk.  Records are length-prefixed ``trackside.frames/1``
+    payloads (each carries its group and time).
+    """
+
+    _LENGTH = struct.Struct("<I")
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.path, "wb")
+        self.count = 0
+
+    def append(self, payload: bytes) -> None:
+        self._file.write(self._LENGTH.pack(len(payload)))
+        self._file.write(payload)
+        self.count += 1
+
+    def __iter__(self) -> Iterator[bytes]:
+        """Every payload appended so far, in order."""
+        self._file.flush()
+        with open(self.path, "rb") as f:
+            for _ in range(self.count):
+                (n,) = self._LENGTH.unpack(f.read(self._LENGTH.size))
+                yield f.read(n)
+
+    def delete(self) -> None:
+        self._file.close()
+        self.path.unlink(missing_ok=True)

@@ -59,9 +59,11 @@ class Bus:
         self.seen: Counter[str] = Counter()
         self.starts: list[str] = []
         self.recorded: list[dict] = []
+        self.metrics: dict[str, dict] = {}  # "<role>/<instance>" -> last published counters
         self._lock = threading.Lock()
         self._subs = [self.hub.declare_subscriber("trackside/*/passage/*/start", self._on_start),
-                      self.hub.declare_subscriber("trackside/*/recording/*", self._on_recording)]
+                      self.hub.declare_subscriber("trackside/*/recording/*", self._on_recording),
+                      self.hub.declare_subscriber("trackside/*/metrics/**", self._on_metrics)]
         if watch_verdicts:
             self._subs.append(self.hub.declare_subscriber("trackside/*/verdict/**", self._count))
 
@@ -76,6 +78,16 @@ class Bus:
     def _on_recording(self, sample: zenoh.Sample) -> None:
         with self._lock:
             self.recorded.append(json.loads(sample.payload.to_bytes()))
+
+    def _on_metrics(self, sample: zenoh.Sample) -> None:
+        msg = json.loads(sample.payload.to_bytes())
+        with self._lock:
+            self.metrics[f"{msg['role']}/{msg['instance']}"] = msg["counters"]
+
+    def counters(self, role: str, instance: str) -> dict:
+        """The counters ``instance`` of ``role`` last published (every 5 s)."""
+        with self._lock:
+            return dict(self.metrics.get(f"{role}/{instance}", {}))
 
     def recording_index(self) -> list[dict]:
         """Every recording index message heard, in order."""

@@ -91,5 +91,8 @@ def test_kill_each_service_during_a_passage_and_restart(tmp_path):
         for p in (p1, p3, p4):
             assert _verdict_count(files[f"{SITE}_{keys.passage_key(p)}.mcap"]) == 8
         assert not [f for f in (bus.data_dir / "spool").rglob("*") if f.is_file()]
+        # The restarted worker joined without restarting the other and took part in every later passage.
+        assert wait_until(lambda: bus.counters("detect", victim).get("passages_claimed") == 3, 10), \
+            bus.counters("detect", victim)
     finally:
         bus.close()

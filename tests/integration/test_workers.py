@@ -11,7 +11,7 @@ from schemas.layout import hybrid_layout, parse_layout
 from services import cli
 from services.detect import DetectService
 from services.recorder import PassageRecorder, read_metadata
-from services.workers import recover_dead_spools, rendezvous_owner
+from services.workers import RawSpool, recover_dead_spools, rendezvous_owner
 
 PASSAGES = [f"site-a/2026-12-13T08:{m:02d}:{s:02d}.000Z" for m in range(60) for s in range(0, 60, 3)]
 
@@ -82,3 +82,16 @@ def test_detect_command_says_what_is_wrong_with_its_sites(tmp_path, capsys):
                      "--connect", "tcp/127.0.0.1:9"])
     assert code == 2
     assert "one layout per site" in capsys.readouterr().err
+
+
+def test_raw_spool_gives_back_every_batch_in_order_and_deletes_its_file(tmp_path):
+    spool = RawSpool(tmp_path / "spool" / "w1" / "site-a_20261213T080000000Z.raw")
+    payloads = [bytes([i]) * (i * 100) for i in range(1, 6)]
+    for p in payloads[:3]:
+        spool.append(p)
+    assert list(spool) == payloads[:3]
+    for p in payloads[3:]:
+        spool.append(p)  # appending after a read-back continues the file
+    assert list(spool) == payloads
+    spool.delete()
+    assert not spool.path.exists()
