@@ -6,7 +6,9 @@
 
 The site state is carried from pass to pass, as at a real site.  A polygonal wheel counts
 as found on a pass when it is detected with order within +-1 and level within +-3 dB; every
-detection on another wheel is a false polygon verdict.
+detection on another wheel is a false polygon verdict.  The per-channel printout puts the
+thesis-style PI of the rosette, vertical and rail-base channels beside Table 6.3, and the
+wheel-force channel (which makes the verdict) under it.
 """
 
 from __future__ import annotations
@@ -88,6 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     errors: dict[str, list] = defaultdict(list)
     false_wheels = healthy_wheels = insufficient = 0
     table = defaultdict(lambda: defaultdict(list))  # label -> wheel -> [(orders, pi)]
+    forces = defaultdict(list)  # wheel -> [(orders, level dB)] of the wheel-force channel that decides
     for run, data in enumerate(scenarios):
         for sp in simulate(load_scenario(data), layout):
             results, state = detect_polygons(layout, sp.passage, sp.windows, params, state)
@@ -114,6 +117,10 @@ def main(argv: list[str] | None = None) -> int:
                 errors[label].append((verdict.detected, verdict.order, None if verdict.level_db is None
                                       else round(verdict.level_db - true.level_db, 1)))
                 if not args.random:
+                    force = result.spectrum["wheel_force"]
+                    if force is not None:
+                        near = [h for h in force["flagged_orders"] if abs(h - true.order) <= 3]
+                        forces[key[0]].append((near, [force["level_db"][h - 1] for h in near]))
                     for layout_name, channels in result.spectrum["layouts"].items():
                         bay = [n for n in channels] if layout_name == "rail_base" else []
                         for name, d in channels.items():
@@ -138,6 +145,14 @@ def main(argv: list[str] | None = None) -> int:
                 ours = (f"{len(flagged)}/{len(runs)} passes, orders {orders}, PI {np.median(pis) * 1e3:.2f}"
                         if flagged else f"0/{len(runs)} passes")
                 print(f"  {label:12s} wheel {wheel:2d}: {ours:55s} | {thesis[wheel]}")
+        print("Wheel force (the deciding channel; not in the thesis): passes flagged, orders, median level")
+        for wheel in (9, 10, 12):
+            flagged = [r for r in forces[wheel] if r[0]]
+            orders = sorted({h for r in flagged for h in r[0]})
+            levels = [v for r in flagged for v in r[1] if v is not None]
+            summary = (f"{len(flagged)}/{len(forces[wheel])} passes, orders {orders}, {np.median(levels):.1f} dB"
+                       if flagged else f"0/{len(forces[wheel])} passes")
+            print(f"  wheel force  wheel {wheel:2d}: {summary}")
     print(f"\nFalse polygon verdicts: {false_wheels} of {healthy_wheels} healthy wheels "
           f"({100 * false_wheels / max(healthy_wheels, 1):.2f} %); insufficient_data verdicts: {insufficient}")
     return 0

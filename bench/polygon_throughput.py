@@ -43,7 +43,8 @@ def main(argv: list[str] | None = None) -> int:
     best = min(timings)
     print(f"passage: {len(sp.windows)} wheels, {duration:.1f} s of data at "
           f"{sp.passage.axles[0].speed_kmh:.1f} km/h")
-    print(f"detect_polygons (orders 1..{params.max_order}, 8 channels per rail): best {best * 1e3:.0f} ms "
+    print(f"detect_polygons (orders 1..{params.max_order}; wheel force from 21 foot gratings and 8 layout "
+          f"channels per rail): best {best * 1e3:.0f} ms "
           f"of {args.repeat} (CPU time), median {sorted(timings)[len(timings) // 2] * 1e3:.0f} ms")
     print(f"real-time factor: {duration / best:.0f}x")
     return 0
