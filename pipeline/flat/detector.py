@@ -181,12 +181,13 @@ def _mark_side_lobes(j: _Judged, params: FlatParams) -> None:
     The stronger hit may itself be rejected (e.g. a neighbour's impact): its lobes are still
     not a defect of this wheel.
     """
+    reach_s = max(params.side_lobe_m / j.wheel.speed_mps, params.side_lobe_min_s)
     for i, hit in enumerate(j.summaries):
         if i in j.rejected:
             continue
         for k, other in enumerate(j.summaries):
             if (k != i
-                    and abs(other.t_s - hit.t_s) * j.wheel.speed_mps <= params.side_lobe_m
+                    and abs(other.t_s - hit.t_s) <= reach_s
                     and hit.peak_ue < params.side_lobe_ratio * other.peak_ue):
                 j.rejected[i] = f"side lobe of the hit at {other.t_s:.4f} s"
                 break

@@ -63,6 +63,10 @@ class FlatParams(BaseModel):
                     "is that hit's side lobe or ringing when weaker than side_lobe_ratio of it; "
                     "the high-pass leaves lobes about one cut-off wavelength before and after "
                     "a big hit")
+    side_lobe_min_s: float = Field(
+        default=0.02, ge=0,
+        description="the side-lobe reach is at least this long (s): above ~60 km/h the rail's "
+                    "ringing after a big impact outlasts side_lobe_m of rolling")
     side_lobe_ratio: float = Field(
         default=0.5, gt=0, le=1, description="see side_lobe_m")
     hit_merge_min_s: float = Field(default=0.003, ge=0, description="lower bound (s) of that gap")

@@ -136,3 +136,14 @@ def test_healthy_train_no_detection_and_true_static_loads(layout):
     true_loads = {(a.index, w.side): w.static_load_kN for a in truths[0].axles for w in a.wheels}
     for key, r in results.items():
         assert r.static_load_kN == pytest.approx(true_loads[key], rel=0.03)
+
+
+def test_flat_at_108_kmh_is_charged_to_its_own_wheel_only(layout):
+    # At 30 m/s the two gratings either side of the impact peak within a few per cent, and
+    # the flat's strike outside the array rings under the bogie neighbour (axle 3).
+    data = _one_vehicle(108, {"4/right": {"flats": [{"depth_mm": 0.261, "kind": "fresh",
+                                                     "position_deg": 102.7}]}})
+    passages, _ = _passages(layout, data)
+    assert len(passages) == 1 and passages[0][0].axle_count == 4
+    results, _ = detect_flats(layout, *passages[0], FlatParams(), None)
+    assert sorted(k for k, r in results.items() if r.flat.detected) == [(4, "right")]
