@@ -310,10 +310,11 @@ def _neighbour_leaks(wheels: list[_Wheel], decisions: dict[WheelKey, WheelDecisi
                      params: PolygonParams) -> dict[WheelKey, str]:
     """Detections that are a neighbouring wheel's polygon seen through the rail.
 
-    A grating still feels the wheel's bogie mate at the window's edges, so a strong polygon
-    shows, about 11 dB down, at the same order on its neighbour.  A detection is withdrawn
-    when a wheel on the same rail within reach is detected at that order (+-order_tolerance)
-    with ``neighbour_leak_energy_ratio`` times its excess energy.
+    The foot gratings weighed into a wheel's force still feel its bogie mate through the tail
+    of the influence line, so a strong polygon shows, about 20 dB down, at the same order in
+    its neighbour's force.  A detection is withdrawn when a wheel on the same rail within
+    reach is detected at that order (+-order_tolerance) with ``neighbour_leak_energy_ratio``
+    times its excess energy.
     """
     reach = params.half_window_m + params.neighbour_reach_m
     detected = [w for w in wheels if decisions[w.key] is not None and decisions[w.key].detected]

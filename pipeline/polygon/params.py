@@ -56,8 +56,9 @@ class PolygonParams(BaseModel):
                                       "reference of a grating when the site has no baseline for it")
     min_log_spread: float = Field(0.05, gt=0, description="floor of the robust spread (1.4826 MAD) of "
                                   "log10 PI of healthy wheels, decades; keeps z finite on quiet channels")
-    z_threshold: float = Field(4.0, gt=0, description="a (grating, order) is flagged when log10 PI exceeds "
-                               "the healthy reference by this many robust spreads ...")
+    z_threshold: float = Field(4.0, gt=0, description="evidence of the layout channels (rosette, vertical, "
+                               "rail base; shown with the verdict, not deciding it): a (channel, order) is "
+                               "flagged when log10 PI exceeds the healthy reference by this many robust spreads ...")
     ratio_threshold: float = Field(1.8, gt=1, description="... and PI is at least this multiple of the "
                                    "healthy median PI")
     order_tolerance: int = Field(1, ge=0, le=3, description="two wheels' detections within +-this many orders "
