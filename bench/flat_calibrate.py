@@ -9,7 +9,7 @@ and fits
   distance from the nearest sleeper;
 * ``depth_coefficients``, ``depth_load_exponent``: ln d = c0 + c1 ln A + c2 ln v
   + c3 ln(P / P_ref) (A = peak anomaly in microstrain, v in m/s, P the estimated static
-  wheel load) by least squares on the detected defects of both kinds together: the anomaly
+  wheel load) by robust least squares on the detected defects of both kinds together: the anomaly
   does not tell a rounded flat from a fresh one of the same depth, so the fit is their
   compromise (the error per kind is printed);
 * ``impact_coefficients``: P_max - P_static = k0 + k1 A (kN) against the simulator's
@@ -29,6 +29,7 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+import scipy.optimize
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -106,7 +107,10 @@ def main() -> None:
     load = np.where(np.isfinite(estimated_static), estimated_static, params.depth_reference_load_kN)
     design = np.column_stack([np.ones_like(peak), np.log(peak), np.log(speed),
                               np.log(load / params.depth_reference_load_kN)])
-    coef, *_ = np.linalg.lstsq(design, np.log(depth), rcond=None)
+    # Robust (soft L1 at 10 % in ln d): a few hits whose peak is dominated by ringing or lost
+    # contact would otherwise drag the fit.
+    coef = scipy.optimize.least_squares(lambda c: design @ c - np.log(depth), np.zeros(design.shape[1]),
+                                        loss="soft_l1", f_scale=0.1).x
     fitted = np.exp(design @ coef)
     rel = fitted / depth - 1
     print("depth_coefficients =", tuple(round(float(c), 4) for c in coef[:3]))

@@ -127,11 +127,11 @@ class FlatParams(BaseModel):
                     "the grating, against the grating's distance (m) from the nearest sleeper; "
                     "fitted to the simulator's rail model (bench/flat_calibrate.py)")
     depth_coefficients: tuple[float, float, float] = Field(
-        default=(-5.4937, 1.228, -0.5193),
+        default=(-5.172, 1.037, -0.271),
         description="log depth model: ln d_mm = c0 + c1 ln A + c2 ln v (+ the load term), A = peak anomaly "
                     "(microstrain) of the hit, v in m/s; fitted by bench/flat_calibrate.py")
     depth_load_exponent: float = Field(
-        default=0.0,
+        default=-0.255,
         description="c3 of the log depth model: + c3 ln(P / depth_reference_load_kN), P the "
                     "wheel's static load (kN); a lighter wheel strikes with less force for the "
                     "same flat; fitted by bench/flat_calibrate.py")
