@@ -219,10 +219,15 @@ def _force_evidence(layout: Layout, rail: str, wheels: list[_Wheel], grid: RailG
     x_lo, x_hi = foot[0].x_m - params.force_span_margin_m, foot[-1].x_m + params.force_span_margin_m
     inside = np.flatnonzero((grid.x_m >= x_lo - 1e-9) & (grid.x_m <= x_hi + 1e-9))
     span = slice(int(inside[0]), int(inside[-1]) + 1)
-    force = dynamic_force_fraction(fits, np.array([s.x_m for s in foot]), grid.x_m, params.force_reach_m,
-                                   span, params.force_min_weight_fraction)
+    force, coverage = dynamic_force_fraction(fits, np.array([s.x_m for s in foot]), grid.x_m,
+                                             params.force_reach_m, span, params.force_min_weight_fraction,
+                                             params.force_min_coverage)
     edges, ok = _judgeable(wheels, x_hi - x_lo, layout.group(foot[0].group).rate_hz, params)
-    pi = band_rms(np.nan_to_num(force.T), 1.0 / grid.spacing_m, edges, params.dft_pad).T
+    # A record with unmeasured stretches (lost end gratings) is a shorter record: Parseval over
+    # the measured points only.
+    with np.errstate(divide="ignore", invalid="ignore"):  # coverage 0: the row is NaN anyway
+        pi = band_rms(np.nan_to_num(force.T), 1.0 / grid.spacing_m, edges, params.dft_pad).T
+        pi /= np.sqrt(coverage)[:, None]
     log_pi = np.where(ok & np.isfinite(force).all(axis=1)[:, None], _log10(pi), np.nan)
     key = f"{FORCE_LAYOUT}/{rail}"
     orders = np.arange(1, params.max_order + 1)

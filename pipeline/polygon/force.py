@@ -22,7 +22,8 @@ from pipeline.polygon.quasi_static import ChannelFit
 
 
 def dynamic_force_fraction(fits: list[ChannelFit], grating_x_m: np.ndarray, x_m: np.ndarray,
-                           reach_m: float, span: slice, min_weight_fraction: float) -> np.ndarray:
+                           reach_m: float, span: slice, min_weight_fraction: float, min_coverage: float
+                           ) -> tuple[np.ndarray, np.ndarray]:
     """Dynamic wheel force over static load, ``p / Q``, along the array for every wheel.
 
     Parameters
@@ -38,13 +39,17 @@ def dynamic_force_fraction(fits: list[ChannelFit], grating_x_m: np.ndarray, x_m:
     span : slice
         Grid points where the force is wanted.
     min_weight_fraction : float
-        A wheel's estimate is NaN wherever its total weight (lost gratings) falls below this
-        fraction of its median weight over the span.
+        Where a wheel's total weight (lost gratings) falls below this fraction of its median
+        weight over the span, its force is not measured there (set to 0).
+    min_coverage : float
+        Fewest fraction of the span that must be measured, else the wheel's row is NaN.
 
     Returns
     -------
-    ndarray, shape (n_wheels, span length)
-        Dimensionless; rows NaN where not measurable.
+    force : ndarray, shape (n_wheels, span length)
+        Dimensionless ``p / Q``, 0 where not measured; rows NaN where not measurable.
+    coverage : ndarray, shape (n_wheels,)
+        Measured fraction of the span (a band RMS over the span is low by its square root).
     """
     n_wheels = fits[0].residual_ue.shape[0]
     points = x_m[span]
@@ -64,7 +69,8 @@ def dynamic_force_fraction(fits: list[ChannelFit], grating_x_m: np.ndarray, x_m:
         numerator[:, cols - offset] += np.where(usable, w * r, 0.0)
         weight[:, cols - offset] += np.where(usable, w * w, 0.0)
     typical = np.median(weight, axis=1, keepdims=True)
-    measurable = (weight >= min_weight_fraction * typical) & (typical > 0)
-    force = np.divide(numerator, weight, out=np.full_like(numerator, np.nan), where=measurable)
-    force[~measurable.all(axis=1)] = np.nan
-    return force
+    measured = (weight >= min_weight_fraction * typical) & (typical > 0)
+    force = np.divide(numerator, weight, out=np.zeros_like(numerator), where=measured)
+    coverage = measured.mean(axis=1)
+    force[coverage < min_coverage] = np.nan
+    return force, coverage

@@ -74,8 +74,10 @@ class PolygonParams(BaseModel):
     force_span_margin_m: float = Field(0.15, ge=0, le=0.5, description="the wheel force is estimated from "
                                        "this far before the first to this far past the last foot grating, m")
     force_min_weight_fraction: float = Field(
-        0.15, gt=0, lt=1, description="a wheel's force estimate needs at least this fraction of its usual "
-        "grating weight everywhere along the span (lost gratings), else the wheel is not judged")
+        0.15, gt=0, lt=1, description="where a wheel's grating weight falls below this fraction of its usual "
+        "weight (lost gratings, the ends of the span), its force is not measured")
+    force_min_coverage: float = Field(0.8, gt=0, le=1, description="fewest fraction of the span where the "
+                                      "force is measured, else the wheel is not judged")
     min_level_db: float = Field(
         15.0, description="an order is a polygon when its calibrated roughness level reaches this, dB re 1 um "
         "RMS; healthy treads carry about -5..8 dB at orders >= 4 (thesis Fig. 4.5)")

@@ -159,3 +159,13 @@ def test_params_are_json_and_bad_values_name_the_field():
         PolygonParams(force_reach_m=0.0)
     with pytest.raises(ValidationError, match="dft_pad"):
         PolygonParams(dft_pad=0)
+
+
+def test_a_faulty_end_grating_of_each_rail_still_leaves_every_wheel_judged(polygonal):
+    passage, windows = polygonal
+    layout = LAYOUT.model_copy(update={"sensors": [s.model_copy(update={"faulty": s.id in {"NF01", "SF21"}})
+                                                   for s in LAYOUT.sensors]})
+    results, _ = detect_polygons(layout, passage, windows, PolygonParams(), None)
+    assert all(r.polygon.status == "judged" for r in results.values())
+    assert [k for k, r in results.items() if r.polygon.detected] == [POLYGON_WHEEL]
+    assert results[POLYGON_WHEEL].polygon.level_db == pytest.approx(26.0, abs=3.0)

@@ -43,11 +43,26 @@ def test_force_of_a_polygon_is_recovered_along_the_array_without_sidebands():
     force = 0.02 * np.cos(2 * np.pi * wavenumber * x + 0.3)
     mate = 0.02 * np.cos(2 * np.pi * 19 / (np.pi * DIAMETER) * x)
     span = analysis_window(x, 1.5, 1.65)
-    alone = dynamic_force_fraction(_fits(x, force, 0 * mate, 1.0), GRATINGS, x, 0.5, span, 0.15)[0]
-    np.testing.assert_allclose(alone, force[span], atol=1e-12)
+    alone, coverage = dynamic_force_fraction(_fits(x, force, 0 * mate, 1.0), GRATINGS, x, 0.5, span, 0.15, 0.8)
+    np.testing.assert_allclose(alone[0], force[span], atol=1e-12)
+    assert coverage[0] == 1.0
     # The bogie mate's polygon leaks in only through the tail of the influence line (-8 %).
-    with_mate = dynamic_force_fraction(_fits(x, force, mate, 1.0), GRATINGS, x, 0.5, span, 0.15)[0]
-    np.testing.assert_allclose(with_mate, force[span], atol=0.02 * 0.1)
+    with_mate, _ = dynamic_force_fraction(_fits(x, force, mate, 1.0), GRATINGS, x, 0.5, span, 0.15, 0.8)
+    np.testing.assert_allclose(with_mate[0], force[span], atol=0.02 * 0.1)
+
+
+def test_a_lost_end_grating_shortens_the_record_instead_of_losing_the_wheel():
+    x = position_grid(-1.2, 4.2, 0.005)
+    force = 0.02 * np.cos(2 * np.pi * 20 / (np.pi * DIAMETER) * x)
+    fits = _fits(x, force, np.zeros_like(x), 1.0)
+    fits[0] = ChannelFit(fits[0].window, np.full_like(fits[0].residual_ue, np.nan), fits[0].quasi_static_ue,
+                         fits[0].peak_ue)
+    span = analysis_window(x, 1.5, 1.65)
+    estimate, coverage = dynamic_force_fraction(fits, GRATINGS, x, 0.5, span, 0.15, 0.8)
+    assert 0.8 <= coverage[0] < 1.0
+    measured = estimate[0] != 0
+    np.testing.assert_allclose(estimate[0][measured], force[span][measured], atol=1e-12)
+    assert not measured[0]  # the start of the span, next to the lost grating
 
 
 def test_a_wheel_with_lost_gratings_everywhere_has_no_force():
@@ -55,8 +70,8 @@ def test_a_wheel_with_lost_gratings_everywhere_has_no_force():
     fits = _fits(x, np.zeros_like(x), np.zeros_like(x), 1.0)
     lost = [ChannelFit(f.window, np.full_like(f.residual_ue, np.nan), f.quasi_static_ue, f.peak_ue)
             if 6 <= i <= 12 else f for i, f in enumerate(fits)]
-    estimate = dynamic_force_fraction(lost, GRATINGS, x, 0.5, analysis_window(x, 1.5, 1.65), 0.15)
-    assert np.isnan(estimate).all()
+    estimate, coverage = dynamic_force_fraction(lost, GRATINGS, x, 0.5, analysis_window(x, 1.5, 1.65), 0.15, 0.8)
+    assert np.isnan(estimate).all() and coverage[0] < 0.8
 
 
 def test_round_wheel_fit_removes_load_shift_and_offset():
