@@ -6,7 +6,9 @@ round-wheel response is fused per grating over the passage's wheels against whee
 position; outliers are found against the medoid of the PDF-overlap similarity matrix; the
 per-grating posterior is carried between passages (:class:`FlatSiteState`); hits must lie
 under their own wheel, and hits that are the axle-mate's echo, a bogie neighbour's impact
-or the ringing of another wheel's defect striking outside the array are dropped.
+or the ringing of another wheel's defect striking outside the array are dropped (without a
+header diameter its strikes are expected wherever 0.80-0.96 m wheels put them); the depth
+model has a static-load term and is fitted on fresh and rounded flats together.
 
 Public API::
 
