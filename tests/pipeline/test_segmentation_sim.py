@@ -238,6 +238,35 @@ def test_a_replay_of_the_recorded_stretch_reproduces_the_live_windows(layout):
             assert np.array_equal(replay.strain_ue[group], strain, equal_nan=True)
 
 
+def test_a_slow_train_on_fast_drifting_rails_keeps_its_axle_count(layout):
+    """Temperature drift inside a slow passage (here 6x the default swing over a 30 s
+    passage, as much offset as the default over the thesis's 70 s test I runs at 10 km/h)
+    once lifted the quiet track between bogies over the pulse threshold: extra axles
+    appeared in the gaps.  The reference is now refitted in every car's bogie gap."""
+    flats = {"1/right": {"flats": [{"depth_mm": 0.353, "kind": "fresh", "position_deg": 40.0},
+                                   {"depth_mm": 0.195, "kind": "fresh", "position_deg": 220.0}]},
+             "6/right": {"flats": [{"depth_mm": 0.062, "kind": "fresh", "position_deg": 100.0}]}}
+    slow = {**train("emu8", 10, "+x", 3), "gap_before_s": 0.0, "wheels": flats}
+    blocks, truths = simulate(scenario([slow], seed=5, readout={"drift_common_pm": 120.0}))
+    seg = Segmenter(layout)
+    events = []
+    for group, first, t0, values in rechunked(blocks, layout, {"foot": 5000, "web": 1000}):
+        events += seg.feed(group, first, t0, values)
+    _, windows, records = split(events + seg.flush())
+    truth = truths[0]
+    assert len(records) == 1 and records[0].axle_count == len(truth.axles) == 12
+    for got, want in zip(records[0].axles, truth.axles):
+        assert got.speed_kmh == pytest.approx(want.speed_kmh, rel=0.01)
+        assert abs(got.t_s - want.t_s) < 0.02
+    # the last car's wheels are measured from the unloaded rail, not from a drifted line:
+    # at the start of axle 11's windows (wheel 1.25 m before the array, axle 10 15.5 m
+    # ahead) the gratings past the array middle are more than 2.75 m from any wheel
+    for w in (w for w in windows if w.header.axle_index == 11):
+        foot = w.strain_ue["foot"]
+        head = foot[: foot.shape[0] // 10, foot.shape[1] // 2:]
+        assert abs(np.nanmedian(head)) < 3.0
+
+
 def test_a_train_tripling_its_speed_between_bogies_keeps_every_axle(layout):
     # 10 km/h over the first bogie, about 35 km/h at the next one 13 m behind: the previous
     # axle's speed lumps the next two axles together unless each grating's first pulse leads

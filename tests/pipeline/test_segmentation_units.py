@@ -9,11 +9,29 @@ import pytest
 
 from pipeline.segmentation import SegmentationParams, Segmenter, parse_train
 from pipeline.segmentation.axles import fit_line
+from pipeline.segmentation.baseline import ReferenceLine, refit_reference
 from pipeline.segmentation.grouping import axle_positions_m, group_axles
 from pipeline.segmentation.pulses import PulseFinder, pulse_centroids
 from pipeline.segmentation.stream import GroupStream
 from schemas.layout import hybrid_layout, parse_layout
 from schemas.messages import PassageRecord, PassageStarted, WheelWindow
+
+
+# ----------------------------------------------------------------------------- reference
+def test_refit_follows_quiet_blocks_and_keeps_the_old_line_elsewhere():
+    old = ReferenceLine(np.full(3, 1550.0), np.full(3, 1e-6), np.zeros(3))
+    index = np.arange(0.0, 20000.0, 50.0)  # 400 blocks of 50 samples
+    drift = 1550.01 + 2e-7 * index
+    means = np.repeat(drift[:, None], 3, axis=1)
+    means[100, 0] = np.nan  # a lost block is left out, not read as 0 nm
+    quiet = np.zeros((index.size, 3), dtype=bool)
+    quiet[:, 0] = True  # column 0: quiet all along, long enough to fit its own slope
+    quiet[395:, 1] = True  # column 1: a short stretch fixes the level, the slope stays
+    new = refit_reference(old, index, means, quiet, min_span_samples=5000)
+    at = new.at(np.array([19975.0, 30000.0]))
+    assert at[:, 0] == pytest.approx(1550.01 + 2e-7 * np.array([19975.0, 30000.0]), abs=1e-9)
+    assert new.slope_nm_per_sample[1] == 1e-6 and at[0, 1] == pytest.approx(1550.01 + 2e-7 * 19975.0)
+    assert np.array_equal(old.at(np.array([30000.0]))[:, 2], at[1:, 2])  # column 2: no quiet block
 
 
 # ----------------------------------------------------------------------------- pulses
