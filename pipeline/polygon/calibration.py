@@ -5,8 +5,9 @@ array at a grid of speeds; for the wheel-force channel (class ``wheel_force``), 
 and speed the table holds ``log10`` of the PI excess ``sqrt(PI^2 - PI_ref^2)`` per
 micrometre RMS roughness.  The response is linear in the roughness amplitude (thesis section
 4.2.3), so ``level_db = 20 log10(excess / gain)``.  The gain rises with speed through the
-wheel/track receptance (order h excites v h / (pi D) Hz), hence one row per speed; between
-grid speeds ``log10 gain`` is interpolated linearly in ``log speed``.
+wheel/track receptance: order h excites v h / (pi D) Hz, and the gain is a function of that
+frequency, so the table's rows (speeds) are pooled into one curve of frequency, interpolated
+linearly in ``log f``.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ class LevelCalibration(BaseModel):
     version: str = Field(description="where the table came from (generator, scenario, date)")
     speeds_kmh: list[float] = Field(min_length=1, description="calibrated speeds, increasing, km/h")
     orders: list[int] = Field(min_length=1, description="calibrated orders, increasing")
+    diameter_m: float = Field(0.92, gt=0.3, lt=1.6, description="rolling diameter of the calibration wheels, m")
     log10_gain: dict[str, list[list[float | None]]] = Field(
         description="per channel class ('wheel_force'), [speed][order] log10 of the PI excess per um RMS "
         "roughness; None = not measured")
@@ -37,29 +39,44 @@ class LevelCalibration(BaseModel):
                                  f"{len(self.orders)} orders")
         return self
 
-    def gains(self, channel_class: str, speeds_kmh: np.ndarray, n_orders: int) -> np.ndarray:
-        """PI excess per um RMS roughness for orders 1..n_orders at each speed.
+    def gains(self, channel_class: str, speeds_kmh: np.ndarray, n_orders: int,
+              diameters_m: np.ndarray | float | None = None) -> np.ndarray:
+        """PI excess per um RMS roughness for orders 1..n_orders of wheels at given speeds.
+
+        The force a polygon drives depends on its frequency ``f = h v / (pi D)`` (the
+        wheel/track receptance), not on order and speed apart; every table entry is a point
+        of that curve, so all speeds' entries are pooled and ``log10 gain`` is interpolated
+        linearly in ``log f``.
+
+        Parameters
+        ----------
+        channel_class : str
+        speeds_kmh : ndarray, shape (n_wheels,)
+        n_orders : int
+        diameters_m : float or ndarray of shape (n_wheels,), optional
+            The wheels' rolling diameters (default: the calibration's).
 
         Returns
         -------
-        ndarray, shape (n_speeds, n_orders)
-            NaN where not calibrated (unknown class or order, speed outside the calibrated
-            range).
+        ndarray, shape (n_wheels, n_orders)
+            NaN where not calibrated (unknown class, frequency outside the calibrated range).
         """
         speeds = np.atleast_1d(np.asarray(speeds_kmh, dtype=float))
+        diameters = np.broadcast_to(np.asarray(self.diameter_m if diameters_m is None else diameters_m,
+                                               dtype=float), speeds.shape)
         out = np.full((speeds.size, n_orders), np.nan)
         table = self.log10_gain.get(channel_class)
         if table is None:
             return out
         values = np.array([[np.nan if v is None else v for v in row] for row in table])  # (speed, order)
-        log_speeds = np.log(self.speeds_kmh)
-        inside = (speeds >= self.speeds_kmh[0]) & (speeds <= self.speeds_kmh[-1])
-        here = np.log(np.where(inside, speeds, self.speeds_kmh[0]))
-        for column, order in enumerate(self.orders):
-            known = np.isfinite(values[:, column])
-            if order <= n_orders and known.any():
-                out[:, order - 1] = np.where(inside, 10 ** np.interp(here, log_speeds[known], values[known, column]),
-                                             np.nan)
+        frequency = np.outer(self.speeds_kmh, self.orders) / (3.6 * np.pi * self.diameter_m)
+        known = np.isfinite(values)
+        f_known, order = np.unique(frequency[known], return_inverse=True)
+        log_gain = np.bincount(order, values[known]) / np.bincount(order)  # equal frequencies averaged
+        wanted = np.outer(speeds, np.arange(1, n_orders + 1)) / (3.6 * np.pi * diameters[:, None])
+        inside = (wanted >= f_known[0]) & (wanted <= f_known[-1])
+        here = np.log(np.clip(wanted, f_known[0], f_known[-1]))
+        out[inside] = 10 ** np.interp(here[inside], np.log(f_known), log_gain)
         return out
 
 def builtin_calibration() -> LevelCalibration:

@@ -231,7 +231,8 @@ def _force_evidence(layout: Layout, rail: str, wheels: list[_Wheel], grid: RailG
     log_pi = np.where(ok & np.isfinite(force).all(axis=1)[:, None], _log10(pi), np.nan)
     key = f"{FORCE_LAYOUT}/{rail}"
     orders = np.arange(1, params.max_order + 1)
-    gains = params.calibration.gains(FORCE_LAYOUT, np.array([w.speed_kmh for w in wheels]), params.max_order)
+    gains = params.calibration.gains(FORCE_LAYOUT, np.array([w.speed_kmh for w in wheels]), params.max_order,
+                                     np.array([w.diameter_m for w in wheels]))
     out: list[ForceEvidence | None] = []
     for i, (mu, sigma) in enumerate(_references(wheels, log_pi, key, state, params)):
         if not np.isfinite(log_pi[i]).any():

@@ -104,15 +104,20 @@ def test_resampling_puts_each_sample_at_the_wheel_position():
     assert np.isnan(short[0, 0, 0]) and short[0, 1, 0] == pytest.approx(0.0, abs=1e-9)  # outside the window
 
 
-def test_gains_interpolate_in_log_speed_and_are_nan_outside():
-    calibration = LevelCalibration(version="test", speeds_kmh=[10.0, 40.0], orders=[4, 5],
-                                   log10_gain={"wheel_force": [[-4.0, None], [-2.0, -3.0]]})
-    gains = calibration.gains("wheel_force", np.array([20.0, 5.0, 40.0]), 6)
-    assert gains.shape == (3, 6)
-    assert gains[0, 3] == pytest.approx(10 ** -3.0)  # 20 km/h is half way between 10 and 40 in log speed
-    assert gains[0, 4] == pytest.approx(10 ** -3.0)  # only one speed known: that value
-    assert np.isnan(gains[1]).all() and np.isnan(gains[:, :3]).all()
-    assert np.isnan(calibration.gains("rosette", np.array([20.0]), 6)).all()
+def test_gains_follow_frequency_pooled_over_speeds_and_are_nan_outside():
+    calibration = LevelCalibration(version="test", speeds_kmh=[10.0, 40.0], orders=[4, 8],
+                                   log10_gain={"wheel_force": [[-4.0, -3.0], [-2.0, None]]})
+    gains = calibration.gains("wheel_force", np.array([20.0, 5.0, 40.0]), 8)
+    assert gains.shape == (3, 8)
+    # Order 8 at 20 km/h is the frequency of order 4 at 40 km/h; order 4 at 20 km/h that of 8 at 10.
+    assert gains[0, 7] == pytest.approx(10 ** -2.0)
+    assert gains[0, 3] == pytest.approx(10 ** -3.0)
+    assert gains[0, 5] == pytest.approx(10 ** (-3.0 + np.log(6 / 4) / np.log(2)))  # linear in log f
+    assert np.isnan(gains[1, :7]).all()  # below the lowest calibrated frequency
+    assert np.isnan(gains[2, 4:]).all()  # above the highest
+    # A larger wheel turns slower: the same order and speed is a lower frequency.
+    assert calibration.gains("wheel_force", np.array([20.0]), 8, 0.92 * 2)[0, 7] == pytest.approx(10 ** -3.0)
+    assert np.isnan(calibration.gains("rosette", np.array([20.0]), 8)).all()
 
 
 def test_level_rule_flags_a_polygon_and_names_its_order_and_level():
