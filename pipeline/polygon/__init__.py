@@ -1,5 +1,7 @@
-"""Polygonal-wheel detector (thesis section 5.3): per-order polygonisation index on the
-rosette, web-vertical and rail-base layouts, judged against the train and the site.
+"""Polygonal-wheel detector (thesis section 5.3): the wheel's dynamic force rebuilt from all
+foot gratings, its per-order PI turned into a roughness level (dB re 1 um) and judged
+against the train and the site; the thesis PI of the rosette, web-vertical and rail-base
+layouts goes with each verdict as evidence.
 
 Public API::
 
