@@ -21,6 +21,11 @@ class SegmentationParams(BaseModel):
     block_s: float = Field(default=0.01, gt=0, le=0.1,
                            description="internal block: every decision is taken per block of this "
                                        "length, aligned on absolute sample index")
+    process_s: float = Field(default=0.1, ge=0, le=1,
+                             description="a group is processed once this much unprocessed data has "
+                                         "arrived; smaller batches are only copied into the ring "
+                                         "(per-call overhead paid per 100 ms, not per 10 ms batch; "
+                                         "windows come out up to this much later)")
     ring_s: float = Field(default=30.0, ge=5, description="raw data kept per group, s")
     reorder_s: float = Field(default=0.02, ge=0,
                              description="a block with missing samples waits this long for late "
@@ -58,6 +63,9 @@ class SegmentationParams(BaseModel):
                                               "this reads its unloaded value (the foot influence "
                                               "line is below 1 % of its peak beyond 3 m); such "
                                               "stretches refit the drifting reference")
+    refit_age_s: float = Field(default=5.0, gt=0,
+                               description="the reference is refitted in the next axle gap once "
+                                           "its newest quiet data is this old (drift <= ~0.5 ue/s)")
 
     detect_rate_hz: float = Field(default=1000.0, gt=0,
                                   description="block statistics, trigger and pulse finding look at "

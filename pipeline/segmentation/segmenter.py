@@ -66,6 +66,7 @@ class _Group:
         step = max(1, int(self.rate // p.detect_rate_hz))
         self.step = step if self.block_len % step == 0 else 1  # detection grid: every step-th sample
         self.detect_len = self.block_len // self.step
+        self.process_len = math.ceil(p.process_s * self.rate)
         self.stream = GroupStream(name, self.rate, len(sensors), self.block_len,
                                   math.ceil(p.ring_s * self.rate), math.ceil(p.reorder_s * self.rate),
                                   p.clock_jump_tol_s, math.ceil(p.restart_gap_s * self.rate), counters)
@@ -113,6 +114,7 @@ class _Passage:
     braking: tuple[int, float] = (0, 0.0)  # (axles seen, deceleration estimate m/s2)
     # per foot column, sample ranges [lo, hi] with no axle near the grating
     quiet_spans: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
+    reference_index: float = 0.0  # foot sample index of the reference's newest quiet data
     reference_moved: bool = False
 
 
@@ -269,6 +271,9 @@ class Segmenter:
     # ------------------------------------------------------------------ runs of blocks
     def _drain(self, g: _Group, final: bool) -> list[tuple[float, int, Event]]:
         events: list[tuple[float, int, Event]] = []
+        s = g.stream
+        if not final and s.started and s.received_end - s.next_block < g.process_len:
+            return events
         while (run := g.stream.next_ready_run(final)) is not None:
             stats = g.stats(run.values)
             starts = run.start_index + g.block_len * np.arange(stats.mean.shape[0])
@@ -377,6 +382,7 @@ class Segmenter:
                      foot_lost=np.zeros(len(foot.ids), dtype=np.int64),
                      foot_ptp=np.full(len(foot.ids), -np.inf),
                      last_active=t_trigger,
+                     reference_index=foot.stream.index_of(t_start),
                      counters_at_start=dict(self._counters))
         self._passage = p
         self._pulses.reset()
@@ -603,7 +609,8 @@ class Segmenter:
         Each grating is unloaded from when the earlier axle is ``anchor_clear_m`` past it
         until the later one is that far before it (a car's bogie gap, a wagon's middle);
         the line is fitted to such blocks of the last ``baseline_fit_s`` (and the quiet
-        track before the passage start when that is as recent).
+        track before the passage start when that is as recent), once the reference's
+        newest quiet data is ``refit_age_s`` old.
         """
         if len(p.axles) < 2:
             return
@@ -622,6 +629,9 @@ class Segmenter:
         if not (hi - lo >= 2 * half_block).any():
             return
         p.quiet_spans.append((lo, hi))
+        if hi.max() - p.reference_index < prm.refit_age_s * foot.rate:
+            return
+        p.reference_index = float(hi.max())
         fit_len = prm.baseline_fit_s * foot.rate
         h = foot.history
         rows = h.rows_from(float(hi.max()) - fit_len)
