@@ -147,3 +147,18 @@ def test_flat_at_108_kmh_is_charged_to_its_own_wheel_only(layout):
     assert len(passages) == 1 and passages[0][0].axle_count == 4
     results, _ = detect_flats(layout, *passages[0], FlatParams(), None)
     assert sorted(k for k, r in results.items() if r.flat.detected) == [(4, "right")]
+
+
+def test_freight_flat_striking_outside_the_array_is_not_charged_to_the_bogie_neighbour(layout):
+    # The live demo's first train (freight4_empty, 70.4 km/h): axle 1's 0.84 m wheel strikes
+    # again 2.64 m on, just past the array, while axle 2 of the bogie is over the gratings.
+    # The window header has no diameter, so the detector must not assume a 0.92 m wheel.
+    data = scenario([{"consist": "freight4_empty", "vehicles": 1, "speed_kmh": 70.4, "gap_before_s": 0.5,
+                      "wheels": {"1/left": {"flats": [{"depth_mm": 0.158, "kind": "fresh",
+                                                       "position_deg": 282.5}]}}}], seed=11)
+    passages, truths = _passages(layout, data)
+    assert len(passages) == 1 and passages[0][0].axle_count == 4
+    hits_x = [h.x_m for h in truths[0].axles[0].wheels[0].flats[0].hits]
+    assert any(3.45 < x < 3.8 for x in hits_x)  # the strike the neighbour's gratings ring with
+    results, _ = detect_flats(layout, *passages[0], FlatParams(), None)
+    assert sorted(k for k, r in results.items() if r.flat.detected) == [(1, "left")]
