@@ -194,13 +194,18 @@ def _mark_side_lobes(j: _Judged, params: FlatParams) -> None:
 
 
 def _mark_echoes(judged: dict[WheelKey, _Judged], params: FlatParams) -> None:
-    """Reject hits that are a weaker copy of a coincident hit on another wheel."""
+    """Reject hits that are a weaker copy of a coincident hit on another wheel.
+
+    The axle-mate's hits count even when they are not its own defect (e.g. placed away from
+    it): the wheelset still carried that impact to this rail.
+    """
     kept = [(j.wheel.rail, j.summaries[i]) for j in judged.values() for i in range(len(j.hits))
             if i not in j.rejected]
+    confirmed = [(j.wheel.rail, h) for j in judged.values() for h in j.summaries]
     for j in judged.values():
         coincidence_s = params.opposite_coincidence_m / j.wheel.speed_mps
         same_rail = [h for rail, h in kept if rail == j.wheel.rail]
-        mate = [h for rail, h in kept if rail != j.wheel.rail and h.wheel[0] == j.wheel.key[0]]
+        mate = [h for rail, h in confirmed if rail != j.wheel.rail and h.wheel[0] == j.wheel.key[0]]
         # Another axle's impact reaches this rail only as its mate's echo ringing along the rail.
         other_axles = [h for rail, h in kept if rail != j.wheel.rail and h.wheel[0] != j.wheel.key[0]]
         for i, hit in enumerate(j.summaries):
