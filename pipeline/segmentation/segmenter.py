@@ -711,23 +711,25 @@ class Segmenter:
     def _emit_ready(self, force: bool) -> list[tuple[float, int, Event]]:
         events: list[tuple[float, int, Event]] = []
         overflow = len(self._windows) - self.params.max_pending_windows
-        while self._windows:
-            plan = self._windows[0]
-            forced = force or overflow > 0
-            for g in self._groups.values():
+        # every group cuts its part of every window it has processed, not only of the
+        # first one waiting: a group that runs ahead must not overwrite its ring first
+        for g in self._groups.values():
+            for i, plan in enumerate(self._windows):
+                if g.name in plan.parts:
+                    continue
                 done = (g.stream.started and plan.foot_range[1] < g.stream.next_block if g is self._foot
                         else g.processed_past(plan.t_hi_s))
-                if g.name not in plan.parts and (forced or done):
-                    plan.parts[g.name] = self._cut(plan, g)
-            if len(plan.parts) < len(self._groups):
-                break
-            if forced and not force:
+                if not (done or force or i < overflow):
+                    break
+                plan.forced |= not (done or force)
+                plan.parts[g.name] = self._cut(plan, g)
+        while self._windows and len(self._windows[0].parts) == len(self._groups):
+            plan = self._windows.pop(0)
+            if plan.forced:
                 self._counters["windows_forced"] += 1
                 self._passage_by_key(plan.passage_key).notes.append(
                     f"axle {plan.axle_index} {plan.side}: window published before every group "
                     f"had delivered its data")
-            overflow -= 1
-            self._windows.pop(0)
             events.append(self._event(plan.t_hi_s, self._window(plan)))
         while self._closing:
             p = self._closing[0]

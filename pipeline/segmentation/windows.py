@@ -59,6 +59,7 @@ class WindowPlan:
     foot_range: tuple[int, int]
     foot_reference: ReferenceLine
     parts: dict[str, GroupPart] = field(default_factory=dict)
+    forced: bool = False  # a part was cut before its group had processed the window
 
 
 def window_span(t_mid_s: float, speed_mps: float, half_span_m: float, margin_m: float,

@@ -248,11 +248,16 @@ def test_a_slow_train_on_fast_drifting_rails_keeps_its_axle_count(layout):
              "6/right": {"flats": [{"depth_mm": 0.062, "kind": "fresh", "position_deg": 100.0}]}}
     slow = {**train("emu8", 10, "+x", 3), "gap_before_s": 0.0, "wheels": flats}
     blocks, truths = simulate(scenario([slow], seed=5, readout={"drift_common_pm": 120.0}))
-    seg = Segmenter(layout)
-    events = []
-    for group, first, t0, values in rechunked(blocks, layout, {"foot": 5000, "web": 1000}):
-        events += seg.feed(group, first, t0, values)
-    _, windows, records = split(events + seg.flush())
+
+    def segmented(frames: dict[str, int]) -> list:
+        seg = Segmenter(layout)
+        events = []
+        for group, first, t0, values in rechunked(blocks, layout, frames):
+            events += seg.feed(group, first, t0, values)
+        return events + seg.flush()
+
+    events = segmented({"foot": 5000, "web": 1000})
+    _, windows, records = split(events)
     truth = truths[0]
     assert len(records) == 1 and records[0].axle_count == len(truth.axles) == 12
     for got, want in zip(records[0].axles, truth.axles):
@@ -265,6 +270,12 @@ def test_a_slow_train_on_fast_drifting_rails_keeps_its_axle_count(layout):
         foot = w.strain_ue["foot"]
         head = foot[: foot.shape[0] // 10, foot.shape[1] // 2:]
         assert abs(np.nanmedian(head)) < 3.0
+    # refits land on the same blocks for any split, and with the whole 33 s foot stream fed
+    # before the web one (longer than the 30 s ring) every window keeps its foot part
+    encoded = [e.encode() if isinstance(e, WheelWindow) else e.model_dump_json() for e in events]
+    for frames in ({"foot": 37, "web": 37}, {"foot": 10 ** 7, "web": 10 ** 7}):
+        assert [e.encode() if isinstance(e, WheelWindow) else e.model_dump_json()
+                for e in segmented(frames)] == encoded
 
 
 def test_a_train_tripling_its_speed_between_bogies_keeps_every_axle(layout):
