@@ -7,10 +7,12 @@ then times :class:`pipeline.segmentation.Segmenter` (CPU time of this process) f
 * as live batches: the interrogator's 10 ms batches, one ``feed`` call each.
 
 It also reports how long after a wheel has left the array (+ the 1.25 m window margin)
-its windows are published in the live feed, in stream time.  The live feed pays numpy's
-per-call overhead on every 10 ms batch; offline tools get the replay figure by feeding
-larger chunks (the output is the same for any chunking).  CPU times on a shared machine
-grow with its load: compare ratios measured in the same run.
+its windows are published in the live feed, in stream time.  The live feed only copies
+each 10 ms batch into the ring and processes a group once ``process_s`` (100 ms) of new
+data is in, so numpy's per-call overhead is paid ten times less often, and windows come
+out up to that much later; offline tools get the replay figure by feeding larger chunks
+(the output is the same for any chunking).  CPU times on a shared machine grow with its
+load: compare ratios measured in the same run.
 
     .venv/bin/python bench/segmentation_speed.py
 """
