@@ -9,10 +9,13 @@ computed on runs of consecutive blocks at once:
   unloaded reference is fixed by a line fit to the quiet blocks before the passage start,
   and the pulse finder replays the pre-trigger margin from the ring buffer;
 * foot group, inside a passage: wheel pulses -> :class:`AxleTracker` -> axles; each
-  completed axle plans two wheel windows; the passage ends after quiet track long enough
-  for the train's speed (``end_gap_m / v``), or at the ``max_passage_s`` cap;
-* after every run of any group: windows whose data every group has processed are cut,
-  and a closed passage's record follows its last window.
+  completed axle plans two wheel windows; in a long passage the foot reference is refitted
+  in the gaps between axles (the rest of the run is then looked at again with it); the
+  passage ends after quiet track long enough for the train's speed (``end_gap_m / v``),
+  or at the ``max_passage_s`` cap;
+* after every run of any group: each group cuts its part of the windows it has processed,
+  complete windows are published in order, and a closed passage's record follows its
+  last window.  A group is processed once ``process_s`` of new data is in.
 
 Nothing depends on how the samples were split into ``feed`` calls: each feed's events are
 returned sorted by their time (trigger, window end, passage end).
