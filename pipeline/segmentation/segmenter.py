@@ -115,8 +115,11 @@ class _Passage:
     open_windows: int = 0
     last_window_end: float = -np.inf
     braking: tuple[int, float] = (0, 0.0)  # (axles seen, deceleration estimate m/s2)
-    # per foot column, sample ranges [lo, hi] with no axle near the grating
-    quiet_spans: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
+    # consecutive axles far enough apart for an unloaded stretch of some grating between them
+    quiet_gaps: list[tuple[AxlePass, AxlePass]] = field(default_factory=list)
+    # reference refits: (newest quiet foot data, s since the trigger; gaps known then)
+    refits: list[tuple[float, int]] = field(default_factory=list)
+    group_references: dict[tuple[str, int], ReferenceLine] = field(default_factory=dict)
     reference_index: float = 0.0  # foot sample index of the reference's newest quiet data
     reference_moved: bool = False
 
@@ -602,52 +605,89 @@ class Segmenter:
                 passage_key=p.key, axle_index=index, side=side,
                 rail=self.layout.side_rail(side, direction), t_center_s=t_mid,
                 speed_kmh=abs(axle.velocity_mps) * 3.6, t_lo_s=t_lo, t_hi_s=t_hi,
-                foot_range=foot_range, foot_reference=p.foot_reference))
+                foot_range=foot_range, foot_reference=p.foot_reference, refits=len(p.refits)))
             p.open_windows += 1
         p.last_window_end = max(p.last_window_end, t_hi)
 
+    def _gap_span(self, prev: AxlePass, new: AxlePass, x_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """When each grating at ``x_m`` (shape (m,)) is unloaded between two axles.
+
+        From when ``prev`` is ``anchor_clear_m`` past the grating until ``new`` is that
+        far before it, in seconds since the trigger, shapes (m,).
+        """
+        dx = x_m - self._x_mid
+        clear = self.params.anchor_clear_m
+        lo = prev.t_mid_s + (dx + math.copysign(clear, prev.velocity_mps)) / prev.velocity_mps
+        hi = new.t_mid_s + (dx - math.copysign(clear, new.velocity_mps)) / new.velocity_mps
+        return lo, hi
+
     def _refit_foot_reference(self, p: _Passage) -> None:
-        """Refit the foot reference from the gap between the last two axles.
+        """Refit the foot reference after the gap between the last two axles.
 
         Each grating is unloaded from when the earlier axle is ``anchor_clear_m`` past it
         until the later one is that far before it (a car's bogie gap, a wagon's middle);
-        the line is fitted to such blocks of the last ``baseline_fit_s`` (and the quiet
-        track before the passage start when that is as recent), once the reference's
-        newest quiet data is ``refit_age_s`` old.
+        once the reference's newest quiet data is ``refit_age_s`` old, it is refitted
+        (:meth:`_refitted`).
         """
         if len(p.axles) < 2:
             return
         prev, new = p.axles[-2], p.axles[-1]
         if np.sign(prev.velocity_mps) != np.sign(new.velocity_mps):
             return
+        foot = self._foot
+        lo, hi = self._gap_span(prev, new, foot.x)
+        if not ((hi - lo) * foot.rate >= foot.block_len).any():
+            return
+        p.quiet_gaps.append((prev, new))
+        anchor = p.trigger_index + float(hi.max()) * foot.rate
+        if anchor - p.reference_index < self.params.refit_age_s * foot.rate:
+            return
+        p.reference_index = anchor
+        p.refits.append((float(hi.max()), len(p.quiet_gaps)))
+        p.foot_reference = self._refitted(p, foot, p.foot_reference, len(p.refits) - 1)
+        p.reference_moved = True
+
+    def _refitted(self, p: _Passage, g: _Group, base: ReferenceLine, refit: int) -> ReferenceLine:
+        """Reference of group ``g`` refitted as refit number ``refit`` of the passage says.
+
+        The line is fitted to the unloaded blocks of each grating in the ``baseline_fit_s``
+        before the refit's newest quiet data (and the quiet track before the passage start
+        when that is as recent).  Foot blocks are placed by sample index, the other groups'
+        by time (their clocks meet the foot's only there).
+        """
         prm = self.params
         foot = self._foot
-        dx = foot.x - self._x_mid
-        clear = prm.anchor_clear_m
-        lo = p.trigger_index + (prev.t_mid_s + (dx + math.copysign(clear, prev.velocity_mps))
-                                / prev.velocity_mps) * foot.rate
-        hi = p.trigger_index + (new.t_mid_s + (dx - math.copysign(clear, new.velocity_mps))
-                                / new.velocity_mps) * foot.rate
-        half_block = 0.5 * foot.block_len
-        if not (hi - lo >= 2 * half_block).any():
-            return
-        p.quiet_spans.append((lo, hi))
-        if hi.max() - p.reference_index < prm.refit_age_s * foot.rate:
-            return
-        p.reference_index = float(hi.max())
-        fit_len = prm.baseline_fit_s * foot.rate
-        h = foot.history
-        rows = h.rows_from(float(hi.max()) - fit_len)
-        index_mid = h.index_mid[rows]
-        quiet = np.isin(rows, h.rows_in(p.t_start - prm.baseline_fit_s, p.t_start, p.exclude))[:, None]
-        quiet = np.repeat(quiet, len(foot.ids), axis=1)
-        for span_lo, span_hi in p.quiet_spans:
-            if span_hi.max() >= index_mid.min(initial=np.inf):
-                quiet |= ((index_mid[:, None] - half_block >= span_lo)
-                          & (index_mid[:, None] + half_block <= span_hi))
-        p.foot_reference = refit_reference(p.foot_reference, index_mid, h.mean[rows], quiet,
-                                           0.25 * fit_len)
-        p.reference_moved = True
+        h = g.history
+        anchor_s, n_gaps = p.refits[refit]
+        if g is foot:
+            def position(rel_s):
+                return p.trigger_index + rel_s * foot.rate
+            block_pos, half_block = h.index_mid, 0.5 * g.block_len
+        else:
+            def position(rel_s):
+                return foot.stream.times_of(p.trigger_index + np.asarray(rel_s) * foot.rate)
+            block_pos, half_block = h.t_mid, 0.5 * g.block_s
+        fit_from = float(position(anchor_s - prm.baseline_fit_s))
+        rows = np.flatnonzero(~np.isnan(h.t_mid) & (block_pos >= fit_from))
+        at = block_pos[rows][:, None]
+        before = np.isin(rows, h.rows_in(p.t_start - prm.baseline_fit_s, p.t_start, p.exclude))
+        quiet = np.repeat(before[:, None], len(g.ids), axis=1)
+        for prev, new in p.quiet_gaps[:n_gaps]:
+            lo, hi = self._gap_span(prev, new, g.x)
+            lo, hi = position(lo), position(hi)
+            if hi.max() >= fit_from:
+                quiet |= (at - half_block >= lo) & (at + half_block <= hi)
+        return refit_reference(base, h.index_mid[rows], h.mean[rows], quiet,
+                               0.25 * prm.baseline_fit_s * g.rate)
+
+    def _group_reference(self, p: _Passage, g: _Group, refits: int) -> ReferenceLine:
+        """Reference of a non-foot group after the first ``refits`` refits, cached."""
+        key = (g.name, refits)
+        if key not in p.group_references:
+            p.group_references[key] = (self._group_state(p, g)[0] if refits == 0 else
+                                       self._refitted(p, g, self._group_reference(p, g, refits - 1),
+                                                      refits - 1))
+        return p.group_references[key]
 
     def _close(self, last_active: float, reason: str | None,
                capped: bool = False) -> list[tuple[float, int, Event]]:
@@ -706,6 +746,7 @@ class Segmenter:
             reference = plan.foot_reference
             lo, hi = plan.foot_range
         else:
+            reference = self._group_reference(p, g, plan.refits)
             lo, hi = sample_range(plan.t_lo_s, plan.t_hi_s, s.index_of)
         values = s.read(lo, hi + 1, columns)
         return GroupPart(lo, s.time_of(lo), [g.ids[c] for c in columns],

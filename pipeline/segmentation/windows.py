@@ -44,7 +44,8 @@ class WindowPlan:
 
     ``t_lo_s``/``t_hi_s`` bound the window; ``foot_range`` holds the same bounds as
     inclusive sample indices of the foot group and ``foot_reference`` the passage's foot
-    reference when the axle was found (it is refitted along a long passage); ``parts`` fills in group by group as each
+    reference when the axle was found (it is refitted along a long passage), ``refits`` how
+    many refits the other groups' references take from the passage; ``parts`` fills in group by group as each
     group's stream has processed past the window's end.
     """
 
@@ -58,6 +59,7 @@ class WindowPlan:
     t_hi_s: float
     foot_range: tuple[int, int]
     foot_reference: ReferenceLine
+    refits: int
     parts: dict[str, GroupPart] = field(default_factory=dict)
     forced: bool = False  # a part was cut before its group had processed the window
 

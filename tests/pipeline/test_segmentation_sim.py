@@ -270,6 +270,8 @@ def test_a_slow_train_on_fast_drifting_rails_keeps_its_axle_count(layout):
         foot = w.strain_ue["foot"]
         head = foot[: foot.shape[0] // 10, foot.shape[1] // 2:]
         assert abs(np.nanmedian(head)) < 3.0
+        web = w.strain_ue["web"]  # refitted alike (the drift reached ~27 ue here)
+        assert abs(np.nanmedian(web[: web.shape[0] // 10])) < 3.0
     # refits land on the same blocks for any split, and with the whole 33 s foot stream fed
     # before the web one (longer than the 30 s ring) every window keeps its foot part
     encoded = [e.encode() if isinstance(e, WheelWindow) else e.model_dump_json() for e in events]
