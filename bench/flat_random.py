@@ -9,7 +9,7 @@ scored per speed band: false positives with and without the opposite wheels of d
 axles, false negatives, type I/II rates, accuracies; then the depth error of detected
 defects >= 0.1 mm per flat kind.
 
-    .venv/bin/python bench/flat_random.py                  # 16 trains, ~6 min on one core
+    .venv/bin/python bench/flat_random.py                  # 16 trains, ~3 min on one core
     .venv/bin/python bench/flat_random.py --trains 40 --seed 2
 
 Targets (issue 5): recall >= 99 % at >= 20 km/h; false alarms <= 0.3 % of healthy-wheel
