@@ -203,10 +203,6 @@ class BlockHistory:
         n = (~np.isnan(y)).sum(axis=0)
         return np.where(n > 0, np.where(np.isnan(y), 0.0, y).sum(axis=0) / np.maximum(n, 1), np.nan)
 
-    def rows_from(self, index_lo: float) -> np.ndarray:
-        """Slots of the blocks whose mid sample index is >= ``index_lo``, shape (r,)."""
-        return np.flatnonzero(~np.isnan(self.t_mid) & (self.index_mid >= index_lo))
-
     def lost_fraction(self, lo_s: float, hi_s: float) -> np.ndarray:
         """Share of samples lost per grating over blocks in ``[lo_s, hi_s)``; NaN if none."""
         rows = self.rows_in(lo_s, hi_s, [])
