@@ -80,9 +80,9 @@ class Bus:
             self.recorded.append(json.loads(sample.payload.to_bytes()))
 
     def _on_metrics(self, sample: zenoh.Sample) -> None:
-        msg = json.loads(sample.payload.to_bytes())
+        role, instance = str(sample.key_expr).split("/")[3:5]  # trackside/<site>/metrics/<role>/<instance>
         with self._lock:
-            self.metrics[f"{msg['role']}/{msg['instance']}"] = msg["counters"]
+            self.metrics[f"{role}/{instance}"] = json.loads(sample.payload.to_bytes())["counters"]
 
     def counters(self, role: str, instance: str) -> dict:
         """The counters ``instance`` of ``role`` last published (every 5 s)."""
