@@ -19,8 +19,11 @@ def test_router_configs_parse_with_multicast_and_gossip_off(path):
     assert conf.get_json("access_control/enabled") == "true"
 
 
-@pytest.mark.parametrize("endpoint", ["tcp/0.0.0.0:7447", "tcp/[::]:7447", "tcp/10.0.0.5:7447",
-                                      "udp/127.0.0.1:7447", "tcp/127.0.0.1:99999", "tcp/localhost:7447"])
+OFF_LOOPBACK_HOSTS = ["0.0.0.0", "[::]", "10.0.0.5", "localhost"]  # every interface, a LAN address, a name
+
+
+@pytest.mark.parametrize("endpoint", [f"tcp/{h}:7447" for h in OFF_LOOPBACK_HOSTS]
+                         + ["udp/127.0.0.1:7447", "tcp/127.0.0.1:99999"])
 def test_services_refuse_endpoints_off_loopback(endpoint):
     with pytest.raises(ValueError, match="127.0.0.1"):
         check_endpoint(endpoint)

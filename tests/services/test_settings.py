@@ -21,7 +21,7 @@ def test_environment_endpoints_are_comma_separated():
 
 @pytest.mark.parametrize("environ, field, source", [
     ({"TRACKSIDE_API_PORT": "eighty"}, "api_port", "environment"),
-    ({"TRACKSIDE_CONNECT": "tcp/0.0.0.0:7447"}, "connect", "environment"),
+    ({"TRACKSIDE_CONNECT": "tcp/10.0.0.5:7447"}, "connect", "environment"),
     ({"TRACKSIDE_CONNECT": "tcp/127.0.0.1:0"}, "connect", "environment"),
 ])
 def test_bad_values_name_the_field_and_where_they_came_from(environ, field, source):
