@@ -195,8 +195,8 @@ class DetectService:
             self.subs += [self.session.declare_queryable(f"{keys.ROOT}/{site}/{stage}/**", self._answer_query(ctx))
                           for stage in ("passage", "verdict", "alarm", "recording")]
             ctx.listener_probe = self.session.declare_publisher(f"{keys.ROOT}/{site}/verdict/listener-probe")
-            ctx.metrics = CounterPublisher(self.session, site, "detect", self._snapshot_of(ctx))
-            ctx.metrics.key = keys.metrics(site, "detect", self.instance)  # our name, not host-pid
+            ctx.metrics = CounterPublisher(self.session, site, "detect", self._snapshot_of(ctx),
+                                           instance=self.instance)
             self.tokens.append(self.session.liveliness().declare_token(keys.alive(site, "detect", self.instance)))
 
     def _recover(self) -> None:
@@ -487,7 +487,7 @@ class DetectService:
     def _finish_incomplete(self, ctx: SiteContext, p: TrackedPassage, reason: str) -> None:
         """Keep the raw data of a passage that cannot get verdicts, and say why in the file."""
         # PassageRecorder takes its metadata at creation; this reason is only known now.
-        p.recorder._writer.add_metadata(META_INCOMPLETE, {"reason": reason, "verdicts": "none"})
+        p.recorder.add_metadata(META_INCOMPLETE, {"reason": reason, "verdicts": "none"})
         path = self._place(ctx, p)
         t_end_s = max(p.last_raw_ns / 1e9, p.started.t_start_s)
         self._publish(ctx, p, [self._index_message(ctx, p, path, t_end_s, 0, 0, None)])

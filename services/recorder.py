@@ -48,8 +48,12 @@ class PassageRecorder:
         self._sequence = 0
         self.finished = False
         for name, data in metadata.items():
-            self._writer.add_metadata(name, {k: json.dumps(v) if not isinstance(v, str) else v
-                                             for k, v in data.items()})
+            self.add_metadata(name, data)
+
+    def add_metadata(self, name: str, data: dict) -> None:
+        """A metadata record; values that are not strings are stored as JSON."""
+        self._writer.add_metadata(name, {k: json.dumps(v) if not isinstance(v, str) else v
+                                         for k, v in data.items()})
 
     def _channel(self, topic: str, encoding: str, schema_name: str | None, schema: dict | None) -> int:
         if topic not in self._channels:

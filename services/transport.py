@@ -130,8 +130,10 @@ def declare_alive(session: zenoh.Session, site: str, role: str) -> zenoh.Livelin
 class CounterPublisher:
     """Publishes a service's counters every ``interval_s`` (called from its own loop)."""
 
-    def __init__(self, session: zenoh.Session, site: str, role: str, snapshot, interval_s: float = 5.0):
-        self.key = keys.metrics(site, role, instance_name())
+    def __init__(self, session: zenoh.Session, site: str, role: str, snapshot, interval_s: float = 5.0,
+                 instance: str | None = None):
+        self.instance = instance or instance_name()
+        self.key = keys.metrics(site, role, self.instance)
         self.session = session
         self.site, self.role = site, role
         self.snapshot = snapshot
@@ -142,7 +144,7 @@ class CounterPublisher:
         if now_s >= self._next:
             self._next = now_s + self.interval_s
             self.session.put(self.key, json.dumps({
-                "site": self.site, "role": self.role, "instance": instance_name(), "t_s": wall_s,
+                "site": self.site, "role": self.role, "instance": self.instance, "t_s": wall_s,
                 "counters": self.snapshot()}))
 
 

@@ -137,6 +137,7 @@ class ZenohIngest:
         session = open_session("client", connect=self.connect)
         self.subs = [session.declare_subscriber(keys.all_sites(stage), self._on_sample) for stage in STAGES]
         self.session = session
+        self._catch_up(session)
         while not self.stop.is_set():
             try:
                 key, payload, received = self.queue.get(timeout=0.2)
@@ -146,6 +147,22 @@ class ZenohIngest:
         for s in self.subs:
             s.undeclare()
         session.close()
+
+    def _catch_up(self, session) -> None:
+        """Ask the detector workers' queryables for the results of their recent passages, so
+        an API that was down misses nothing; the store upserts, so repeats are harmless.
+        Passages first: verdicts and alarms refer to them."""
+        for stage in ("passage", "verdict", "alarm", "recording"):
+            if self.stop.is_set():
+                return
+            try:
+                replies = session.get(keys.all_sites(stage), timeout=5.0)
+                for reply in replies:
+                    if reply.ok is not None:
+                        self._on_sample(reply.ok)
+            except Exception as err:  # a failed catch-up must not stop live ingest
+                logger.warning("catch-up query for %s failed: %s", stage, err)
+                self.ingestor.counters.add("catch_up_failed")
 
     def connected(self) -> bool:
         """The session has a router (hub) to talk to and the worker is alive."""
