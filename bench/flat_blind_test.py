@@ -26,7 +26,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from flat_harness import simulate_and_segment  # noqa: E402
+from harness import simulate_and_segment  # noqa: E402
 
 from interrogator_sim.thesis import TEST1_RUNS, TEST1_SPEEDS_KMH, thesis_test1_scenario  # noqa: E402
 from pipeline.flat import FlatParams, detect_flats  # noqa: E402

@@ -33,7 +33,7 @@ import scipy.optimize
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from flat_harness import simulate_and_segment  # noqa: E402
+from harness import simulate_and_segment  # noqa: E402
 
 from pipeline.flat import FlatParams, detect_flats  # noqa: E402
 from pipeline.flat.wheel import influence_peak, sleeper_offsets  # noqa: E402

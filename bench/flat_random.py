@@ -29,7 +29,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from flat_blind_test import IN_ARRAY_M, score_run, table_rows  # noqa: E402
-from flat_harness import simulate_and_segment  # noqa: E402
+from harness import simulate_and_segment  # noqa: E402
 
 from interrogator_sim.consists import CONSISTS  # noqa: E402
 from pipeline.flat import FlatParams, detect_flats  # noqa: E402

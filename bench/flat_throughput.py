@@ -19,7 +19,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from flat_harness import simulate_and_segment  # noqa: E402
+from harness import simulate_and_segment  # noqa: E402
 
 from interrogator_sim.thesis import thesis_test1_scenario  # noqa: E402
 from pipeline.flat import FlatParams, detect_flats  # noqa: E402

@@ -9,9 +9,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from interrogator_sim import SimBlock, Simulator
+from harness import simulate_and_segment
 from interrogator_sim.scenario import Scenario
-from pipeline.segmentation import Segmenter
 from schemas.layout import Layout
 from schemas.messages import PassageRecord, WheelWindow
 from schemas.truth import PassageTruth
@@ -26,31 +25,11 @@ class SimulatedPassage:
 
 def simulate(scenario: Scenario, layout: Layout) -> list[SimulatedPassage]:
     """Every passage of a finite scenario with its windows and truth, in time order."""
-    segmenter = Segmenter(layout)
-    passages: list[SimulatedPassage] = []
-    truths: list[PassageTruth] = []
-    pending: list[WheelWindow] = []
-
-    def take(events) -> None:
-        for event in events:
-            if isinstance(event, WheelWindow):
-                pending.append(event)
-            elif isinstance(event, PassageRecord):
-                mine = [w for w in pending if w.header.passage_id == event.passage_id]
-                pending[:] = [w for w in pending if w.header.passage_id != event.passage_id]
-                passages.append(SimulatedPassage(event, mine, None))
-
-    for item in Simulator(scenario, layout).stream():
-        if isinstance(item, SimBlock):
-            take(segmenter.feed(item.group, item.first_sample_index, item.t0_s, item.wavelengths_nm))
-        else:
-            truths.append(item)
-    take(segmenter.flush())
-    for p in passages:
-        # Pair by time: the truth whose axles fall inside the passage.
-        p.truth = next((t for t in truths if p.passage.t_start_s <= t.t_first_axle_s <= p.passage.t_end_s),
-                       None)
-    return passages
+    segmented, truths = simulate_and_segment(layout, scenario)
+    # Pair by time: the truth whose axles fall inside the passage.
+    return [SimulatedPassage(p, windows, next((t for t in truths
+                                                if p.t_start_s <= t.t_first_axle_s <= p.t_end_s), None))
+            for p, windows in segmented]
 
 
 POLYGON_DB = 15.0  # a harmonic at or above this level (order >= 4) makes a wheel polygonal

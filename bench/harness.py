@@ -1,4 +1,5 @@
-"""Shared by the flat benches: simulate a scenario and segment it, in process."""
+"""Shared by the detector benches: simulate a scenario and segment it in process, exactly
+as the live services would (simulator blocks -> streaming Segmenter)."""
 
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ def simulate_and_segment(layout, scenario):
 
     Returns
     -------
-    passages : list of (PassageRecord, list of WheelWindow)
+    passages : list of (PassageRecord, list of WheelWindow), in time order
     truths : list of schemas.truth.PassageTruth
     """
     if isinstance(scenario, dict):
