@@ -7,6 +7,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from pipeline.flat.posterior import GratingPosterior
+from schemas.validation import describe
 
 FLAT_STATE_SCHEMA = "trackside.flat_state/1"
 
@@ -38,6 +39,4 @@ class FlatSiteState(BaseModel):
         try:
             return cls.model_validate(data)
         except ValidationError as err:
-            first = err.errors()[0]
-            where = ".".join(str(p) for p in first["loc"]) or "(top level)"
-            raise ValueError(f"flat site state: {where}: {first['msg']}") from None
+            raise ValueError(describe("flat site state", err)) from None

@@ -10,6 +10,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from schemas.validation import describe
+
 TRAIN_SCHEMA = "trackside.train/1"
 
 
@@ -132,6 +134,4 @@ def parse_train(train: dict | None) -> TrainInfo | None:
     try:
         return TrainInfo.model_validate(train)
     except ValidationError as err:
-        first = err.errors()[0]
-        where = ".".join(str(p) for p in first["loc"]) or "(top level)"
-        raise ValueError(f"train: {where}: {first['msg']}") from None
+        raise ValueError(describe("train", err)) from None
