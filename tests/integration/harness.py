@@ -8,7 +8,6 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 from collections import Counter
 from pathlib import Path
 
@@ -32,15 +31,6 @@ def train_scenario(trains: int, gap_s: float, seed: int) -> dict:
             "trains": [{**train, "train_id": f"EMU-{i + 1}", "gap_before_s": 0.5 if i == 0 else gap_s}
                        for i in range(trains)]}
 
-
-def wait_until(pred, timeout_s: float, poll_s: float = 0.25):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = pred()
-        if value:
-            return value
-        time.sleep(poll_s)
-    return pred()
 
 
 class Bus:

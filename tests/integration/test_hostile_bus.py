@@ -5,7 +5,6 @@ snapshots they publish for /metrics."""
 import json
 import struct
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -18,7 +17,7 @@ from services.detect import DetectService
 from services.segment import SegmentService
 from services.transport import zenoh_config
 from tests.conftest import free_port
-from tests.integration.harness import wait_until
+from tests.conftest import wait_until
 
 pytestmark = pytest.mark.slow
 

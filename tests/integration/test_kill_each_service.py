@@ -7,8 +7,9 @@ import pytest
 from schemas import keys
 from services.recorder import read_metadata, read_messages
 from services.workers import rendezvous_owner
+from tests.conftest import wait_until
 from tests.integration.harness import (FLAT_WHEEL, Bus, flagged_wheels, raw_coverage, stored_passages,
-                                       train_scenario, wait_until, wheels_of)
+                                       train_scenario, wheels_of)
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 

@@ -1,7 +1,6 @@
 """Hostile input on the bus is counted and logged, and never stops a service."""
 
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -12,7 +11,7 @@ from schemas.layout import default_layout
 from services.detect import DetectService
 from services.segment import SegmentService
 from services.transport import zenoh_config
-from tests.conftest import free_port
+from tests.conftest import free_port, wait_until
 
 
 @pytest.fixture
@@ -39,7 +38,7 @@ def _publishers(hub, keys_):
     """A client session with one publisher per key, returned once every key has a subscriber."""
     session = zenoh.open(zenoh_config("client", connect=[hub]))
     pubs = {k: session.declare_publisher(k) for k in keys_}
-    assert _wait(lambda: all(p.matching_status.matching for p in pubs.values()))
+    assert wait_until(lambda: all(p.matching_status.matching for p in pubs.values()))
     return session, pubs
 
 
@@ -48,15 +47,6 @@ def _run(service):
     thread = threading.Thread(target=service.run, args=(stop,), daemon=True)
     thread.start()
     return stop, thread
-
-
-def _wait(pred, timeout=20.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.05)
-    return False
 
 
 def test_segmentation_counts_hostile_frames_and_keeps_running(hub):
@@ -68,7 +58,7 @@ def test_segmentation_counts_hostile_frames_and_keeps_running(hub):
     payloads = _garbage(np.random.default_rng(3), layout)
     for p in payloads:
         pubs[raw_key].put(p)
-    ok = _wait(lambda: sum(service.counters.snapshot().get(k, 0) for k in
+    ok = wait_until(lambda: sum(service.counters.snapshot().get(k, 0) for k in
                            ("malformed_batches", "refused_batches")) == len(payloads))
     c = service.counters.snapshot()
     assert ok, (c, len(payloads), service.queue.dropped)
@@ -97,7 +87,7 @@ def test_detector_counts_hostile_windows_and_passages_and_keeps_running(hub, tmp
     pubs[targets[2]].put(b'{"schema": "trackside.passage/9"}')
     n += 1
     counted = ("malformed_raw", "malformed_wheel", "malformed_passage", "refused_raw", "refused_foreign")
-    ok = _wait(lambda: sum(service.counters.snapshot().get(k, 0) for k in counted) == n)
+    ok = wait_until(lambda: sum(service.counters.snapshot().get(k, 0) for k in counted) == n)
     assert ok, (service.counters.snapshot(), n)
     assert thread.is_alive()
     stop.set()
