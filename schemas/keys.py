@@ -65,6 +65,35 @@ def alive_prefix(site: str) -> str:
     return f"{ROOT}/{_site(site)}/alive/**"
 
 
+def claim(site: str, pkey: str, instance: str) -> str:
+    """Liveliness token of one detector worker's claim on one passage."""
+    return f"{ROOT}/{_site(site)}/claim/{pkey}/{instance}"
+
+
+def claim_prefix(site: str) -> str:
+    return f"{ROOT}/{_site(site)}/claim/**"
+
+
+def alive_any_site(role: str) -> str:
+    """Liveliness expression of every live instance of ``role``, all sites."""
+    return f"{ROOT}/*/alive/{role}/*"
+
+
+def detect_state(site: str) -> str:
+    """Where the owner of a passage publishes the site's learned detector state."""
+    return f"{ROOT}/{_site(site)}/state/detect"
+
+
+def stage(site: str, name: str) -> str:
+    """Everything of one stage of one site, e.g. ``trackside/<site>/verdict/**``."""
+    return f"{ROOT}/{_site(site)}/{name}/**"
+
+
+def listener_probe(site: str) -> str:
+    """A publisher whose matching status tells a worker whether anyone listens to verdicts."""
+    return f"{ROOT}/{_site(site)}/verdict/listener-probe"
+
+
 def all_sites(stage: str) -> str:
     """Subscriber expression for one stage of every site, e.g. ``trackside/*/verdict/**``."""
     return f"{ROOT}/*/{stage}/**"

@@ -33,7 +33,7 @@ from schemas.messages import PassageRecord, PassageStarted, WheelWindow, dumps
 from services.recorder import PassageRecorder, recover_unfinished
 from services.runtime import SOFTWARE_VERSION, Counters, ThrottledLog
 from services.transport import CounterPublisher, SampleQueue, instance_name, open_session
-from services.workers import (ClaimBook, RawSpool, claim_key, claim_prefix, live_detect_instances,
+from services.workers import (ClaimBook, RawSpool, live_detect_instances,
                               recover_dead_spools, rendezvous_owner)
 
 logger = logging.getLogger(__name__)
@@ -113,11 +113,6 @@ class SiteContext:
         return self.layout.site
 
 
-def state_key(site: str) -> str:
-    """Where the owner of a passage publishes the site's learned state for the other workers."""
-    return f"{keys.ROOT}/{site}/state/detect"
-
-
 def recording_path(data_dir: Path, site: str, passage_id: str) -> Path:
     return _recording_path(data_dir, site, keys.passage_key(passage_id))
 
@@ -185,16 +180,16 @@ class DetectService:
         self.tokens = []
         for ctx in self.sites.values():
             site = ctx.site
-            self.subs += [self.session.declare_subscriber(f"{keys.ROOT}/{site}/{stage}/**", self.queue.callback)
+            self.subs += [self.session.declare_subscriber(keys.stage(site, stage), self.queue.callback)
                           for stage in ("raw", "wheel", "recording")]
-            self.subs.append(self.session.declare_subscriber(f"{keys.ROOT}/{site}/passage/**",
+            self.subs.append(self.session.declare_subscriber(keys.stage(site, "passage"),
                                                              self._live_passage_messages))
-            self.subs.append(self.session.declare_subscriber(state_key(site), self.queue.callback))
+            self.subs.append(self.session.declare_subscriber(keys.detect_state(site), self.queue.callback))
             self.subs.append(self.session.liveliness().declare_subscriber(
-                claim_prefix(site), self.claims.callback, history=True))
-            self.subs += [self.session.declare_queryable(f"{keys.ROOT}/{site}/{stage}/**", self._answer_query(ctx))
+                keys.claim_prefix(site), self.claims.callback, history=True))
+            self.subs += [self.session.declare_queryable(keys.stage(site, stage), self._answer_query(ctx))
                           for stage in ("passage", "verdict", "alarm", "recording")]
-            ctx.listener_probe = self.session.declare_publisher(f"{keys.ROOT}/{site}/verdict/listener-probe")
+            ctx.listener_probe = self.session.declare_publisher(keys.listener_probe(site))
             ctx.metrics = CounterPublisher(self.session, site, "detect", self._snapshot_of(ctx),
                                            instance=self.instance)
             self.tokens.append(self.session.liveliness().declare_token(keys.alive(site, "detect", self.instance)))
@@ -304,7 +299,7 @@ class DetectService:
         spool = RawSpool(self.spool_dir / f"{ctx.site}_{pkey}.raw")
         for _group, _t0_ns, stored in earlier:
             spool.append(stored)
-        claim = self.session.liveliness().declare_token(claim_key(ctx.site, pkey, self.instance))
+        claim = self.session.liveliness().declare_token(keys.claim(ctx.site, pkey, self.instance))
         ctx.passages[pkey] = TrackedPassage(started, pkey, claim, time.monotonic(), spool,
                                             last_raw_ns=max((b[1] for b in earlier), default=0))
         ctx.counters.add("passages_claimed")
@@ -478,7 +473,7 @@ class DetectService:
                                             len(result.alarms), passage.train_id))
         self._publish(ctx, p, messages, also_replayed=[(keys.passage(ctx.site, p.pkey), dumps(passage))])
         self._save_state(ctx)
-        self.session.put(state_key(ctx.site), json.dumps(ctx.site_state.to_json()))
+        self.session.put(keys.detect_state(ctx.site), json.dumps(ctx.site_state.to_json()))
         ctx.counters.add("passages_finished")
         logger.info("passage %s: %d verdicts, %d alarms in %.0f ms, recorded %s", passage.passage_id,
                     len(result.verdicts), len(result.alarms), 1e3 * (time.perf_counter() - t0), path)

@@ -43,20 +43,6 @@ def rendezvous_owner(passage_id: str, instances: Iterable[str]) -> str | None:
     return max(instances, key=weight, default=None)
 
 
-def claim_key(site: str, pkey: str, instance: str) -> str:
-    """Liveliness key of one worker's claim on one passage."""
-    return f"{keys.ROOT}/{site}/claim/{pkey}/{instance}"
-
-
-def claim_prefix(site: str) -> str:
-    return f"{keys.ROOT}/{site}/claim/**"
-
-
-def detect_instances_expr() -> str:
-    """Liveliness expression of every detector worker of every site."""
-    return f"{keys.ROOT}/*/alive/detect/*"
-
-
 class ClaimBook:
     """Live claims of every passage of the subscribed sites, kept from liveliness samples.
 
@@ -90,7 +76,7 @@ class ClaimBook:
 def live_detect_instances(session: zenoh.Session, timeout_s: float = 1.0) -> set[str]:
     """Instance names of the detector workers alive on the bus now."""
     out = set()
-    for reply in session.liveliness().get(detect_instances_expr(), timeout=timeout_s):
+    for reply in session.liveliness().get(keys.alive_any_site("detect"), timeout=timeout_s):
         if reply.ok is not None:
             out.add(str(reply.ok.key_expr).rsplit("/", 1)[1])
     return out
