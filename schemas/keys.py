@@ -31,6 +31,16 @@ def passage(site: str, pkey: str) -> str:
     return f"{ROOT}/{_site(site)}/passage/{pkey}"
 
 
+def passage_progress(site: str, pkey: str) -> str:
+    """``trackside.passage_progress/1`` while the train is on the array."""
+    return f"{ROOT}/{_site(site)}/passage/{pkey}/progress"
+
+
+def describer(site: str) -> str:
+    """``trackside.train_announcement/1`` from a train describer or RFID reader."""
+    return f"{ROOT}/{_site(site)}/describer"
+
+
 def wheel(site: str, pkey: str, axle: int, side: str) -> str:
     return f"{ROOT}/{_site(site)}/wheel/{pkey}/{axle}/{side}"
 

@@ -31,6 +31,8 @@ PASSAGE_SCHEMA = "trackside.passage/1"
 WINDOW_SCHEMA = "trackside.window/1"
 VERDICT_SCHEMA = "trackside.verdict/1"
 ALARM_SCHEMA = "trackside.alarm/1"
+PROGRESS_SCHEMA = "trackside.passage_progress/1"
+ANNOUNCEMENT_SCHEMA = "trackside.train_announcement/1"
 REPORT_SCHEMA = "trackside.report/1"
 
 
@@ -80,6 +82,41 @@ class PassageRecord(_Model):
     train_id: str | None = None
     degraded: list[str] = Field(default_factory=list, description="what went wrong, in words")
     sensor_health: list[SensorHealth] = Field(default_factory=list)
+
+
+class PassageProgress(_Model):
+    """While a train is on the array: what the segmenter already knows for certain.
+
+    Every axle whose middle-of-array time is at or before ``t_known_s`` is among the first
+    ``axles_published`` axles, whose windows have all been published.  A detector may
+    judge a wheel as soon as every axle that can influence it is known, long before the
+    train has left.  Emitted at fixed stream-time steps, so a replay reproduces them.
+    """
+
+    schema_: Literal["trackside.passage_progress/1"] = Field(default=PROGRESS_SCHEMA, alias="schema")
+    passage_id: str
+    site: str
+    layout_id: int
+    t_known_s: float
+    axles_published: int = Field(ge=0)
+    direction: Direction | None = Field(default=None, description="None until the first axle is seen")
+    sensor_health: list[SensorHealth] = Field(
+        default_factory=list, description="gratings judged unusable so far (status != ok)")
+
+
+class TrainAnnouncement(_Model):
+    """A train describer's (or RFID reader's) notice that a known train is approaching.
+
+    ``train`` is the interchange ``trackside.train/1`` object; detectors match it to the
+    passage that starts within ``tolerance_s`` of ``t_expected_s``.
+    """
+
+    schema_: Literal["trackside.train_announcement/1"] = Field(default=ANNOUNCEMENT_SCHEMA,
+                                                               alias="schema")
+    site: str
+    t_expected_s: float = Field(description="when the train's head is expected at the array (s)")
+    tolerance_s: float = Field(default=30.0, gt=0)
+    train: dict
 
 
 # --------------------------------------------------------------------------- windows
@@ -168,7 +205,9 @@ class FlatResult(_Model):
 
 
 class PolygonResult(_Model):
-    status: Literal["judged", "insufficient_data"] = "judged"
+    status: Literal["judged", "insufficient_data", "pending"] = Field(
+        default="judged", description="pending: the flat verdict is out early, the polygon "
+                                      "verdict follows when the train has left")
     detected: bool
     order: int | None = None
     level_db: float | None = None
