@@ -36,6 +36,11 @@ def passage_progress(site: str, pkey: str) -> str:
     return f"{ROOT}/{_site(site)}/passage/{pkey}/progress"
 
 
+def detector_config(site: str) -> str:
+    """``trackside.config_change/1``: the detector configuration in force from now on."""
+    return f"{ROOT}/{_site(site)}/config/detect"
+
+
 def describer(site: str) -> str:
     """``trackside.train_announcement/1`` from a train describer or RFID reader."""
     return f"{ROOT}/{_site(site)}/describer"

@@ -33,6 +33,7 @@ VERDICT_SCHEMA = "trackside.verdict/1"
 ALARM_SCHEMA = "trackside.alarm/1"
 PROGRESS_SCHEMA = "trackside.passage_progress/1"
 ANNOUNCEMENT_SCHEMA = "trackside.train_announcement/1"
+CONFIG_CHANGE_SCHEMA = "trackside.config_change/1"
 REPORT_SCHEMA = "trackside.report/1"
 
 
@@ -117,6 +118,21 @@ class TrainAnnouncement(_Model):
     t_expected_s: float = Field(description="when the train's head is expected at the array (s)")
     tolerance_s: float = Field(default=30.0, gt=0)
     train: dict
+
+
+class ConfigChange(_Model):
+    """A new detector configuration for a site, in force for passages that start after it.
+
+    ``config`` is a ``pipeline.detect.DetectorConfig`` as JSON; ``version`` its content hash.
+    """
+
+    schema_: Literal["trackside.config_change/1"] = Field(default=CONFIG_CHANGE_SCHEMA, alias="schema")
+    site: str
+    version: str
+    config: dict
+    changed_by: str
+    comment: str = ""
+    t_s: float = Field(description="when the change was made (Unix s)")
 
 
 # --------------------------------------------------------------------------- windows

@@ -17,7 +17,7 @@ PKEY = keys.passage_key(PID)
     keys.claim("demo-site", PKEY, "host-1"), keys.claim_prefix("demo-site"), keys.alive_any_site("detect"),
     keys.detect_state("demo-site"), keys.stage("demo-site", "verdict"), keys.listener_probe("demo-site"),
     keys.all_sites("alarm"), keys.alive_prefix("demo-site"), keys.passage_progress("demo-site", PKEY),
-    keys.describer("demo-site"),
+    keys.describer("demo-site"), keys.detector_config("demo-site"),
 ])
 def test_key_expressions_are_canonical(expr):
     assert str(zenoh.KeyExpr(expr)) == expr
