@@ -160,6 +160,12 @@ class AxleTracker:
         self._col = np.empty(0, dtype=np.int64)
         self._rail = np.empty(0, dtype="<U5")
         self._queued: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        self._version = 0  # counts changes of the pool, for the cached middle-time bound
+        # pulses dropped as too few for an axle since the last axle: they may be the next
+        # axle's first ones (a train standing on the array), so they still bound it
+        self._dropped_x = np.empty(0)
+        self._dropped_t = np.empty(0)
+        self._bound: tuple[tuple, float] = ((), np.inf)
 
     def add(self, x_m: np.ndarray, t_s: np.ndarray, column: np.ndarray, rail: np.ndarray) -> None:
         """Queue pulses (arrays of shape (p,)); they join the pool at the next update."""
@@ -170,11 +176,32 @@ class AxleTracker:
             parts = [(self._x, self._t, self._col, self._rail)] + self._queued
             self._x, self._t, self._col, self._rail = (np.concatenate(a) for a in zip(*parts))
             self._queued = []
+            self._version += 1
 
     @property
     def pending(self) -> int:
         """Pulses not yet assigned to a completed axle."""
         return self._t.size + sum(q[1].size for q in self._queued)
+
+    def earliest_middle_s(self, direction: float | None, slack_m: float, max_speed_mps: float) -> float:
+        """Lower bound of the middle time of any axle still to come from the pooled pulses, s.
+
+        A pulse at ``x`` at time ``t`` before the middle (in travel direction ``direction``,
+        +1/-1; None: unknown, every pulse counted as past the middle) belongs to an axle that
+        is at the middle no sooner than ``(distance - slack_m) / max_speed_mps`` later; past
+        the middle, no later than the distance at the slowest speed before.  Pulses dropped
+        since the last completed axle count too.  inf when there are none.
+        """
+        self._merge_queue()
+        key = (self._version, direction, slack_m, max_speed_mps)
+        if self._bound[0] != key:
+            x = np.concatenate([self._x, self._dropped_x])
+            dx = x - self.x_mid
+            ahead = (-dx * direction if direction is not None else -np.abs(dx)) - slack_m
+            bound = np.concatenate([self._t, self._dropped_t]) + ahead / np.where(
+                ahead >= 0, max_speed_mps, self.min_speed)
+            self._bound = (key, float(bound.min()) if bound.size else np.inf)
+        return self._bound[1]
 
     def _clip(self, v: float) -> float:
         return float(np.copysign(max(abs(v), self.min_speed), v))
@@ -218,6 +245,8 @@ class AxleTracker:
                 return out, horizon
             if fit is None:
                 self.dropped_clusters += 1
+                self._dropped_x = np.concatenate([self._dropped_x, self._x[members]])
+                self._dropped_t = np.concatenate([self._dropped_t, self._t[members]])
                 self._drop(members)
                 continue
             t_mid, v, inliers = fit
@@ -225,6 +254,7 @@ class AxleTracker:
             out.append(AxlePass(t_mid, v, self._distinct(used),
                                 tuple(sorted(set(self._rail[used])))))
             self.velocity_hint = v
+            self._dropped_x, self._dropped_t = np.empty(0), np.empty(0)
             self._drop(members)
         return out, None
 
@@ -261,6 +291,7 @@ class AxleTracker:
         return float(tau.max()) + reach / abs(self._clip(hint))
 
     def _drop(self, members: np.ndarray) -> None:
+        self._version += 1
         keep = np.ones(self._t.size, dtype=bool)
         keep[members] = False
         self._x, self._t, self._col, self._rail = (self._x[keep], self._t[keep], self._col[keep],

@@ -92,6 +92,26 @@ class SegmentationParams(BaseModel):
     max_window_s: float = Field(default=20.0, gt=0, description="longer windows are clipped")
     max_pending_windows: int = Field(default=512, ge=1)
 
+    progress_s: float = Field(default=0.02, gt=0, le=1,
+                              description="stream-time step of PassageProgress events while a passage "
+                                          "is open (rounded to whole blocks, on the absolute sample grid)")
+    progress_health_s: float = Field(default=0.5, gt=0, le=10,
+                                     description="grating health in progress events is judged again "
+                                                 "every this much stream time (whole progress steps)")
+    max_speed_kmh: float = Field(default=400.0, gt=0,
+                                 description="no train is faster: an axle not yet seen reaches the array "
+                                             "middle no sooner than at this speed")
+    speed_margin: float = Field(default=0.1, ge=0, lt=1,
+                                description="an unseen axle of a train is at most this fraction faster "
+                                            "than its last fitted axle (fits are within 1 %) ...")
+    max_accel_mps2: float = Field(default=5.0, gt=0,
+                                  description="... plus this acceleration since that axle (above any "
+                                              "rail vehicle's 1.5 m/s2)")
+    pulse_lag_m: float = Field(default=0.6, ge=0,
+                               description="a wheel's pulse on a foot grating has ended once the wheel "
+                                           "is this far past it (the influence line crosses zero at "
+                                           "0.56 m; the next axle, >= 1.8 m behind, only pulls it lower)")
+
     bogie_tolerance: float = Field(default=0.15, gt=0, lt=1,
                                    description="axle gaps within this fraction of the shortest one "
                                                "are bogie wheelbases")

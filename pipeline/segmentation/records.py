@@ -65,19 +65,30 @@ def axle_records(axles: list[AxlePass], t_mid_s: list[float], bogie_tolerance: f
     return records, accel
 
 
-def sensor_health(ids: list[str], lost_fraction: np.ndarray, max_ptp_nm: np.ndarray, faulty: np.ndarray,
-                  status_at_start: np.ndarray | None, dead_lost_fraction: float,
-                  stuck_nm: float) -> tuple[list[SensorHealth], list[str]]:
-    """Health of one group's gratings over a passage, and a note for every bad one.
+def grating_health(lost_fraction: np.ndarray, max_ptp_nm: np.ndarray, faulty: np.ndarray,
+                   status_at_start: np.ndarray | None, dead_lost_fraction: float,
+                   stuck_nm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Status (str) and lost fraction (in [0, 1]) of one group's gratings over (part of) a
+    passage, arrays of shape (m,).
 
     A grating found dead or stuck before the passage (and so left out of it) keeps that
     status; one that delivered nothing at all during the passage is dead.
     """
-    lost = np.nan_to_num(lost_fraction, nan=1.0)
+    lost = np.clip(np.nan_to_num(lost_fraction, nan=1.0), 0, 1)
     status = grating_status(lost, max_ptp_nm, faulty, dead_lost_fraction, stuck_nm)
     if status_at_start is not None:
         status = np.where((status_at_start != "ok") & (status == "ok"), status_at_start, status)
-    health = [SensorHealth(sensor_id=sid, status=str(status[i]), lost_fraction=float(np.clip(lost[i], 0, 1)))
+    return status, lost
+
+
+def sensor_health(ids: list[str], lost_fraction: np.ndarray, max_ptp_nm: np.ndarray, faulty: np.ndarray,
+                  status_at_start: np.ndarray | None, dead_lost_fraction: float,
+                  stuck_nm: float) -> tuple[list[SensorHealth], list[str]]:
+    """Health of one group's gratings over a passage (see :func:`grating_health`), and a
+    note for every dead or stuck one."""
+    status, lost = grating_health(lost_fraction, max_ptp_nm, faulty, status_at_start, dead_lost_fraction,
+                                  stuck_nm)
+    health = [SensorHealth(sensor_id=sid, status=str(status[i]), lost_fraction=float(lost[i]))
               for i, sid in enumerate(ids)]
     notes = [f"grating {sid} {status[i]}, excluded" for i, sid in enumerate(ids)
              if status[i] in ("dead", "stuck")]

@@ -34,16 +34,17 @@ from pipeline.segmentation.baseline import (BlockHistory, BlockStats, ReferenceL
                                             refit_reference)
 from pipeline.segmentation.health import grating_status
 from pipeline.segmentation.params import SegmentationParams, parse_train
+from pipeline.segmentation.progress import EntryGratings, ProgressStep, entry_gratings, least_travel_s
 from pipeline.segmentation.pulses import PulseFinder, PulseSpan, pulse_centroids
-from pipeline.segmentation.records import (axle_records, direction_of, passage_record, sensor_health,
-                                           wheel_window)
+from pipeline.segmentation.records import (axle_records, direction_of, grating_health, passage_record,
+                                           sensor_health, wheel_window)
 from pipeline.segmentation.stream import GroupStream, Run
 from pipeline.segmentation.windows import GroupPart, WindowPlan, sample_range, strain_of, window_span
 from schemas.keys import passage_id as make_passage_id
 from schemas.layout import Layout
-from schemas.messages import PassageRecord, PassageStarted, WheelWindow
+from schemas.messages import PassageProgress, PassageRecord, PassageStarted, SensorHealth, WheelWindow
 
-Event = PassageStarted | WheelWindow | PassageRecord
+Event = PassageStarted | WheelWindow | PassageProgress | PassageRecord
 _GROUP_COUNTERS = ("batches", "samples", "late_batches", "duplicate_batches", "duplicate_samples",
                    "overlapping_batches", "gaps", "gap_samples", "lost_samples", "clock_jumps",
                    "restarts", "nan_samples")
@@ -104,6 +105,7 @@ class _Passage:
     next_check: float | None = None
     axles: list[AxlePass] = field(default_factory=list)  # times: seconds since the trigger
     axle_times: list[float] = field(default_factory=list)  # when each axle passed the middle
+    window_ends: list[int] = field(default_factory=list)  # last foot sample of each axle's windows
     quiet_s: float = 0.0
     last_active: float = 0.0
     foot_lost: np.ndarray | None = None
@@ -122,6 +124,15 @@ class _Passage:
     group_references: dict[tuple[str, int], ReferenceLine] = field(default_factory=dict)
     reference_index: float = 0.0  # foot sample index of the reference's newest quiet data
     reference_moved: bool = False
+    # progress: entry gratings and the bound set by lost entry data, per travel direction
+    entry: dict[int, EntryGratings] = field(default_factory=dict)
+    blind_bound: dict[int, float] = field(default_factory=lambda: {1: np.inf, -1: np.inf})
+    open_steps: int = 0
+    last_step_t: float = -np.inf
+    windows_out: int = 0
+    t_known: float = -np.inf
+    health: list[SensorHealth] = field(default_factory=list)
+    last_progress: tuple | None = None
 
 
 class Segmenter:
@@ -181,6 +192,14 @@ class Segmenter:
         self._closed_intervals: list[tuple[float, float]] = []  # excluded from baseline fits
         self._idle_exclusions: list[tuple[float, float]] = []  # ... and from the idle baseline
         self._windows: list[WindowPlan] = []
+        self._progress: list[ProgressStep] = []
+        step_blocks = max(1, round(p.progress_s / foot.block_s))
+        self._progress_len = step_blocks * foot.block_len
+        self._health_len = max(1, round(p.progress_health_s / (step_blocks * foot.block_s))) * self._progress_len
+        self._max_steps = math.ceil(2 * p.ring_s / (step_blocks * foot.block_s))
+        self._max_speed = p.max_speed_kmh / 3.6
+        # an ended pulse is seen up to one detection sample late
+        self._slack_m = self._max_speed * foot.step / foot.rate
         self._n_passages = 0
         self._sequence = 0
         for name in self._groups:
@@ -390,6 +409,7 @@ class Segmenter:
                      last_active=t_trigger,
                      reference_index=foot.stream.index_of(t_start),
                      counters_at_start=dict(self._counters))
+        p.entry = {d: entry_gratings(foot.x, foot.rails, p.foot_enabled, self._x_mid, d) for d in (1, -1)}
         self._passage = p
         self._pulses.reset()
         return [self._event(t_trigger, PassageStarted(passage_id=pid, site=self.layout.site,
@@ -504,6 +524,11 @@ class Segmenter:
         quiet_l = (active < prm.trigger_off_ue).tolist()
         all_lost_l, block_start_l = all_lost.tolist(), block_start.tolist()
         rel_next_l = ((block_start + bl - p.trigger_index) / foot.rate).tolist()
+        # blocks that lost most samples of both rails' entry gratings, per travel direction
+        mostly_lost = 2 * stats.lost > n_detect
+        blind = {d: mostly_lost[:, e.columns].all(axis=1) for d, e in p.entry.items()}
+        blind_l = (blind[1] | blind[-1]).tolist()
+        step_l = (((block_start + bl) % self._progress_len == 0) & (block_start + bl > p.trigger_index)).tolist()
         for k in range(n_blocks):
             a, b = cut_l[k], cut_l[k + 1]
             if b > a:
@@ -523,6 +548,10 @@ class Segmenter:
                 else:
                     p.quiet_s = 0.0
                     p.last_active = t_now
+            if blind_l[k]:
+                self._blind(p, block_start_l[k], [d for d in (1, -1) if blind[d][k]])
+            if step_l[k]:
+                self._add_step(p, block_start_l[k] + bl, rel_now)
             if block_start_l[k] >= p.trigger_index:
                 if p.quiet_s >= prm.quiet_min_s and p.quiet_s >= self._quiet_needed(p, rel_now):
                     closed_at = block_start_l[k] + bl
@@ -553,6 +582,82 @@ class Segmenter:
             self._pulses.run(start // step, n_detect, strain_lo[:done], strain_hi[:done],
                              stats.lost[:done], p.foot_enabled, cell_strain)
         return stop_at, events
+
+    # ------------------------------------------------------------------ progress
+    def _blind(self, p: _Passage, index: int, directions: list[int]) -> None:
+        """A block from foot sample ``index`` on hid the entry gratings of ``directions``:
+        an axle crossing them then reaches the middle no sooner than at the top speed."""
+        rel = (index - p.trigger_index) / self._foot.rate
+        for d in directions:
+            p.blind_bound[d] = min(p.blind_bound[d],
+                                   rel + (p.entry[d].distance_m - self._slack_m) / self._max_speed)
+
+    def _add_step(self, p: _Passage, index: int, rel_now: float) -> None:
+        """Fix the foot-side facts of the progress step at foot sample ``index``.
+
+        ``rel_now`` is its time in seconds since the trigger (see :mod:`.progress`)."""
+        prm = self.params
+        directions = (1, -1)
+        speed = self._max_speed
+        if p.axles:
+            directions = (1,) if p.axles[0].velocity_mps > 0 else (-1,)
+            last = p.axles[-1]
+            speed = min(speed, (1 + prm.speed_margin) * abs(last.velocity_mps)
+                        + prm.max_accel_mps2 * max(rel_now - last.t_mid_s, 0.0))
+        entry = min(p.entry[d].distance_m for d in directions)
+        unseen = rel_now + least_travel_s(entry - prm.pulse_lag_m - self._slack_m, speed,
+                                          prm.max_accel_mps2, self._max_speed)
+        pooled = p.tracker.earliest_middle_s(directions[0] if p.axles else None, self._slack_m,
+                                             self._max_speed)
+        bound = min(unseen, pooled, *(p.blind_bound[d] for d in directions))
+        step = ProgressStep(p.key, index, self._foot.stream.time_of(index), len(p.axles), bound,
+                            index % self._health_len == 0)
+        self._progress.append(step)
+        p.open_steps += 1
+        p.last_step_t = step.t_s
+
+    def _progress_event(self, step: ProgressStep) -> PassageProgress | None:
+        """The progress event of a step whose data every group has processed (None: no news).
+
+        Counts only axles whose windows are out; ``t_known_s`` never goes back."""
+        p = self._passage_by_key(step.passage_key)
+        p.open_steps -= 1
+        foot = self._foot
+        published = 0
+        while published < step.axles and p.window_ends[published] < step.index:
+            published += 1
+        published = min(published, p.windows_out // 2)
+        bound = step.bound_rel_s
+        if published < step.axles:
+            bound = min(bound, p.axles[published].t_mid_s)
+        # strictly before the bound on the recording clock, whatever the rounding
+        t_known = float(np.nextafter(foot.stream.time_of(p.trigger_index + bound * foot.rate), -np.inf))
+        p.t_known = max(p.t_known, t_known)
+        if step.check_health or p.last_progress is None:
+            p.health = self._health_so_far(p, step.t_s)
+        direction = direction_of(p.axles[:step.axles]) if step.axles else None
+        state = (p.t_known, published, direction, [(h.sensor_id, h.status) for h in p.health])
+        if state == p.last_progress:
+            return None
+        p.last_progress = state
+        return PassageProgress(passage_id=p.pid, site=self.layout.site, layout_id=self._layout_id,
+                               t_known_s=p.t_known, axles_published=published, direction=direction,
+                               sensor_health=list(p.health))
+
+    def _health_so_far(self, p: _Passage, t_s: float) -> list[SensorHealth]:
+        """Gratings judged unusable from the passage start to ``t_s``, by the record's rule."""
+        prm = self.params
+        bad = []
+        for g in self._groups.values():
+            if not g.stream.started:
+                continue
+            status, lost = grating_health(g.history.lost_fraction(p.t_start, t_s),
+                                          g.history.max_ptp(p.t_start, t_s), g.faulty,
+                                          self._group_state(p, g)[1], prm.dead_lost_fraction,
+                                          prm.stuck_pm * 1e-3)
+            bad += [SensorHealth(sensor_id=g.ids[i], status=str(status[i]), lost_fraction=float(lost[i]))
+                    for i in np.flatnonzero(status != "ok")]
+        return bad
 
     def _quiet_needed(self, p: _Passage, t_now: float) -> float:
         """Quiet track that ends the passage: ``end_gap_m`` at the predicted speed, s.
@@ -596,6 +701,7 @@ class Segmenter:
         t_lo = foot.stream.time_of(p.trigger_index + rel_lo * foot.rate)
         t_hi = foot.stream.time_of(p.trigger_index + rel_hi * foot.rate)
         p.axle_times.append(t_mid)
+        p.window_ends.append(foot_range[1])
         if clipped:
             self._counters["windows_clipped"] += 2
             p.notes.append(f"axle {index}: wheel windows clipped to {prm.max_window_s:g} s "
@@ -775,17 +881,32 @@ class Segmenter:
                     f"axle {plan.axle_index} {plan.side}: window published before every group "
                     f"had delivered its data")
             events.append(self._event(plan.t_hi_s, self._window(plan)))
+        # a group that stopped delivering holds steps back for at most twice the ring
+        overflow = len(self._progress) - self._max_steps
+        while self._progress:
+            step = self._progress[0]
+            foot_done = self._foot.stream.started and step.index <= self._foot.stream.next_block
+            if not (force or overflow > 0 or (foot_done and all(
+                    g.processed_past(step.t_s) for g in self._groups.values() if g is not self._foot))):
+                break
+            overflow -= 1
+            self._progress.pop(0)
+            progress = self._progress_event(step)
+            if progress is not None:
+                events.append(self._event(step.t_s, progress))
         while self._closing:
             p = self._closing[0]
-            if p.open_windows or not (force or all(g.processed_past(p.t_end) for g in self._groups.values())):
+            if p.open_windows or p.open_steps or not (
+                    force or all(g.processed_past(p.t_end) for g in self._groups.values())):
                 break
             self._closing.pop(0)
-            events.append(self._event(max(p.t_end, p.last_window_end), self._record(p)))
+            events.append(self._event(max(p.t_end, p.last_window_end, p.last_step_t), self._record(p)))
         return events
 
     def _window(self, plan: WindowPlan) -> WheelWindow:
         p = self._passage_by_key(plan.passage_key)
         p.open_windows -= 1
+        p.windows_out += 1
         self._counters["windows"] += 1
         fields = dict(passage_id=p.pid, site=self.layout.site, layout_id=self._layout_id,
                       axle_index=plan.axle_index, side=plan.side, rail=plan.rail,

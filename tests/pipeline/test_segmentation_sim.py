@@ -7,7 +7,7 @@ import pytest
 
 from pipeline.segmentation import SegmentationParams, Segmenter
 from schemas.keys import passage_id
-from schemas.messages import PassageRecord, PassageStarted, WheelWindow
+from schemas.messages import PassageProgress, PassageRecord, PassageStarted, WheelWindow
 from tests.pipeline.conftest import feed_blocks, rechunked, scenario, simulate
 
 
@@ -16,6 +16,39 @@ def split(events):
     windows = [e for e in events if isinstance(e, WheelWindow)]
     records = [e for e in events if isinstance(e, PassageRecord)]
     return starts, windows, records
+
+
+def assert_progress_is_certain(events, truths) -> list[PassageProgress]:
+    """Every progress event keeps the PassageProgress promise, for the segmenter's own
+    axles and for the simulator's truth (within the timing tolerance of the axle test):
+    each axle at the array middle by ``t_known_s`` is among the first ``axles_published``,
+    whose windows all came out before it.
+    Returns the progress events."""
+    records = [e for e in events if isinstance(e, PassageRecord)]
+    progress = [e for e in events if isinstance(e, PassageProgress)]
+    assert progress
+    for record, truth in zip(records, truths):
+        out: set[tuple[int, str]] = set()
+        mine = []
+        for e in events:
+            if isinstance(e, WheelWindow) and e.header.passage_id == record.passage_id:
+                out.add((e.header.axle_index, e.header.side))
+            elif isinstance(e, PassageProgress) and e.passage_id == record.passage_id:
+                mine.append(e)
+                n = e.axles_published
+                assert {(i, s) for i in range(1, n + 1) for s in ("left", "right")} <= out
+                assert sum(a.t_s <= e.t_known_s for a in record.axles) <= n
+                # the truth's middle times, up to the segmenter's timing error
+                assert sum(a.t_s + max(0.005, 0.05 / (a.speed_kmh / 3.6)) <= e.t_known_s
+                           for a in truth.axles) <= n
+                assert e.direction in (None, record.direction)
+        assert mine, record.passage_id
+        assert [e.t_known_s for e in mine] == sorted(e.t_known_s for e in mine)
+        assert mine[-1].axles_published == record.axle_count  # nothing is left to the record
+        # health so far agrees with the record's at the end
+        assert ({(h.sensor_id, h.status) for h in mine[-1].sensor_health}
+                == {(h.sensor_id, h.status) for h in record.sensor_health if h.status != "ok"})
+    return progress
 
 
 def train(consist: str, speed_kmh: float, direction: str, vehicles: int, **extra) -> dict:
@@ -30,6 +63,8 @@ CASES = [
     ("freight4_loaded", 30, "-x", 3),
     ("emu8", 160, "-x", 2),
     ("emu8", 350, "+x", 2),
+    ("emu8", 300, "-x", 1),
+    ("freight4_loaded", 120, "+x", 3),  # 1.83 m wheelbase, 2.47 m between wagons
 ]
 
 
@@ -37,7 +72,9 @@ CASES = [
 def test_every_axle_found_with_speed_direction_numbering_and_side(layout, consist, speed_kmh,
                                                                   direction, vehicles):
     blocks, truths = simulate(scenario([train(consist, speed_kmh, direction, vehicles)]))
-    starts, windows, records = split(feed_blocks(Segmenter(layout), blocks))
+    events = feed_blocks(Segmenter(layout), blocks)
+    starts, windows, records = split(events)
+    assert_progress_is_certain(events, truths)
     truth = truths[0]
     x_of = {sensor.id: sensor.x_m for sensor in layout.sensors}
     assert len(starts) == len(records) == 1
@@ -93,7 +130,8 @@ def test_chunking_does_not_change_a_single_bit(layout):
         events += seg.flush()
         encoded.append([e.encode() if isinstance(e, WheelWindow) else e.model_dump_json()
                         for e in events])
-    assert len(encoded[0]) == 1 + 8 + 1
+    assert sum(isinstance(e, (PassageStarted, WheelWindow, PassageRecord)) for e in events) == 1 + 8 + 1
+    assert sum(isinstance(e, PassageProgress) for e in events) > 20
     for other in encoded[1:]:
         assert other == encoded[0]
 
@@ -101,7 +139,9 @@ def test_chunking_does_not_change_a_single_bit(layout):
 def test_two_trains_ten_seconds_apart_are_two_passages(layout):
     trains = [train("emu8", 80, "+x", 1), {**train("metro6", 60, "-x", 1), "gap_before_s": 10.0}]
     blocks, truths = simulate(scenario(trains))
-    starts, windows, records = split(feed_blocks(Segmenter(layout), blocks))
+    events = feed_blocks(Segmenter(layout), blocks)
+    starts, windows, records = split(events)
+    assert_progress_is_certain(events, truths)
     assert len(starts) == len(records) == 2
     assert [r.axle_count for r in records] == [len(t.axles) for t in truths] == [4, 4]
     assert [r.direction for r in records] == ["+x", "-x"]
@@ -114,7 +154,9 @@ def test_a_train_stopping_on_the_array_is_one_passage(layout):
     stopping = {"consist": "emu8", "vehicles": 1, "direction": "+x", "gap_before_s": 1.0,
                 "speed_profile": [[0, 15], [5, 15], [7, 0], [11, 0], [14, 15]]}
     blocks, truths = simulate(scenario([stopping]))
-    starts, windows, records = split(feed_blocks(Segmenter(layout), blocks))
+    events = feed_blocks(Segmenter(layout), blocks)
+    starts, windows, records = split(events)
+    assert_progress_is_certain(events, truths)
     assert len(starts) == len(records) == 1
     assert records[0].axle_count == len(truths[0].axles) == 4
     assert len(windows) == 8
@@ -286,7 +328,9 @@ def test_a_train_tripling_its_speed_between_bogies_keeps_every_axle(layout):
     accelerating = {"consist": "metro6", "vehicles": 2, "direction": "+x", "gap_before_s": 1.0,
                     "speed_profile": [[0, 20], [2, 10], [5, 60]]}
     blocks, truths = simulate(scenario([accelerating]))
-    _, windows, records = split(feed_blocks(Segmenter(layout), blocks))
+    events = feed_blocks(Segmenter(layout), blocks)
+    _, windows, records = split(events)
+    assert_progress_is_certain(events, truths)
     truth = truths[0]
     assert len(records) == 1 and records[0].axle_count == len(truth.axles) == 8
     speeds = [a.speed_kmh for a in truth.axles]
