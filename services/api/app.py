@@ -29,14 +29,16 @@ from fastapi.staticfiles import StaticFiles
 from pydantic import SecretStr
 
 from pipeline.alarm_policy import AlarmPolicy
-from schemas.messages import AlarmTier, PassageRecord, ReportPassage, Side, build_report
+from pipeline.detect import DetectorConfig
+from schemas.messages import AlarmTier, ConfigChange, PassageRecord, ReportPassage, Side, build_report
 from services.api import metrics
 from services.api.auth import KeyCheck
+from services.api.config_bus import ConfigBus
 from services.api.events import OVERFLOW, Broker
 from services.api.history import wheel_trend
 from services.api.ingest import Ingestor, ZenohIngest
-from services.api.models import (AckRequest, AlarmOut, ConfigVersion, Problem, Readiness, RecordingOut,
-                                 TrainReport, WheelEvidence, WheelHistory)
+from services.api.models import (AckRequest, AlarmOut, ConfigChangeRequest, ConfigVersion, Problem, Readiness,
+                                 RecordingOut, SiteConfig, TrainReport, WheelEvidence, WheelHistory)
 from services.api.rebuild import open_store
 from services.api.recordings import OutsideDataDir, resolve_recording, strain_around, wheel_evidence
 from services.api.report import report_csv, train_report
@@ -54,6 +56,8 @@ Offset = Annotated[int, Query(ge=0, le=10_000_000, description="rows to skip")]
 Site = Annotated[str | None, Query(min_length=1, max_length=100, description="only this site")]
 UnixTime = Annotated[float | None, Query(allow_inf_nan=False, ge=0, le=1e11)]
 Axle = Annotated[int, PathParam(ge=1, le=10_000)]
+SiteName = Annotated[str, PathParam(pattern=r"^[a-z0-9][a-z0-9_-]*$", max_length=100,
+                                    description="site name: lowercase letters, digits, '-' or '_'")]
 
 _NOT_FOUND = {404: {"model": Problem, "description": "no such id"}}
 _AUTH = {401: {"model": Problem, "description": "API key missing or wrong"},
@@ -89,6 +93,7 @@ def create_app(store_path: Path, connect: list[str] | None = None, *, data_dir: 
     store = open_store(Path(store_path), data_dir, policy)
     broker = Broker(sse_queue_size)
     ingestor = Ingestor(store, broker)
+    config_bus = ConfigBus(store)
     bus: dict[str, ZenohIngest] = {}
     started = time.monotonic()
 
@@ -115,11 +120,12 @@ def create_app(store_path: Path, connect: list[str] | None = None, *, data_dir: 
     @asynccontextmanager
     async def lifespan(_app: FastAPI):
         if connect:
-            bus["zenoh"] = ZenohIngest(ingestor, connect)
+            bus["zenoh"] = ZenohIngest(ingestor, connect, attach=config_bus.attach)
         if retention is not None:
             threading.Thread(target=retention_loop, name="retention", daemon=True).start()
         yield
         stop_retention.set()
+        config_bus.detach()
         if "zenoh" in bus:
             bus.pop("zenoh").close()
 
@@ -312,8 +318,12 @@ def create_app(store_path: Path, connect: list[str] | None = None, *, data_dir: 
     def interchange_report(passage_id: str) -> dict:
         """Per-wheel report of one passage in the interchange form (``trackside.report/1`` passage entry)."""
         passage = _passage(passage_id)
+        verdicts = store.verdicts(passage_id)
+        pending = [f"{v.axle_index}/{v.side}" for v in verdicts if v.polygon.status == "pending"]
+        if pending:
+            raise HTTPException(409, f"verdicts of {passage_id!r} not final yet: polygon pending on {pending}")
         try:
-            report = build_report([passage], store.verdicts(passage_id), SOFTWARE_VERSION)
+            report = build_report([passage], verdicts, SOFTWARE_VERSION)
         except ValueError as err:
             raise HTTPException(409, f"verdicts of {passage_id!r} not complete yet: {err}") from None
         return report.passages[0].model_dump(mode="json")
@@ -361,16 +371,45 @@ def create_app(store_path: Path, connect: list[str] | None = None, *, data_dir: 
         path = _recording_path(passage_id)
         return FileResponse(path, media_type="application/octet-stream", filename=path.name)
 
-    @app.get("/api/v1/config/versions", tags=["recordings"], dependencies=read, response_model=list[ConfigVersion])
+    @app.get("/api/v1/config/versions", tags=["configuration"], dependencies=read,
+             response_model=list[ConfigVersion])
     def config_versions() -> list[dict]:
-        """Detector configuration versions seen in verdicts and the passages each one decided
-        (a configuration change shows as a new version from its first passage on)."""
+        """Detector configuration versions, oldest first: who put each in force through the API,
+        when and why, and the passages and recordings it decided (from the verdicts' version)."""
         return store.config_versions()
+
+    @app.get("/api/v1/sites/{site}/config", tags=["configuration"], dependencies=read, response_model=SiteConfig)
+    def site_config(site: SiteName) -> SiteConfig:
+        """The detector configuration in force at a site: its latest change through the API, or
+        the defaults (``source: default``) when none was made."""
+        change = next((c for c in store.latest_config_changes() if c.site == site), None)
+        if change is None:
+            default = DetectorConfig()
+            return SiteConfig(site=site, version=default.version(), config=default.model_dump(mode="json"),
+                              source="default", changed_by=None, comment=None, t_s=None)
+        return SiteConfig(site=site, version=change.version, config=change.config, source="api",
+                          changed_by=change.changed_by, comment=change.comment, t_s=change.t_s)
+
+    @app.post("/api/v1/sites/{site}/config", tags=["configuration"], status_code=201, response_model=SiteConfig,
+              dependencies=[Depends(keys_.require_write)],
+              responses={**_AUTH, 422: {"description": "not a valid detector configuration: the field and why"}})
+    def change_site_config(site: SiteName, body: ConfigChangeRequest) -> SiteConfig:
+        """Put a new detector configuration in force at a site, for passages that start after the
+        workers receive it.  Recorded (who, when, why), put on ``trackside/<site>/config/detect``
+        and served there to workers that query."""
+        change = ConfigChange(site=site, version=body.config.version(), config=body.config.model_dump(mode="json"),
+                              changed_by=body.operator.strip(), comment=body.comment, t_s=time.time())
+        store.add_config_change(change)
+        published = config_bus.publish(change)
+        return SiteConfig(site=site, version=change.version, config=change.config, source="api",
+                          changed_by=change.changed_by, comment=change.comment, t_s=change.t_s, published=published)
 
     # -- live events -------------------------------------------------------------------------
     @app.get("/api/v1/events", tags=["events"], dependencies=read, response_class=EventSourceResponse)
     async def events(last_event_id: Annotated[str | None, Header(max_length=100)] = None) -> AsyncIterator[ServerSentEvent]:
-        """Server-sent events ``passage``, ``alarm`` and ``ack`` (data: JSON), in order.  Send
+        """Server-sent events ``passage``, ``alarm`` (new), ``escalation`` (an alarm's tier went
+        up, e.g. the final verdict found a polygon after the early flat alarm) and ``ack``
+        (data: JSON), in order.  Send
         ``Last-Event-ID`` to resume after a given event.  A client that reads too slowly gets
         an ``overflow`` event and the stream ends: reconnect with ``Last-Event-ID``.  Streams also
         end after ``sse_stream_s`` (browsers reconnect on their own, resuming where they were)."""

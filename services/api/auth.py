@@ -1,6 +1,7 @@
 """API-key checks: writes always need the configured key; reads only when configured so.
 
-The key is sent as ``Authorization: Bearer <key>`` or ``X-API-Key: <key>``.  There is no
+The key is sent as ``Authorization: Bearer <key>`` or ``X-API-Key: <key>``; when both are
+sent, both must be right.  There is no
 default key: with none configured every write is refused with a message saying how to
 configure one.
 """
@@ -33,11 +34,12 @@ class KeyCheck:
         self._key = secret.encode() if secret is not None else None
 
     def _check(self, bearer: HTTPAuthorizationCredentials | None, header: str | None) -> None:
-        given = header if header is not None else (bearer.credentials if bearer is not None else None)
-        if given is None:
+        given = [g for g in (header, bearer.credentials if bearer is not None else None) if g is not None]
+        if not given:
             raise HTTPException(401, "this request needs the API key: send 'Authorization: Bearer <key>' "
                                      "or 'X-API-Key: <key>'", headers={"WWW-Authenticate": "Bearer"})
-        if not hmac.compare_digest(given.encode(), self._key):
+        # Every key sent must be the right one: a wrong credential is never outvoted by another.
+        if not all(hmac.compare_digest(g.encode(), self._key) for g in given):
             raise HTTPException(401, "the API key is not the configured one", headers={"WWW-Authenticate": "Bearer"})
 
     def require_write(self, bearer: HTTPAuthorizationCredentials | None = Security(_bearer),

@@ -13,8 +13,10 @@ import queue
 import sqlite3
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
+import zenoh
 from pydantic import ValidationError
 
 from schemas import keys
@@ -29,6 +31,8 @@ from services.transport import open_session
 logger = logging.getLogger(__name__)
 
 STAGES = ("passage", "verdict", "alarm", "recording", "metrics")
+# Messages under passage/<pkey>/ that are not the passage record (start, progress): not stored.
+PASSAGE_NOTICES = ("start", "progress")
 
 
 @dataclass(frozen=True)
@@ -63,7 +67,7 @@ class Ingestor:
         stage = parts[2] if len(parts) > 2 and parts[2] in STAGES else "unknown"
         try:
             if stage == "passage":
-                if key.endswith("/start"):
+                if len(parts) == 5 and parts[4] in PASSAGE_NOTICES:
                     return
                 events = self.store.add_passage(PassageRecord.model_validate_json(payload))
             elif stage == "verdict":
@@ -117,8 +121,12 @@ class ZenohIngest:
     long as it takes, and the API keeps serving (``/readyz`` says "disconnected") meanwhile.
     """
 
-    def __init__(self, ingestor: Ingestor, connect: list[str], queue_size: int = 50_000):
+    def __init__(self, ingestor: Ingestor, connect: list[str], queue_size: int = 50_000,
+                 attach: Callable[[zenoh.Session], list] | None = None):
+        """``attach(session)``, if given, declares more on the session once it is open (the
+        configuration queryable) and returns what to undeclare at the end."""
         self.ingestor = ingestor
+        self.attach = attach
         self.connect = connect
         self.queue: queue.Queue[tuple[str, bytes, float]] = queue.Queue(queue_size)
         self.session = None
@@ -136,6 +144,8 @@ class ZenohIngest:
     def _run(self) -> None:
         session = open_session("client", connect=self.connect)
         self.subs = [session.declare_subscriber(keys.all_sites(stage), self._on_sample) for stage in STAGES]
+        if self.attach is not None:
+            self.subs += self.attach(session)
         self.session = session
         self._catch_up(session)
         while not self.stop.is_set():

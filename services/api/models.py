@@ -6,6 +6,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from pipeline.detect import DetectorConfig
 from schemas.messages import AlarmTier, Rail, Side
 
 PID_EXAMPLE = "demo-site/2026-12-13T08:15:02.120Z"
@@ -79,7 +80,9 @@ class ReportWheelRow(BaseModel):
     flat_detected: bool
     flat_defects: list[dict] = Field(description="t_hit_s, depth_mm, length_mm, impact_kN per defect")
     flat_max_depth_mm: float | None
-    polygon_status: Literal["judged", "insufficient_data"]
+    polygon_status: Literal["judged", "insufficient_data", "pending"] = Field(
+        description="pending: the early verdict is out (flat part final), the polygon verdict follows "
+                    "when the train has left")
     polygon_detected: bool
     polygon_order: int | None
     polygon_level_db: float | None
@@ -98,14 +101,16 @@ class TrainReport(BaseModel):
     t_end_s: float
     direction: Literal["+x", "-x"]
     axle_count: int
-    complete: bool = Field(description="every wheel of every axle has a verdict")
+    complete: bool = Field(description="every wheel of every axle has its final verdict")
     missing_wheels: list[str] = Field(description="'<axle>/<side>' still without a verdict")
+    pending_wheels: list[str] = Field(default_factory=list,
+                                      description="'<axle>/<side>' with an early verdict, polygon pending")
     wheels: list[ReportWheelRow]
 
     model_config = ConfigDict(json_schema_extra={"examples": [{
         "passage_id": PID_EXAMPLE, "site": "demo-site", "train_id": "EMU-0420", "t_start_s": 1797149702.12,
         "t_end_s": 1797149717.77, "direction": "+x", "axle_count": 4, "complete": False,
-        "missing_wheels": ["4/right"], "wheels": [{
+        "missing_wheels": ["4/right"], "pending_wheels": [], "wheels": [{
             "passage_id": PID_EXAMPLE, "site": "demo-site", "train_id": "EMU-0420", "axle_index": 1,
             "side": "left", "rail": "north", "vehicle": "EMU-0420-1", "axle_in_vehicle": 1,
             "speed_kmh": 49.8, "static_load_kN": 71.2, "peak_dynamic_load_kN": 131.0, "dynamic_ratio": 1.84,
@@ -171,13 +176,50 @@ class RecordingOut(BaseModel):
     download: str = Field(description="URL of the MCAP file")
 
 
+class ConfigChangeMade(BaseModel):
+    site: str
+    changed_by: str
+    comment: str
+    t_s: float = Field(description="when the change was made (Unix s)")
+
+
 class ConfigVersion(BaseModel):
     config_version: str
-    passages: int
-    first_t_s: float
-    last_t_s: float
-    first_passage_id: str
-    last_passage_id: str
+    passages: int = Field(description="passages this version decided")
+    recordings: int = Field(description="recordings of those passages still indexed")
+    first_t_s: float | None = Field(description="first passage it decided (None: none yet)")
+    last_t_s: float | None
+    first_passage_id: str | None
+    last_passage_id: str | None
+    changes: list[ConfigChangeMade] = Field(description="changes through the API that put it in force "
+                                                        "(empty: a worker's own configuration)")
+
+
+class ConfigChangeRequest(BaseModel):
+    """A new detector configuration for a site, for passages that start after the workers receive it."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{
+        "config": {"alarm_policy": {"repeat_offender": {"passages": 3, "steps": 1}}},
+        "operator": "J. Doe", "comment": "escalate repeat offenders after three passages"}]})
+
+    config: DetectorConfig = Field(description="pipeline.detect.DetectorConfig as JSON; omitted fields "
+                                               "take their defaults")
+    operator: str = Field(min_length=1, max_length=200, pattern=r"\S", description="who changes it")
+    comment: str = Field(default="", max_length=2000, description="why")
+
+
+class SiteConfig(BaseModel):
+    site: str
+    version: str = Field(description="content hash of the configuration")
+    config: dict = Field(description="pipeline.detect.DetectorConfig as JSON")
+    source: Literal["api", "default"] = Field(
+        description="api: the latest change made through the API; default: none was made, the built-in "
+                    "defaults (a worker started with its own configuration file runs that instead)")
+    changed_by: str | None
+    comment: str | None
+    t_s: float | None = Field(description="when the change was made (Unix s)")
+    published: bool | None = Field(default=None, description="after a change: it was put on the bus at "
+                                   "once (false: the API is not connected; workers get it when they query)")
 
 
 class Problem(BaseModel):

@@ -1,8 +1,9 @@
 """Rebuilding the store from the MCAP recordings, and opening a store that may be missing or corrupt.
 
-Everything the store holds except acknowledgements is in the recordings (passage,
+Everything the store holds except the operators' writes is in the recordings (passage,
 verdicts, alarms per file), so a lost or corrupt database is rebuilt from
-``<data_dir>/recordings/**/*.mcap``.  Acknowledgements are lost with the database.
+``<data_dir>/recordings/**/*.mcap``; acknowledgements and configuration changes are then
+replayed from the store's journal (:mod:`services.api.journal`).
 """
 
 from __future__ import annotations
@@ -32,6 +33,9 @@ class RebuildSummary:
     passages: int = 0
     verdicts: int = 0
     alarms: int = 0
+    acks: int = 0  # replayed from the journal
+    acks_without_alarm: int = 0  # journalled acks of alarms no recording holds any more
+    config_changes: int = 0
     skipped: list[str] = field(default_factory=list)  # "<file>: <why>"
 
 
@@ -42,7 +46,8 @@ def rebuild_from_recordings(data_dir: Path, store: Store | None = None) -> Rebui
     Within a file the passage goes in first, then its verdicts, then its alarms, so wheel
     histories, damage scores and repeat-offender escalation come out as they did live.
     Unreadable files and files without a passage record (a detector stopped mid-passage)
-    are skipped and named in the summary.
+    are skipped and named in the summary.  Then the journal's acknowledgements and
+    configuration changes are applied.
     """
     data_dir = Path(data_dir)
     store = store or Store(data_dir / STORE_NAME)
@@ -75,6 +80,7 @@ def rebuild_from_recordings(data_dir: Path, store: Store | None = None) -> Rebui
         summary.passages += 1
         summary.verdicts += len(verdicts)
         summary.alarms += len(alarms)
+    summary.acks, summary.acks_without_alarm, summary.config_changes = store.replay_journal()
     return summary
 
 
@@ -95,7 +101,9 @@ def open_store(store_path: Path, data_dir: Path, policy: AlarmPolicy | None = No
         store = Store(store_path, policy)
     if not existed:
         summary = rebuild_from_recordings(data_dir, store)
-        if summary.files or summary.skipped:
-            logger.warning("store rebuilt from %d recordings (%d passages, %d alarms); skipped: %s",
-                           summary.files, summary.passages, summary.alarms, summary.skipped or "none")
+        if summary.files or summary.skipped or summary.acks or summary.config_changes:
+            logger.warning("store rebuilt from %d recordings (%d passages, %d alarms) and the journal (%d acks, "
+                           "%d of alarms no longer recorded, %d config changes); skipped: %s",
+                           summary.files, summary.passages, summary.alarms, summary.acks,
+                           summary.acks_without_alarm, summary.config_changes, summary.skipped or "none")
     return store

@@ -35,9 +35,11 @@ def train_report(passage: PassageRecord, verdicts: list[WheelVerdict], alarms: d
     have = {(r.axle_index, r.side) for r in rows}
     missing = [f"{a.index}/{side}" for a in passage.axles for side in ("left", "right")
                if (a.index, side) not in have]
+    pending = [f"{r.axle_index}/{r.side}" for r in rows if r.polygon_status == "pending"]
     return TrainReport(passage_id=passage.passage_id, site=passage.site, train_id=passage.train_id,
                        t_start_s=passage.t_start_s, t_end_s=passage.t_end_s, direction=passage.direction,
-                       axle_count=passage.axle_count, complete=not missing, missing_wheels=missing, wheels=rows)
+                       axle_count=passage.axle_count, complete=not missing and not pending,
+                       missing_wheels=missing, pending_wheels=pending, wheels=rows)
 
 
 def report_csv(report: TrainReport) -> str:

@@ -9,11 +9,21 @@ acknowledgement) also appends a row to ``events`` in the same transaction: the e
 stream (``GET /events``) is the ordered, resumable log of those rows.  Event ids are
 ``<store epoch>:<row id>``: a rebuilt store gets a new epoch, so a client resuming with an
 id from an older store is recognised instead of silently skipping events.
+
+Detectors publish a wheel's verdict twice: early (flat part final, ``polygon.status ==
+"pending"``) and final at passage end; alarms likewise, the final one possibly of a higher
+tier.  Both are upserts: a final verdict replaces a pending one, never the reverse; an
+alarm keeps its acknowledgement and the highest tier it has had.
+
+Acknowledgements and configuration changes, which no recording holds, are also appended
+to a journal beside the database (``<store file>.journal.jsonl``, see
+:mod:`services.api.journal`) before they are committed; a rebuilt store replays it.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import sqlite3
 import threading
 import time
@@ -22,11 +32,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline.alarm_policy import AlarmPolicy, damage_score, escalate
-from schemas.messages import ALARM_TIERS, Alarm, PassageRecord, WheelVerdict
+from schemas.messages import ALARM_TIERS, Alarm, ConfigChange, PassageRecord, WheelVerdict
 from services.api.identity import wheel_identity
+from services.api.journal import Journal
 from services.api.models import RecordingIndex
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
+logger = logging.getLogger(__name__)
 
 _MIGRATIONS = {
     1: """
@@ -85,6 +97,14 @@ _MIGRATIONS = {
     CREATE INDEX alarms_vehicle_newest ON alarms (vehicle, t_s DESC, alarm_id);
     CREATE INDEX alarms_tier_newest ON alarms (tier, t_s DESC, alarm_id);
     """,
+    # Detector configuration changes made through the API (who, when, why), per site.
+    4: """
+    CREATE TABLE config_changes (
+        seq INTEGER PRIMARY KEY AUTOINCREMENT, site TEXT NOT NULL, version TEXT NOT NULL,
+        config TEXT NOT NULL, changed_by TEXT NOT NULL, comment TEXT NOT NULL, t_s REAL NOT NULL,
+        UNIQUE (site, version, t_s));
+    CREATE INDEX config_changes_site ON config_changes (site, seq);
+    """,
 }
 
 _ALARM_COLUMNS = ("alarm_id, passage_id, site, axle_index, side, tier, COALESCE(detector_tier, tier) "
@@ -98,11 +118,16 @@ class StoreCorrupt(Exception):
 
 @dataclass(frozen=True)
 class Event:
-    """One entry of the event log: ``kind`` is ``passage``, ``alarm`` or ``ack``."""
+    """One entry of the event log: ``kind`` is ``passage``, ``alarm`` (new), ``escalation``
+    (an alarm's tier went up) or ``ack``."""
 
     id: str
     kind: str
     data: dict
+
+
+def _rank(tier: str) -> int:
+    return ALARM_TIERS.index(tier)
 
 
 def _max_dp(defects) -> float | None:
@@ -123,6 +148,7 @@ class Store:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.policy = policy or AlarmPolicy()
+        self.journal = Journal(self.path.with_name(self.path.name + ".journal.jsonl"))
         self._local = threading.local()
         # Alarm counts per filter, valid while no alarm changed: a control room re-reads the
         # same few filters many times a second, and counting is the costly part of a page.
@@ -206,14 +232,29 @@ class Store:
                        p.train_id, p.model_dump_json(by_alias=True)))
             for row in c.execute("SELECT verdict FROM verdicts WHERE passage_id = ?", (p.passage_id,)).fetchall():
                 self._link_wheel(c, p, WheelVerdict.model_validate_json(row["verdict"]))
-            event = None if known else self._event(c, "passage", {
+            events = [] if known else [self._event(c, "passage", {
                 "passage_id": p.passage_id, "site": p.site, "t_start_s": p.t_start_s, "t_end_s": p.t_end_s,
-                "axle_count": p.axle_count, "train_id": p.train_id, "direction": p.direction})
+                "axle_count": p.axle_count, "train_id": p.train_id, "direction": p.direction})]
+            # Early alarms came before the passage told whose wheels they are: escalate them now.
+            for row in c.execute(f"SELECT {_ALARM_COLUMNS} FROM alarms WHERE passage_id = ?",
+                                 (p.passage_id,)).fetchall():
+                event = self._upsert_alarm(c, Alarm(
+                    alarm_id=row["alarm_id"], passage_id=row["passage_id"], site=row["site"],
+                    axle_index=row["axle_index"], side=row["side"], tier=row["detector_tier"],
+                    t_s=row["t_s"], reason=row["reason"]))
+                events += [event] if event else []
         self._alarms_changed()  # wheel identities may have been filled in
-        return [event] if event else []
+        return events
 
     def add_verdict(self, v: WheelVerdict) -> list[Event]:
+        """Store a wheel's verdict; a pending one (early, polygon to follow) never replaces a final one."""
         with self.conn() as c:
+            if v.polygon.status == "pending":
+                old = c.execute("SELECT json_extract(verdict, '$.polygon.status') AS polygon FROM verdicts "
+                                "WHERE passage_id = ? AND axle_index = ? AND side = ?",
+                                (v.passage_id, v.axle_index, v.side)).fetchone()
+                if old is not None and old["polygon"] != "pending":
+                    return []
             c.execute("INSERT OR REPLACE INTO verdicts VALUES (?,?,?,?,?,?,?)",
                       (v.passage_id, v.axle_index, v.side, v.site, v.t_s, v.alarm,
                        v.model_dump_json(by_alias=True)))
@@ -242,27 +283,55 @@ class Store:
                   "AND side = ?", (vehicle, axle_in_vehicle, v.passage_id, v.axle_index, v.side))
 
     def add_alarm(self, a: Alarm) -> list[Event]:
-        """Store an alarm, raised by repeat-offender escalation when the wheel's history says so."""
+        """Store an alarm, raised by repeat-offender escalation when the wheel's history says so.
+
+        An alarm id seen before (the early alarm, then the final one at passage end) is
+        updated: acknowledgement kept, tiers never lowered, an ``escalation`` event when the
+        tier went up, nothing for an identical repeat."""
         with self.conn() as c:
-            if c.execute("SELECT 1 FROM alarms WHERE alarm_id = ?", (a.alarm_id,)).fetchone():
-                return []
-            tier, escalation, vehicle, axle_in_vehicle = a.tier, None, None, None
-            wheel = c.execute("SELECT vehicle, axle_in_vehicle FROM wheel_history WHERE passage_id = ? "
-                              "AND axle_index = ? AND side = ?", (a.passage_id, a.axle_index, a.side)).fetchone()
-            if wheel is not None:
-                vehicle, axle_in_vehicle = wheel["vehicle"], wheel["axle_in_vehicle"]
-                earlier = c.execute("SELECT detector_tier FROM wheel_history WHERE vehicle = ? AND "
-                                    "axle_in_vehicle = ? AND side = ? AND t_s < ? ORDER BY t_s DESC LIMIT ?",
-                                    (vehicle, axle_in_vehicle, a.side, a.t_s,
-                                     self.policy.repeat_offender.passages)).fetchall()
-                tier, escalation = escalate(a.tier, [r["detector_tier"] for r in earlier], self.policy)
+            event = self._upsert_alarm(c, a)
+        self._alarms_changed()
+        return [event] if event else []
+
+    def _upsert_alarm(self, c: sqlite3.Connection, a: Alarm) -> Event | None:
+        old = c.execute(f"SELECT {_ALARM_COLUMNS} FROM alarms WHERE alarm_id = ?", (a.alarm_id,)).fetchone()
+        if old is not None and _rank(a.tier) < _rank(old["detector_tier"]):
+            a = a.model_copy(update={"tier": old["detector_tier"], "reason": old["reason"]})
+        tier, escalation, vehicle, axle_in_vehicle = self._escalated(c, a)
+        if old is None:
             c.execute("INSERT INTO alarms (alarm_id, passage_id, site, axle_index, side, tier, tier_rank, t_s, "
                       "reason, detector_tier, escalation, vehicle, axle_in_vehicle) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?)",
-                      (a.alarm_id, a.passage_id, a.site, a.axle_index, a.side, tier, ALARM_TIERS.index(tier),
+                      (a.alarm_id, a.passage_id, a.site, a.axle_index, a.side, tier, _rank(tier),
                        a.t_s, a.reason, a.tier, escalation, vehicle, axle_in_vehicle))
-            event = self._event(c, "alarm", self._alarm_row(c, a.alarm_id))
-        self._alarms_changed()
-        return [event]
+            return self._event(c, "alarm", self._alarm_row(c, a.alarm_id))
+        if _rank(tier) <= _rank(old["tier"]):
+            tier, escalation = old["tier"], old["escalation"]
+        vehicle, axle_in_vehicle = vehicle or old["vehicle"], axle_in_vehicle or old["axle_in_vehicle"]
+        if (tier, escalation, a.tier, a.reason, vehicle, axle_in_vehicle) == (
+                old["tier"], old["escalation"], old["detector_tier"], old["reason"], old["vehicle"],
+                old["axle_in_vehicle"]):
+            return None
+        c.execute("UPDATE alarms SET tier = ?, tier_rank = ?, reason = ?, detector_tier = ?, escalation = ?, "
+                  "vehicle = ?, axle_in_vehicle = ? WHERE alarm_id = ?",
+                  (tier, _rank(tier), a.reason, a.tier, escalation, vehicle, axle_in_vehicle, a.alarm_id))
+        if _rank(tier) > _rank(old["tier"]):
+            return self._event(c, "escalation", self._alarm_row(c, a.alarm_id))
+        return None
+
+    def _escalated(self, c: sqlite3.Connection, a: Alarm) -> tuple[str, str | None, str | None, int | None]:
+        """``(tier, escalation, vehicle, axle_in_vehicle)`` of an alarm after repeat-offender
+        escalation, when its wheel's identity and history are known."""
+        tier, escalation, vehicle, axle_in_vehicle = a.tier, None, None, None
+        wheel = c.execute("SELECT vehicle, axle_in_vehicle FROM wheel_history WHERE passage_id = ? "
+                          "AND axle_index = ? AND side = ?", (a.passage_id, a.axle_index, a.side)).fetchone()
+        if wheel is not None:
+            vehicle, axle_in_vehicle = wheel["vehicle"], wheel["axle_in_vehicle"]
+            earlier = c.execute("SELECT detector_tier FROM wheel_history WHERE vehicle = ? AND "
+                                "axle_in_vehicle = ? AND side = ? AND t_s < ? ORDER BY t_s DESC LIMIT ?",
+                                (vehicle, axle_in_vehicle, a.side, a.t_s,
+                                 self.policy.repeat_offender.passages)).fetchall()
+            tier, escalation = escalate(a.tier, [r["detector_tier"] for r in earlier], self.policy)
+        return tier, escalation, vehicle, axle_in_vehicle
 
     def add_recording(self, r: RecordingIndex) -> list[Event]:
         with self.conn() as c:
@@ -272,7 +341,14 @@ class Store:
 
     def acknowledge(self, alarm_id: str, operator: str, comment: str, at_s: float) -> tuple[dict, list[Event]] | None:
         """Mark an alarm acknowledged; ``None`` when there is no such alarm.  Acknowledging
-        again replaces operator and comment (the event log keeps every acknowledgement)."""
+        again replaces operator and comment (the event log and the journal keep every one)."""
+        if self.alarm(alarm_id) is None:
+            return None
+        self.journal.append({"kind": "ack", "alarm_id": alarm_id, "operator": operator, "comment": comment,
+                             "t_s": at_s})
+        return self._apply_ack(alarm_id, operator, comment, at_s)
+
+    def _apply_ack(self, alarm_id: str, operator: str, comment: str, at_s: float) -> tuple[dict, list[Event]] | None:
         with self.conn() as c:
             cur = c.execute("UPDATE alarms SET state = 'acknowledged', acked_by = ?, ack_comment = ?, "
                             "acked_at_s = ? WHERE alarm_id = ?", (operator, comment, at_s, alarm_id))
@@ -282,6 +358,34 @@ class Store:
             event = self._event(c, "ack", row)
         self._alarms_changed()
         return row, [event]
+
+    def add_config_change(self, change: ConfigChange) -> None:
+        """Record a detector configuration change (journal first, then the store)."""
+        self.journal.append({"kind": "config", "change": change.model_dump(mode="json", by_alias=True)})
+        self._insert_config_change(change)
+
+    def _insert_config_change(self, change: ConfigChange) -> None:
+        with self.conn() as c:
+            c.execute("INSERT OR IGNORE INTO config_changes (site, version, config, changed_by, comment, t_s) "
+                      "VALUES (?,?,?,?,?,?)", (change.site, change.version, json.dumps(change.config),
+                                               change.changed_by, change.comment, change.t_s))
+
+    def replay_journal(self) -> tuple[int, int, int]:
+        """Apply the journal's acknowledgements and configuration changes (a rebuilt store);
+        returns ``(acks applied, acks of alarms not in the store, config changes)``."""
+        applied = missing = configs = 0
+        for entry in self.journal.entries():
+            try:
+                if entry.get("kind") == "ack":
+                    done = self._apply_ack(str(entry["alarm_id"]), str(entry["operator"]),
+                                           str(entry.get("comment", "")), float(entry["t_s"]))
+                    applied, missing = (applied + 1, missing) if done else (applied, missing + 1)
+                elif entry.get("kind") == "config":
+                    self._insert_config_change(ConfigChange.model_validate(entry["change"]))
+                    configs += 1
+            except (KeyError, TypeError, ValueError) as err:  # pydantic's ValidationError is a ValueError
+                logger.warning("journal entry %s is not usable (%s): skipped", entry, err)
+        return applied, missing, configs
 
     # -- reads -------------------------------------------------------------------------------
     @staticmethod
@@ -400,19 +504,47 @@ class Store:
         row = self.conn().execute("SELECT * FROM recordings WHERE passage_id = ?", (passage_id,)).fetchone()
         return dict(row) if row else None
 
-    def config_versions(self) -> list[dict]:
-        """Every detector configuration version seen: how many passages it decided, the first and the last."""
+    def config_changes(self, site: str | None = None) -> list[dict]:
+        """Configuration changes made through the API, oldest first (``config`` parsed)."""
+        clause, args = ("WHERE site = ?", (site,)) if site is not None else ("", ())
+        rows = self.conn().execute(f"SELECT site, version, config, changed_by, comment, t_s FROM config_changes "
+                                   f"{clause} ORDER BY seq", args).fetchall()
+        return [{**dict(r), "config": json.loads(r["config"])} for r in rows]
+
+    def latest_config_changes(self) -> list[ConfigChange]:
+        """Each site's configuration in force: its latest change."""
         rows = self.conn().execute(
-            "SELECT config_version, COUNT(*) AS passages, MIN(t_s) AS first_t_s, MAX(t_s) AS last_t_s "
-            "FROM config_versions GROUP BY config_version ORDER BY first_t_s").fetchall()
+            "SELECT site, version, config, changed_by, comment, t_s FROM config_changes WHERE seq IN "
+            "(SELECT MAX(seq) FROM config_changes GROUP BY site) ORDER BY site").fetchall()
+        return [ConfigChange(site=r["site"], version=r["version"], config=json.loads(r["config"]),
+                             changed_by=r["changed_by"], comment=r["comment"], t_s=r["t_s"]) for r in rows]
+
+    def config_versions(self) -> list[dict]:
+        """Every detector configuration version, from a change made through the API or seen in
+        verdicts: its changes (who, when, why), the passages and recordings it decided."""
+        c = self.conn()
+        decided = {r["config_version"]: dict(r) for r in c.execute(
+            "SELECT config_version, COUNT(*) AS passages, MIN(t_s) AS first_t_s, MAX(t_s) AS last_t_s, "
+            "(SELECT COUNT(*) FROM recordings r WHERE r.passage_id IN (SELECT passage_id FROM config_versions "
+            "cv2 WHERE cv2.config_version = cv.config_version)) AS recordings "
+            "FROM config_versions cv GROUP BY config_version").fetchall()}
+        changes: dict[str, list[dict]] = {}
+        for ch in self.config_changes():
+            changes.setdefault(ch["version"], []).append(
+                {k: ch[k] for k in ("site", "changed_by", "comment", "t_s")})
         out = []
-        for r in rows:
-            ends = self.conn().execute(
+        for version in set(decided) | set(changes):
+            d = decided.get(version, {"passages": 0, "recordings": 0, "first_t_s": None, "last_t_s": None})
+            ends = c.execute(
                 "SELECT (SELECT passage_id FROM config_versions WHERE config_version = ?1 ORDER BY t_s LIMIT 1), "
                 "(SELECT passage_id FROM config_versions WHERE config_version = ?1 ORDER BY t_s DESC LIMIT 1)",
-                (r["config_version"],)).fetchone()
-            out.append({**dict(r), "first_passage_id": ends[0], "last_passage_id": ends[1]})
-        return out
+                (version,)).fetchone()
+            out.append({"config_version": version, "passages": d["passages"], "recordings": d["recordings"],
+                        "first_t_s": d["first_t_s"], "last_t_s": d["last_t_s"], "first_passage_id": ends[0],
+                        "last_passage_id": ends[1], "changes": changes.get(version, [])})
+        first_seen = lambda v: min([t for t in [v["first_t_s"], *(ch["t_s"] for ch in v["changes"])]  # noqa: E731
+                                    if t is not None])
+        return sorted(out, key=first_seen)
 
     def totals(self) -> dict[str, int]:
         c = self.conn()

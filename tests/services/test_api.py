@@ -123,6 +123,8 @@ def test_ack_needs_the_key_and_records_operator_and_comment(client):
     missing = client.post(url, json=body)
     assert missing.status_code == 401 and "API key" in missing.json()["detail"]
     assert client.post(url, json=body, headers={"X-API-Key": "wrong-key-wrong-key"}).status_code == 401
+    outvoted = client.post(url, json=body, headers={"X-API-Key": KEY, "Authorization": "Bearer wrong-key-wrong"})
+    assert outvoted.status_code == 401  # a wrong credential is not outvoted by a right one
     ok = client.post(url, json=body, headers={"Authorization": f"Bearer {KEY}"})
     assert ok.status_code == 200
     assert (ok.json()["state"], ok.json()["acked_by"], ok.json()["ack_comment"]) == \

@@ -20,9 +20,10 @@ from tests.services.test_api_fixtures import make_passage, publish, recording_in
 
 KEY = "correct-horse-battery-staple"
 EXAMPLES_PER_OPERATION = 30
-# `until` must be later than `since`: a rule between two parameters that OpenAPI cannot
-# state, answered with 422 and the reason; every other check still runs on this operation.
-CROSS_FIELD_RULES = {"GET /api/v1/alarms"}
+# Rules between fields that OpenAPI cannot state, answered with 422 and the reason; every
+# other check still runs on these operations: `until` must be later than `since`; a detector
+# configuration's own validators (e.g. calibration speeds strictly increasing).
+CROSS_FIELD_RULES = {"GET /api/v1/alarms", "POST /api/v1/sites/{site}/config"}
 
 
 def test_every_operation_behaves_as_documented(tmp_path):
@@ -42,11 +43,13 @@ def test_every_operation_behaves_as_documented(tmp_path):
                   suppress_health_check=list(HealthCheck))
         def run(case):
             excluded = [positive_data_acceptance] if operation.label in CROSS_FIELD_RULES else []
-            case.call_and_validate(headers={"X-API-Key": KEY}, excluded_checks=excluded)
+            # Both schemes given explicitly: schemathesis' auth probes then remove or spoil both.
+            case.call_and_validate(headers={"X-API-Key": KEY, "Authorization": f"Bearer {KEY}"},
+                                   excluded_checks=excluded)
 
         try:
             run()
         except Exception as err:  # noqa: BLE001  (collect every operation's failure, then report)
             failures.append(f"{operation.label}: {err}")
-    assert operations >= 13
+    assert operations >= 15
     assert not failures, "\n\n".join(failures)

@@ -1,5 +1,6 @@
 """The API store: migrations keep old databases readable, a lost or corrupt store is rebuilt
-from the recordings, and nothing committed is lost when the API is killed."""
+from the recordings and the journal of acknowledgements and configuration changes, and
+nothing committed is lost when the API is killed."""
 
 import signal
 import sqlite3
@@ -8,6 +9,10 @@ import sys
 import textwrap
 from pathlib import Path
 
+from fastapi.testclient import TestClient
+
+from services.api.app import create_app
+from services.api.journal import Journal
 from services.api.rebuild import open_store, rebuild_from_recordings
 from services.api.store import _MIGRATIONS, SCHEMA_VERSION, Store
 from tests.services.test_api_fixtures import make_passage, wheels, write_recording
@@ -92,3 +97,35 @@ def test_alarms_committed_before_kill_9_survive(tmp_path):
     rows, total = store.alarms(sort="worst")
     assert total == 2 and rows[0]["tier"] == "urgent"
     assert store.passage(p.passage_id) is not None and len(store.verdicts(p.passage_id)) == 4
+
+
+def test_acknowledgements_and_config_changes_survive_a_rebuild_from_the_journal(tmp_path):
+    key = "correct-horse-battery-staple"
+    recorded = _two_recorded_passages(tmp_path)
+    alarm_id = f"{recorded[1][0].passage_id}/2/right"
+    path = tmp_path / "trackside.sqlite"
+    with TestClient(create_app(path, api_key=key)) as c:
+        assert c.post(f"/api/v1/alarms/{alarm_id}/ack", headers={"X-API-Key": key},
+                      json={"operator": "J. Doe", "comment": "booked for re-profiling"}).status_code == 200
+        version = c.post("/api/v1/sites/demo-site/config", headers={"X-API-Key": key}, json={
+            "config": {"flat": {"min_speed_kmh": 5.0}}, "operator": "A. Smith", "comment": "slow trains"}).json()["version"]
+    for f in tmp_path.glob("trackside.sqlite*"):
+        if not f.name.endswith(".journal.jsonl"):
+            f.unlink()
+    with TestClient(create_app(path, api_key=key)) as c:
+        alarm = c.get(f"/api/v1/alarms/{alarm_id}").json()
+        assert (alarm["state"], alarm["acked_by"], alarm["ack_comment"]) == \
+            ("acknowledged", "J. Doe", "booked for re-profiling")
+        other = c.get(f"/api/v1/alarms/{recorded[0][0].passage_id}/2/right").json()
+        assert other["state"] == "open"
+        config = c.get("/api/v1/sites/demo-site/config").json()
+        assert (config["version"], config["changed_by"], config["comment"]) == (version, "A. Smith", "slow trains")
+
+
+def test_a_torn_last_journal_line_is_skipped_and_the_next_entry_kept(tmp_path):
+    journal = Journal(tmp_path / "j.jsonl")
+    journal.append({"kind": "ack", "alarm_id": "a"})
+    with open(journal.path, "a") as f:
+        f.write('{"kind": "ack", "alarm_')  # a crash mid-write
+    journal.append({"kind": "ack", "alarm_id": "b"})
+    assert [e["alarm_id"] for e in journal.entries()] == ["a", "b"]

@@ -84,7 +84,7 @@ function setLink(up) {
 }
 
 function onEvent(kind, data) {
-  if (kind === "alarm" || kind === "ack") alarmRow(data, kind === "alarm");
+  if (kind === "alarm" || kind === "escalation" || kind === "ack") alarmRow(data, kind !== "ack");
   else if (kind === "passage") addTrain(data, true);
 }
 
