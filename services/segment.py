@@ -11,7 +11,7 @@ import zenoh
 from pipeline.segmentation import Segmenter
 from schemas import frames, keys
 from schemas.layout import Layout
-from schemas.messages import PassageRecord, PassageStarted, WheelWindow, dumps
+from schemas.messages import PassageProgress, PassageRecord, PassageStarted, WheelWindow, dumps
 from services.runtime import Counters, ThrottledLog
 from services.transport import CounterPublisher, SampleQueue, declare_alive, open_session
 
@@ -68,6 +68,10 @@ class SegmentService:
                 self.session.put(keys.wheel(site, keys.passage_key(h.passage_id), h.axle_index, h.side),
                                  ev.encode(), **_RELIABLE)
                 self.counters.add("windows")
+            elif isinstance(ev, PassageProgress):
+                self.session.put(keys.passage_progress(site, keys.passage_key(ev.passage_id)), dumps(ev),
+                                 **_RELIABLE)
+                self.counters.add("progress")
             elif isinstance(ev, PassageRecord):
                 self.session.put(keys.passage(site, keys.passage_key(ev.passage_id)), dumps(ev), **_RELIABLE)
                 self.counters.add("passages")
