@@ -1,6 +1,11 @@
 """One passage in, one verdict per wheel out: the flat detector, the polygon detector and
 the alarm policy, run in a fixed order so that live workers, ``trackside analyze`` and
-``trackside replay`` give identical verdicts for identical inputs."""
+``trackside replay`` give identical verdicts for identical inputs.
+
+:class:`PassageDetector` takes a passage's messages as they come and releases early
+verdicts (final flat part, pending polygon) per axle by the rule of
+:mod:`pipeline.flat.passage`; :func:`detect_passage` is the same class fed every window and
+finished, so batch and streaming verdicts are one code path."""
 
 from __future__ import annotations
 
@@ -10,10 +15,11 @@ from dataclasses import dataclass, field
 from pydantic import BaseModel, ConfigDict, Field
 
 from pipeline.alarm_policy import AlarmPolicy, wheel_tier
-from pipeline.flat import FlatParams, FlatSiteState, detect_flats
+from pipeline.flat import FlatParams, FlatPassage, FlatSiteState, FlatWheelResult
 from pipeline.polygon import PolygonParams, PolygonSiteState, detect_polygons
 from schemas.layout import Layout
-from schemas.messages import Alarm, PassageRecord, WheelVerdict, WheelWindow, alarm_id
+from schemas.messages import (Alarm, PassageProgress, PassageRecord, PassageStarted, PolygonResult, WheelVerdict,
+                             WheelWindow, alarm_id)
 
 
 class DetectorConfig(BaseModel):
@@ -55,35 +61,114 @@ class DetectionResult:
     evidence: dict[tuple[int, str], dict] = field(default_factory=dict)
 
 
+@dataclass
+class EarlyVerdicts:
+    """Verdicts released before the passage end, sorted by (axle, side).
+
+    ``verdicts[i].polygon.status == "pending"`` and the alarm tier is that of the flat part
+    alone; ``alarms`` holds one per verdict whose tier is not ``none``.
+    """
+
+    verdicts: list[WheelVerdict] = field(default_factory=list)
+    alarms: list[Alarm] = field(default_factory=list)
+    evidence: dict[tuple[int, str], dict] = field(default_factory=dict)
+
+
+PENDING_POLYGON = PolygonResult(status="pending", detected=False,
+                                reason="the polygon verdict follows when the train has left")
+
+
+class PassageDetector:
+    """Detection of one passage from its messages, in any interleaving.
+
+    Parameters
+    ----------
+    layout : Layout
+    started : PassageStarted
+    config : DetectorConfig
+    site_state : SiteState or None
+        What the site learned from earlier passages.
+    software_version : str
+    train : dict or None
+        Optional ``trackside.train/1`` facts (vehicle type for the alarm policy, diameters).
+    """
+
+    def __init__(self, layout: Layout, started: PassageStarted, config: DetectorConfig,
+                 site_state: SiteState | None, software_version: str, train: dict | None = None):
+        self.layout = layout
+        self.started = started
+        self.config = config
+        self.site_state = site_state or SiteState()
+        self.software_version = software_version
+        self.train = train
+        self._config_version = config.version()
+        self._policy = config.alarm_policy.for_context(started.site, (train or {}).get("vehicle_type"))
+        self._flats = FlatPassage(layout, started, config.flat, self.site_state.flat)
+        self._windows: list[WheelWindow] = []
+
+    def add_window(self, window: WheelWindow) -> EarlyVerdicts:
+        """Take one wheel window; returns the verdicts it released."""
+        released = self._flats.add_window(window)
+        self._windows.append(window)
+        return self._early(released)
+
+    def add_progress(self, progress: PassageProgress) -> EarlyVerdicts:
+        """Take one progress message; returns the verdicts it released."""
+        return self._early(self._flats.add_progress(progress))
+
+    def finish(self, passage: PassageRecord) -> DetectionResult:
+        """Every wheel's final verdict (flat parts of early verdicts unchanged), alarms, new site state."""
+        flats, flat_state = self._flats.finish(passage)
+        windows = sorted(self._windows, key=lambda w: (w.header.axle_index, w.header.side))
+        polygons, polygon_state = detect_polygons(self.layout, passage, windows, self.config.polygon,
+                                                  self.site_state.polygon, train=self.train)
+        axles = {a.index: a for a in passage.axles}
+        result = DetectionResult([], [], SiteState(flat_state, polygon_state))
+        for w in windows:
+            key = (w.header.axle_index, w.header.side)
+            axle = axles[key[0]]
+            verdict, alarm = self._verdict(w, flats[key], polygons[key].polygon, axle.t_s, axle.speed_kmh)
+            result.verdicts.append(verdict)
+            result.alarms += alarm
+            result.evidence[key] = {"flat": flats[key].evidence, "polygon_spectrum": polygons[key].spectrum}
+        return result
+
+    def _early(self, released: dict[tuple[int, str], FlatWheelResult]) -> EarlyVerdicts:
+        early = EarlyVerdicts()
+        headers = {(w.header.axle_index, w.header.side): w for w in self._windows}
+        for key in sorted(released):
+            w = headers[key]
+            verdict, alarm = self._verdict(w, released[key], PENDING_POLYGON, w.header.t_center_s,
+                                           w.header.speed_kmh)
+            early.verdicts.append(verdict)
+            early.alarms += alarm
+            early.evidence[key] = {"flat": released[key].evidence}
+        return early
+
+    def _verdict(self, window: WheelWindow, f: FlatWheelResult, polygon: PolygonResult, t_s: float,
+                 speed_kmh: float) -> tuple[WheelVerdict, list[Alarm]]:
+        h = window.header
+        tier, reason = wheel_tier(f.flat, polygon, self._policy)
+        verdict = WheelVerdict(
+            passage_id=h.passage_id, site=h.site, axle_index=h.axle_index, side=h.side, rail=h.rail,
+            t_s=t_s, speed_kmh=speed_kmh, static_load_kN=f.static_load_kN,
+            peak_dynamic_load_kN=f.peak_dynamic_load_kN, dynamic_ratio=f.dynamic_ratio, flat=f.flat,
+            polygon=polygon, alarm=tier, software_version=self.software_version,
+            config_version=self._config_version)
+        if tier == "none":
+            return verdict, []
+        return verdict, [Alarm(alarm_id=alarm_id(h.passage_id, h.axle_index, h.side), passage_id=h.passage_id,
+                               site=h.site, axle_index=h.axle_index, side=h.side, tier=tier, t_s=t_s,
+                               reason=reason)]
+
+
 def detect_passage(layout: Layout, passage: PassageRecord, windows: list[WheelWindow],
                    config: DetectorConfig, site_state: SiteState | None,
                    software_version: str, train: dict | None = None) -> DetectionResult:
-    windows = sorted(windows, key=lambda w: (w.header.axle_index, w.header.side))
-    state = site_state or SiteState()
-    flats, flat_state = detect_flats(layout, passage, windows, config.flat, state.flat)
-    polygons, polygon_state = detect_polygons(layout, passage, windows, config.polygon,
-                                              state.polygon, train=train)
-    config_version = config.version()
-    policy = config.alarm_policy.for_context(passage.site, (train or {}).get("vehicle_type"))
-    verdicts: list[WheelVerdict] = []
-    alarms: list[Alarm] = []
-    evidence: dict[tuple[int, str], dict] = {}
-    for w in windows:
-        key = (w.header.axle_index, w.header.side)
-        f = flats[key]
-        p = polygons[key]
-        tier, reason = wheel_tier(f.flat, p.polygon, policy)
-        axle = next(a for a in passage.axles if a.index == w.header.axle_index)
-        verdicts.append(WheelVerdict(
-            passage_id=passage.passage_id, site=passage.site, axle_index=w.header.axle_index,
-            side=w.header.side, rail=w.header.rail, t_s=axle.t_s, speed_kmh=axle.speed_kmh,
-            static_load_kN=f.static_load_kN, peak_dynamic_load_kN=f.peak_dynamic_load_kN,
-            dynamic_ratio=f.dynamic_ratio, flat=f.flat, polygon=p.polygon, alarm=tier,
-            software_version=software_version, config_version=config_version))
-        evidence[key] = {"flat": f.evidence, "polygon_spectrum": p.spectrum}
-        if tier != "none":
-            alarms.append(Alarm(alarm_id=alarm_id(passage.passage_id, w.header.axle_index, w.header.side),
-                                passage_id=passage.passage_id, site=passage.site,
-                                axle_index=w.header.axle_index, side=w.header.side, tier=tier,
-                                t_s=axle.t_s, reason=reason))
-    return DetectionResult(verdicts, alarms, SiteState(flat_state, polygon_state), evidence)
+    """Batch detection: a :class:`PassageDetector` fed every window (sorted) and finished."""
+    started = PassageStarted(passage_id=passage.passage_id, site=passage.site, layout_id=passage.layout_id,
+                             t_start_s=passage.t_start_s)
+    detector = PassageDetector(layout, started, config, site_state, software_version, train)
+    for window in sorted(windows, key=lambda w: (w.header.axle_index, w.header.side)):
+        detector.add_window(window)
+    return detector.finish(passage)

@@ -12,17 +12,23 @@ model has a static-load term and is fitted on fresh and rounded flats together.
 
 Public API::
 
-    from pipeline.flat import FlatParams, FlatSiteState, FlatWheelResult, detect_flats
+    from pipeline.flat import FlatParams, FlatPassage, FlatSiteState, FlatWheelResult, detect_flats
     result, new_state = detect_flats(layout, passage, windows, params, state)
+    # streaming, early verdicts per axle (the same code path):
+    flats = FlatPassage(layout, started, params, state)
+    released = flats.add_window(window)        # or flats.add_progress(progress)
+    result, new_state = flats.finish(passage)
 
 Modules: :mod:`.smoothing` (H^m high-pass), :mod:`.wheel` (timing, residual, static load),
 :mod:`.normalise` (ideal response), :mod:`.posterior` (NIG), :mod:`.proximity` (outliers),
 :mod:`.chauvenet` (limits, masks), :mod:`.confirmation` (hits, revolutions),
-:mod:`.opposite` (echoes), :mod:`.estimates` (depth, length, force), :mod:`.detector`.
+:mod:`.opposite` (echoes), :mod:`.estimates` (depth, length, force), :mod:`.detector` (the steps),
+:mod:`.passage` (their order, the release rule for early verdicts), :mod:`.state` (what a site learns).
 """
 
-from pipeline.flat.detector import FlatWheelResult, detect_flats
+from pipeline.flat.detector import FlatWheelResult
 from pipeline.flat.params import FlatParams
+from pipeline.flat.passage import FlatPassage, context_distance_m, detect_flats
 from pipeline.flat.state import FlatSiteState
 
-__all__ = ["FlatParams", "FlatSiteState", "FlatWheelResult", "detect_flats"]
+__all__ = ["FlatParams", "FlatPassage", "FlatSiteState", "FlatWheelResult", "context_distance_m", "detect_flats"]

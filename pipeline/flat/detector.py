@@ -1,6 +1,6 @@
-"""Wheel-flat detection for one passage (thesis ch. 5.1-5.2).
+"""The steps of wheel-flat detection (thesis ch. 5.1-5.2); :mod:`pipeline.flat.passage` runs them.
 
-Steps, per passage:
+Steps:
 
 1. per wheel: fit the crossing line, high-pass the foot strain with the repeated S-G filter
    (cut-off fixed along the rail), estimate the static load (:mod:`pipeline.flat.wheel`);
@@ -13,28 +13,30 @@ Steps, per passage:
    another wheel (the axle-mate, a bogie neighbour; :mod:`.opposite`), or ringing of another
    wheel's detected defect striking the rail outside the array one revolution away;
 6. per wheel: group hits one revolution apart into defects, estimate size and force.
+
+Steps 1 and 4 and the side-lobe check are per wheel; the echo and ringing checks of step 5
+change only the ``targets`` they are given and read the other wheels as final context, so a
+wheel can be decided early and stay decided.
 """
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from schemas.layout import Layout
-from schemas.messages import FlatDefect, FlatResult, PassageRecord, WheelWindow
+from schemas.messages import FlatDefect, FlatResult, SensorHealth
 
 from pipeline.flat.chauvenet import anomaly_mask, chauvenet_half_widths
 from pipeline.flat.confirmation import Hit, confirm_hits, group_by_revolution
 from pipeline.flat.estimates import chord_length_mm, depth_mm, impact_kN
-from pipeline.flat.normalise import fuse_ideal_responses, normalised_strain
 from pipeline.flat.opposite import HitSummary, echo_source
 from pipeline.flat.params import FlatParams
 from pipeline.flat.posterior import GratingPosterior
 from pipeline.flat.proximity import outlier_mask
 from pipeline.flat.state import FlatSiteState
-from pipeline.flat.wheel import PreparedWheel, prepare_wheel
+from pipeline.flat.wheel import PreparedWheel
 
 WheelKey = tuple[int, str]
 _MIN_DATASET_SAMPLES = 3
@@ -65,7 +67,7 @@ class FlatWheelResult:
 
 
 @dataclass
-class _Judged:
+class Judged:
     """Per-wheel intermediate results between steps 4 and 6.
 
     ``rejected`` maps a confirmed hit's index to why it is not this wheel's defect.
@@ -80,15 +82,16 @@ class _Judged:
     rejected: dict[int, str] = field(default_factory=dict)
 
 
-def _unusable_gratings(layout: Layout, passage: PassageRecord) -> dict[str, str]:
+def unusable_gratings(layout: Layout, sensor_health: list[SensorHealth]) -> dict[str, str]:
+    """Gratings known unusable before looking (layout ``faulty``, segmenter health), with the reason."""
     unusable = {s.id: "marked faulty in the layout" for s in layout.sensors if s.faulty}
-    for health in passage.sensor_health:
+    for health in sensor_health:
         if health.status != "ok":
             unusable.setdefault(health.sensor_id, f"passage health: {health.status}")
     return unusable
 
 
-def _datasets_by_grating(normalised: dict[WheelKey, np.ndarray],
+def datasets_by_grating(normalised: dict[WheelKey, np.ndarray],
                          wheels: dict[WheelKey, PreparedWheel]) -> dict[str, list[np.ndarray]]:
     """Finite normalised samples of every (grating, wheel), wheels in sorted order."""
     datasets: dict[str, list[np.ndarray]] = {}
@@ -101,7 +104,7 @@ def _datasets_by_grating(normalised: dict[WheelKey, np.ndarray],
     return datasets
 
 
-def _update_posteriors(datasets: dict[str, list[np.ndarray]], state: FlatSiteState,
+def update_posteriors(datasets: dict[str, list[np.ndarray]], state: FlatSiteState,
                        params: FlatParams) -> tuple[dict[str, GratingPosterior], dict[str, int]]:
     posteriors = dict(state.posteriors)
     outliers = {}
@@ -116,8 +119,8 @@ def _update_posteriors(datasets: dict[str, list[np.ndarray]], state: FlatSiteSta
     return posteriors, outliers
 
 
-def _judge_wheel(wheel: PreparedWheel, y: np.ndarray, posteriors: dict[str, GratingPosterior],
-                 params: FlatParams) -> _Judged:
+def judge_wheel(wheel: PreparedWheel, y: np.ndarray, posteriors: dict[str, GratingPosterior],
+                 params: FlatParams) -> Judged:
     """Chauvenet anomalies, confirmed hits and the per-wheel plausibility checks."""
     neighbourhood = int(round(params.anomaly_neighbourhood_s * wheel.rate_hz))
     counts = np.isfinite(y).sum(axis=0)
@@ -126,7 +129,7 @@ def _judge_wheel(wheel: PreparedWheel, y: np.ndarray, posteriors: dict[str, Grat
                and posteriors[gid].is_informative]
     used = [wheel.grating_ids[j] for j in columns]
     if len(used) < params.min_gratings:
-        return _Judged(wheel, used, [], [], [], {})
+        return Judged(wheel, used, [], [], [], {})
     df, loc, scales = np.array([posteriors[g].predictive() for g in used]).T
     half_widths = chauvenet_half_widths(df, scales, counts[columns])
     bounds = np.column_stack([loc - half_widths, loc + half_widths])
@@ -172,10 +175,10 @@ def _judge_wheel(wheel: PreparedWheel, y: np.ndarray, posteriors: dict[str, Grat
         elif per_grating[strongest] < params.min_peak_over_limit * half_widths[g]:
             rejected[i] = (f"peak {per_grating[strongest]:.2f} ue is below {params.min_peak_over_limit} "
                            f"x the {strongest} limit")
-    return _Judged(wheel, used, hits, summaries, peaks, limits, rejected)
+    return Judged(wheel, used, hits, summaries, peaks, limits, rejected)
 
 
-def _mark_side_lobes(j: _Judged, params: FlatParams) -> None:
+def mark_side_lobes(j: Judged, params: FlatParams) -> None:
     """Reject hits that sit just before or after a clearly stronger hit of the same wheel.
 
     The stronger hit may itself be rejected (e.g. a neighbour's impact): its lobes are still
@@ -193,8 +196,10 @@ def _mark_side_lobes(j: _Judged, params: FlatParams) -> None:
                 break
 
 
-def _mark_echoes(judged: dict[WheelKey, _Judged], params: FlatParams) -> None:
-    """Reject hits that are a weaker copy of a coincident hit on another wheel.
+def mark_echoes(judged: dict[WheelKey, Judged], params: FlatParams, targets: set[WheelKey]) -> None:
+    """Reject hits of the ``targets`` wheels that are a weaker copy of a coincident hit on another wheel.
+
+    The other wheels of ``judged`` are context whose decisions are final (not changed).
 
     The axle-mate's hits count even when they are not its own defect (e.g. placed away from
     it): the wheelset still carried that impact to this rail.
@@ -202,7 +207,7 @@ def _mark_echoes(judged: dict[WheelKey, _Judged], params: FlatParams) -> None:
     kept = [(j.wheel.rail, j.summaries[i]) for j in judged.values() for i in range(len(j.hits))
             if i not in j.rejected]
     confirmed = [(j.wheel.rail, h) for j in judged.values() for h in j.summaries]
-    for j in judged.values():
+    for j in (judged[key] for key in sorted(targets)):
         coincidence_s = params.opposite_coincidence_m / j.wheel.speed_mps
         same_rail = [h for rail, h in kept if rail == j.wheel.rail]
         mate = [h for rail, h in confirmed if rail != j.wheel.rail and h.wheel[0] == j.wheel.key[0]]
@@ -219,14 +224,14 @@ def _mark_echoes(judged: dict[WheelKey, _Judged], params: FlatParams) -> None:
                                  f"({source.peak_ue:.1f} ue)")
 
 
-def _rolled_m(j: _Judged, i: int) -> float:
+def _rolled_m(j: Judged, i: int) -> float:
     """Distance (m) the wheel has rolled since the array middle at hit ``i``."""
     return j.wheel.speed_mps * (j.summaries[i].t_s - j.wheel.t_mid_s)
 
 
-def _mark_ringing(judged: dict[WheelKey, _Judged], circumferences: dict[WheelKey, tuple[float, float]],
-                  params: FlatParams) -> None:
-    """Reject hits that coincide with another wheel's defect striking outside the array.
+def mark_ringing(judged: dict[WheelKey, Judged], circumferences: dict[WheelKey, tuple[float, float]],
+                 params: FlatParams, targets: set[WheelKey]) -> None:
+    """Reject hits of the ``targets`` wheels that coincide with another wheel's defect striking outside the array.
 
     A defect seen once under the array strikes the rail again every circumference; those
     strikes fall outside the gratings' reach of their own wheel, but their ringing reaches
@@ -256,9 +261,8 @@ def _mark_ringing(judged: dict[WheelKey, _Judged], circumferences: dict[WheelKey
     for peak, source, strongest, spans in sorted(defects, key=lambda d: (-d[0], d[1])):
         if strongest in judged[source].rejected:
             continue
-        for key, j in judged.items():
-            if key == source:
-                continue
+        for key in sorted(targets - {source}):
+            j = judged[key]
             for i, hit in enumerate(j.summaries):
                 if i in j.rejected or hit.peak_ue > params.ringing_ratio * peak:
                     continue
@@ -269,8 +273,12 @@ def _mark_ringing(judged: dict[WheelKey, _Judged], circumferences: dict[WheelKey
                         break
 
 
-def _wheel_result(j: _Judged, diameter_m: float, circumference_m: tuple[float, float],
-                  outliers: dict[str, int], params: FlatParams) -> FlatWheelResult:
+def wheel_result(j: Judged, diameter_m: float, circumference_m: tuple[float, float],
+                 outliers: dict[str, int], basis: str, params: FlatParams) -> FlatWheelResult:
+    """Defects, size estimates and evidence of one judged wheel.
+
+    ``basis`` says in words what the limits and ideal response came from (evidence).
+    """
     wheel = j.wheel
     static = wheel.static_load_kN if np.isfinite(wheel.static_load_kN) else None
     circumference = np.pi * diameter_m
@@ -311,6 +319,7 @@ def _wheel_result(j: _Judged, diameter_m: float, circumference_m: tuple[float, f
                   "rejected": j.rejected.get(i)} for i in range(len(j.hits))],
         "defect_hits": [[kept[g] for g in group] for group in groups],
         "outlier_datasets_on_gratings": {g: outliers[g] for g in j.gratings_used if g in outliers},
+        "judged_on": basis,
     }
     if len(j.gratings_used) < params.min_gratings:
         flat = FlatResult(status="insufficient_data", detected=False, gratings_used=j.gratings_used,
@@ -324,78 +333,3 @@ def _wheel_result(j: _Judged, diameter_m: float, circumference_m: tuple[float, f
     ratio = peak_dynamic / static if static and peak_dynamic is not None else None
     return FlatWheelResult(flat=flat, static_load_kN=static, peak_dynamic_load_kN=peak_dynamic,
                            dynamic_ratio=ratio, evidence=evidence)
-
-
-def detect_flats(layout: Layout, passage: PassageRecord, windows: list[WheelWindow],
-                 params: FlatParams, state: FlatSiteState | None
-                 ) -> tuple[dict[WheelKey, FlatWheelResult], FlatSiteState]:
-    """Judge every wheel of one passage for flats.
-
-    Parameters
-    ----------
-    layout : Layout
-        The site layout the windows were made against.
-    passage : PassageRecord
-    windows : list of WheelWindow
-        The passage's wheel windows, any order (processed sorted by (axle_index, side)).
-    params : FlatParams
-    state : FlatSiteState or None
-        The site's learned posteriors from earlier passages; None starts from scratch.
-
-    Returns
-    -------
-    results : dict of (axle_index, side) to FlatWheelResult
-    new_state : FlatSiteState
-        ``state`` updated with this passage's inlier datasets.
-    """
-    layout_id = layout.layout_id()
-    if passage.layout_id != layout_id:
-        raise ValueError(f"passage {passage.passage_id} was made against layout {passage.layout_id}, "
-                         f"not this layout ({layout_id})")
-    if state is None:
-        state = FlatSiteState(site=layout.site, layout_id=layout_id)
-    elif state.layout_id != layout_id:
-        warnings.warn(f"flat site state belongs to layout {state.layout_id}, not {layout_id}; "
-                      "starting from scratch", stacklevel=2)
-        state = FlatSiteState(site=layout.site, layout_id=layout_id)
-    by_key: dict[WheelKey, WheelWindow] = {}
-    for w in windows:
-        key = (w.header.axle_index, w.header.side)
-        if w.header.passage_id != passage.passage_id:
-            raise ValueError(f"window of axle {key[0]} {key[1]} belongs to passage "
-                             f"{w.header.passage_id}, not {passage.passage_id}")
-        if key in by_key:
-            raise ValueError(f"two windows for axle {key[0]} {key[1]}")
-        by_key[key] = w
-    unusable = _unusable_gratings(layout, passage)
-    wheels = {key: prepare_wheel(layout, by_key[key], unusable, params) for key in sorted(by_key)}
-
-    normalised: dict[WheelKey, np.ndarray] = {}
-    for rail in ("north", "south"):
-        on_rail = [wheels[k] for k in sorted(wheels) if wheels[k].rail == rail]
-        if len(on_rail) < params.min_wheels_for_ideal:
-            ideal = {}
-            if on_rail:
-                warnings.warn(f"only {len(on_rail)} wheels on the {rail} rail: judging the "
-                              "high-pass residual without an ideal round-wheel response", stacklevel=2)
-        else:
-            ideal = fuse_ideal_responses(on_rail, params.own_zone_m, params.min_wheels_for_ideal)
-        for w in on_rail:
-            normalised[w.key] = normalised_strain(w, ideal, params.own_zone_m)
-
-    posteriors, outliers = _update_posteriors(_datasets_by_grating(normalised, wheels), state, params)
-    judged = {key: _judge_wheel(wheels[key], normalised[key], posteriors, params) for key in sorted(wheels)}
-    for j in judged.values():
-        _mark_side_lobes(j, params)
-    _mark_echoes(judged, params)
-    diameters = {key: by_key[key].header.wheel_diameter_m for key in judged}
-    circumferences = {key: (np.pi * d, np.pi * d) if d else
-                      tuple(np.pi * np.array(params.unknown_diameter_range_m))
-                      for key, d in diameters.items()}
-    _mark_ringing(judged, circumferences, params)
-
-    results = {key: _wheel_result(judged[key], diameters[key] or params.nominal_wheel_diameter_m,
-                                  circumferences[key], outliers, params) for key in sorted(judged)}
-    new_state = FlatSiteState(site=state.site, layout_id=layout_id, passages=state.passages + 1,
-                              posteriors=dict(sorted(posteriors.items())))
-    return results, new_state

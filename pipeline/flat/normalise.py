@@ -7,12 +7,17 @@ the cut-off fixed along the rail keeps it the same at every speed.  Per grating,
 over the rail's wheels of residual / static load against u is that ideal response (a flat
 hits one wheel at one u and does not move the median); subtracting it, scaled by each
 wheel's own load, leaves the normalised strain of thesis Eq. 5.1.
+
+The site keeps each grating's ideal response learned over earlier passages
+(:func:`blended_ideals`, :func:`site_ideal_responses`), so a wheel can be judged before the
+rest of its train has arrived.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from pipeline.flat.state import IDEAL_DECIMALS, FlatSiteState, LearnedIdeal, ideal_grid
 from pipeline.flat.wheel import PreparedWheel
 
 
@@ -102,3 +107,72 @@ def normalised_strain(wheel: PreparedWheel, ideal: dict[str, tuple[np.ndarray, n
         y[:, with_ideal] -= wheel.static_load_kN * np.nan_to_num(template)
     y[np.abs(wheel.u_m) > own_zone_m] = np.nan
     return y
+
+
+def site_ideal_responses(state: FlatSiteState, own_zone_m: float) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """The site's learned ideal responses in the form :func:`normalised_strain` takes.
+
+    Empty when none was learned or it was learned with another own zone (its grid would
+    not cover the zone judged now).  NaN where no passage has seen that u.
+    """
+    if state.ideal_half_length_m is None or not np.isclose(state.ideal_half_length_m, own_zone_m):
+        return {}
+    grid = state.ideal_grid_m()
+    return {g: (grid, np.array(ideal.ue_per_kN, dtype=float)) for g, ideal in state.ideals.items()}
+
+
+def passage_ideal_weight(wheels: list[PreparedWheel], reference_load_kN: float) -> float:
+    """What one rail's fused ideal is worth, in wheels at ``reference_load_kN``.
+
+    The ideal is a residual per kN: each wheel's share of it has noise proportional to
+    1 / load, so a median over n wheels of median load P counts as n (P / P_ref)^2 wheels.
+    """
+    loads = np.array([w.static_load_kN for w in wheels if w.grating_ids and np.isfinite(w.static_load_kN)
+                      and w.static_load_kN > 0])
+    if loads.size == 0:
+        return 0.0
+    return float(loads.size * (np.median(loads) / reference_load_kN) ** 2)
+
+
+def blended_ideals(state: FlatSiteState, passage_ideal: dict[str, tuple[np.ndarray, np.ndarray]],
+                   weights: dict[str, float], own_zone_m: float, memory_wheels: float
+                   ) -> tuple[float, dict[str, LearnedIdeal]]:
+    """The site's ideal responses after one more passage.
+
+    Each grating's passage median (:func:`fuse_ideal_responses`, already robust to the
+    passage's flat wheels) is resampled onto the state's fixed u grid and blended into the
+    stored curve as a weighted running mean, the passage weighing ``weights[g]``
+    (:func:`passage_ideal_weight`) against the stored weight capped at ``memory_wheels``:
+    one odd passage moves the curve by at most its share, slow changes are still followed.
+
+    Returns
+    -------
+    half_length_m : float
+        Half-length (m) of the grid (the own zone).
+    ideals : dict of grating id to LearnedIdeal
+    """
+    if state.ideal_half_length_m is not None and np.isclose(state.ideal_half_length_m, own_zone_m):
+        stored = dict(state.ideals)
+        grid = state.ideal_grid_m()
+    else:
+        stored = {}
+        grid = ideal_grid(own_zone_m, state.ideal_step_m)
+    for gid, (u, curve) in sorted(passage_ideal.items()):
+        seen = np.isfinite(curve)
+        weight = weights.get(gid, 0.0)
+        if seen.sum() < 2 or not weight > 0:
+            continue
+        new = np.interp(grid, u[seen], curve[seen], left=np.nan, right=np.nan)
+        old = stored.get(gid)
+        if old is None:
+            blended, total = new, weight
+        else:
+            previous = np.array(old.ue_per_kN, dtype=float)
+            kept = min(old.weight, memory_wheels)
+            share = weight / (kept + weight)
+            blended = np.where(np.isnan(previous), new,
+                               np.where(np.isnan(new), previous, previous + share * (new - previous)))
+            total = kept + weight
+        stored[gid] = LearnedIdeal(weight=total, ue_per_kN=[
+            round(float(v), IDEAL_DECIMALS) if np.isfinite(v) else None for v in blended])
+    return float(grid[-1]), stored

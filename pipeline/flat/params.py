@@ -74,6 +74,22 @@ class FlatParams(BaseModel):
         default=0.15, gt=0,
         description="hits whose rolled distance differs from a whole number of circumferences "
                     "by at most this much (m) are one defect; covers worn-wheel diameters")
+    ideal_reference_load_kN: float = Field(
+        default=70.0, gt=0,
+        description="a passage's fused ideal response counts, in the site's learned ideal, as its "
+                    "rail's loaded wheels x (their median static load / this)^2: the ideal is a "
+                    "residual per kN, whose noise falls with the load, so 60 empty-wagon wheels at "
+                    "22 kN count as 6 and cannot spoil the template of a 110 kN loaded wagon")
+    ideal_memory_wheels: float = Field(
+        default=1000.0, gt=0,
+        description="the site's learned ideal is the weighted running mean of the passages' "
+                    "fused medians until it holds this many reference wheels, then keeps this "
+                    "weight: one odd passage (many flat wheels, a mis-timed train) moves it by "
+                    "at most its share, and slow changes at the site are still followed")
+    ideal_min_wheels: float = Field(
+        default=50.0, gt=0,
+        description="a grating is judged early (on the site's learning) only once its learned "
+                    "ideal holds this many reference wheels: its noise is then ~1/7 of one wheel's")
     min_wheels_for_ideal: int = Field(
         default=3, ge=2,
         description="wheels on a rail needed to fuse the ideal round-wheel response; with fewer "

@@ -25,6 +25,19 @@ def _one_vehicle(speed_kmh, wheels=None, seed=11, faults=None):
                       "wheels": wheels or {}}], seed=seed, faults=faults)
 
 
+def south_gratings_lost(layout, windows):
+    """The windows with all but two south foot gratings lost (NaN)."""
+    south = [s.id for s in layout.sensors if s.rail == "south" and s.mount == "foot"]
+    broken = []
+    for w in windows:
+        strain = {g: a.copy() for g, a in w.strain_ue.items()}
+        if w.header.rail == "south":
+            cols = [i for i, sid in enumerate(w.header.groups[0].sensor_ids) if sid in south[2:]]
+            strain["foot"][:, cols] = np.nan
+        broken.append(WheelWindow(header=w.header, strain_ue=strain))
+    return broken
+
+
 FLAT_AT_40 = _one_vehicle(40, {"3/right": {"flats": [{"depth_mm": 0.2, "kind": "fresh", "position_deg": 0}]}})
 
 
@@ -103,14 +116,7 @@ def test_params_are_json_and_validated():
 def test_too_few_gratings_is_insufficient_data_not_healthy(layout, flat_passage):
     passage, windows = flat_passage
     south = [s.id for s in layout.sensors if s.rail == "south" and s.mount == "foot"]
-    broken = []
-    for w in windows:
-        strain = {g: a.copy() for g, a in w.strain_ue.items()}
-        if w.header.rail == "south":
-            cols = [i for i, sid in enumerate(w.header.groups[0].sensor_ids) if sid in south[2:]]
-            strain["foot"][:, cols] = np.nan
-        broken.append(WheelWindow(header=w.header, strain_ue=strain))
-    results, _ = detect_flats(layout, passage, broken, FlatParams(), None)
+    results, _ = detect_flats(layout, passage, south_gratings_lost(layout, windows), FlatParams(), None)
     for (axle, side), r in results.items():
         if layout.side_rail(side, passage.direction) == "south":
             assert r.flat.status == "insufficient_data" and not r.flat.detected
