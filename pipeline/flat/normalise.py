@@ -173,6 +173,8 @@ def blended_ideals(state: FlatSiteState, passage_ideal: dict[str, tuple[np.ndarr
             blended = np.where(np.isnan(previous), new,
                                np.where(np.isnan(new), previous, previous + share * (new - previous)))
             total = kept + weight
-        stored[gid] = LearnedIdeal(weight=total, ue_per_kN=[
-            round(float(v), IDEAL_DECIMALS) if np.isfinite(v) else None for v in blended])
+        # Values made here are valid by construction: skip pydantic's per-element validation.
+        values = np.round(blended, IDEAL_DECIMALS).tolist()
+        stored[gid] = LearnedIdeal.model_construct(weight=float(total),
+                                                   ue_per_kN=[v if v == v else None for v in values])
     return float(grid[-1]), stored
