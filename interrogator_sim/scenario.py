@@ -13,7 +13,8 @@ Format (every key but ``schema`` and ``seed`` optional; defaults shown)::
         "speed_kmh": 40,                       # 5..350, or instead:
         "speed_profile": [[0, 40], [8, 0], [20, 0], [30, 30]],   # [t_rel_s, km/h], linear
         "direction": "+x", "gap_before_s": 5.0,
-        "train_id": "EMU-0420",                # written to train.json
+        "train_id": "EMU-0420",                # written to train.json, announced live
+        "vehicle_type": null,                  # train.json vehicle_type (alarm-policy rules)
         "wheels": {"3/right": {                # axle from 1 at the front, side in travel direction
             "flats": [{"depth_mm": 0.2, "kind": "fresh" | "rounded", "position_deg": 0,
                        "length_mm": null}],    # length, if given, must match the depth
@@ -21,7 +22,11 @@ Format (every key but ``schema`` and ``seed`` optional; defaults shown)::
             "diameter_m": null, "static_load_kN": null}}}],   # per-wheel overrides
      "endless": null | {"gap_min_s": 20, "gap_max_s": 60, "consists": [...],
                         "speed_min_kmh": 20, "speed_max_kmh": 80,
-                        "defective_train_fraction": 0.6},
+                        "defective_train_fraction": 0.6,
+                        "fleet": null | [{"train_id": "EMU-0417", "consist": "emu8",
+                                          "vehicles": null, "vehicle_type": null,
+                                          "direction": "+x", "wheels": {...}}],
+                        "defect_growth_per_passage": 0.02},
      "readout": {"noise_pm": 0.5, "temperature_offset_pm": 30, "drift_common_pm": 20,
                  "drift_per_grating_pm": 5, "integration_rate_hz": 5000},
      "faults": {"lost_peak_fraction": 0, "dead_sensors": [], "stuck_sensors": [],
@@ -33,6 +38,11 @@ A train enters (its leading axle 6.5 m before the array) ``gap_before_s`` after 
 train has left the same distance behind it, or after ``quiet_before_s`` for the first.
 A flat's ``position_deg`` is the tread angle of its centre from the contact point at the
 moment the wheel passes the array middle: 0 deg hits the rail at the array middle.
+
+An endless scenario with a ``fleet`` runs those named trainsets again and again (chosen by
+the seed) instead of anonymous random trains, so a site sees the same wheels come back:
+each keeps its defects, which grow by ``defect_growth_per_passage`` (flat depth and
+polygon amplitude, as a fraction) every time that trainset passes.
 """
 
 from __future__ import annotations
@@ -48,6 +58,7 @@ from interrogator_sim.consists import CONSISTS
 from schemas.validation import describe, read_json_object
 
 SCENARIO_SCHEMA = "trackside.scenario/1"
+TRAIN_SCHEMA = "trackside.train/1"
 MAX_FLAT_DEPTH_MM = 3.0  # the shallow-flat contact model (d << R) holds up to a few mm
 _WHEEL_KEY = re.compile(r"^([1-9][0-9]*)/(left|right)$")
 
@@ -115,7 +126,8 @@ class TrainSpec(_Model):
         default=None, min_length=1, description="[[t_rel_s, km/h], ...] from the train's entry")
     direction: Literal["+x", "-x"] = "+x"
     gap_before_s: float = Field(default=5.0, ge=0)
-    train_id: str | None = None
+    train_id: str | None = Field(default=None, min_length=1, max_length=100)
+    vehicle_type: str | None = Field(default=None, min_length=1, max_length=100)
     wheels: dict[str, WheelSpec] = Field(default_factory=dict)
 
     @field_validator("consist")
@@ -163,6 +175,18 @@ class TrainSpec(_Model):
         """The :class:`~interrogator_sim.consists.Consist` of this train."""
         consist = CONSISTS[self.consist]
         return consist if self.vehicles is None else consist.truncated(self.vehicles)
+
+    def train_facts(self) -> dict | None:
+        """What a train describer knows of this train (``trackside.train/1``), or None for a
+        train without a ``train_id`` (nobody upstream knows it)."""
+        if self.train_id is None:
+            return None
+        consist = self.consist_data()
+        facts = {"schema": TRAIN_SCHEMA, "train_id": self.train_id, "wheel_diameter_m": consist.wheel_diameter_m,
+                 "axles_per_vehicle": consist.axles_per_vehicle}
+        if self.vehicle_type is not None:
+            facts["vehicle_type"] = self.vehicle_type
+        return facts
 
 
 def _check_flats(key: str, flats: list[FlatSpec], diameter_m: float) -> None:
@@ -221,6 +245,34 @@ class PhysicsSpec(_Model):
                                            description="per wheel; default from the consist")
 
 
+class FleetTrainSpec(_Model):
+    """A named trainset of an endless scenario's fleet: always the same vehicles and wheels."""
+
+    train_id: str = Field(min_length=1, max_length=100)
+    consist: str
+    vehicles: int | None = Field(default=None, ge=1, le=60)
+    vehicle_type: str | None = Field(default=None, min_length=1, max_length=100)
+    direction: Literal["+x", "-x"] = Field(
+        default="+x", description="a trainset keeps its direction, so its axle numbers name the same wheels")
+    wheels: dict[str, WheelSpec] = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _valid_train(self) -> FleetTrainSpec:
+        self.as_train(speed_kmh=40.0, gap_before_s=0.0)  # consist and wheel keys checked as for a train
+        return self
+
+    @property
+    def defective(self) -> bool:
+        return any(w.flats or w.polygon for w in self.wheels.values())
+
+    def as_train(self, speed_kmh: float, gap_before_s: float,
+                 wheels: dict[str, WheelSpec] | None = None) -> TrainSpec:
+        """One passage of this trainset (``wheels``: its wheels as they are by then)."""
+        return TrainSpec(consist=self.consist, vehicles=self.vehicles, speed_kmh=speed_kmh,
+                         direction=self.direction, gap_before_s=gap_before_s, train_id=self.train_id,
+                         vehicle_type=self.vehicle_type, wheels=self.wheels if wheels is None else wheels)
+
+
 class EndlessSpec(_Model):
     gap_min_s: float = Field(default=20.0, ge=0)
     gap_max_s: float = Field(default=60.0, ge=0)
@@ -233,6 +285,12 @@ class EndlessSpec(_Model):
         default=None, ge=0, description="gap before the first train (default: drawn like the others); "
                                         "the demo sets a short one so a new user sees a train at once")
     first_train_defective: bool = Field(default=False, description="the first train always has a defect")
+    fleet: list[FleetTrainSpec] | None = Field(
+        default=None, min_length=1, description="named trainsets that come back (consists and "
+                                                "defective_train_fraction are then not used)")
+    defect_growth_per_passage: float = Field(
+        default=0.0, ge=0, le=0.2, description="fleet: growth of flat depth and polygon amplitude per "
+                                               "passage of the trainset, as a fraction")
 
     @model_validator(mode="after")
     def _ranges(self) -> EndlessSpec:
@@ -243,6 +301,11 @@ class EndlessSpec(_Model):
         for i, name in enumerate(self.consists):
             if name not in CONSISTS:
                 raise ValueError(f"consists.{i}: unknown consist {name!r}; known: {sorted(CONSISTS)}")
+        ids = [t.train_id for t in self.fleet or []]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"fleet: train_id must be unique, got {ids}")
+        if self.first_train_defective and self.fleet and not any(t.defective for t in self.fleet):
+            raise ValueError("first_train_defective: no trainset of the fleet has a defective wheel")
         return self
 
 

@@ -10,8 +10,9 @@ from scipy.ndimage import uniform_filter1d
 from scipy.signal import fftconvolve
 
 from interrogator_sim.endless import endless_trains
+from interrogator_sim.fleet import fleet_trains
 from interrogator_sim.influence import InfluenceTable, influence_table
-from interrogator_sim.passage import ArrayGeometry, TrainPassage
+from interrogator_sim.passage import APPROACH_M, ArrayGeometry, TrainPassage
 from interrogator_sim.readout import Readout
 from interrogator_sim.scenario import Scenario, ScenarioError
 from interrogator_sim.track import CURVATURE_NODES, ELEMENT_M, RAIL, impulse_responses
@@ -42,6 +43,29 @@ class SimBlock:
     first_sample_index: int
     t0_s: float
     wavelengths_nm: np.ndarray
+
+
+@dataclass(frozen=True)
+class TrainApproach:
+    """A train describer's notice: an identified train is on its way to the array.
+
+    Attributes
+    ----------
+    train_index : int
+        Index of the train in the scenario.
+    t_announce_s : float
+        When the notice is given, s on the simulator clock.
+    t_expected_s : float
+        When the train's leading axle reaches the first grating, s on the simulator clock.
+    train : dict
+        ``trackside.train/1`` facts (train_id, wheel_diameter_m, axles_per_vehicle,
+        vehicle_type when the scenario names one).
+    """
+
+    train_index: int
+    t_announce_s: float
+    t_expected_s: float
+    train: dict
 
 
 @dataclass
@@ -117,7 +141,10 @@ class Simulator:
     def passages(self) -> Iterator[TrainPassage]:
         """Trains in time order (endless scenarios: forever, generated from the seed)."""
         sc = self.scenario
-        specs = endless_trains(sc.seed, sc.endless) if sc.endless else iter(sc.trains)
+        if sc.endless:
+            specs = fleet_trains(sc.seed, sc.endless) if sc.endless.fleet else endless_trains(sc.seed, sc.endless)
+        else:
+            specs = iter(sc.trains)
         t_free = sc.quiet_before_s
         for index, spec in enumerate(specs):
             passage = TrainPassage(spec, index, t_free + spec.gap_before_s, self.geometry,
@@ -253,20 +280,26 @@ class Simulator:
         return out
 
     # -- stream --------------------------------------------------------------------------------
-    def stream(self, block_s: float = 0.01) -> Iterator[SimBlock | PassageTruth]:
+    def stream(self, block_s: float = 0.01,
+               announce_lead_s: float | None = None) -> Iterator[SimBlock | PassageTruth | TrainApproach]:
         """Blocks of every group for consecutive time spans, and truth after each train.
 
         Parameters
         ----------
         block_s : float
             Duration of one span, s; must hold a whole number of samples of every group.
+        announce_lead_s : float, optional
+            Also yield a :class:`TrainApproach` for every train with a ``train_id``, this long
+            before its leading axle reaches the array (or, when the train is scheduled later
+            than that, as soon as it is scheduled: still before any of its frames).
 
         Yields
         ------
-        SimBlock or PassageTruth
+        SimBlock, PassageTruth or TrainApproach
             Per span: one block per group (layout order), fewer samples or none where
             frames were dropped; a train's truth right after the span in which it has left
-            the array + 1 s.
+            the array + 1 s; a train's approach before the first span at or after its
+            announcement time.
         """
         per_block = {}
         for g in self._groups:
@@ -282,6 +315,8 @@ class Simulator:
         live: list[TrainPassage] = []
         awaiting_truth: list[TrainPassage] = []
         upcoming = next(trains, None)
+        # Trains a describer knows (they have a train_id), in schedule order, not yet announced.
+        unannounced = [] if announce_lead_s is None else [upcoming]
         span = 0
         while n_spans is None or span < n_spans:
             chunk = spans_per_chunk if n_spans is None else min(spans_per_chunk, n_spans - span)
@@ -290,6 +325,9 @@ class Simulator:
                 live.append(upcoming)
                 awaiting_truth.append(upcoming)
                 upcoming = next(trains, None)
+                if announce_lead_s is not None:
+                    unannounced.append(upcoming)
+            unannounced = [t for t in unannounced if t is not None and t.spec.train_id is not None]
             live = [p for p in live if p.t_exit_s >= span * block_s]
             chunks = {}
             for g in self._groups:
@@ -298,6 +336,10 @@ class Simulator:
                 strain = self._strain(g, first, count, live)
                 chunks[g.name] = g.readout.wavelengths(first, strain)
             for j in range(chunk):
+                while unannounced and (approach := self._approach(unannounced[0], announce_lead_s,
+                                                                  (span + j) * block_s)):
+                    unannounced.pop(0)
+                    yield approach
                 for g in self._groups:
                     n = per_block[g.name]
                     first = (span + j) * n
@@ -307,6 +349,14 @@ class Simulator:
                     awaiting_truth.remove(p)
                     yield p.truth
             span += chunk
+
+    @staticmethod
+    def _approach(train: TrainPassage, lead_s: float, t_s: float) -> TrainApproach | None:
+        """The approach notice of an identified ``train`` if it is due at ``t_s``."""
+        t_expected = train.t_enter_s + float(train.motion.time_at_distance(APPROACH_M))
+        if t_s < t_expected - lead_s:
+            return None
+        return TrainApproach(train.index, t_s, t_expected, train.spec.train_facts())
 
     def _blocks(self, group: _Group, first: int, values: np.ndarray) -> Iterator[SimBlock]:
         """Cut dropped frames out of a block; add clock jitter to each piece's time stamp."""
