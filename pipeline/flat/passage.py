@@ -132,6 +132,7 @@ class FlatPassage:
                                  and state.ideals[g].weight >= params.ideal_min_wheels and g in self._site_ideal}
         self._windows: dict[WheelKey, WheelWindow] = {}
         self._progress: list[PassageProgress] = []  # sorted by t_known_s
+        self._known_times: list[float] = []  # their t_known_s
         self._final: PassageProgress | None = None  # the passage record, at finish
         self._wheels: dict[WheelKey, PreparedWheel] = {}
         self._normalised: dict[WheelKey, np.ndarray] = {}
@@ -160,8 +161,9 @@ class FlatPassage:
         self._check_open()
         if progress.passage_id != self.passage_id:
             raise ValueError(f"progress of passage {progress.passage_id} given to passage {self.passage_id}")
-        times = [p.t_known_s for p in self._progress]
-        self._progress.insert(bisect.bisect_right(times, progress.t_known_s), progress)
+        at = bisect.bisect_right(self._known_times, progress.t_known_s)
+        self._progress.insert(at, progress)
+        self._known_times.insert(at, progress.t_known_s)
         return self._release()
 
     def finish(self, passage: PassageRecord) -> tuple[dict[WheelKey, FlatWheelResult], FlatSiteState]:
@@ -231,8 +233,7 @@ class FlatPassage:
 
     def _known_at(self, t_s: float) -> PassageProgress | None:
         """The first progress message (by t_known_s) that knows every axle up to ``t_s``."""
-        times = [p.t_known_s for p in self._progress]
-        i = bisect.bisect_left(times, t_s)
+        i = bisect.bisect_left(self._known_times, t_s)
         return self._progress[i] if i < len(self._progress) else self._final
 
     def _keys_of(self, axle: int) -> list[WheelKey]:
