@@ -7,8 +7,10 @@ import pytest
 
 from pipeline.detect import DetectorConfig, PassageDetector, SiteState, detect_passage
 from pipeline.flat import FlatParams, FlatSiteState, context_distance_m, detect_flats
-from schemas.messages import PassageProgress, PassageStarted, WheelWindow
+from pipeline.segmentation import Segmenter
+from schemas.messages import PassageProgress, PassageRecord, PassageStarted, WheelWindow
 
+from tests.pipeline.conftest import feed_blocks, simulate
 from tests.pipeline.test_flat_detector import FLAT_AT_40, _one_vehicle, _passages, south_gratings_lost
 
 # One vehicle per passage gives 4 wheels per rail: let its ideal count at once.
@@ -178,3 +180,22 @@ def test_progress_of_another_passage_is_refused(layout, flat_passage, site_state
     other = _progress(passage)[0].model_copy(update={"passage_id": "demo-site/elsewhere"})
     with pytest.raises(ValueError, match="progress of passage"):
         detector.add_progress(other)
+
+
+def test_segmenter_stream_releases_every_wheel_before_the_passage_record(layout, site_state):
+    blocks, _ = simulate(FLAT_AT_40)
+    events = feed_blocks(Segmenter(layout), blocks)
+    started = next(e for e in events if isinstance(e, PassageStarted))
+    detector = PassageDetector(layout, started, CONFIG, site_state, "test")
+    early = {}
+    for event in events:
+        if isinstance(event, PassageRecord):
+            result = detector.finish(event)
+            break
+        out = (detector.add_window(event) if isinstance(event, WheelWindow)
+               else detector.add_progress(event) if isinstance(event, PassageProgress) else None)
+        early.update({(v.axle_index, v.side): v for v in (out.verdicts if out else [])})
+    final = {(v.axle_index, v.side): v for v in result.verdicts}
+    assert sorted(early) == sorted(final)
+    assert [k for k, v in early.items() if v.flat.detected] == [(3, "right")]
+    assert all(early[k].flat == final[k].flat for k in final)
