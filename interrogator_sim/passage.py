@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import zlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -10,8 +11,8 @@ import numpy as np
 from interrogator_sim.kinematics import Motion
 from interrogator_sim.scenario import PhysicsSpec, TrainSpec, flat_length_mm
 from interrogator_sim.track import ImpulseResponses
-from interrogator_sim.wheel_rail import (ImpactForce, PolygonForceModel, flat_impact,
-                                         polygon_amplitude_um)
+from interrogator_sim.wheel_rail import (HEALTHY_LOW_ORDERS, ImpactForce, PolygonForceModel,
+                                         flat_impact, healthy_low_orders, polygon_amplitude_um)
 from schemas.truth import AxleTruth, FlatHit, FlatTruth, PassageTruth, PolygonTruth, WheelTruth
 
 APPROACH_M = 6.5  # a wheel this far outside the array no longer strains it
@@ -19,9 +20,10 @@ HIT_REACH_M = 3.0  # flat hits farther than this outside the array are not simul
 MIN_IMPACT_SPEED_MPS = 1.0  # below this a flat rolls over quasi-statically, no impact
 TRUTH_DELAY_S = 1.0
 SIDES = ("left", "right")
-# A polygon harmonic of order >= 2 at or above this level makes the wheel defective in the
-# truth (order 1 is eccentricity, 10-20 dB on healthy wheels, thesis Fig. 4.5).
+# A polygon harmonic above the healthy low orders (1-3: eccentricity and ovality, 10-20 dB on
+# healthy wheels) at or above this level makes the wheel defective in the truth.
 POLYGON_DEFECT_DB = 15.0
+POLYGON_DEFECT_MIN_ORDER = max(HEALTHY_LOW_ORDERS) + 1
 
 
 @dataclass(frozen=True)
@@ -109,21 +111,26 @@ class TrainPassage:
         self.t_truth_s = self.t_leave_s + TRUTH_DELAY_S
         self.s_mid_m = self.sign * (geometry.x_mid_m - self.x_entry_m) + self.offsets_m
 
-        # Per polygonal wheel: orders, amplitudes (m), phases (rad) and its force model
-        # (shared between wheels of equal load).
+        # Per wheel: its tread's harmonics (order, dB re 1 um, phase deg): the scenario's
+        # polygon, or else the low-order out-of-roundness of a healthy wheel, drawn from the
+        # train's identity so the same train brings the same wheels.
+        identity = spec.train_id if spec.train_id is not None else f"{index}:{spec.consist}"
+        tread_rng = np.random.default_rng([zlib.crc32(identity.encode()), 0x7EAD])
+        self.treads = {key: ([(p.order, p.level_db, p.phase_deg) for p in w.polygon]
+                             if w is not None and w.polygon else healthy_low_orders(tread_rng))
+                       for key, w in wheels.items()}
+        # Per wheel: orders, amplitudes (m), phases (rad) and its force model (shared between
+        # wheels of equal load).
         self.polygons = {}
         models: dict[float, PolygonForceModel] = {}
-        for (a, s), w in wheels.items():
-            if w is None or not w.polygon:
-                continue
+        for (a, s), harmonics in self.treads.items():
             load = float(self.loads_kn[a, s])
             if load not in models:
                 models[load] = PolygonForceModel(dynamics.receptance_freq_hz, dynamics.receptance,
                                                  self.unsprung_kg, load * 1e3)
-            self.polygons[(a, s)] = (
-                np.array([p.order for p in w.polygon], dtype=float),
-                np.array([polygon_amplitude_um(p.level_db) * 1e-6 for p in w.polygon]),
-                np.radians([p.phase_deg for p in w.polygon]), models[load])
+            orders, levels, phases = np.array(harmonics, dtype=float).T
+            self.polygons[(a, s)] = (orders, 1e-6 * np.array([polygon_amplitude_um(v) for v in levels]),
+                                     np.radians(phases), models[load])
         self.events: list[FlatEvent] = []
         self.truth = self._build_truth(wheels, physics, dynamics)
 
@@ -153,7 +160,8 @@ class TrainPassage:
         """
         chosen = np.arange(len(self.offsets_m)) if axles is None else np.flatnonzero(axles)
         force = np.repeat(self.loads_kn[chosen, :, None], len(t_s), axis=2)
-        wanted = [(a, s) for (a, s) in self.polygons if a in set(chosen.tolist())]
+        chosen_set = set(chosen.tolist())
+        wanted = [(a, s) for (a, s) in self.polygons if a in chosen_set]
         if not wanted:
             return force
         speed = self.motion.speed_mps(t_s - self.t_enter_s)
@@ -188,10 +196,10 @@ class TrainPassage:
                 flats = []
                 for flat in (spec.flats if spec else []):
                     flats.append(self._flat_truth(a, s, flat, physics, dynamics))
-                polygon = [PolygonTruth(order=p.order, level_db=p.level_db, phase_deg=p.phase_deg)
-                           for p in (spec.polygon if spec else [])]
-                defective = bool(flats) or any(p.level_db >= POLYGON_DEFECT_DB and p.order >= 2
-                                               for p in polygon)
+                polygon = [PolygonTruth(order=n, level_db=level, phase_deg=phase)
+                           for n, level, phase in self.treads[(a, s)]]
+                defective = bool(flats) or any(p.level_db >= POLYGON_DEFECT_DB
+                                               and p.order >= POLYGON_DEFECT_MIN_ORDER for p in polygon)
                 wheel_truths.append(WheelTruth(
                     side=SIDES[s], rail=rail_names[self.rail_of_side[s]],
                     static_load_kN=float(self.loads_kn[a, s]), diameter_m=2 * float(self.radius_m[a, s]),

@@ -39,6 +39,9 @@ class RailParams:
     web_vertical_height_m, web_vertical_spread_m : float
         Effective height (m) over which the web carries a wheel load in compression, and the
         half-width (m) of the compression bell above the support.
+    rail_loss_factor, loss_reference_hz : float
+        Loss factor of the rail steel (thesis Ch. 4 track set: eta_r = 0.01) and the frequency
+        (Hz) at which the stiffness-proportional damping that models it equals it.
     """
 
     youngs_modulus_pa: float = 206e9
@@ -52,6 +55,8 @@ class RailParams:
     first_moment_m3: float = 2.3e-4
     web_vertical_height_m: float = 0.1
     web_vertical_spread_m: float = 0.08
+    rail_loss_factor: float = 0.01
+    loss_reference_hz: float = 1000.0
 
     @property
     def bending_stiffness(self) -> float:
@@ -87,7 +92,8 @@ class RailModel:
     support_nodes : ndarray of int, shape (n_supports,)
         Node index of every support.
     stiffness, mass, damping : scipy.sparse.csc_matrix, shape (2 n_nodes, 2 n_nodes)
-        DOFs are (w, w') per node, w positive downward.
+        DOFs are (w, w') per node, w positive downward.  The damping holds the pad dashpots
+        and the rail's own loss (stiffness-proportional on the bending stiffness).
     """
 
     nodes_m: np.ndarray
@@ -143,7 +149,14 @@ def build_rail_model(sleepers_x_m: tuple[float, ...], centre_m: float,
                           shape=(n_dof, n_dof))
     stiffness = sp.csc_matrix((np.concatenate(k_vals), (rows_a, cols_a)), shape=(n_dof, n_dof))
     mass = sp.csc_matrix((np.concatenate(m_vals), (rows_a, cols_a)), shape=(n_dof, n_dof))
-    return RailModel(nodes, support_nodes, (stiffness + k_pad).tocsc(), mass, c_pad)
+    # Rail loss as damping proportional to the bending stiffness: loss factor eta_r at the
+    # reference frequency, rising with frequency.  Without it the mesh's highest bending
+    # modes (~24 kHz for 5 cm elements, where Euler-Bernoulli is no longer valid anyway)
+    # are undamped: the pads barely move in them and Newmark average acceleration keeps
+    # their energy, so every impact left a curvature ringing of ~4 % of its peak 20 ms later.
+    rail_damping = rail.rail_loss_factor / (2 * np.pi * rail.loss_reference_hz) * stiffness
+    return RailModel(nodes, support_nodes, (stiffness + k_pad).tocsc(), mass,
+                     (c_pad + rail_damping).tocsc())
 
 
 @dataclass(frozen=True)

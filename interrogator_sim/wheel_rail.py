@@ -117,6 +117,21 @@ def flat_impact(t_hit_s: float, speed_mps: float, static_load_n: float, unsprung
                        bool(total.min() <= 0.0))
 
 
+# Out-of-roundness every healthy wheel carries (seed polygon notes, "healthy background
+# roughness": orders 1-3 at U(10, 20) dB re 1 um, random phases; thesis Fig. 4.5 shows
+# measured EMU spectra dominated by order 1 but only graphically, so the range is assumed).
+HEALTHY_LOW_ORDERS = (1, 2, 3)
+HEALTHY_LOW_ORDER_DB = (10.0, 20.0)
+
+
+def healthy_low_orders(rng: np.random.Generator) -> list[tuple[int, float, float]]:
+    """Orders 1-3 of a healthy tread: (order, level dB re 1 um, phase deg), drawn from ``rng``."""
+    levels = rng.uniform(*HEALTHY_LOW_ORDER_DB, len(HEALTHY_LOW_ORDERS))
+    phases = rng.uniform(0, 360, len(HEALTHY_LOW_ORDERS))
+    return [(n, round(float(level), 1), round(float(phase), 1) % 360)
+            for n, level, phase in zip(HEALTHY_LOW_ORDERS, levels, phases)]
+
+
 def polygon_amplitude_um(level_db: float) -> float:
     """Amplitude a (um) of a single harmonic of RMS level L dB re 1 um: a = sqrt(2) 10^(L/20)."""
     return math.sqrt(2.0) * 10 ** (level_db / 20)

@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 
 from tests.sim.helpers import QUIET_READOUT, one_car, run, scenario_dict
+from interrogator_sim import Simulator, load_scenario
 from interrogator_sim.influence import influence_table
+from interrogator_sim.track import CURVATURE_NODES, IMPULSE_DT_S, impulse_responses
 from interrogator_sim.wheel_rail import polygon_amplitude_um, polygon_level_db
 
 NOISE_PM = 0.5
@@ -181,21 +183,44 @@ def test_direction_minus_x_reverses_order_and_rails(layout):
     assert truths[0].axles[0].wheels[0].rail == layout.side_rail("left", "-x") == "south"
 
 
-def test_impact_strain_is_dynamic_and_decays_away_from_the_hit(layout):
-    """Fresh 0.353 mm at 50 km/h: the FE prototype of the notes gives -125/+100 ue at the
-    impact gauge, 60-70 % of it 0.15 m away and 30-45 % at 0.3 m."""
+@pytest.mark.parametrize("speed_kmh, depth_mm", [(30, 0.2), (40, 0.3), (50, 0.35)])
+def test_impact_strain_decays_away_from_the_hit_as_published(layout, speed_kmh, depth_mm):
+    """Seed notes (Model B FE prototype): the foot grating 0.15 m from a fresh-flat impact sees
+    60-70 % of the at-impact strain change, the one over the sleeper 0.3 m away 30-45 %."""
+    flat = {"1/left": {"flats": [{"depth_mm": depth_mm, "kind": "fresh", "position_deg": 0}]}}
+    healthy, _, _ = run(scenario_dict([one_car(speed_kmh)], readout=QUIET_READOUT))
+    flawed, truths, _ = run(scenario_dict([one_car(speed_kmh, flat)], readout=QUIET_READOUT))
+    hit = truths[0].axles[0].wheels[0].flats[0].hits[1]
+    assert hit.x_m == pytest.approx(1.5)  # position 0 deg: at the array middle, mid-span
+    t, wl = flawed["foot"]
+    change = np.abs((wl - healthy["foot"][1]) * 1000)[np.abs(t - hit.t_s) < 0.03].max(0)
+    ids = [s.id for s in layout.sensors_in("foot")]
+    at_hit = change[ids.index("NF11")]
+    for next_to, over_sleeper in (("NF10", "NF09"), ("NF12", "NF13")):
+        assert 0.55 <= change[ids.index(next_to)] / at_hit <= 0.75
+        assert 0.30 <= change[ids.index(over_sleeper)] / at_hit <= 0.50
+
+
+def test_impact_at_50kmh_matches_the_model_b_prototype(layout):
+    """Fresh 0.353 mm at 50 km/h: the notes' FE prototype gives -125/+100 ue at the impact gauge."""
     flat = {"1/left": {"flats": [{"depth_mm": 0.353, "kind": "fresh", "position_deg": 0}]}}
     healthy, _, _ = run(scenario_dict([one_car(50)], readout=QUIET_READOUT))
     flawed, truths, _ = run(scenario_dict([one_car(50, flat)], readout=QUIET_READOUT))
     hit = truths[0].axles[0].wheels[0].flats[0].hits[1]
-    assert hit.x_m == pytest.approx(1.5)  # position 0 deg: at the array middle
     t, wl = flawed["foot"]
-    diff = ((wl - healthy["foot"][1]) * 1000)[np.abs(t - hit.t_s) < 0.03]
-    ids = [s.id for s in layout.sensors_in("foot")]
-    at_hit, next_to, two_away = (diff[:, ids.index(i)] for i in ("NF11", "NF10", "NF09"))
+    at_hit = ((wl - healthy["foot"][1]) * 1000)[np.abs(t - hit.t_s) < 0.03,
+                                                [s.id for s in layout.sensors_in("foot")].index("NF11")]
     assert -150 < at_hit.min() < -95 and 70 < at_hit.max() < 120
-    assert 0.45 < np.abs(next_to).max() / np.abs(at_hit).max() < 0.8
-    assert 0.2 < np.abs(two_away).max() / np.abs(at_hit).max() < 0.5
+    assert hit.peak_force_kN == pytest.approx(176, abs=5) and hit.contact_loss
+
+
+def test_rail_ringing_after_an_impulse_dies_out(layout):
+    """15 ms after a unit impulse the curvature under the load is below 0.5 % of its peak
+    wherever the load stands in the bay (pads and the rail's own loss damp the waves)."""
+    dynamics = impulse_responses(tuple(layout.sleepers_x_m))
+    under_load = dynamics.curvature[:, CURVATURE_NODES]  # (n_offsets, n_steps)
+    late = under_load[:, int(0.015 / IMPULSE_DT_S):]
+    assert (np.abs(late).max(1) < 0.005 * np.abs(under_load).max(1)).all()
 
 
 def test_worn_wheel_hits_once_per_its_own_revolution():
@@ -208,3 +233,26 @@ def test_worn_wheel_hits_once_per_its_own_revolution():
     period = np.diff([h.t_s for h in wheel.flats[0].hits])
     assert np.allclose(period, np.pi * 0.86 / (50 / 3.6), atol=1e-4)
     assert wheel.flats[0].length_mm == pytest.approx(np.sqrt(8 * 430 * 0.2))
+
+
+def test_healthy_wheels_carry_low_order_out_of_roundness(layout):
+    """Every wheel without a scenario polygon gets orders 1-3 at 10-20 dB re 1 um (healthy
+    background), the same on every run of the scenario; a scenario polygon replaces it."""
+    data = scenario_dict([one_car(50, {"2/left": {"polygon": [{"order": 20, "level_db": 22}]}})])
+    train = next(Simulator(load_scenario(data), layout).passages())
+    again = next(Simulator(load_scenario(data), layout).passages())
+    assert train.truth == again.truth
+    wheels = {(a.index, w.side): w for a in train.truth.axles for w in a.wheels}
+    polygonal = wheels.pop((2, "left"))
+    assert [(p.order, p.level_db) for p in polygonal.polygon] == [(20, 22.0)] and polygonal.defective
+    for w in wheels.values():
+        assert [p.order for p in w.polygon] == [1, 2, 3] and not w.defective
+        assert all(10 <= p.level_db <= 20 for p in w.polygon)
+    assert len({tuple(p.level_db for p in w.polygon) for w in wheels.values()}) == len(wheels)
+    # The out-of-roundness reaches the wheel-rail force as exactly its three harmonics.
+    t = train.truth.t_first_axle_s + np.arange(0, 2.0, 1e-3)
+    deviation = train.wheel_force_kn(t, train.distance_m(t))[0, 0] - train.loads_kn[0, 0]
+    omega = 2 * np.pi * np.array([1, 2, 3]) * (50 / 3.6) / (np.pi * 0.92)
+    basis = np.hstack([np.cos(np.outer(t, omega)), np.sin(np.outer(t, omega))])
+    residual = deviation - basis @ np.linalg.lstsq(basis, deviation, rcond=None)[0]
+    assert np.abs(deviation).max() > 0 and np.abs(residual).max() < 1e-6 * np.abs(deviation).max()
