@@ -130,6 +130,11 @@ def _rank(tier: str) -> int:
     return ALARM_TIERS.index(tier)
 
 
+def _first_seen_s(version: dict) -> float:
+    """When a configuration version first appeared: its first change or first decided passage."""
+    return min(t for t in [version["first_t_s"], *(ch["t_s"] for ch in version["changes"])] if t is not None)
+
+
 def _max_dp(defects) -> float | None:
     depths = [d.depth_mm for d in defects if d.depth_mm is not None]
     return max(depths) if depths else None
@@ -542,9 +547,7 @@ class Store:
             out.append({"config_version": version, "passages": d["passages"], "recordings": d["recordings"],
                         "first_t_s": d["first_t_s"], "last_t_s": d["last_t_s"], "first_passage_id": ends[0],
                         "last_passage_id": ends[1], "changes": changes.get(version, [])})
-        first_seen = lambda v: min([t for t in [v["first_t_s"], *(ch["t_s"] for ch in v["changes"])]  # noqa: E731
-                                    if t is not None])
-        return sorted(out, key=first_seen)
+        return sorted(out, key=_first_seen_s)
 
     def totals(self) -> dict[str, int]:
         c = self.conn()
