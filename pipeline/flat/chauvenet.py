@@ -10,7 +10,6 @@ grating's mean and variance are known.
 from __future__ import annotations
 
 import numpy as np
-import scipy.ndimage
 import scipy.special
 
 from pipeline.flat.posterior import GratingPosterior
@@ -62,5 +61,12 @@ def anomaly_mask(samples: np.ndarray, lower, upper, neighbourhood: int) -> np.nd
         beyond = (y < lower) | (y > upper)
     if neighbourhood <= 0 or not beyond.any():
         return beyond
-    shape = (1,) * (y.ndim - 1) + (2 * neighbourhood + 1,)
-    return scipy.ndimage.binary_dilation(beyond, structure=np.ones(shape, dtype=bool))
+    # Dilation by a flat window: sample i is marked when any of i - r .. i + r exceeds;
+    # a running count does it in O(n) without scipy.ndimage's per-call set-up.
+    n = y.shape[-1]
+    count = np.concatenate([np.zeros(y.shape[:-1] + (1,), dtype=np.int64),
+                            np.cumsum(beyond, axis=-1, dtype=np.int64)], axis=-1)
+    index = np.arange(n)
+    hi = np.minimum(index + neighbourhood + 1, n)
+    lo = np.maximum(index - neighbourhood, 0)
+    return count[..., hi] > count[..., lo]

@@ -13,7 +13,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.ndimage
 
 
 @dataclass(frozen=True)
@@ -76,21 +75,22 @@ def confirm_hits(masks: np.ndarray, standardised: np.ndarray, offsets: np.ndarra
     confirmed = count >= min_gratings
     if not confirmed.any():
         return []
+    edges = np.diff(np.concatenate([[0], confirmed.astype(np.int8), [0]]))
+    starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
     if merge_gap > 0:
-        # Closing joins stretches separated by fewer than merge_gap samples.
-        padded = np.pad(confirmed, merge_gap)
-        closed = scipy.ndimage.binary_closing(padded, structure=np.ones(merge_gap + 1, dtype=bool))
-        confirmed = closed[merge_gap:-merge_gap]
+        # Stretches separated by at most merge_gap unconfirmed samples are one dataset.
+        joined = starts[1:] - stops[:-1] <= merge_gap
+        starts = starts[np.concatenate([[True], ~joined])]
+        stops = stops[np.concatenate([~joined, [True]])]
     energy = np.bincount(when, weights=np.nan_to_num(np.asarray(standardised)[grating, column]) ** 2,
                          minlength=length)
-    labels, _ = scipy.ndimage.label(confirmed)
-    label_of_entry = labels[when]
+    stretch = np.searchsorted(starts, when, side="right") - 1
+    inside = (stretch >= 0) & (when < stops[np.maximum(stretch, 0)])
     hits = []
-    for number, start_stop in enumerate(scipy.ndimage.find_objects(labels), start=1):
-        span = start_stop[0]
-        gratings = tuple(int(g) for g in np.unique(grating[label_of_entry == number]))
-        sample = span.start + int(np.argmax(energy[span]))
-        hits.append(Hit(sample=sample, start=span.start, stop=span.stop, gratings=gratings))
+    for number, (start, stop) in enumerate(zip(starts.tolist(), stops.tolist())):
+        gratings = tuple(int(g) for g in np.unique(grating[inside & (stretch == number)]))
+        sample = start + int(np.argmax(energy[start:stop]))
+        hits.append(Hit(sample=sample, start=start, stop=stop, gratings=gratings))
     return hits
 
 

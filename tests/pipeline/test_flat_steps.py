@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import scipy.ndimage
 import scipy.signal
 import scipy.stats
 
@@ -238,3 +239,21 @@ def test_fused_median_ignores_lost_samples_like_nanmedian():
         warnings.simplefilter("ignore", RuntimeWarning)  # nanmedian of the all-NaN column
         expected = np.nanmedian(stack, axis=0)
     np.testing.assert_allclose(_nan_median_first_axis(stack), expected, equal_nan=True)
+
+
+def test_dilation_and_merging_equal_scipy_ndimage_morphology():
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        n, r, gap = int(rng.integers(5, 120)), int(rng.integers(1, 6)), int(rng.integers(1, 8))
+        y = rng.normal(size=(4, n))
+        beyond = np.abs(y) > 1.5
+        expected = scipy.ndimage.binary_dilation(beyond, structure=np.ones((1, 2 * r + 1), dtype=bool))
+        assert np.array_equal(anomaly_mask(y, -1.5, 1.5, r), expected)
+        confirmed = rng.random(n) < rng.uniform(0.05, 0.6)
+        if not confirmed.any():
+            continue
+        closed = scipy.ndimage.binary_closing(np.pad(confirmed, gap), structure=np.ones(gap + 1, dtype=bool))
+        labels, _ = scipy.ndimage.label(closed[gap:-gap])
+        spans = [(s[0].start, s[0].stop) for s in scipy.ndimage.find_objects(labels)]
+        hits = confirm_hits(np.tile(confirmed, (3, 1)), rng.normal(size=(3, n)), np.zeros(3, dtype=int), 3, gap)
+        assert [(h.start, h.stop) for h in hits] == spans
