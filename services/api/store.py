@@ -230,8 +230,12 @@ class Store:
 
     # -- writes ------------------------------------------------------------------------------
     def add_passage(self, p: PassageRecord) -> list[Event]:
+        """Store a passage record (a repeat replaces it).  A record without ``train_id`` (the
+        segmenter's) does not erase the one a detector worker matched from the train describer."""
         with self.conn() as c:
-            known = c.execute("SELECT 1 FROM passages WHERE passage_id = ?", (p.passage_id,)).fetchone()
+            known = c.execute("SELECT train_id FROM passages WHERE passage_id = ?", (p.passage_id,)).fetchone()
+            if known is not None and p.train_id is None and known["train_id"] is not None:
+                p = p.model_copy(update={"train_id": known["train_id"]})
             c.execute("INSERT OR REPLACE INTO passages VALUES (?,?,?,?,?,?,?,?)",
                       (p.passage_id, p.site, p.t_start_s, p.t_end_s, p.direction, p.axle_count,
                        p.train_id, p.model_dump_json(by_alias=True)))

@@ -112,3 +112,14 @@ def test_progress_and_start_notices_are_neither_stored_nor_counted_malformed(tmp
     assert ingestor.counters.snapshot().get("malformed_passage", 0) == 0
     ingestor.handle(keys.passage(p.site, pkey) + "/other", b"{}")
     assert ingestor.counters.snapshot()["malformed_passage"] == 1
+
+
+def test_a_passage_record_without_train_id_does_not_erase_the_described_identity(tmp_path):
+    app = create_app(tmp_path / "s.sqlite")
+    ingestor, store = app.state.ingestor, app.state.store
+    described = make_passage(train_id="EMU-0420")  # the worker's record, matched to the describer
+    publish(ingestor, described, wheels(described, {(1, "left"): ("watch", 0.06)}))
+    ingestor.handle(keys.passage(described.site, keys.passage_key(described.passage_id)),
+                    dumps(described.model_copy(update={"train_id": None})))  # the segmenter's, late
+    assert store.passage(described.passage_id).train_id == "EMU-0420"
+    assert store.alarm(make_alarm(make_verdict(described, 1, "left", "watch")).alarm_id)["vehicle"] == "EMU-0420-1"
