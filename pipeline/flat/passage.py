@@ -20,7 +20,8 @@ Release rule, by message content only (never arrival time), axles in index order
    ``t_known_s >= t_mid_k`` (its window headers' ``t_center_s``); that message's
    ``sensor_health`` is the health used for the axle's wheels;
 2. its wheels are judged alone (steps 1-4 and the side lobes; no other wheel can add a
-   hit, only reject one), so an axle with no surviving hit on either wheel is released;
+   hit, only reject one), so an axle with no surviving hit on either wheel is released,
+   even while an earlier axle still waits for its context;
 3. otherwise other wheels' hits may reject its hits (echoes, ringing).  The farthest such
    wheel behind it is ``context_m`` away (:func:`context_distance_m`); the axle is released
    at the first progress message with ``t_known_s >= t_mid_k + context_m / v_k`` once the
@@ -246,26 +247,41 @@ class FlatPassage:
         return min(h.t_center_s for h in headers), speed_mps
 
     def _release(self) -> dict[WheelKey, FlatWheelResult]:
+        """Decide axles in index order; while one waits for its context, later axles that need
+        none (no surviving hit) are decided too, as their verdict cannot depend on it."""
         released: dict[WheelKey, FlatWheelResult] = {}
+        axle, waiting = self._next_axle, False
         while True:
             if self._final is None:
-                axle = self._next_axle
                 if len(self._keys_of(axle)) < len(SIDES):
                     break
             else:
-                remaining = sorted({a for a, _ in self._windows if a >= self._next_axle})
+                remaining = sorted({a for a, _ in self._windows if a >= axle})
                 if not remaining:
                     break
                 axle = remaining[0]
-            decided = self._judge_axle(axle)
-            if decided is None:
-                break
-            released.update(decided)
-            self._next_axle = axle + 1
+            if not self._settled(axle):
+                decided = self._judge_axle(axle, alone_only=waiting)
+                if decided is None:
+                    if waiting:
+                        break
+                    waiting = True
+                else:
+                    released.update(decided)
+            if not waiting:
+                self._next_axle = axle + 1
+            axle += 1
         return released
 
-    def _judge_axle(self, axle: int) -> dict[WheelKey, FlatWheelResult] | None:
-        """Decide an axle if the rule allows: its results ({} if left to finish), or None to wait."""
+    def _settled(self, axle: int) -> bool:
+        return axle in self._at_finish or all(k in self._decided for k in self._keys_of(axle))
+
+    def _judge_axle(self, axle: int, alone_only: bool) -> dict[WheelKey, FlatWheelResult] | None:
+        """Decide an axle if the rule allows: its results ({} if left to finish), or None to wait.
+
+        ``alone_only``: an earlier axle is still waiting, so only an axle that needs no context
+        can be decided now.
+        """
         t_mid, speed = self._timing(axle)
         keys = self._keys_of(axle)
         if not self._prepare(axle, t_mid):
@@ -276,6 +292,8 @@ class FlatPassage:
             return {}
         if not any(i not in j.rejected for j in alone for i in range(len(j.hits))):
             return self._decide({k: _fresh(self._alone[k]) for k in keys}, keys)
+        if alone_only:
+            return None
         reach_s = self.context_m / speed
         horizon = self._known_at(t_mid + reach_s)
         if horizon is None:

@@ -108,12 +108,15 @@ def test_axle_released_exactly_when_its_horizon_is_known(layout, flat_passage, s
         needs_context = any(h["rejected"] is None or "echo" in h["rejected"] or "ringing" in h["rejected"]
                             for h in hits)
         threshold = w.header.t_center_s + (context_s / (w.header.speed_kmh / 3.6) if needs_context else 0.0)
+        # An axle with context waits for the earlier ones with context; one without waits for nothing.
         expected = next(p.t_known_s for p in progress
-                        if p.t_known_s >= threshold and p.t_known_s >= earlier_release)
+                        if p.t_known_s >= threshold and (not needs_context or p.t_known_s >= earlier_release))
         assert known_at[(axle, "left")] == known_at[(axle, "right")] == expected
-        earlier_release = expected
+        if needs_context:
+            earlier_release = expected
     assert any(result.evidence[(3, "right")]["flat"]["hits"])  # the flat axle waited for its context
     assert known_at[(3, "right")] >= windows[0].header.t_center_s + 2.0
+    assert known_at[(4, "right")] < known_at[(3, "right")]  # and did not hold up the healthy axle behind it
 
 
 def test_any_interleaving_gives_the_same_verdicts(layout, flat_passage, site_state):
