@@ -105,8 +105,13 @@ def _encode(batch: FrameBatch, magic: bytes, values: np.ndarray) -> bytes:
     return head + names + bytes(header_size - _FIXED.size - len(names)) + values.tobytes()
 
 
-def decode(payload: bytes) -> FrameBatch:
-    """Parse one batch; raise :class:`FrameFormatError` saying what is wrong."""
+def decode(payload: bytes, convert: bool = True) -> FrameBatch:
+    """Parse one batch; raise :class:`FrameFormatError` saying what is wrong.
+
+    ``convert=False`` leaves ``wavelengths_nm`` as stored (int32 0.01 pm units for the
+    compact form, float64 nm otherwise): readers that join many batches convert the joined
+    array once with :func:`to_nm`.
+    """
     if len(payload) < _FIXED.size:
         raise FrameFormatError(f"batch of {len(payload)} bytes is shorter than the {_FIXED.size}-byte header")
     (magic, version, header_size, first, t0_ns, rate, n_frames, n_sensors, layout_id,
@@ -130,13 +135,19 @@ def decode(payload: bytes) -> FrameBatch:
         group = payload[_FIXED.size + site_len:_FIXED.size + site_len + group_len].decode()
     except UnicodeDecodeError:
         raise FrameFormatError("site or group name is not UTF-8") from None
-    if magic == MAGIC:
-        values = np.frombuffer(payload, dtype="<f8", offset=header_size).reshape(n_frames, n_sensors)
-    else:
-        ints = np.frombuffer(payload, dtype="<i4", offset=header_size).reshape(n_frames, n_sensors)
-        values = np.where(ints == _LOST, np.nan, ints / _UNITS_PER_NM)
+    values = np.frombuffer(payload, dtype="<f8" if magic == MAGIC else "<i4",
+                           offset=header_size).reshape(n_frames, n_sensors)
+    if convert:
+        values = to_nm(values)
     return FrameBatch(site=site, group=group, first_sample_index=first, t0_ns=t0_ns, rate_hz=rate,
                       layout_id=layout_id, wavelengths_nm=values)
+
+
+def to_nm(stored: np.ndarray) -> np.ndarray:
+    """Wavelengths in nm from values as stored: int32 0.01 pm units (lost = ``-2**31``), or float64 nm."""
+    if stored.dtype.kind == "f":
+        return stored
+    return np.where(stored == _LOST, np.nan, stored / _UNITS_PER_NM)
 
 
 def mismatch_with_layout(batch: FrameBatch, layout) -> str | None:

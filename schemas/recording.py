@@ -9,10 +9,14 @@
 | ``/verdict``     | json                    | trackside.verdict/1             | per-wheel verdict |
 | ``/evidence``    | json                    | trackside.evidence/1            | per-wheel detector evidence (anomalies, spectra) |
 | ``/alarm``       | json                    | trackside.alarm/1               | alarms raised |
+| ``/early/verdict`` | json                  | trackside.verdict/1             | per-wheel verdict as published while the train was on the array (polygon pending); its flat part equals the final one |
+| ``/early/alarm`` | json                    | trackside.alarm/1               | alarm as first raised from the early verdict |
 | ``/strain/<group>`` | json                 | trackside.strain_preview/1      | strain of every grating, microstrain from the quiet track at the file start, averaged to 250 Hz: for plotting in Foxglove (the raw topics keep every sample) |
 
 Metadata records: ``trackside.layout`` (the layout JSON), ``trackside.config`` (detector
-configuration and its version), ``trackside.software`` (software version).  Log times are
+configuration and its version, and the train describer's train object), ``trackside.site_state``
+(the site's learned detector state the passage was judged with: a replay starts from it),
+``trackside.software`` (software version).  Log times are
 the data's own time in ns (Unix epoch for live data).
 """
 
@@ -24,9 +28,12 @@ TOPIC_PASSAGE = "/passage"
 TOPIC_VERDICT = "/verdict"
 TOPIC_EVIDENCE = "/evidence"
 TOPIC_ALARM = "/alarm"
+TOPIC_EARLY_VERDICT = "/early/verdict"
+TOPIC_EARLY_ALARM = "/early/alarm"
 META_LAYOUT = "trackside.layout"
 META_CONFIG = "trackside.config"
 META_SOFTWARE = "trackside.software"
+META_SITE_STATE = "trackside.site_state"
 
 
 PREVIEW_MAX_RATE_HZ = 250.0

@@ -25,11 +25,12 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from pipeline.detect import DetectorConfig, SiteState, detect_passage
+from pipeline.detect import DetectorConfig, EarlyVerdicts, PassageDetector, SiteState
 from schemas import frames, keys
 from schemas import recording as rec
 from schemas.layout import Layout
-from schemas.messages import PassageRecord, PassageStarted, WheelWindow, dumps
+from schemas.messages import (ConfigChange, PassageProgress, PassageRecord, PassageStarted,
+                              TrainAnnouncement, WheelWindow, dumps)
 from services.recorder import PassageRecorder, recover_unfinished
 from services.runtime import SOFTWARE_VERSION, Counters, ThrottledLog
 from services.transport import CounterPublisher, SampleQueue, instance_name, open_session
@@ -66,6 +67,10 @@ HOUSEKEEPING_S = 0.2
 QUEUE_PER_SITE = 5_000
 # How long a restarted worker waits for the tokens of its dead namesake to vanish.
 INSTANCE_RELEASE_S = 10.0
+# Train describer announcements remembered per site, to match passages that start later.
+REMEMBERED_ANNOUNCEMENTS = 64
+# How long a starting worker waits for the API's answer with the site's detector configuration.
+CONFIG_QUERY_TIMEOUT_S = 2.0
 # Results are few and each one matters: wait for room rather than drop.
 _RELIABLE = {"congestion_control": zenoh.CongestionControl.BLOCK}
 
@@ -79,7 +84,11 @@ class TrackedPassage:
     claim: zenoh.LivelinessToken | None  # None once handed to the lingering list
     opened_mono: float
     raw: RawSpool  # compact batches from the recorded margin on
+    config: DetectorConfig  # in force when the passage started
+    train: dict | None  # trackside.train/1 facts from the describer (or the worker's own)
     windows: list[WheelWindow] = field(default_factory=list)
+    progress: list[PassageProgress] = field(default_factory=list)
+    detector: PassageDetector | None = None  # only while this worker owns the passage
     record: PassageRecord | None = None
     recorder: PassageRecorder | None = None  # only while this worker owns the passage
     preview_baseline_nm: dict[str, np.ndarray] | None = None
@@ -98,6 +107,9 @@ class SiteContext:
     state_path: Path
     site_state: SiteState | None
     counters: Counters
+    config: DetectorConfig
+    config_change: ConfigChange | None = None  # the API's change in force, None = the worker's own
+    announcements: deque = field(default_factory=lambda: deque(maxlen=REMEMBERED_ANNOUNCEMENTS))
     raw_ring: deque = field(default_factory=deque)  # (group, t0 ns, compact batch), PRE_BUFFER_S long
     passages: dict[str, TrackedPassage] = field(default_factory=dict)  # by passage key
     done: deque = field(default_factory=lambda: deque(maxlen=REMEMBERED_DONE))
@@ -172,7 +184,7 @@ class DetectService:
         for layout in layouts:
             state_path = self.data_dir / "state" / f"{layout.site}.json"
             self.sites[layout.site] = SiteContext(layout, layout.layout_id(), state_path,
-                                                  self._load_state(state_path), Counters())
+                                                  self._load_state(state_path), Counters(), self.config)
         self.queue = SampleQueue(maxsize=QUEUE_PER_SITE * len(layouts))
         self.session = open_session("client", connect=connect)
         self._recover()
@@ -185,6 +197,8 @@ class DetectService:
             self.subs.append(self.session.declare_subscriber(keys.stage(site, "passage"),
                                                              self._live_passage_messages))
             self.subs.append(self.session.declare_subscriber(keys.detect_state(site), self.queue.callback))
+            self.subs += [self.session.declare_subscriber(key, self.queue.callback)
+                          for key in (keys.describer(site), keys.detector_config(site))]
             self.subs.append(self.session.liveliness().declare_subscriber(
                 keys.claim_prefix(site), self.claims.callback, history=True))
             self.subs += [self.session.declare_queryable(keys.stage(site, stage), self._answer_query(ctx))
@@ -193,6 +207,13 @@ class DetectService:
             ctx.metrics = CounterPublisher(self.session, site, "detect", self._snapshot_of(ctx),
                                            instance=self.instance)
             self.tokens.append(self.session.liveliness().declare_token(keys.alive(site, "detect", self.instance)))
+            self._fetch_config(ctx)
+
+    def _fetch_config(self, ctx: SiteContext) -> None:
+        """Ask the API (its queryable) for the site's configuration changed through it."""
+        for reply in self.session.get(keys.detector_config(ctx.site), timeout=CONFIG_QUERY_TIMEOUT_S):
+            if reply.ok is not None:
+                self.handle(str(reply.ok.key_expr), reply.ok.payload.to_bytes())
 
     def _recover(self) -> None:
         """Finish the files of crashed predecessors before taking part."""
@@ -252,8 +273,14 @@ class DetectService:
             elif stage == "state":
                 ctx.site_state = SiteState.from_json(json.loads(payload))
                 self._save_state(ctx)
+            elif stage == "describer":
+                self._on_announcement(ctx, TrainAnnouncement.model_validate_json(payload))
+            elif stage == "config":
+                self._on_config(ctx, ConfigChange.model_validate_json(payload))
             elif key.endswith("/start"):
                 self._on_start(ctx, PassageStarted.model_validate_json(payload))
+            elif key.endswith("/progress"):
+                self._on_progress(ctx, PassageProgress.model_validate_json(payload))
             else:
                 self._on_passage(ctx, PassageRecord.model_validate_json(payload))
         except (ValueError, KeyError, TypeError, AttributeError, struct.error) as err:
@@ -288,6 +315,40 @@ class DetectService:
             return True
         return False
 
+    def _on_announcement(self, ctx: SiteContext, announcement: TrainAnnouncement) -> None:
+        if announcement.site != ctx.site:
+            ctx.counters.add("refused_foreign")
+            self.throttled.warn("refused announcement", f"for site {announcement.site!r} on {ctx.site!r}'s key")
+            return
+        ctx.announcements.append(announcement)
+        ctx.counters.add("trains_announced")
+
+    def _train_for(self, ctx: SiteContext, started: PassageStarted) -> dict | None:
+        """The announced train expected closest to the passage start (within its tolerance),
+        else the worker's own ``train`` facts."""
+        near = [a for a in ctx.announcements if abs(a.t_expected_s - started.t_start_s) <= a.tolerance_s]
+        if not near:
+            return self.train
+        chosen = min(near, key=lambda a: abs(a.t_expected_s - started.t_start_s))
+        ctx.announcements.remove(chosen)
+        return chosen.train
+
+    def _on_config(self, ctx: SiteContext, change: ConfigChange) -> None:
+        if change.site != ctx.site:
+            ctx.counters.add("refused_foreign")
+            self.throttled.warn("refused configuration", f"for site {change.site!r} on {ctx.site!r}'s key")
+            return
+        if ctx.config_change is not None and change.t_s <= ctx.config_change.t_s:
+            return  # the query's answer after the live message, or a repeat
+        config = DetectorConfig.model_validate(change.config)
+        if config.version() != change.version:
+            raise ValueError(f"configuration change says version {change.version}, its content is "
+                             f"{config.version()}")
+        ctx.config, ctx.config_change = config, change
+        ctx.counters.add("config_changes")
+        logger.warning("site %s: detector configuration %s in force for passages from now on "
+                       "(changed by %s: %s)", ctx.site, change.version, change.changed_by, change.comment or "-")
+
     def _on_start(self, ctx: SiteContext, started: PassageStarted) -> None:
         if self._refuse_foreign(ctx, started.site, started.layout_id, "passage start"):
             return
@@ -300,7 +361,8 @@ class DetectService:
         for _group, _t0_ns, stored in earlier:
             spool.append(stored)
         claim = self.session.liveliness().declare_token(keys.claim(ctx.site, pkey, self.instance))
-        ctx.passages[pkey] = TrackedPassage(started, pkey, claim, time.monotonic(), spool,
+        ctx.passages[pkey] = TrackedPassage(started, pkey, claim, time.monotonic(), spool, ctx.config,
+                                            self._train_for(ctx, started),
                                             last_raw_ns=max((b[1] for b in earlier), default=0))
         ctx.counters.add("passages_claimed")
 
@@ -322,6 +384,31 @@ class DetectService:
         p.windows.append(window)
         if p.recorder is not None:
             p.recorder.add_model(rec.TOPIC_WINDOW, int(h.t_center_s * 1e9), h)
+        if p.detector is not None:
+            self._early(ctx, p, p.detector.add_window(window))
+
+    def _on_progress(self, ctx: SiteContext, progress: PassageProgress) -> None:
+        if self._refuse_foreign(ctx, progress.site, progress.layout_id, "progress"):
+            return
+        p = ctx.passages.get(keys.passage_key(progress.passage_id))
+        if p is None or p.record is not None:
+            return  # progress of a passage not open here is only ever stale
+        p.progress.append(progress)
+        if p.detector is not None:
+            self._early(ctx, p, p.detector.add_progress(progress))
+
+    def _early(self, ctx: SiteContext, p: TrackedPassage, early: EarlyVerdicts) -> None:
+        """Publish and record the verdicts that are decided while the train is on the array."""
+        if not early.verdicts:
+            return
+        for v in early.verdicts:
+            p.recorder.add_model(rec.TOPIC_EARLY_VERDICT, int(v.t_s * 1e9), v)
+            self.session.put(keys.verdict(ctx.site, p.pkey, v.axle_index, v.side), dumps(v), **_RELIABLE)
+        for a in early.alarms:
+            p.recorder.add_model(rec.TOPIC_EARLY_ALARM, int(a.t_s * 1e9), a)
+            self.session.put(keys.alarm(ctx.site, p.pkey, a.axle_index, a.side), dumps(a), **_RELIABLE)
+        ctx.counters.add("early_verdicts", len(early.verdicts))
+        ctx.counters.add("early_alarms", len(early.alarms))
 
     def _on_passage(self, ctx: SiteContext, passage: PassageRecord) -> None:
         if self._refuse_foreign(ctx, passage.site, passage.layout_id, "passage"):
@@ -332,7 +419,8 @@ class DetectService:
             ctx.counters.add("late_passages" if pkey in ctx.done else "passages_without_start")
             self.throttled.warn("passage record without a start here", passage.passage_id)
             return
-        p.record = passage
+        train_id = (p.train or {}).get("train_id")
+        p.record = passage.model_copy(update={"train_id": train_id}) if train_id and not passage.train_id else passage
         p.ended_mono = time.monotonic()
         if p.recorder is not None:
             self._finish(ctx, p)
@@ -396,10 +484,13 @@ class DetectService:
         self.spool_dir.mkdir(parents=True, exist_ok=True)
         p.recorder = PassageRecorder(self.spool_dir / f"{ctx.site}_{p.pkey}.mcap", {
             rec.META_LAYOUT: {"layout": ctx.layout.model_dump(by_alias=True, mode="json")},
-            rec.META_CONFIG: {"version": self.config.version(), "config": self.config.model_dump(mode="json"),
-                              "train": self.train or {}},
+            rec.META_CONFIG: {"version": p.config.version(), "config": p.config.model_dump(mode="json"),
+                              "train": p.train or {}},
+            rec.META_SITE_STATE: {"state": ctx.site_state.to_json() if ctx.site_state else None},
             rec.META_SOFTWARE: {"version": SOFTWARE_VERSION, "worker": self.instance},
         })
+        p.detector = PassageDetector(ctx.layout, p.started, p.config, ctx.site_state, SOFTWARE_VERSION,
+                                     train=p.train)
         # The first 2 s of batches (both groups) hold the preview's quiet second.
         p.preview_baseline_nm = self._quiet_baseline(ctx.layout, [frames.decode(b) for b in islice(p.raw, 400)])
         for stored in p.raw:  # streamed from the spool: a long train is never all in memory
@@ -407,6 +498,9 @@ class DetectService:
         p.recorder.add_model(rec.TOPIC_PASSAGE_START, int(p.started.t_start_s * 1e9), p.started)
         for w in p.windows:
             p.recorder.add_model(rec.TOPIC_WINDOW, int(w.header.t_center_s * 1e9), w.header)
+            self._early(ctx, p, p.detector.add_window(w))
+        for progress in p.progress:
+            self._early(ctx, p, p.detector.add_progress(progress))
 
     @staticmethod
     def _quiet_baseline(layout: Layout, batches: list[frames.FrameBatch]) -> dict[str, np.ndarray]:
@@ -435,6 +529,7 @@ class DetectService:
     def _abandon_file(self, p: TrackedPassage) -> None:
         p.recorder.finish().unlink(missing_ok=True)
         p.recorder = None
+        p.detector = None
 
     def _place(self, ctx: SiteContext, p: TrackedPassage) -> Path:
         """Finish the spool file and move it where the passage's recording belongs."""
@@ -447,8 +542,7 @@ class DetectService:
         passage = p.record
         t0 = time.perf_counter()
         try:
-            result = detect_passage(ctx.layout, passage, p.windows, self.config, ctx.site_state,
-                                    SOFTWARE_VERSION, train=self.train)
+            result = p.detector.finish(passage)
         except (ValueError, IndexError) as err:
             ctx.counters.add("detection_failed")
             logger.error("passage %s: detectors failed (%s); raw data and windows kept", passage.passage_id, err)

@@ -1,8 +1,8 @@
 """Offline runs of the live pipeline (``trackside analyze``, ``trackside replay``).
 
 The samples of a recording are fed to the same :class:`~pipeline.segmentation.Segmenter`
-and :func:`~pipeline.detect.detect_passage` the live services call, in blocks of the size
-the live stream uses, groups interleaved in time as an interrogator sends them.
+and :class:`~pipeline.detect.PassageDetector` the live services call, groups interleaved in
+time as an interrogator sends them; the segmenter gives the same events for any blocking.
 """
 
 from __future__ import annotations
@@ -10,17 +10,19 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from pipeline.detect import DetectorConfig, SiteState, detect_passage
+from pipeline.detect import DetectorConfig, PassageDetector, SiteState
 from pipeline.segmentation import Segmenter
 from schemas.layout import Layout
-from schemas.messages import PassageRecord, Report, WheelVerdict, WheelWindow, build_report
+from schemas.messages import (PassageProgress, PassageRecord, PassageStarted, Report, WheelVerdict,
+                              WheelWindow, build_report)
 from services.interchange import interleaved_blocks, read_recording_dir
 
 
 @dataclass
 class AnalysisResult:
     passages: list[PassageRecord]
-    verdicts: list[WheelVerdict]
+    verdicts: list[WheelVerdict]  # final, every wheel
+    early_verdicts: list[WheelVerdict]  # as a live worker publishes them before the train has left
     windows: dict[str, list[WheelWindow]]
     site_state: SiteState | None
 
@@ -32,23 +34,30 @@ def run_pipeline(layout: Layout, blocks, config: DetectorConfig, software_versio
     windows: dict[str, list[WheelWindow]] = {}
     passages: list[PassageRecord] = []
     verdicts: list[WheelVerdict] = []
+    early: list[WheelVerdict] = []
+    detectors: dict[str, PassageDetector] = {}
 
     def consume(events):
         nonlocal site_state
         for ev in events:
-            if isinstance(ev, WheelWindow):
+            if isinstance(ev, PassageStarted):
+                detectors[ev.passage_id] = PassageDetector(layout, ev, config, site_state, software_version,
+                                                           train=train)
+            elif isinstance(ev, WheelWindow):
                 windows.setdefault(ev.header.passage_id, []).append(ev)
+                early.extend(detectors[ev.header.passage_id].add_window(ev).verdicts)
+            elif isinstance(ev, PassageProgress):
+                early.extend(detectors[ev.passage_id].add_progress(ev).verdicts)
             elif isinstance(ev, PassageRecord):
                 passages.append(ev)
-                result = detect_passage(layout, ev, windows.get(ev.passage_id, []), config,
-                                        site_state, software_version, train=train)
+                result = detectors.pop(ev.passage_id).finish(ev)
                 site_state = result.site_state
                 verdicts.extend(result.verdicts)
 
     for group, first, t0, values in blocks:
         consume(seg.feed(group, first, t0, values))
     consume(seg.flush())
-    return AnalysisResult(passages, verdicts, windows, site_state)
+    return AnalysisResult(passages, verdicts, early, windows, site_state)
 
 
 def analyze_dir(directory: Path, software_version: str,

@@ -125,6 +125,22 @@ class RecordedMessage:
     data: bytes
 
 
+def recorded_topics(path: Path) -> set[str]:
+    """Topics of a finished file's channels (from its summary section)."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+    except FileNotFoundError:
+        raise RecordingError(f"{path}: no such file") from None
+    except (McapError, ValueError, EOFError, MemoryError) as err:
+        raise RecordingError(f"{path}: not a readable MCAP file ({type(err).__name__}: {err})") from None
+    if summary is None:
+        raise RecordingError(f"{path}: no summary section (an unfinished file? start a detector worker "
+                             "on its data directory to recover it)")
+    return {c.topic for c in summary.channels.values()}
+
+
 def read_messages(path: Path, topics: list[str] | None = None,
                   start_ns: int | None = None, end_ns: int | None = None,
                   log_time_order: bool = True) -> Iterator[RecordedMessage]:

@@ -9,13 +9,13 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.detect import DetectorConfig
+from pipeline.detect import DetectorConfig, SiteState
 from schemas import frames
 from schemas import recording as rec
 from schemas.layout import LayoutError, parse_layout
 from schemas.messages import WheelVerdict
 from services.offline import run_pipeline
-from services.recorder import RecordingError, read_messages, read_metadata
+from services.recorder import RecordingError, read_messages, read_metadata, recorded_topics
 from services.runtime import SOFTWARE_VERSION
 
 _COMPARED = ("alarm", "flat", "polygon", "static_load_kN", "peak_dynamic_load_kN", "dynamic_ratio")
@@ -55,13 +55,17 @@ def _raw_blocks(path: Path, groups: list[str], start_ns: int | None, end_ns: int
         parts = pending.pop(group)
         counts.pop(group)
         first = parts[0]
-        values = np.concatenate([b.wavelengths_nm for b in parts]) if len(parts) > 1 else first.wavelengths_nm
+        stored = [b.wavelengths_nm for b in parts]
+        # Joined as stored and converted once: a mix of forms is converted batch by batch.
+        if len({a.dtype for a in stored}) > 1:
+            stored = [frames.to_nm(a) for a in stored]
+        values = frames.to_nm(np.concatenate(stored) if len(stored) > 1 else stored[0])
         return group, first.first_sample_index, first.t0_ns / 1e9, values
 
     # File order is each group's time order (the recorder writes batches as they come).
     for m in read_messages(path, topics=[rec.raw_topic(g) for g in groups], start_ns=start_ns, end_ns=end_ns,
                            log_time_order=False):
-        batch = frames.decode(m.data)
+        batch = frames.decode(m.data, convert=False)
         parts = pending.get(batch.group)
         if parts:
             head, n = parts[0], counts[batch.group]
@@ -85,6 +89,11 @@ def replay_file(path: Path, config_path: Path | None = None, start_s: float | No
         raise RecordingError(f"{path}: no recorded layout (metadata {rec.META_LAYOUT!r} missing)") from None
     except LayoutError as err:
         raise RecordingError(f"{path}: recorded layout unreadable: {err}") from None
+    topics = recorded_topics(path)
+    for g in layout.groups:
+        if rec.raw_topic(g.name) not in topics:
+            raise RecordingError(f"{path}: no channel {rec.raw_topic(g.name)} (raw frames of the layout's "
+                                 f"{g.name!r} group): nothing to replay it from")
     recorded_meta = meta.get(rec.META_CONFIG, {})
     train = recorded_meta.get("train") or None
     if "config" in recorded_meta:
@@ -100,6 +109,13 @@ def replay_file(path: Path, config_path: Path | None = None, start_s: float | No
             config = DetectorConfig.model_validate(json.loads(Path(config_path).read_text()))
         except (OSError, ValueError) as err:
             raise RecordingError(f"{config_path}: not a detector configuration: {err}") from None
+    recorded_state = meta.get(rec.META_SITE_STATE, {}).get("state")
+    try:
+        site_state = SiteState.from_json(recorded_state) if recorded_state else None
+    except (ValueError, KeyError, TypeError) as err:
+        raise RecordingError(f"{path}: recorded site state unreadable by this software: {err}") from None
+    if rec.META_SITE_STATE not in meta:
+        notes.append("no learned site state in the file (older recording?): replayed from scratch")
     start_ns = int(start_s * 1e9) if start_s is not None else None
     end_ns = int(end_s * 1e9) if end_s is not None else None
     recorded = {}
@@ -107,7 +123,7 @@ def replay_file(path: Path, config_path: Path | None = None, start_s: float | No
         v = WheelVerdict.model_validate_json(m.data)
         recorded[(v.axle_index, v.side)] = v
     result = run_pipeline(layout, _raw_blocks(path, [g.name for g in layout.groups], start_ns, end_ns),
-                          config, SOFTWARE_VERSION, train=train)
+                          config, SOFTWARE_VERSION, train=train, site_state=site_state)
     replayed = {(v.axle_index, v.side): v for v in result.verdicts}
     diff = ReplayDiff(Path(path), recorded, replayed, notes=notes)
     for key in sorted(set(recorded) | set(replayed)):

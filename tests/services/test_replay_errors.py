@@ -41,16 +41,32 @@ def test_missing_layout_is_named(tmp_path):
     assert r.returncode == 2 and "no recorded layout" in r.stderr
 
 
-def test_replay_never_writes_over_the_recording(tmp_path):
+def _quiet_recording(path, groups):
+    """Two tenths of a second of unloaded track for the layout's ``groups``."""
     layout = default_layout()
-    path = tmp_path / "quiet.mcap"
     rec = PassageRecorder(path, {"trackside.layout": {"layout": layout.model_dump(by_alias=True, mode="json")}})
-    lam0 = np.array([s.lambda0_nm for s in layout.sensors_in("foot")])
-    for i in range(20):
-        batch = FrameBatch(layout.site, "foot", 50 * i, 10_000_000 * i, 5000.0, layout.layout_id(),
-                           np.tile(lam0, (50, 1)))
-        rec.add_raw("foot", batch.t0_ns, frames.encode_compact(batch))
+    for g in layout.groups:
+        if g.name not in groups:
+            continue
+        lam0 = np.array([s.lambda0_nm for s in layout.sensors_in(g.name)])
+        n = round(g.rate_hz / 100)
+        for i in range(20):
+            batch = FrameBatch(layout.site, g.name, n * i, 10_000_000 * i, g.rate_hz, layout.layout_id(),
+                               np.tile(lam0, (n, 1)))
+            rec.add_raw(g.name, batch.t0_ns, frames.encode_compact(batch))
     rec.finish()
+
+
+def test_missing_raw_channel_is_named(tmp_path):
+    path = tmp_path / "footonly.mcap"
+    _quiet_recording(path, {"foot"})
+    r = _replay(path)
+    assert r.returncode == 2 and "footonly.mcap" in r.stderr and "no channel /raw/web" in r.stderr
+
+
+def test_replay_never_writes_over_the_recording(tmp_path):
+    path = tmp_path / "quiet.mcap"
+    _quiet_recording(path, {"foot", "web"})
     before = path.read_bytes()
     r = _replay(path)
     assert r.returncode == 0, r.stderr
