@@ -12,40 +12,14 @@ segmentation, the gaps, and the frames the services dropped at their queues.
 from __future__ import annotations
 
 import argparse
-import struct
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from soak_accelerated import Services, free_port  # noqa: E402
-
-_HEAD = struct.Struct("<4sHHQqdIH")  # start of the trackside.frames/1 fixed header
-
-
-class FrameTally:
-    """Frames per group seen on the raw keys, and the gaps in their sample indexes."""
-
-    def __init__(self) -> None:
-        self.first: dict[str, int] = {}
-        self.next: dict[str, int] = {}
-        self.received: dict[str, int] = {}
-        self.gaps: dict[str, int] = {}
-        self._lock = threading.Lock()
-
-    def callback(self, sample) -> None:
-        group = str(sample.key_expr).rsplit("/", 1)[1]
-        _magic, _v, _hs, first, _t0, _rate, n, _s = _HEAD.unpack_from(sample.payload.to_bytes())
-        with self._lock:
-            self.first.setdefault(group, first)
-            expected = self.next.get(group, first)
-            if first != expected:
-                self.gaps[group] = self.gaps.get(group, 0) + abs(first - expected)
-            self.next[group] = max(expected, first + n)
-            self.received[group] = self.received.get(group, 0) + n
+from soak_accelerated import FrameTally, Services, free_port  # noqa: E402
 
 
 def main() -> None:
@@ -79,7 +53,7 @@ def main() -> None:
         print(f"paced run of {args.duration_s:.0f} s, {args.workers} detector worker(s), "
               f"{svc.counter('segment', 'passages')} passages")
         for group in sorted(tally.received):
-            sent = tally.next[group] - tally.first[group]
+            sent = tally.sent(group)
             seg = svc.counter("segment", f"frames_{group}")
             print(f"  {group}: sent {sent} frames; bench subscriber received {tally.received[group]} "
                   f"(lost {sent - tally.received[group]}, gaps {tally.gaps.get(group, 0)}); "

@@ -15,10 +15,13 @@ from services.settings import Settings, SettingsError, load_settings
 from services.transport import DEFAULT_HUB
 
 
-def _settings(args) -> Settings:
-    return load_settings(args.config, connect=args.connect, layout=args.layout,
-                         data_dir=getattr(args, "data_dir", None), train=getattr(args, "train", None),
-                         api_host=getattr(args, "host", None), api_port=getattr(args, "port", None))
+def _settings(args, **flags) -> Settings:
+    """Settings from the file, the environment and the flags in ``args`` (``flags``: more
+    flags, or other fields for the same flags; a ``None`` flag was not given)."""
+    common = dict(connect=args.connect, layout=args.layout, data_dir=getattr(args, "data_dir", None),
+                  train=getattr(args, "train", None), api_host=getattr(args, "host", None),
+                  api_port=getattr(args, "port", None))
+    return load_settings(args.config, **{**common, **flags})
 
 
 def _layout(settings: Settings):
@@ -51,8 +54,9 @@ def _add_common(p: argparse.ArgumentParser, data_dir: bool = False, train: bool 
                    help=f"Zenoh endpoint of the hub to connect to (default {DEFAULT_HUB}; env TRACKSIDE_CONNECT)")
     if many_sites:
         p.add_argument("--layout", type=Path, action="append",
-                       help="layout.json of a site this worker serves; repeat for several sites "
-                            "(default: the packaged 66-FBG hybrid layout)")
+                       help="layout.json of a site this worker serves; repeat for several sites (env "
+                            "TRACKSIDE_LAYOUTS, comma-separated; default: TRACKSIDE_LAYOUT, else the packaged "
+                            "66-FBG hybrid layout)")
     else:
         p.add_argument("--layout", type=Path,
                        help="layout.json of the site (default: the packaged 66-FBG hybrid layout)")
@@ -111,15 +115,14 @@ def cmd_detect(args) -> int:
     from schemas.layout import load_layout
     from services.detect import DetectService
     setup_logging("detect")
-    # --layout may be given once per site; the first goes through the settings (file, env).
-    layout_files = args.layout or []
-    args.layout = layout_files[0] if layout_files else None
-    settings = _settings(args)
-    layouts = [_layout(settings)] + [load_layout(f) for f in layout_files[1:]]
+    # --layout, once per site, sets `layouts`; without any, the worker serves `layout`.
+    settings = _settings(args, layout=None, layouts=args.layout, instance=args.instance,
+                         max_passage_s=args.max_passage_s)
+    layouts = [load_layout(f) for f in settings.layouts] or [_layout(settings)]
     stop = stop_on_signals()
     try:
         service = DetectService(layouts, settings.connect, settings.data_dir, train=_train(settings),
-                                instance=args.instance, max_passage_s=args.max_passage_s)
+                                instance=settings.instance, max_passage_s=settings.max_passage_s)
     except ValueError as err:
         raise SettingsError(str(err)) from None
     service.run(stop)
@@ -272,10 +275,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("detect", help="detector worker: flat and polygon verdicts, alarms, MCAP per passage")
     _add_common(p, data_dir=True, train=True, many_sites=True)
-    p.add_argument("--instance", help="this worker's name on the bus, unique (default: host-pid)")
-    p.add_argument("--max-passage-s", type=_positive, default=660.0,
-                   help="finish a passage without verdicts when its end has not come this long after "
-                        "its start (default 660 s, above the segmentation's own 600 s limit)")
+    p.add_argument("--instance", help="this worker's name on the bus, unique (env TRACKSIDE_INSTANCE; "
+                                      "default: host-pid)")
+    # No argparse type: the settings validate it, naming the field like a bad file or env value.
+    p.add_argument("--max-passage-s", metavar="S",
+                   help="finish a passage without verdicts when its end has not come this long after its "
+                        f"start (env TRACKSIDE_MAX_PASSAGE_S; default {Settings.model_fields['max_passage_s'].default:g} s, above "
+                        "the segmentation's own 600 s limit)")
     p.set_defaults(func=cmd_detect)
 
     p = sub.add_parser("api", help="REST API: alarms, per-train wheel reports, recordings")

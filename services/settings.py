@@ -2,11 +2,17 @@
 command-line flags, each overriding the one before; validated by pydantic so a wrong value
 stops the service at start with a message naming the field and where it came from.
 
-Example ``/etc/trackside/trackside.toml``::
+Example ``/etc/trackside/trackside.toml`` (a complete one: deploy/trackside.toml)::
 
     connect = ["tcp/127.0.0.1:7447"]
     data_dir = "/var/lib/trackside"
     layout = "/etc/trackside/layout.json"
+    # a detector worker serving two sites; without `layouts` it serves `layout`
+    layouts = ["/etc/trackside/site-a.json", "/etc/trackside/site-b.json"]
+    max_passage_s = 660
+
+Every field is also ``TRACKSIDE_<FIELD>`` in the environment; list fields (``connect``,
+``layouts``) take comma-separated values there.
 """
 
 from __future__ import annotations
@@ -14,6 +20,8 @@ from __future__ import annotations
 import os
 import tomllib
 from pathlib import Path
+from typing import get_origin
+
 from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError, field_validator
 
 from services.transport import DEFAULT_HUB, check_endpoint
@@ -32,6 +40,15 @@ class Settings(BaseModel):
                                description="Zenoh endpoints of the hub/router this service is a client of")
     data_dir: Path = Field(default=Path("data"), description="recordings, store and learned state")
     layout: Path | None = Field(default=None, description="layout.json of the site; default: packaged hybrid layout")
+    layouts: list[Path] = Field(default_factory=list,
+                                description="detector worker: layout.json of every site it serves; empty: `layout`")
+    instance: str | None = Field(default=None, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$",
+                                 description="detector worker: its name on the bus (one key chunk), unique and "
+                                             "stable across restarts; default: host-pid")
+    max_passage_s: float = Field(default=660.0, gt=0,
+                                 description="detector worker: a passage whose end has not come this long after "
+                                             "its start is finished without verdicts (above the segmentation's "
+                                             "own 600 s limit)")
     train: Path | None = Field(default=None, description="trackside.train/1 facts about the trains, if known")
     api_host: str = Field(default="127.0.0.1", description="address the API binds to")
     api_port: int = Field(default=8000, ge=1, le=65535)
@@ -51,10 +68,11 @@ class Settings(BaseModel):
 
 def _from_env(environ) -> dict:
     out: dict = {}
-    for name in Settings.model_fields:
+    for name, info in Settings.model_fields.items():
         raw = environ.get(ENV_PREFIX + name.upper())
         if raw is not None:
-            out[name] = [e.strip() for e in raw.split(",") if e.strip()] if name == "connect" else raw
+            is_list = get_origin(info.annotation) is list
+            out[name] = [e.strip() for e in raw.split(",") if e.strip()] if is_list else raw
     return out
 
 
@@ -82,4 +100,5 @@ def load_settings(config_file: Path | None = None, environ=None, **overrides) ->
         first = err.errors()[0]
         field = str(first["loc"][0]) if first["loc"] else "(top level)"
         where = source.get(field, "defaults")
-        raise SettingsError(f"configuration field {field!r} (from {where}): {first['msg']}") from None
+        path = ".".join(str(p) for p in first["loc"]) or field  # e.g. layouts.1
+        raise SettingsError(f"configuration field {path!r} (from {where}): {first['msg']}") from None

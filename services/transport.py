@@ -11,7 +11,10 @@ Zenoh >= 1.9 peers that only connect to a hub do not hear each other; clients be
 router do.
 
 Zenoh runs subscriber callbacks on its own threads; :class:`SampleQueue` is the only thing
-a callback touches: it copies the payload into a bounded queue and returns.
+a callback touches: it copies the payload into a bounded queue.  When that queue is full
+the callback waits for room, so Zenoh stops reading the link and the publisher's blocking
+puts slow down: a slow service slows the interrogator instead of losing frames.  See
+docs/distributed.md ("Backpressure") for what that wait holds up.
 """
 
 from __future__ import annotations
@@ -33,6 +36,8 @@ from schemas import keys
 logger = logging.getLogger(__name__)
 
 DEFAULT_HUB = "tcp/127.0.0.1:7447"
+# How long a publisher may be held up by a full subscriber before Zenoh closes the link.
+BLOCKED_PUT_CLOSES_LINK_S = 30.0
 _LOOPBACK = re.compile(r"^tcp/127\.0\.0\.1:(\d{1,5})$")
 
 Mode = Literal["client", "peer", "router"]
@@ -61,10 +66,14 @@ def zenoh_config(mode: Mode = "client", listen: list[str] | None = None,
     conf.insert_json5("listen/endpoints", json.dumps(listen))
     conf.insert_json5("connect/endpoints", json.dumps(connect))
     # Zenoh drops puts under load by default; nothing Trackside publishes may be dropped
-    # silently (a lost frame batch is a hole in a recording), so every publication blocks.
-    # Subscribers never slow a publisher down: their callbacks only enqueue (SampleQueue).
+    # silently (a lost frame batch is a hole in a recording), so every publication blocks,
+    # and a subscriber whose queue is full slows the publisher down (SampleQueue).
     conf.insert_json5("qos/publication", json.dumps(
         [{"key_exprs": [f"{keys.ROOT}/**"], "config": {"congestion_control": "block"}}]))
+    # A blocked put closes the whole link after this long (Zenoh's default is 5 s); it must
+    # outlast the longest a subscriber's callback may wait for room (SampleQueue.block_s).
+    conf.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close",
+                      str(round(BLOCKED_PUT_CLOSES_LINK_S * 1e6)))
     # A client keeps retrying its hub forever instead of giving up at start.
     if mode == "client":
         conf.insert_json5("connect/exit_on_failure", "false")
@@ -87,22 +96,51 @@ class QueuedSample:
 
 @dataclass
 class SampleQueue:
-    """Bounded hand-off from Zenoh's callback threads to the service's worker thread."""
+    """Bounded, lossless hand-off from Zenoh's callback threads to the service's worker thread.
+
+    When the queue is full, :meth:`callback` waits for room for up to ``block_s`` seconds.
+    While it waits Zenoh reads nothing more from the link (TCP flow control then holds
+    every sender up to the publisher, whose blocking puts wait), so a service that falls
+    behind slows the publisher down instead of losing messages.  A consumer that takes
+    nothing for ``block_s`` is wedged: that message is dropped and counted in ``dropped``,
+    and so is every following one, without waiting, until the consumer takes something
+    again; so a wedged service holds the session's other subscriptions, liveliness and
+    queries (and the publisher) up for ``block_s`` at most.
+
+    Parameters
+    ----------
+    maxsize : messages held before the callback waits.
+    block_s : longest wait for room, seconds; below ``BLOCKED_PUT_CLOSES_LINK_S``, after
+        which Zenoh would close the publisher's link instead.  The default is above the
+        longest a detector worker was seen busy with one passage (11 s: writing a long
+        passage's file on two loaded cores, bench/soak_accelerated.py).
+    """
 
     maxsize: int = 10_000
+    block_s: float = 15.0
     dropped: int = 0
     _q: queue.Queue = field(init=False)
     _lock: threading.Lock = field(default_factory=threading.Lock, init=False)
+    _shedding: bool = field(default=False, init=False)
 
     def __post_init__(self) -> None:
+        if not 0 < self.block_s < BLOCKED_PUT_CLOSES_LINK_S:
+            raise ValueError(f"block_s must be in (0, {BLOCKED_PUT_CLOSES_LINK_S:g}) s, got {self.block_s}")
         self._q = queue.Queue(self.maxsize)
 
     def callback(self, sample: zenoh.Sample) -> None:
+        item = QueuedSample(str(sample.key_expr), sample.payload.to_bytes())
         try:
-            self._q.put_nowait(QueuedSample(str(sample.key_expr), sample.payload.to_bytes()))
+            self._q.put(item, timeout=0.0 if self._shedding else self.block_s)
         except queue.Full:
             with self._lock:
                 self.dropped += 1
+            if not self._shedding:
+                logger.warning("queue full for %.1f s: the consumer is stalled; dropping (and counting) "
+                               "until it takes messages again", self.block_s)
+            self._shedding = True
+        else:
+            self._shedding = False
 
     def put(self, item: QueuedSample) -> None:
         self._q.put(item)
