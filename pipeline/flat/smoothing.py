@@ -26,6 +26,8 @@ by the fused ideal response (:mod:`pipeline.flat.normalise`).
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import scipy.fft
 
@@ -109,14 +111,24 @@ def repeated_savgol_periodic(signal: np.ndarray, passes: int, axis: int = 0) -> 
     n = x.shape[axis]
     if n < 5:
         raise ValueError(f"need at least 5 samples along axis {axis}, got {n}")
+    shape = [1] * x.ndim
+    shape[axis] = n // 2 + 1
+    spectrum = scipy.fft.rfft(x, axis=axis) * _cascade_gain(n, passes).reshape(shape)
+    return scipy.fft.irfft(spectrum, n=n, axis=axis)
+
+
+@functools.lru_cache(maxsize=256)
+def _cascade_gain(n: int, passes: int) -> np.ndarray:
+    """Gain H^passes on the n-point rfft frequencies, shape (n // 2 + 1,); read-only.
+
+    Cached: the wheels of a passage share a few (length, passes) pairs.
+    """
     omega = 2.0 * np.pi * np.arange(n // 2 + 1) / n
     response = savgol_response(omega)
     # |H| <= 1 exactly; clip the rounding above 1 at w ~ 0 that huge m would blow up.
     gain = np.sign(response) ** (passes % 2) * np.power(np.minimum(np.abs(response), 1.0), passes)
-    shape = [1] * x.ndim
-    shape[axis] = gain.size
-    spectrum = scipy.fft.rfft(x, axis=axis) * gain.reshape(shape)
-    return scipy.fft.irfft(spectrum, n=n, axis=axis)
+    gain.setflags(write=False)
+    return gain
 
 
 def impulse_response_half_length(passes: int) -> int:

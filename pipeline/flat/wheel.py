@@ -139,22 +139,24 @@ def _fill_lost(strain: np.ndarray) -> np.ndarray:
     return np.where(lost, filled, strain)
 
 
-def _segments(values: np.ndarray, centres: np.ndarray, before: int, length: int
+def _segments(values: np.ndarray, columns: np.ndarray, centres: np.ndarray, before: int, length: int
               ) -> tuple[np.ndarray, np.ndarray]:
-    """Per column j, ``values[centres[j] - before : centres[j] - before + length, j]``, mirrored past the ends.
+    """Per j, ``values[centres[j] - before : centres[j] - before + length, columns[j]]``, mirrored past the ends.
 
-    Returns the (length, n_g) segments and the (n_g,) window index of their first row.
+    Indexes the window directly (no copy of its whole columns: at 10 km/h a window is ~7x
+    longer than the segments).  Returns the (length, n_g) segments and the (n_g,) window
+    index of their first row.
     """
     n = values.shape[0]
     start = centres - before
     rows = start[None, :] + np.arange(length)[:, None]
     if start.min() >= 0 and start.max() + length <= n:
-        return values[rows, np.arange(values.shape[1])[None, :]], start
+        return values[rows, columns[None, :]], start
     # Even reflection keeps the quasi-static curve smooth where a segment leaves the window.
     period = 2 * n
     rows_mod = np.mod(rows, period)
     rows_in = np.where(rows_mod < n, rows_mod, period - 1 - rows_mod)
-    return values[rows_in, np.arange(values.shape[1])[None, :]], start
+    return values[rows_in, columns[None, :]], start
 
 
 def _line(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
@@ -247,7 +249,7 @@ def prepare_wheel(layout: Layout, window: WheelWindow, unusable: dict[str, str],
     half = zone + pad
     centres = np.rint((header.t_center_s + direction * (x_g - x_mid) / speed0 - group.t0_s) * rate).astype(int)
     # A 5-smooth segment length keeps the FFT fast (a prime length costs 5x).
-    raw, start = _segments(strain[:, columns], centres, half,
+    raw, start = _segments(strain, np.array(columns, dtype=int), centres, half,
                            scipy.fft.next_fast_len(2 * half + 1, real=True))
     lost = np.isnan(raw)
     judged_rows = slice(pad, pad + 2 * zone + 1)
