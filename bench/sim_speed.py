@@ -1,7 +1,8 @@
 """Real-time ratio of the simulator: an 8-car EMU passage at 50 km/h, all 66 channels.
 
-Prints simulated seconds per wall-clock second (one process, one core), once for healthy
-wheels and once with the four defective wheels of the thesis's Table 6.1.
+Prints simulated seconds per wall-clock second and per CPU second of this process (the
+one-core figure, which does not depend on what else the machine is running), once for
+healthy wheels and once with the four defective wheels of the thesis's Table 6.1.
 
     .venv/bin/python bench/sim_speed.py
 """
@@ -15,16 +16,18 @@ from interrogator_sim.simulator import SimBlock
 from interrogator_sim.thesis import thesis_test1_scenario
 
 
-def _ratio(scenario) -> tuple[float, float, float]:
+def _ratio(scenario) -> tuple[float, float, float, int]:
+    """(wall-clock ratio, CPU ratio, setup s, values generated) of one scenario."""
     t0 = time.perf_counter()
     sim = Simulator(scenario)
-    t1 = time.perf_counter()
+    t1, cpu1 = time.perf_counter(), time.process_time()
     samples = 0
     for item in sim.stream(block_s=0.01):
         if isinstance(item, SimBlock):
             samples += item.wavelengths_nm.size
-    t2 = time.perf_counter()
-    return sim.end_time_s() / (t2 - t1), t1 - t0, samples
+    t2, cpu2 = time.perf_counter(), time.process_time()
+    simulated = sim.end_time_s()
+    return simulated / (t2 - t1), simulated / (cpu2 - cpu1), t1 - t0, samples
 
 
 def main() -> None:
@@ -33,9 +36,9 @@ def main() -> None:
     defective = thesis_test1_scenario(50, run=1)
     for name, scenario in (("healthy emu8 @50 km/h", healthy),
                            ("thesis test I wheels @50 km/h", defective)):
-        ratio, setup, samples = _ratio(scenario)
-        print(f"{name}: {ratio:.1f}x real time ({samples} values; setup {setup:.2f} s, "
-              f"FE models cached after the first)")
+        wall, cpu, setup, samples = _ratio(scenario)
+        print(f"{name}: {wall:.1f}x real time by the wall clock, {cpu:.1f}x per CPU second "
+              f"({samples} values; setup {setup:.2f} s, FE models cached after the first)")
 
 
 if __name__ == "__main__":

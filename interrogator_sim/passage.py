@@ -11,8 +11,9 @@ import numpy as np
 from interrogator_sim.kinematics import Motion
 from interrogator_sim.scenario import PhysicsSpec, TrainSpec, flat_length_mm
 from interrogator_sim.track import ImpulseResponses
-from interrogator_sim.wheel_rail import (HEALTHY_LOW_ORDERS, ImpactForce, PolygonForceModel,
-                                         flat_impact, healthy_low_orders, polygon_amplitude_um)
+from interrogator_sim.wheel_rail import (HEALTHY_LOW_ORDERS, FlatStrike, ImpactForce,
+                                         PolygonForceModel, flat_impacts, healthy_low_orders,
+                                         polygon_amplitude_um)
 from schemas.truth import AxleTruth, FlatHit, FlatTruth, PassageTruth, PolygonTruth, WheelTruth
 
 APPROACH_M = 6.5  # a wheel this far outside the array no longer strains it
@@ -188,14 +189,18 @@ class TrainPassage:
         t_mid = self.t_enter_s + self.motion.time_at_distance(self.s_mid_m)
         v_mid = self.motion.speed_mps(t_mid - self.t_enter_s)
         rail_names = ("north", "south")
+        # Every flat hit of the train near the array, simulated in one batch.
+        planned = {(a, s, i): self._plan_hits(a, s, flat, dynamics)
+                   for (a, s), spec in wheels.items() for i, flat in enumerate(spec.flats if spec else [])}
+        strikes = [strike for plan in planned.values() for _, _, strike in plan]
+        impacts = iter(flat_impacts(strikes, physics.flat_gain))
         axles = []
         for a in range(len(self.offsets_m)):
             wheel_truths = []
             for s in range(2):
                 spec = wheels[(a, s)]
-                flats = []
-                for flat in (spec.flats if spec else []):
-                    flats.append(self._flat_truth(a, s, flat, physics, dynamics))
+                flats = [self._flat_truth(a, s, flat, planned[(a, s, i)], impacts)
+                         for i, flat in enumerate(spec.flats if spec else [])]
                 polygon = [PolygonTruth(order=n, level_db=level, phase_deg=phase)
                            for n, level, phase in self.treads[(a, s)]]
                 defective = bool(flats) or any(p.level_db >= POLYGON_DEFECT_DB
@@ -211,8 +216,9 @@ class TrainPassage:
                             t_first_axle_s=float(t_mid[0]), t_last_axle_s=float(t_mid[-1]),
                             axles=axles)
 
-    def _flat_truth(self, a: int, s: int, flat, physics: PhysicsSpec,
-                    dynamics: ImpulseResponses) -> FlatTruth:
+    def _plan_hits(self, a: int, s: int, flat, dynamics: ImpulseResponses
+                   ) -> list[tuple[float, int, FlatStrike]]:
+        """The hits of one flat near the array: (rail position m, bay index, strike)."""
         g = self.geometry
         radius = float(self.radius_m[a, s])
         circumference = 2 * np.pi * radius
@@ -225,7 +231,7 @@ class TrainPassage:
         base = self.s_mid_m[a] + first_arc
         ks = np.arange(math.ceil((s_lo + self.offsets_m[a] - base) / circumference),
                        math.floor((s_hi + self.offsets_m[a] - base) / circumference) + 1)
-        hits = []
+        plan = []
         for k in ks:
             s_hit = base + k * circumference
             t_hit = self.t_enter_s + float(self.motion.time_at_distance(s_hit))
@@ -234,13 +240,22 @@ class TrainPassage:
                 continue
             x_hit = float(self.x_entry_m + self.sign * (s_hit - self.offsets_m[a]))
             bay = dynamics.nearest(x_hit, g.sleepers_x_m[0])
-            force = flat_impact(t_hit, v, self.loads_kn[a, s] * 1e3, self.unsprung_kg,
-                                radius, flat.kind, flat.depth_mm / 1000, length_m,
-                                dynamics.point[bay], physics.flat_gain)
-            hit = FlatHit(t_s=t_hit, x_m=x_hit, peak_force_kN=force.peak_force_n / 1e3,
+            plan.append((x_hit, bay, FlatStrike(t_hit, v, float(self.loads_kn[a, s]) * 1e3,
+                                                self.unsprung_kg, radius, flat.kind,
+                                                flat.depth_mm / 1000, length_m, dynamics.point[bay])))
+        return plan
+
+    def _flat_truth(self, a: int, s: int, flat, plan: list[tuple[float, int, FlatStrike]],
+                    impacts) -> FlatTruth:
+        """Truth of one flat; records its hits' events, taking their forces from ``impacts``."""
+        hits = []
+        for x_hit, bay, strike in plan:
+            force = next(impacts)
+            hit = FlatHit(t_s=strike.t_hit_s, x_m=x_hit, peak_force_kN=force.peak_force_n / 1e3,
                           min_force_kN=force.min_force_n / 1e3, contact_loss=force.contact_loss)
             self.events.append(FlatEvent(a, s, x_hit, bay, force, hit))
             hits.append(hit)
-        return FlatTruth(kind=flat.kind, depth_mm=flat.depth_mm, length_mm=length_m * 1000,
+        length_mm = flat_length_mm(flat.depth_mm, flat.kind, 2 * float(self.radius_m[a, s]))
+        return FlatTruth(kind=flat.kind, depth_mm=flat.depth_mm, length_mm=length_mm,
                          depth_relation="L^2/(8R)" if flat.kind == "fresh" else "L^2/(16R)",
                          position_deg=flat.position_deg, hits=hits)

@@ -9,9 +9,11 @@ receptance model, wheel + contact + track in series.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.signal import fftconvolve
 
 from interrogator_sim.track import IMPULSE_DT_S
 
@@ -62,12 +64,11 @@ class ImpactForce:
     contact_loss: bool
 
 
-def flat_impact(t_hit_s: float, speed_mps: float, static_load_n: float, unsprung_mass_kg: float,
-                radius_m: float, kind: str, depth_m: float, length_m: float,
-                track_impulse: np.ndarray, gain: float = 1.0) -> ImpactForce:
-    """Simulate one flat hit.
+@dataclass(frozen=True)
+class FlatStrike:
+    """One flat hit to simulate.
 
-    Parameters
+    Attributes
     ----------
     t_hit_s : float
         Time the flat's centre meets the rail, s.
@@ -75,46 +76,83 @@ def flat_impact(t_hit_s: float, speed_mps: float, static_load_n: float, unsprung
         Train speed during the hit (held constant over the ~30 ms event), m/s.
     static_load_n, unsprung_mass_kg, radius_m : float
         Wheel: static load (N), unsprung mass (kg), rolling radius (m).
-    kind, depth_m, length_m
+    kind : {"fresh", "rounded"}
+    depth_m, length_m : float
         The flat.
     track_impulse : ndarray, shape (n_k,)
-        Rail displacement impulse response at the contact, m/(N s), at IMPULSE_DT_S.
-    gain : float
-        Scale applied to the resulting force deviation (calibration knob).
+        Rail displacement impulse response at the contact, m/(N s), at IMPULSE_DT_S, with
+        ``track_impulse[0] == 0``.
     """
+
+    t_hit_s: float
+    speed_mps: float
+    static_load_n: float
+    unsprung_mass_kg: float
+    radius_m: float
+    kind: str
+    depth_m: float
+    length_m: float
+    track_impulse: np.ndarray
+
+
+def flat_impacts(strikes: Sequence[FlatStrike], gain: float = 1.0) -> list[ImpactForce]:
+    """Simulate flat hits, each on its own (they are independent) but stepped together.
+
+    Explicit stepping at IMPULSE_DT_S: the rail deflection under the contact comes from past
+    force changes only (the impulse response is 0 at t = 0); within a block of
+    CONVOLUTION_BLOCK steps it is summed step by step, older blocks' share is added by one
+    FFT convolution per block.  Every hit has its own time axis from EVENT_LEAD_S before
+    the flat meets the rail; all hits advance in the same numpy step, which costs about as
+    much as stepping one.
+
+    Parameters
+    ----------
+    strikes : sequence of FlatStrike
+    gain : float
+        Scale applied to the resulting force deviations (calibration knob).
+
+    Returns
+    -------
+    list of ImpactForce, in the order of ``strikes``
+    """
+    if not strikes:
+        return []
     dt = IMPULSE_DT_S
-    half_s = length_m / 2 / speed_mps
-    t0 = t_hit_s - half_s - EVENT_LEAD_S
-    n = int(math.ceil((2 * half_s + EVENT_LEAD_S + EVENT_TAIL_S) / dt))
-    t = t0 + dt * np.arange(n)
-    eta = flat_irregularity_m(speed_mps * (t - (t_hit_s - half_s)), kind, depth_m, length_m,
-                              radius_m)
-    kernel = track_impulse * dt
-    delta0 = (static_load_n / HERTZ_CONSTANT) ** (2 / 3)
-    dforce = np.zeros(n)
-    from_past_blocks = np.zeros(n)  # rail deflection due to forces of finished blocks
-    z = zd = 0.0
-    # Explicit stepping: the rail deflection comes from past forces only (kernel[0] = 0).
-    # The convolution is split: within a block step by step, older blocks vectorised.
-    eta_list = eta.tolist()  # Python floats: scalar numpy arithmetic is slow in this loop
-    step_per_n = dt / unsprung_mass_kg
+    half_s = np.array([s.length_m / 2 / s.speed_mps for s in strikes])
+    t0 = np.array([s.t_hit_s for s in strikes]) - half_s - EVENT_LEAD_S
+    lengths = np.ceil((2 * half_s + EVENT_LEAD_S + EVENT_TAIL_S) / dt).astype(int)
+    n = int(lengths.max())
+    since_lead = dt * np.arange(n) - EVENT_LEAD_S
+    eta = np.stack([flat_irregularity_m(s.speed_mps * since_lead, s.kind, s.depth_m, s.length_m,
+                                        s.radius_m) for s in strikes])
+    n_kernel = max(len(s.track_impulse) for s in strikes)
+    kernel = np.stack([np.pad(s.track_impulse, (0, n_kernel - len(s.track_impulse)))
+                       for s in strikes]) * dt
+    static = np.array([s.static_load_n for s in strikes])
+    delta0 = (static / HERTZ_CONSTANT) ** (2 / 3)
+    step_per_n = dt / np.array([s.unsprung_mass_kg for s in strikes])
+    dforce = np.zeros((len(strikes), n))
+    from_past_blocks = np.zeros((len(strikes), n))  # rail deflection due to finished blocks
+    z = np.zeros(len(strikes))
+    zd = np.zeros(len(strikes))
     for b0 in range(0, n, CONVOLUTION_BLOCK):
         b1 = min(b0 + CONVOLUTION_BLOCK, n)
-        past = from_past_blocks[b0:b1].tolist()
         for i in range(b0, b1):
-            w = past[i - b0] + (float(np.dot(dforce[b0:i], kernel[i - b0:0:-1])) if i > b0 else 0.0)
-            penetration = delta0 + z - w - eta_list[i]
-            force = HERTZ_CONSTANT * penetration**1.5 if penetration > 0 else 0.0
-            change = force - static_load_n
-            dforce[i] = change
+            w = from_past_blocks[:, i] + np.einsum("hk,hk->h", dforce[:, b0:i],
+                                                   kernel[:, i - b0:0:-1])
+            penetration = delta0 + z - w - eta[:, i]
+            change = HERTZ_CONSTANT * np.maximum(penetration, 0.0) ** 1.5 - static
+            dforce[:, i] = change
             zd -= change * step_per_n
             z += zd * dt
-        later = np.convolve(dforce[b0:b1], kernel)[b1 - b0:n - b0]
-        from_past_blocks[b1:b1 + len(later)] += later
-    total = static_load_n + dforce
-    return ImpactForce(t0, gain * dforce, float(static_load_n + gain * dforce.max()),
-                       float(max(static_load_n + gain * dforce.min(), 0.0)),
-                       bool(total.min() <= 0.0))
+        later = fftconvolve(dforce[:, b0:b1], kernel, axes=1)[:, b1 - b0:n - b0]
+        from_past_blocks[:, b1:b1 + later.shape[1]] += later
+    forces = []
+    for j, length in enumerate(lengths):
+        d, p0 = dforce[j, :length], static[j]
+        forces.append(ImpactForce(float(t0[j]), gain * d, float(p0 + gain * d.max()),
+                                  float(max(p0 + gain * d.min(), 0.0)), bool((p0 + d).min() <= 0.0)))
+    return forces
 
 
 # Out-of-roundness every healthy wheel carries (seed polygon notes, "healthy background

@@ -10,7 +10,8 @@ from interrogator_sim import Simulator, load_scenario
 from interrogator_sim.influence import influence_table
 from interrogator_sim.scenario import flat_length_mm
 from interrogator_sim.track import CURVATURE_NODES, IMPULSE_DT_S, impulse_responses
-from interrogator_sim.wheel_rail import flat_impact, polygon_amplitude_um, polygon_level_db
+from interrogator_sim.wheel_rail import (FlatStrike, flat_impacts, polygon_amplitude_um,
+                                         polygon_level_db)
 
 NOISE_PM = 0.5
 
@@ -267,7 +268,8 @@ def test_flat_contact_force_matches_the_model_b_table(layout, kind, depth_mm, sp
     """Seed notes section 4.4 b (Model B FE prototype: 63.8 kN, 700 kg, R 0.46 m, mid-span)."""
     dynamics = impulse_responses(tuple(layout.sleepers_x_m))
     mid_span = int(np.argmin(np.abs(dynamics.offsets_m - dynamics.pitch_m / 2)))
-    force = flat_impact(1.0, speed_kmh / 3.6, 63.8e3, 700.0, 0.46, kind, depth_mm / 1000,
-                        flat_length_mm(depth_mm, kind, 0.92) / 1000, dynamics.point[mid_span])
+    force, = flat_impacts([FlatStrike(1.0, speed_kmh / 3.6, 63.8e3, 700.0, 0.46, kind, depth_mm / 1000,
+                                      flat_length_mm(depth_mm, kind, 0.92) / 1000,
+                                      dynamics.point[mid_span])])
     assert force.min_force_n / 1e3 == pytest.approx(p_min_kn, abs=3)
     assert force.peak_force_n / 1e3 == pytest.approx(p_max_kn, abs=4)
