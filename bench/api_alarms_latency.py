@@ -137,7 +137,8 @@ def main() -> int:
         path = Path(tmp) / "trackside.sqlite"
         t = time.perf_counter()
         fill(Store(path), args.alarms)
-        print(f"stored {args.alarms} alarms in {time.perf_counter() - t:.1f} s")
+        print(f"stored {args.alarms} alarms in {time.perf_counter() - t:.1f} s; load average before the run "
+              f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (the figures only mean something well below that)")
         port = free_port()
         server = subprocess.Popen(
             [sys.executable, "-c", "import sys, uvicorn; from services.api.app import create_app; "
