@@ -13,10 +13,10 @@ come apart again.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import theilslopes
 
 
 @dataclass(frozen=True)
@@ -124,8 +124,14 @@ def leading_velocity(x_m: np.ndarray, t_s: np.ndarray, column: np.ndarray) -> fl
     _, first = np.unique(column, return_index=True)
     if np.unique(x_m[first]).size < 4:
         return None
-    slope = theilslopes(x_m[first], t_s[first])[0]
-    return float(slope) if np.isfinite(slope) and slope != 0 else None
+    # Theil-Sen: the median slope over all pairs of distinct times
+    i, j = np.triu_indices(first.size, 1)
+    dt = t_s[first][j] - t_s[first][i]
+    distinct = dt != 0
+    if not distinct.any():
+        return None
+    slope = float(np.median((x_m[first][j] - x_m[first][i])[distinct] / dt[distinct]))
+    return slope if np.isfinite(slope) and slope != 0 else None
 
 
 class AxleTracker:
@@ -143,16 +149,22 @@ class AxleTracker:
         Distance past the far end after which an axle is complete.
     min_speed_mps : float
         Smallest speed used for projections and time-outs.
+    max_speed_mps, slack_m : float
+        Top speed of any train, and how far a wheel may be past a grating when its pulse
+        there is placed (for :meth:`earliest_middle_s`).
     """
 
     def __init__(self, x_min_m: float, x_max_m: float, min_gratings: int, split_m: float,
-                 finalize_m: float, min_speed_mps: float):
+                 finalize_m: float, min_speed_mps: float, max_speed_mps: float, slack_m: float):
         self.x_mid = 0.5 * (x_min_m + x_max_m)
         self.half_span = 0.5 * (x_max_m - x_min_m)
         self.min_gratings = min_gratings
         self.split_m = split_m
         self.finalize_m = finalize_m
         self.min_speed = min_speed_mps
+        self.max_speed = max_speed_mps
+        self.slack_m = slack_m
+        self.direction: int | None = None  # +1/-1 once the first axle is complete
         self.velocity_hint: float | None = None
         self.dropped_clusters = 0
         self._x = np.empty(0)
@@ -160,51 +172,55 @@ class AxleTracker:
         self._col = np.empty(0, dtype=np.int64)
         self._rail = np.empty(0, dtype="<U5")
         self._queued: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
-        self._version = 0  # counts changes of the pool, for the cached middle-time bound
         # pulses dropped as too few for an axle since the last axle: they may be the next
         # axle's first ones (a train standing on the array), so they still bound it
         self._dropped_x = np.empty(0)
         self._dropped_t = np.empty(0)
-        self._bound: tuple[tuple, float] = ((), np.inf)
+        self._bound: float | None = np.inf  # earliest_middle_s; None: to be recomputed
 
     def add(self, x_m: np.ndarray, t_s: np.ndarray, column: np.ndarray, rail: np.ndarray) -> None:
         """Queue pulses (arrays of shape (p,)); they join the pool at the next update."""
         self._queued.append((x_m, t_s, column, rail))
+        if self._bound is not None and t_s.size:
+            self._bound = min(self._bound, self._middle_bound(x_m, t_s))
 
     def _merge_queue(self) -> None:
         if self._queued:
             parts = [(self._x, self._t, self._col, self._rail)] + self._queued
             self._x, self._t, self._col, self._rail = (np.concatenate(a) for a in zip(*parts))
             self._queued = []
-            self._version += 1
 
     @property
     def pending(self) -> int:
         """Pulses not yet assigned to a completed axle."""
         return self._t.size + sum(q[1].size for q in self._queued)
 
-    def earliest_middle_s(self, direction: float | None, slack_m: float, max_speed_mps: float) -> float:
+    def earliest_middle_s(self) -> float:
         """Lower bound of the middle time of any axle still to come from the pooled pulses, s.
 
-        A pulse at ``x`` at time ``t`` before the middle (in travel direction ``direction``,
-        +1/-1; None: unknown, every pulse counted as past the middle) belongs to an axle that
-        is at the middle no sooner than ``(distance - slack_m) / max_speed_mps`` later; past
-        the middle, no later than the distance at the slowest speed before.  Pulses dropped
+        A pulse at ``x`` at time ``t`` before the middle (in the travel direction; before
+        the first axle every pulse counts as past it) belongs to an axle that is at the
+        middle no sooner than ``(distance - slack_m) / max_speed_mps`` later; past the
+        middle, no later than the distance at the slowest speed before.  Pulses dropped
         since the last completed axle count too.  inf when there are none.
         """
-        self._merge_queue()
-        key = (self._version, direction, slack_m, max_speed_mps)
-        if self._bound[0] != key:
-            x = np.concatenate([self._x, self._dropped_x])
-            dx = x - self.x_mid
-            ahead = (-dx * direction if direction is not None else -np.abs(dx)) - slack_m
-            bound = np.concatenate([self._t, self._dropped_t]) + ahead / np.where(
-                ahead >= 0, max_speed_mps, self.min_speed)
-            self._bound = (key, float(bound.min()) if bound.size else np.inf)
-        return self._bound[1]
+        if self._bound is None:
+            self._merge_queue()
+            self._bound = min(self._middle_bound(self._x, self._t),
+                              self._middle_bound(self._dropped_x, self._dropped_t))
+        return self._bound
+
+    def _middle_bound(self, x_m: np.ndarray, t_s: np.ndarray) -> float:
+        if not t_s.size:
+            return np.inf
+        dx = x_m - self.x_mid
+        ahead = (-dx * self.direction if self.direction is not None else -np.abs(dx)) - self.slack_m
+        ahead /= np.where(ahead >= 0, self.max_speed, self.min_speed)
+        ahead += t_s
+        return float(ahead.min())
 
     def _clip(self, v: float) -> float:
-        return float(np.copysign(max(abs(v), self.min_speed), v))
+        return math.copysign(max(abs(v), self.min_speed), v)
 
     def _first_cluster(self, velocity: float) -> np.ndarray:
         tau = self._t - (self._x - self.x_mid) / velocity
@@ -237,7 +253,7 @@ class AxleTracker:
             fit = self._fit(members)
             if fit is not None:
                 own = self._leading(self._first_cluster(self._clip(fit[1])))
-                if not np.array_equal(own, members):  # the axle's own speed splits differently
+                if own.size != members.size or (own != members).any():  # its own speed splits differently
                     members = own
                     fit = self._fit(members)
             horizon = self._exit_time(members, fit, hint)
@@ -254,6 +270,8 @@ class AxleTracker:
             out.append(AxlePass(t_mid, v, self._distinct(used),
                                 tuple(sorted(set(self._rail[used])))))
             self.velocity_hint = v
+            if self.direction is None:
+                self.direction = 1 if v > 0 else -1
             self._dropped_x, self._dropped_t = np.empty(0), np.empty(0)
             self._drop(members)
         return out, None
@@ -291,7 +309,7 @@ class AxleTracker:
         return float(tau.max()) + reach / abs(self._clip(hint))
 
     def _drop(self, members: np.ndarray) -> None:
-        self._version += 1
+        self._bound = None
         keep = np.ones(self._t.size, dtype=bool)
         keep[members] = False
         self._x, self._t, self._col, self._rail = (self._x[keep], self._t[keep], self._col[keep],

@@ -156,6 +156,11 @@ class BlockHistory:
         self.lost[slots] = stats.lost
         self._count += t_mid_s.size
 
+    @property
+    def pushed(self) -> int:
+        """Blocks pushed so far (the newest is in slot ``(pushed - 1) % capacity``)."""
+        return self._count
+
     def clear(self) -> None:
         self.t_mid[:] = np.nan
         self._count = 0

@@ -24,12 +24,59 @@ def grating_status(lost_fraction: np.ndarray, max_ptp_nm: np.ndarray, faulty: np
     Returns
     -------
     np.ndarray
-        str, shape (m,): ``"ok"``, ``"dead"``, ``"stuck"`` or ``"excluded"``.
+        str (``<U8``), shape (m,): ``"ok"``, ``"dead"``, ``"stuck"`` or ``"excluded"``.
     """
-    status = np.full(lost_fraction.shape, "ok", dtype=object)
+    status = np.full(lost_fraction.shape, "ok", dtype="<U8")
     dead = lost_fraction >= dead_lost_fraction
     stuck = ~dead & (max_ptp_nm <= stuck_nm)
     status[stuck] = "stuck"
     status[dead] = "dead"
     status[faulty] = "excluded"
     return status
+
+
+class HealthSoFar:
+    """Lost samples and largest in-block range of one group's gratings, block by block
+    from a passage start on (each block of a :class:`~.baseline.BlockHistory` counted once).
+
+    Parameters
+    ----------
+    n_sensors : int
+    t_from_s : float
+        Blocks with mid time from here on are counted.
+    """
+
+    def __init__(self, n_sensors: int, t_from_s: float):
+        self.t_upto_s = t_from_s
+        self.next_push: int | None = None  # the history's push count to look at next
+        self.blocks = 0
+        self.lost = np.zeros(n_sensors, dtype=np.int64)
+        self.ptp = np.full(n_sensors, -np.inf)
+
+    def extend(self, history, t_s: float) -> None:
+        """Count the blocks of ``history`` with mid time in ``[t_upto_s, t_s)``.
+
+        Only blocks pushed since the last call are looked at (those up to the last one
+        before ``t_s``), so a long passage costs no more per call than a short one."""
+        if self.next_push is None:
+            self.next_push = max(0, history.pushed - history.capacity)
+        slots = np.arange(self.next_push, history.pushed) % history.capacity
+        t_mid = history.t_mid[slots]
+        before = np.flatnonzero(t_mid < t_s)
+        if before.size:
+            self.next_push += int(before[-1]) + 1
+        rows = slots[(t_mid >= self.t_upto_s) & (t_mid < t_s)]
+        self.t_upto_s = max(self.t_upto_s, t_s)
+        self.blocks += rows.size
+        self.lost += history.lost[rows].sum(axis=0)
+        self.ptp = np.fmax(self.ptp, np.fmax.reduce(history.ptp[rows], axis=0, initial=-np.inf))
+
+    def lost_fraction(self, block_len: int) -> np.ndarray:
+        """Share of samples lost per grating, shape (m,); NaN before any block."""
+        if self.blocks == 0:
+            return np.full(self.lost.shape, np.nan)
+        return self.lost / (self.blocks * block_len)
+
+    def max_ptp(self) -> np.ndarray:
+        """Largest in-block range per grating, nm, shape (m,); NaN where none was seen."""
+        return np.where(np.isfinite(self.ptp), self.ptp, np.nan)

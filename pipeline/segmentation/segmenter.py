@@ -24,6 +24,7 @@ returned sorted by their time (trigger, window end, passage end).
 from __future__ import annotations
 
 import math
+import sys
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -32,7 +33,7 @@ import numpy as np
 from pipeline.segmentation.axles import AxlePass, AxleTracker
 from pipeline.segmentation.baseline import (BlockHistory, BlockStats, ReferenceLine, block_stats,
                                             refit_reference)
-from pipeline.segmentation.health import grating_status
+from pipeline.segmentation.health import HealthSoFar, grating_status
 from pipeline.segmentation.params import SegmentationParams, parse_train
 from pipeline.segmentation.progress import EntryGratings, ProgressStep, entry_gratings, least_travel_s
 from pipeline.segmentation.pulses import PulseFinder, PulseSpan, pulse_centroids
@@ -71,15 +72,23 @@ class _Group:
         self.step = step if self.block_len % step == 0 else 1  # detection grid: every step-th sample
         self.detect_len = self.block_len // self.step
         self.process_len = math.ceil(p.process_s * self.rate)
+        self.counter = {c: f"{name}.{c}" for c in _GROUP_COUNTERS}
+        self.due = sys.maxsize  # processed once data up to this sample index is in
         self.stream = GroupStream(name, self.rate, len(sensors), self.block_len,
                                   math.ceil(p.ring_s * self.rate), math.ceil(p.reorder_s * self.rate),
                                   p.clock_jump_tol_s, math.ceil(p.restart_gap_s * self.rate), counters)
         self.history = BlockHistory(len(sensors), math.ceil((p.ring_s + p.baseline_fit_s) / self.block_s),
                                     self.detect_len)
+        # a batch is written in pieces of at most a quarter ring, each processed before the next
+        self.piece_len = max(self.block_len, (self.stream.ring_len // 4) // self.block_len * self.block_len)
 
     def stats(self, values: np.ndarray) -> BlockStats:
         """Statistics per block over the detection grid (absolute index multiple of ``step``)."""
         return block_stats(values[::self.step], self.detect_len)
+
+    def block_end(self, index: float) -> int:
+        """End of the block holding sample ``index`` (fractional: the sample after it)."""
+        return math.ceil(index / self.block_len - 1e-9) * self.block_len
 
     def processed_past(self, t_s: float) -> bool:
         """Has every sample up to time ``t_s`` been processed?"""
@@ -132,6 +141,7 @@ class _Passage:
     windows_out: int = 0
     t_known: float = -np.inf
     health: list[SensorHealth] = field(default_factory=list)
+    health_tally: dict[str, HealthSoFar] = field(default_factory=dict)
     last_progress: tuple | None = None
 
 
@@ -239,20 +249,18 @@ class Segmenter:
             self._counters["malformed_batches"] += 1
             raise ValueError(f"unknown sampling group {group!r}; the layout has {list(self._groups)}")
         values = self._checked(g, first_sample_index, t0_s, wavelengths_nm)
-        self._counters[f"{g.name}.batches"] += 1
-        self._counters[f"{g.name}.samples"] += values.shape[0]
-        self._counters[f"{g.name}.nan_samples"] += int(np.count_nonzero(np.isnan(values)))
+        self._counters[g.counter["batches"]] += 1
+        self._counters[g.counter["samples"]] += values.shape[0]
         events: list[tuple[float, int, Event]] = []
-        piece = max(g.block_len, (g.stream.ring_len // 4) // g.block_len * g.block_len)
         first = int(first_sample_index)
-        for lo in range(0, values.shape[0], piece):
-            part = values[lo:lo + piece]
+        for lo in range(0, values.shape[0], g.piece_len):
+            part = values[lo:lo + g.piece_len]
             t_part = float(t0_s) + lo / g.rate
             if g.stream.write(first + lo, t_part, part) == "restart":
                 events += self._restart(g)
                 g.stream.write(first + lo, t_part, part)
             events += self._drain(g, final=False)
-        return self._sorted(events)
+        return self._sorted(events) if events else []
 
     def flush(self) -> list[Event]:
         """End of stream: process partial blocks, close an open passage, emit everything."""
@@ -277,7 +285,7 @@ class Segmenter:
             raise bad(f"has {values.shape[1]} sensor columns, the layout has {len(g.ids)}")
         if values.shape[0] == 0:
             raise bad("has no frames")
-        if not (np.issubdtype(values.dtype, np.floating) or np.issubdtype(values.dtype, np.integer)):
+        if values.dtype.kind not in "fiu":
             raise bad(f"wavelengths must be numbers, got dtype {values.dtype}")
         if isinstance(first, bool) or not isinstance(first, (int, np.integer)) or first < 0:
             raise bad(f"first_sample_index must be a non-negative integer, got {first!r}")
@@ -297,9 +305,11 @@ class Segmenter:
     def _drain(self, g: _Group, final: bool) -> list[tuple[float, int, Event]]:
         events: list[tuple[float, int, Event]] = []
         s = g.stream
-        if not final and s.started and s.received_end - s.next_block < g.process_len:
+        if not final and s.started and s.received_end - s.next_block < g.process_len and s.received_end < g.due:
             return events
         while (run := g.stream.next_ready_run(final)) is not None:
+            self._counters[g.counter["nan_samples"]] += (int(np.count_nonzero(np.isnan(run.values)))
+                                                         - run.missing_rows * len(g.ids))
             stats = g.stats(run.values)
             starts = run.start_index + g.block_len * np.arange(stats.mean.shape[0])
             mid = starts + 0.5 * g.block_len
@@ -307,7 +317,28 @@ class Segmenter:
             if g is self._foot:
                 events += self._foot_run(run, stats)
             events += self._emit_ready(force=False)
+        self._set_dues()
         return events
+
+    def _set_dues(self) -> None:
+        """Where each group must be processed without waiting for ``process_s`` of data:
+        the foot when an axle may complete (and its window end), every group at the end of
+        a window waiting for its part (sample index, rounded up to whole blocks)."""
+        foot = self._foot
+        for g in self._groups.values():
+            g.due = sys.maxsize
+        p = self._passage
+        if p is not None and p.next_check is not None:
+            # an axle completing then has its window end this much later: one run for both
+            hint = p.tracker.velocity_hint
+            late_s = (max(0.0, self.params.window_margin_m - self.params.finalize_m) / abs(hint)
+                      if hint else 0.0)
+            foot.due = foot.block_end(p.trigger_index + (p.next_check + late_s) * foot.rate)
+        for plan in self._windows:
+            for g in self._groups.values():
+                if g.name not in plan.parts and g.stream.started:
+                    last = plan.foot_range[1] if g is foot else g.stream.index_of(plan.t_hi_s)
+                    g.due = min(g.due, g.block_end(last + 1))
 
     def _restart(self, g: _Group) -> list[tuple[float, int, Event]]:
         self._counters[f"{g.name}.restarts"] += 1
@@ -392,7 +423,8 @@ class Segmenter:
         exclude = list(self._closed_intervals)
         status = self._start_status(foot, t_start)
         tracker = AxleTracker(self._x_span[0], self._x_span[1], prm.min_axle_gratings,
-                              prm.axle_split_m, prm.finalize_m, prm.min_speed_kmh / 3.6)
+                              prm.axle_split_m, prm.finalize_m, prm.min_speed_kmh / 3.6,
+                              self._max_speed, self._slack_m)
         reference = foot.history.reference(t_start, prm.baseline_fit_s, exclude)
         idle = self._epoch_ref[1]
         unknown = np.isnan(reference.level_nm) & ~np.isnan(idle)
@@ -607,9 +639,7 @@ class Segmenter:
         entry = min(p.entry[d].distance_m for d in directions)
         unseen = rel_now + least_travel_s(entry - prm.pulse_lag_m - self._slack_m, speed,
                                           prm.max_accel_mps2, self._max_speed)
-        pooled = p.tracker.earliest_middle_s(directions[0] if p.axles else None, self._slack_m,
-                                             self._max_speed)
-        bound = min(unseen, pooled, *(p.blind_bound[d] for d in directions))
+        bound = min(unseen, p.tracker.earliest_middle_s(), *(p.blind_bound[d] for d in directions))
         step = ProgressStep(p.key, index, self._foot.stream.time_of(index), len(p.axles), bound,
                             index % self._health_len == 0)
         self._progress.append(step)
@@ -631,18 +661,20 @@ class Segmenter:
         if published < step.axles:
             bound = min(bound, p.axles[published].t_mid_s)
         # strictly before the bound on the recording clock, whatever the rounding
-        t_known = float(np.nextafter(foot.stream.time_of(p.trigger_index + bound * foot.rate), -np.inf))
+        t_known = math.nextafter(foot.stream.time_of(p.trigger_index + bound * foot.rate), -math.inf)
         p.t_known = max(p.t_known, t_known)
         if step.check_health or p.last_progress is None:
             p.health = self._health_so_far(p, step.t_s)
-        direction = direction_of(p.axles[:step.axles]) if step.axles else None
+        direction = direction_of(p.axles) if step.axles else None
         state = (p.t_known, published, direction, [(h.sensor_id, h.status) for h in p.health])
         if state == p.last_progress:
             return None
         p.last_progress = state
-        return PassageProgress(passage_id=p.pid, site=self.layout.site, layout_id=self._layout_id,
-                               t_known_s=p.t_known, axles_published=published, direction=direction,
-                               sensor_health=list(p.health))
+        # every field is built here from checked values: skip pydantic's validation
+        return PassageProgress.model_construct(passage_id=p.pid, site=self.layout.site,
+                                               layout_id=self._layout_id, t_known_s=p.t_known,
+                                               axles_published=published, direction=direction,
+                                               sensor_health=list(p.health))
 
     def _health_so_far(self, p: _Passage, t_s: float) -> list[SensorHealth]:
         """Gratings judged unusable from the passage start to ``t_s``, by the record's rule."""
@@ -651,8 +683,9 @@ class Segmenter:
         for g in self._groups.values():
             if not g.stream.started:
                 continue
-            status, lost = grating_health(g.history.lost_fraction(p.t_start, t_s),
-                                          g.history.max_ptp(p.t_start, t_s), g.faulty,
+            tally = p.health_tally.setdefault(g.name, HealthSoFar(len(g.ids), p.t_start))
+            tally.extend(g.history, t_s)
+            status, lost = grating_health(tally.lost_fraction(g.history.block_len), tally.max_ptp(), g.faulty,
                                           self._group_state(p, g)[1], prm.dead_lost_fraction,
                                           prm.stuck_pm * 1e-3)
             bad += [SensorHealth(sensor_id=g.ids[i], status=str(status[i]), lost_fraction=float(lost[i]))
@@ -854,7 +887,7 @@ class Segmenter:
         else:
             reference = self._group_reference(p, g, plan.refits)
             lo, hi = sample_range(plan.t_lo_s, plan.t_hi_s, s.index_of)
-        values = s.read(lo, hi + 1, columns)
+        values = s.read_columns(lo, hi + 1, columns)
         return GroupPart(lo, s.time_of(lo), [g.ids[c] for c in columns],
                          strain_of(values, np.arange(lo, hi + 1), reference, columns, g.k))
 

@@ -25,10 +25,13 @@ class Run:
     values : np.ndarray
         Wavelengths, nm, shape (n_blocks * block_len, n_sensors); NaN where lost or
         never received.  May be a view into the ring buffer: valid until the next write.
+    missing_rows : int
+        Rows never received (NaN in every column).
     """
 
     start_index: int
     values: np.ndarray
+    missing_rows: int = 0
 
 
 class GroupStream:
@@ -126,6 +129,14 @@ class GroupStream:
         if self.next_block is None:
             self._start(first, t0_s)
         end = first + n
+        slot = first % self.ring_len
+        if first == self.received_end >= self.next_block and slot + n <= self.ring_len:
+            # the usual batch: right after the last one, in one piece of the ring
+            self._check_clock(first, t0_s)
+            self._ring[slot:slot + n] = values
+            self._filled[slot:slot + n] = True
+            self.received_end = end
+            return None
         if end <= self.next_block:
             if t0_s > self.time_of(self.received_end) + self.clock_tol_s:
                 return "restart"  # index reset by the interrogator while time goes on
@@ -227,13 +238,16 @@ class GroupStream:
         complete = received == n and filled.all()
         if complete and a + n <= self.ring_len:
             values = self._ring[a:a + n]  # a view: used before the ring moves on
+            missing = 0
         else:
             values = self._ring.take(slots[:n], axis=0)
             values[~filled] = np.nan
             values[received:] = np.nan  # padding of a final partial block
-            self.counters[f"{self.name}.lost_samples"] += int((~filled[:received]).sum())
+            lost = int((~filled[:received]).sum())
+            self.counters[f"{self.name}.lost_samples"] += lost
+            missing = lost + n - received
         self.next_block = start + n
-        return Run(start, values)
+        return Run(start, values, missing)
 
     def read_samples(self, index: np.ndarray, column: np.ndarray) -> np.ndarray:
         """Single samples (NaN where outside the ring's received data), shape of ``index``."""
@@ -266,4 +280,29 @@ class GroupStream:
             return rows
         out = np.full((hi - lo, rows.shape[1]), np.nan)
         out[keep_lo - lo:keep_lo - lo + len(rows)] = rows
+        return out
+
+    def read_columns(self, lo: int, hi: int, columns: np.ndarray) -> np.ndarray:
+        """Samples [lo, hi) of ``columns``, one row per column, NaN where not held.
+
+        Returns
+        -------
+        np.ndarray
+            Shape (len(columns), hi - lo), C-contiguous: per-column arithmetic on it runs
+            along long rows (the ring's rows are only as long as the sensor count).
+        """
+        keep_lo = max(lo, self.received_end - self.ring_len)
+        keep_hi = max(keep_lo, min(hi, self.received_end))
+        a, b = keep_lo % self.ring_len, keep_lo % self.ring_len + keep_hi - keep_lo
+        if keep_lo == lo and keep_hi == hi and b <= self.ring_len:
+            out = self._ring[a:b].T.take(columns, axis=0)
+            filled = self._filled[a:b]
+            if not filled.all():
+                out[:, ~filled] = np.nan
+            return out
+        out = np.full((len(columns), hi - lo), np.nan)
+        slots = np.arange(keep_lo, keep_hi) % self.ring_len
+        rows = self._ring.take(slots, axis=0).T.take(columns, axis=0)
+        rows[:, ~self._filled[slots]] = np.nan
+        out[:, keep_lo - lo:keep_hi - lo] = rows
         return out

@@ -93,9 +93,9 @@ def strain_of(wavelengths_nm: np.ndarray, index: np.ndarray, reference: Referenc
     Parameters
     ----------
     wavelengths_nm : np.ndarray
-        Shape (n, c): the readings of ``columns``.
+        Shape (c, n): the readings of ``columns``, one row per column (changed in place).
     index : np.ndarray
-        Sample indices of the rows, shape (n,).
+        Sample indices of the readings, shape (n,).
     reference : ReferenceLine
         Unloaded reading of all m columns of the group.
     columns : np.ndarray
@@ -106,12 +106,13 @@ def strain_of(wavelengths_nm: np.ndarray, index: np.ndarray, reference: Referenc
     Returns
     -------
     np.ndarray
-        Shape (n, c).
+        Shape (n, c), C-contiguous.
     """
-    # in place: window arrays are large and fresh allocations cost page faults
-    out = np.subtract.outer(index.astype(np.float64), reference.index_ref[columns])
-    out *= reference.slope_nm_per_sample[columns]
-    out += reference.level_nm[columns]
+    # per-column constants broadcast along the long rows (fast); the reference line as
+    # lambda_ref = level + slope * (index - index_ref)
+    out = index.astype(np.float64)[None, :] - reference.index_ref[columns][:, None]
+    out *= reference.slope_nm_per_sample[columns][:, None]
+    out += reference.level_nm[columns][:, None]
     np.subtract(wavelengths_nm, out, out=out)
-    out *= 1000.0 / k_pm_per_ue[columns]
-    return out
+    out *= (1000.0 / k_pm_per_ue[columns])[:, None]
+    return np.ascontiguousarray(out.T)

@@ -27,6 +27,8 @@ def assert_progress_is_certain(events, truths) -> list[PassageProgress]:
     records = [e for e in events if isinstance(e, PassageRecord)]
     progress = [e for e in events if isinstance(e, PassageProgress)]
     assert progress
+    for e in progress:  # valid messages, as a subscriber reads them
+        assert PassageProgress.model_validate_json(e.model_dump_json(by_alias=True)) == e
     for record, truth in zip(records, truths):
         out: set[tuple[int, str]] = set()
         mine = []
