@@ -112,10 +112,31 @@ def decode(payload: bytes, convert: bool = True) -> FrameBatch:
     compact form, float64 nm otherwise): readers that join many batches convert the joined
     array once with :func:`to_nm`.
     """
-    if len(payload) < _FIXED.size:
-        raise FrameFormatError(f"batch of {len(payload)} bytes is shorter than the {_FIXED.size}-byte header")
+    batch, end = _decode_at(payload, 0, convert)
+    if end != len(payload):
+        raise FrameFormatError(f"batch is {len(payload)} bytes, header announces {end}")
+    return batch
+
+
+def decode_all(payload: bytes, convert: bool = True) -> list[FrameBatch]:
+    """Every batch of a payload holding one or more batches back to back (recordings join
+    about 0.1 s of batches per message); ``convert`` as for :func:`decode`."""
+    batches, offset = [], 0
+    while offset < len(payload):
+        batch, offset = _decode_at(payload, offset, convert)
+        batches.append(batch)
+    if not batches:
+        raise FrameFormatError("empty payload: no batch in it")
+    return batches
+
+
+def _decode_at(payload: bytes, offset: int, convert: bool) -> tuple[FrameBatch, int]:
+    """The batch starting at byte ``offset`` and the offset just after it."""
+    available = len(payload) - offset
+    if available < _FIXED.size:
+        raise FrameFormatError(f"batch of {available} bytes is shorter than the {_FIXED.size}-byte header")
     (magic, version, header_size, first, t0_ns, rate, n_frames, n_sensors, layout_id,
-     site_len, group_len) = _FIXED.unpack_from(payload)
+     site_len, group_len) = _FIXED.unpack_from(payload, offset)
     if magic not in (MAGIC, MAGIC_COMPACT):
         raise FrameFormatError(f"bad magic {magic!r}, expected {MAGIC!r}")
     itemsize = 8 if magic == MAGIC else 4
@@ -127,20 +148,21 @@ def decode(payload: bytes, convert: bool = True) -> FrameBatch:
         raise FrameFormatError(f"rate_hz must be positive, got {rate}")
     if header_size % 8 or header_size < _FIXED.size + site_len + group_len:
         raise FrameFormatError(f"header_size {header_size} is inconsistent with the name lengths")
-    expected = header_size + itemsize * n_frames * n_sensors
-    if len(payload) != expected:
-        raise FrameFormatError(f"batch is {len(payload)} bytes, header announces {expected}")
+    size = header_size + itemsize * n_frames * n_sensors
+    if available < size:
+        raise FrameFormatError(f"batch is {available} bytes, header announces {size}")
+    names = offset + _FIXED.size
     try:
-        site = payload[_FIXED.size:_FIXED.size + site_len].decode()
-        group = payload[_FIXED.size + site_len:_FIXED.size + site_len + group_len].decode()
+        site = payload[names:names + site_len].decode()
+        group = payload[names + site_len:names + site_len + group_len].decode()
     except UnicodeDecodeError:
         raise FrameFormatError("site or group name is not UTF-8") from None
-    values = np.frombuffer(payload, dtype="<f8" if magic == MAGIC else "<i4",
-                           offset=header_size).reshape(n_frames, n_sensors)
+    values = np.frombuffer(payload, dtype="<f8" if magic == MAGIC else "<i4", count=n_frames * n_sensors,
+                           offset=offset + header_size).reshape(n_frames, n_sensors)
     if convert:
         values = to_nm(values)
     return FrameBatch(site=site, group=group, first_sample_index=first, t0_ns=t0_ns, rate_hz=rate,
-                      layout_id=layout_id, wavelengths_nm=values)
+                      layout_id=layout_id, wavelengths_nm=values), offset + size
 
 
 def to_nm(stored: np.ndarray) -> np.ndarray:

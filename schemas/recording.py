@@ -2,7 +2,7 @@
 
 | topic            | message encoding        | schema                          | content |
 |------------------|-------------------------|---------------------------------|---------|
-| ``/raw/<group>`` | ``x-trackside-frames-1``| none (bytes = trackside.frames/1 batch) | raw wavelength batches, lossless |
+| ``/raw/<group>`` | ``x-trackside-frames-1``| none (bytes = one or more trackside.frames/1 batches back to back, about 0.1 s) | raw wavelength batches, lossless |
 | ``/passage_start`` | json                  | trackside.passage_start/1       | trigger time |
 | ``/window``      | json                    | trackside.window/1 header       | per-wheel window index (sample spans) |
 | ``/passage``     | json                    | trackside.passage/1             | segmentation result |

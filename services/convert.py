@@ -102,9 +102,9 @@ def export_file(path: Path, out_dir: Path) -> Path:
         ids = [s.id for s in layout.sensors_in(g.name)]
         rows = {}
         for m in read_messages(path, topics=[rec.raw_topic(g.name)]):
-            batch = frames.decode(m.data)
-            for k, t in enumerate(batch.frame_times_ns()):
-                rows[int(t)] = batch.wavelengths_nm[k]
+            for batch in frames.decode_all(m.data):
+                for k, t in enumerate(batch.frame_times_ns()):
+                    rows[int(t)] = batch.wavelengths_nm[k]
         if not rows:
             raise RecordingError(f"{path}: no raw frames of group {g.name!r}")
         with open(out_dir / f"{g.name}.csv", "w") as f:

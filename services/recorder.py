@@ -30,6 +30,12 @@ from schemas.frames import FrameBatch
 logger = logging.getLogger(__name__)
 
 
+# Raw batches (~10 ms each) joined into one MCAP message: log times of its first and last
+# batch at most this far apart, and no more than RAW_GAP_NS between neighbours.
+RAW_MESSAGE_SPAN_S = 0.1
+RAW_GAP_NS = 50_000_000
+
+
 class RecordingError(Exception):
     """A file that is not a readable Trackside recording; the message names file and problem."""
 
@@ -45,6 +51,7 @@ class PassageRecorder:
         self._writer = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=1 << 20)
         self._writer.start(profile=rec.RECORDING_PROFILE, library="trackside")
         self._channels: dict[str, int] = {}
+        self._raw_pending: dict[str, list] = {}  # group -> [first log time, last log time, batches]
         self._sequence = 0
         self.finished = False
         for name, data in metadata.items():
@@ -72,8 +79,23 @@ class PassageRecorder:
                                  publish_time=log_time_ns, sequence=self._sequence, data=data)
 
     def add_raw(self, group: str, log_time_ns: int, batch_bytes: bytes) -> None:
+        """One raw batch; consecutive batches of a group are joined into one message of up to
+        :data:`RAW_MESSAGE_SPAN_S` (a gap or a step back in time starts a new one), so readers
+        handle ten times fewer records.  A crash loses no more by this: the chunk being built
+        (about a second of data) is in memory until written anyway."""
+        pending = self._raw_pending.get(group)
+        if pending is not None:
+            first_ns, last_ns, _ = pending
+            if not 0 <= log_time_ns - last_ns <= RAW_GAP_NS or log_time_ns - first_ns >= RAW_MESSAGE_SPAN_S * 1e9:
+                self._flush_raw(group)
+        first_ns, _, batches = self._raw_pending.setdefault(group, [log_time_ns, log_time_ns, []])
+        self._raw_pending[group][1] = log_time_ns
+        batches.append(batch_bytes)
+
+    def _flush_raw(self, group: str) -> None:
+        first_ns, _last_ns, batches = self._raw_pending.pop(group)
         cid = self._channel(rec.raw_topic(group), rec.RAW_ENCODING, None, None)
-        self._add(cid, log_time_ns, batch_bytes)
+        self._add(cid, first_ns, b"".join(batches))
 
     def add_model(self, topic: str, log_time_ns: int, model: BaseModel) -> None:
         schema_name = getattr(model, "schema_", None) or type(model).__name__
@@ -109,6 +131,8 @@ class PassageRecorder:
 
     def finish(self) -> Path:
         if not self.finished:
+            for group in list(self._raw_pending):
+                self._flush_raw(group)
             self._writer.finish()
             self._file.flush()
             os.fsync(self._file.fileno())

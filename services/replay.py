@@ -65,16 +65,16 @@ def _raw_blocks(path: Path, groups: list[str], start_ns: int | None, end_ns: int
     # File order is each group's time order (the recorder writes batches as they come).
     for m in read_messages(path, topics=[rec.raw_topic(g) for g in groups], start_ns=start_ns, end_ns=end_ns,
                            log_time_order=False):
-        batch = frames.decode(m.data, convert=False)
-        parts = pending.get(batch.group)
-        if parts:
-            head, n = parts[0], counts[batch.group]
-            continues = (batch.first_sample_index == head.first_sample_index + n and
-                         batch.t0_ns == head.t0_ns + round(n * 1e9 / head.rate_hz))
-            if not continues or n >= MERGE_S * head.rate_hz:
-                yield flush(batch.group)
-        pending.setdefault(batch.group, []).append(batch)
-        counts[batch.group] = counts.get(batch.group, 0) + batch.frame_count
+        for batch in frames.decode_all(m.data, convert=False):
+            parts = pending.get(batch.group)
+            if parts:
+                head, n = parts[0], counts[batch.group]
+                continues = (batch.first_sample_index == head.first_sample_index + n and
+                             batch.t0_ns == head.t0_ns + round(n * 1e9 / head.rate_hz))
+                if not continues or n >= MERGE_S * head.rate_hz:
+                    yield flush(batch.group)
+            pending.setdefault(batch.group, []).append(batch)
+            counts[batch.group] = counts.get(batch.group, 0) + batch.frame_count
     for group in list(pending):
         yield flush(group)
 

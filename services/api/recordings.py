@@ -14,7 +14,7 @@ from schemas.layout import parse_layout
 from services.recorder import RecordingError, read_messages, read_metadata
 
 STRAIN_HALF_WIDTH_S = 0.02  # around a hit: about two sleeper bays at 100 km/h
-BATCH_MARGIN_S = 0.05       # raw batches are indexed by their first frame; look this far back
+BATCH_MARGIN_S = 0.25       # raw messages (<= 0.1 s of batches) are indexed by their first frame; look this far back
 
 
 class OutsideDataDir(Exception):
@@ -74,16 +74,16 @@ def strain_around(path: Path, rail: str, times_s: list[float],
     first = next(iter(read_messages(path, topics=[topic])), None)
     if first is None:
         raise RecordingError(f"{path}: no raw {group} data")
-    reference_nm = np.nanmedian(frames.decode(first.data).wavelengths_nm[:, cols], axis=0)
+    reference_nm = np.nanmedian(frames.decode_all(first.data)[0].wavelengths_nm[:, cols], axis=0)
     out = []
     for t in times_s:
         start_ns = int((t - half_width_s - BATCH_MARGIN_S) * 1e9)
         end_ns = int((t + half_width_s) * 1e9)
         times, values = [], []
         for m in read_messages(path, topics=[topic], start_ns=start_ns, end_ns=end_ns):
-            batch = frames.decode(m.data)
-            times.append(batch.frame_times_ns() / 1e9)
-            values.append(batch.wavelengths_nm[:, cols])
+            for batch in frames.decode_all(m.data):
+                times.append(batch.frame_times_ns() / 1e9)
+                values.append(batch.wavelengths_nm[:, cols])
         if not times:
             out.append({"t_s": t, "t_rel_ms": [], "gratings": ids, "strain_ue": []})
             continue

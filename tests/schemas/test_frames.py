@@ -78,3 +78,16 @@ def test_compact_form_falls_back_to_float64_when_it_would_lose_precision():
     stored = frames.encode_compact(batch)
     assert stored[:4] == b"TSFB"
     assert frames.decode(stored).wavelengths_nm.tobytes() == batch.wavelengths_nm.tobytes()
+
+
+def test_batches_joined_back_to_back_decode_one_by_one():
+    first, second = _batch(), _batch()
+    joined = frames.encode_compact(first) + frames.encode(second)
+    back = frames.decode_all(joined)
+    assert len(back) == 2
+    assert np.array_equal(back[0].wavelengths_nm, first.wavelengths_nm, equal_nan=True)
+    assert np.array_equal(back[1].wavelengths_nm, second.wavelengths_nm, equal_nan=True)
+    with pytest.raises(frames.FrameFormatError, match="header announces"):
+        frames.decode_all(joined[:-5])
+    with pytest.raises(frames.FrameFormatError, match="header announces"):
+        frames.decode(joined)

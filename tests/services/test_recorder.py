@@ -24,8 +24,9 @@ def test_a_finished_recording_reads_back_every_message_and_the_metadata(tmp_path
     assert not path.exists()  # only the .part exists until finished
     r.finish()
     msgs = list(read_messages(path))
-    assert [m.topic for m in msgs].count("/raw/foot") == 20
-    assert msgs[5].data == _raw(5)
+    raw = b"".join(m.data for m in msgs if m.topic == "/raw/foot")
+    assert raw == b"".join(_raw(i) for i in range(20)), "every batch back, in order, intact"
+    assert [m.topic for m in msgs].count("/raw/foot") == 2, "10 ms batches joined to 0.1 s messages"
     assert Alarm.model_validate_json(msgs[-1].data) == alarm
     assert read_metadata(path)["trackside.software"]["version"] == "0.1.0"
 
@@ -42,8 +43,9 @@ def test_a_crashed_recording_is_recovered_at_start_up(tmp_path):
     [recovered] = recover_unfinished(tmp_path)
     assert recovered == path
     msgs = list(read_messages(path, topics=["/raw/foot"]))
-    assert 0 < len(msgs) <= 400
-    assert all(m.data == _raw(k) for k, m in enumerate(msgs))  # complete chunks, in order, intact
+    joined = b"".join(m.data for m in msgs)
+    assert 0 < len(msgs) <= 40
+    assert joined == b"".join(_raw(k) for k in range(len(frames.decode_all(joined))))  # complete chunks, in order
     assert read_metadata(path)["trackside.recovered"]["from"] == "crash.mcap.part"
 
 
