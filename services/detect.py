@@ -67,6 +67,8 @@ HOUSEKEEPING_S = 0.2
 QUEUE_PER_SITE = 5_000
 # How long a restarted worker waits for the tokens of its dead namesake to vanish.
 INSTANCE_RELEASE_S = 10.0
+# Early-verdict latencies kept for the published percentiles.
+LATENCY_SAMPLES = 2000
 # Train describer announcements remembered per site, to match passages that start later.
 REMEMBERED_ANNOUNCEMENTS = 64
 # How long a starting worker waits for the API's answer with the site's detector configuration.
@@ -110,6 +112,8 @@ class SiteContext:
     config: DetectorConfig
     config_change: ConfigChange | None = None  # the API's change in force, None = the worker's own
     announcements: deque = field(default_factory=lambda: deque(maxlen=REMEMBERED_ANNOUNCEMENTS))
+    # Seconds from the receipt of the message that decided early verdicts to their publication.
+    early_latency_s: deque = field(default_factory=lambda: deque(maxlen=LATENCY_SAMPLES))
     raw_ring: deque = field(default_factory=deque)  # (group, t0 ns, compact batch), PRE_BUFFER_S long
     passages: dict[str, TrackedPassage] = field(default_factory=dict)  # by passage key
     done: deque = field(default_factory=lambda: deque(maxlen=REMEMBERED_DONE))
@@ -180,6 +184,7 @@ class DetectService:
         self.spool_dir = self.data_dir / "spool" / self.instance
         self.throttled = ThrottledLog(logger)
         self.claims = ClaimBook()
+        self._received = time.monotonic()  # receipt of the message being handled
         self.sites: dict[str, SiteContext] = {}
         for layout in layouts:
             state_path = self.data_dir / "state" / f"{layout.site}.json"
@@ -259,7 +264,9 @@ class DetectService:
         tmp.replace(ctx.state_path)
 
     # -- messages ----------------------------------------------------------------------------
-    def handle(self, key: str, payload: bytes) -> None:
+    def handle(self, key: str, payload: bytes, received: float | None = None) -> None:
+        """One bus message; ``received`` is its ``time.monotonic()`` of receipt (default: now)."""
+        self._received = time.monotonic() if received is None else received
         parts = key.split("/")
         ctx = self.sites[parts[1]]
         stage = parts[2]
@@ -409,6 +416,7 @@ class DetectService:
             self.session.put(keys.alarm(ctx.site, p.pkey, a.axle_index, a.side), dumps(a), **_RELIABLE)
         ctx.counters.add("early_verdicts", len(early.verdicts))
         ctx.counters.add("early_alarms", len(early.alarms))
+        ctx.early_latency_s.append(time.monotonic() - self._received)
 
     def _on_passage(self, ctx: SiteContext, passage: PassageRecord) -> None:
         if self._refuse_foreign(ctx, passage.site, passage.layout_id, "passage"):
@@ -491,6 +499,9 @@ class DetectService:
         })
         p.detector = PassageDetector(ctx.layout, p.started, p.config, ctx.site_state, SOFTWARE_VERSION,
                                      train=p.train)
+        # Buffered messages decide verdicts now: their latency counts from the passage start's
+        # receipt, which bounds the deciding message's from above.
+        self._received = p.opened_mono
         # The first 2 s of batches (both groups) hold the preview's quiet second.
         p.preview_baseline_nm = self._quiet_baseline(ctx.layout, [frames.decode(b) for b in islice(p.raw, 400)])
         for stored in p.raw:  # streamed from the spool: a long train is never all in memory
@@ -644,7 +655,10 @@ class DetectService:
     # -- loop --------------------------------------------------------------------------------
     def _snapshot_of(self, ctx: SiteContext):
         def snapshot() -> dict[str, int]:
+            latency_ms = 1e3 * np.array(ctx.early_latency_s or [0.0])
             return {**ctx.counters.snapshot(), "queue_dropped": self.queue.dropped,
+                    "early_verdict_latency_p50_ms": int(np.ceil(np.percentile(latency_ms, 50))),
+                    "early_verdict_latency_max_ms": int(np.ceil(latency_ms.max())),
                     "queue_depth": self.queue.qsize(), "open_passages": len(ctx.passages),
                     "owned_passages": sum(p.recorder is not None for p in ctx.passages.values())}
         return snapshot
@@ -654,7 +668,7 @@ class DetectService:
         total: dict[str, int] = {}
         for ctx in self.sites.values():
             for k, v in self._snapshot_of(ctx)().items():
-                total[k] = total.get(k, 0) + v
+                total[k] = max(total.get(k, 0), v) if k.endswith("_ms") else total.get(k, 0) + v
         total["queue_dropped"], total["queue_depth"] = self.queue.dropped, self.queue.qsize()
         return total
 
@@ -672,7 +686,7 @@ class DetectService:
         while not stop.is_set():
             item = self.queue.get(timeout=HOUSEKEEPING_S)
             if item is not None:
-                self.handle(item.key, item.payload)
+                self.handle(item.key, item.payload, item.received)
             now = time.monotonic()
             if now >= next_review:
                 next_review = now + HOUSEKEEPING_S

@@ -26,6 +26,7 @@ import queue
 import re
 import socket
 import threading
+import time
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -92,6 +93,7 @@ def open_session(mode: Mode = "client", listen: list[str] | None = None,
 class QueuedSample:
     key: str
     payload: bytes
+    received: float = field(default_factory=time.monotonic)  # when Zenoh handed it over
 
 
 @dataclass
