@@ -211,13 +211,15 @@ class AxleTracker:
         return self._bound
 
     def _middle_bound(self, x_m: np.ndarray, t_s: np.ndarray) -> float:
-        if not t_s.size:
-            return np.inf
-        dx = x_m - self.x_mid
-        ahead = (-dx * self.direction if self.direction is not None else -np.abs(dx)) - self.slack_m
-        ahead /= np.where(ahead >= 0, self.max_speed, self.min_speed)
-        ahead += t_s
-        return float(ahead.min())
+        # a handful of pulses per call: plain floats beat numpy's per-call cost
+        bound = math.inf
+        for x, t in zip(x_m.tolist(), t_s.tolist()):
+            if self.direction is not None:
+                ahead = self.direction * (self.x_mid - x) - self.slack_m
+            else:
+                ahead = -abs(x - self.x_mid) - self.slack_m
+            bound = min(bound, t + ahead / (self.max_speed if ahead >= 0 else self.min_speed))
+        return bound
 
     def _clip(self, v: float) -> float:
         return math.copysign(max(abs(v), self.min_speed), v)

@@ -42,7 +42,8 @@ def block_stats(values: np.ndarray, block_len: int) -> BlockStats:
         Wavelengths, nm, shape (K * block_len, m).
     block_len : int
     """
-    blocks = values.reshape(-1, block_len, values.shape[1])
+    # reductions over a contiguous copy run faster than over a strided view
+    blocks = np.ascontiguousarray(values).reshape(-1, block_len, values.shape[1])
     mean = blocks.sum(axis=1)
     lost = np.zeros(mean.shape, dtype=np.int64)
     holed = np.isnan(mean)  # only these cells need their NaN counted

@@ -95,7 +95,7 @@ class SegmentationParams(BaseModel):
     progress_s: float = Field(default=0.02, gt=0, le=1,
                               description="stream-time step of PassageProgress events while a passage "
                                           "is open (rounded to whole blocks, on the absolute sample grid)")
-    progress_health_s: float = Field(default=0.5, gt=0, le=10,
+    progress_health_s: float = Field(default=1.0, gt=0, le=10,
                                      description="grating health in progress events is judged again "
                                                  "every this much stream time (whole progress steps)")
     max_speed_kmh: float = Field(default=400.0, gt=0,

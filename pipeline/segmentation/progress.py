@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class ProgressStep:
     """The foot-side facts of one progress step, fixed when the foot reached it.
 

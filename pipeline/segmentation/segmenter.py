@@ -139,6 +139,7 @@ class _Passage:
     open_steps: int = 0
     last_step_t: float = -np.inf
     windows_out: int = 0
+    windows_ended: int = 0  # leading axles whose windows end before the latest step
     t_known: float = -np.inf
     health: list[SensorHealth] = field(default_factory=list)
     health_tally: dict[str, HealthSoFar] = field(default_factory=dict)
@@ -653,10 +654,10 @@ class Segmenter:
         p = self._passage_by_key(step.passage_key)
         p.open_steps -= 1
         foot = self._foot
-        published = 0
-        while published < step.axles and p.window_ends[published] < step.index:
-            published += 1
-        published = min(published, p.windows_out // 2)
+        # steps come in order, so the count of axles whose windows end before them only grows
+        while p.windows_ended < step.axles and p.window_ends[p.windows_ended] < step.index:
+            p.windows_ended += 1
+        published = min(p.windows_ended, p.windows_out // 2)
         bound = step.bound_rel_s
         if published < step.axles:
             bound = min(bound, p.axles[published].t_mid_s)
@@ -670,11 +671,9 @@ class Segmenter:
         if state == p.last_progress:
             return None
         p.last_progress = state
-        # every field is built here from checked values: skip pydantic's validation
-        return PassageProgress.model_construct(passage_id=p.pid, site=self.layout.site,
-                                               layout_id=self._layout_id, t_known_s=p.t_known,
-                                               axles_published=published, direction=direction,
-                                               sensor_health=list(p.health))
+        return PassageProgress(passage_id=p.pid, site=self.layout.site, layout_id=self._layout_id,
+                               t_known_s=p.t_known, axles_published=published, direction=direction,
+                               sensor_health=list(p.health))
 
     def _health_so_far(self, p: _Passage, t_s: float) -> list[SensorHealth]:
         """Gratings judged unusable from the passage start to ``t_s``, by the record's rule."""
@@ -887,7 +886,7 @@ class Segmenter:
         else:
             reference = self._group_reference(p, g, plan.refits)
             lo, hi = sample_range(plan.t_lo_s, plan.t_hi_s, s.index_of)
-        values = s.read_columns(lo, hi + 1, columns)
+        values = s.read(lo, hi + 1, columns)
         return GroupPart(lo, s.time_of(lo), [g.ids[c] for c in columns],
                          strain_of(values, np.arange(lo, hi + 1), reference, columns, g.k))
 

@@ -281,28 +281,3 @@ class GroupStream:
         out = np.full((hi - lo, rows.shape[1]), np.nan)
         out[keep_lo - lo:keep_lo - lo + len(rows)] = rows
         return out
-
-    def read_columns(self, lo: int, hi: int, columns: np.ndarray) -> np.ndarray:
-        """Samples [lo, hi) of ``columns``, one row per column, NaN where not held.
-
-        Returns
-        -------
-        np.ndarray
-            Shape (len(columns), hi - lo), C-contiguous: per-column arithmetic on it runs
-            along long rows (the ring's rows are only as long as the sensor count).
-        """
-        keep_lo = max(lo, self.received_end - self.ring_len)
-        keep_hi = max(keep_lo, min(hi, self.received_end))
-        a, b = keep_lo % self.ring_len, keep_lo % self.ring_len + keep_hi - keep_lo
-        if keep_lo == lo and keep_hi == hi and b <= self.ring_len:
-            out = self._ring[a:b].T.take(columns, axis=0)
-            filled = self._filled[a:b]
-            if not filled.all():
-                out[:, ~filled] = np.nan
-            return out
-        out = np.full((len(columns), hi - lo), np.nan)
-        slots = np.arange(keep_lo, keep_hi) % self.ring_len
-        rows = self._ring.take(slots, axis=0).T.take(columns, axis=0)
-        rows[:, ~self._filled[slots]] = np.nan
-        out[:, keep_lo - lo:keep_hi - lo] = rows
-        return out

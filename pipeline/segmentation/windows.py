@@ -93,9 +93,9 @@ def strain_of(wavelengths_nm: np.ndarray, index: np.ndarray, reference: Referenc
     Parameters
     ----------
     wavelengths_nm : np.ndarray
-        Shape (c, n): the readings of ``columns``, one row per column (changed in place).
+        Shape (n, c): the readings of ``columns``; turned into the strain in place.
     index : np.ndarray
-        Sample indices of the readings, shape (n,).
+        Sample indices of the rows, shape (n,).
     reference : ReferenceLine
         Unloaded reading of all m columns of the group.
     columns : np.ndarray
@@ -106,13 +106,13 @@ def strain_of(wavelengths_nm: np.ndarray, index: np.ndarray, reference: Referenc
     Returns
     -------
     np.ndarray
-        Shape (n, c), C-contiguous.
+        ``wavelengths_nm``, shape (n, c).
     """
-    # per-column constants broadcast along the long rows (fast); the reference line as
-    # lambda_ref = level + slope * (index - index_ref)
-    out = index.astype(np.float64)[None, :] - reference.index_ref[columns][:, None]
-    out *= reference.slope_nm_per_sample[columns][:, None]
-    out += reference.level_nm[columns][:, None]
-    np.subtract(wavelengths_nm, out, out=out)
-    out *= (1000.0 / k_pm_per_ue[columns])[:, None]
-    return np.ascontiguousarray(out.T)
+    # lambda_ref = level + slope * (index - index_ref), built one column per row so each
+    # per-column constant is broadcast along a long row (a row of the window is short)
+    reference_nm = index.astype(np.float64)[None, :] - reference.index_ref[columns][:, None]
+    reference_nm *= reference.slope_nm_per_sample[columns][:, None]
+    reference_nm += reference.level_nm[columns][:, None]
+    np.subtract(wavelengths_nm, reference_nm.T, out=wavelengths_nm)
+    wavelengths_nm *= 1000.0 / k_pm_per_ue[columns]
+    return wavelengths_nm
