@@ -90,9 +90,10 @@ class PulseFinder:
         """
         on, off = self.on_ue, self.off_ue
         n_blocks, m = strain_hi.shape
-        full = (lost == 0) & enabled
-        low = full & (strain_hi < off - _BOUND_SLACK_UE)
-        high = full & (strain_lo > on + _BOUND_SLACK_UE)
+        # a cell whose every read sample is below off (above on) ends low (high), NaN or not
+        seen = (lost < block_len) & enabled
+        low = seen & (strain_hi < off - _BOUND_SLACK_UE)
+        high = seen & (strain_lo > on + _BOUND_SLACK_UE)
         between = (strain_lo > off + _BOUND_SLACK_UE) & (strain_hi < on - _BOUND_SLACK_UE)
         carry = (lost == block_len) | between | ~enabled
         unsure = ~(low | high | carry)
@@ -125,7 +126,11 @@ class PulseFinder:
         rise0 = high & ~start_state
         for mask, rising in ((fall0, False), (rise0, True)):
             b, c = np.nonzero(mask)
-            t_index.append(block_start[b])
+            first = np.zeros(b.size, dtype=np.int64)  # the transition is at the first read sample
+            holed = np.flatnonzero(lost[b, c] > 0)
+            if holed.size:
+                first[holed] = np.argmax(~np.isnan(cell_strain(b[holed], c[holed])), axis=1)
+            t_index.append(block_start[b] + first)
             t_col.append(c)
             t_rise.append(np.full(b.size, rising))
         if ub.size:

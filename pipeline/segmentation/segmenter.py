@@ -13,12 +13,20 @@ computed on runs of consecutive blocks at once:
   in the gaps between axles (the rest of the run is then looked at again with it); the
   passage ends after quiet track long enough for the train's speed (``end_gap_m / v``),
   or at the ``max_passage_s`` cap;
+* at every progress step (``progress_s`` on the foot's absolute sample grid) of an open
+  passage: the axles complete by then and a bound on the middle time of every axle still
+  to come (:mod:`pipeline.segmentation.progress`);
 * after every run of any group: each group cuts its part of the windows it has processed,
-  complete windows are published in order, and a closed passage's record follows its
-  last window.  A group is processed once ``process_s`` of new data is in.
+  complete windows are published in order, then the progress events of the steps every
+  group has processed (counting only axles whose windows end before the step), and a
+  closed passage's record follows its last window and step.  A group is processed once
+  ``process_s`` of new data is in, or earlier when something is due: in a passage the
+  foot every 2.5 m of travel and when an axle may complete, every group at the end of a
+  window waiting for its part.
 
-Nothing depends on how the samples were split into ``feed`` calls: each feed's events are
-returned sorted by their time (trigger, window end, passage end).
+Nothing depends on how the samples were split into ``feed`` calls (nor on when a group
+was processed): each feed's events are returned sorted by their time (trigger, window
+end, progress step, passage end).
 """
 
 from __future__ import annotations
@@ -49,6 +57,7 @@ Event = PassageStarted | WheelWindow | PassageProgress | PassageRecord
 _GROUP_COUNTERS = ("batches", "samples", "late_batches", "duplicate_batches", "duplicate_samples",
                    "overlapping_batches", "gaps", "gap_samples", "lost_samples", "clock_jumps",
                    "restarts", "nan_samples")
+_AXLE_LOOK_M = 2.5  # an open passage's foot data is looked at at least every this much travel
 _COUNTERS = ("malformed_batches", "passages", "passages_capped", "passages_without_axles",
              "axles", "windows", "windows_clipped", "windows_forced", "dropped_pulse_clusters")
 
@@ -164,8 +173,10 @@ class Segmenter:
     is published once every group has delivered data past its end, so a group that lags
     only delays windows; a group fed much later than ``ring_s`` loses its part of them.
 
-    Events of one call come sorted by time (trigger, window end, passage end); a window
-    or record that waited for another group can follow a later event of an earlier call.
+    Events of one call come sorted by time (trigger, window end, progress step, passage
+    end); a window, progress or record that waited for another group can follow a later
+    event of an earlier call.  :class:`PassageProgress` events keep the promise of
+    :mod:`pipeline.segmentation` (the ``t_known_s`` bound is in :mod:`.progress`).
     A trigger without axles (a knock, a step in the readings) still gets its
     :class:`PassageRecord` (``axle_count`` 0, ``degraded`` says why) so that whoever opened
     something on :class:`PassageStarted` can close it.  The trigger arms once 1.5 s of
@@ -323,18 +334,23 @@ class Segmenter:
 
     def _set_dues(self) -> None:
         """Where each group must be processed without waiting for ``process_s`` of data:
-        the foot when an axle may complete (and its window end), every group at the end of
-        a window waiting for its part (sample index, rounded up to whole blocks)."""
+        in a passage the foot every 2.5 m of travel and when an axle may complete (and its
+        window end), every group at the end of a window waiting for its part (sample
+        index, rounded up to whole blocks)."""
         foot = self._foot
         for g in self._groups.values():
             g.due = sys.maxsize
         p = self._passage
-        if p is not None and p.next_check is not None:
-            # an axle completing then has its window end this much later: one run for both
+        if p is not None and foot.stream.started:
             hint = p.tracker.velocity_hint
-            late_s = (max(0.0, self.params.window_margin_m - self.params.finalize_m) / abs(hint)
-                      if hint else 0.0)
-            foot.due = foot.block_end(p.trigger_index + (p.next_check + late_s) * foot.rate)
+            speed = abs(hint) if hint else self._max_speed
+            # an axle's first pulses must be in well before it completes (3.5 m after its
+            # first pulse ended): look every 2.5 m of travel
+            foot.due = foot.block_end(foot.stream.next_block + _AXLE_LOOK_M / speed * foot.rate)
+            if p.next_check is not None:
+                # an axle completing then has its window end this much later: one run for both
+                late_s = max(0.0, self.params.window_margin_m - self.params.finalize_m) / speed
+                foot.due = min(foot.due, foot.block_end(p.trigger_index + (p.next_check + late_s) * foot.rate))
         for plan in self._windows:
             for g in self._groups.values():
                 if g.name not in plan.parts and g.stream.started:

@@ -118,6 +118,30 @@ def test_every_axle_found_with_speed_direction_numbering_and_side(layout, consis
         assert (near > 0.8 * np.nanmax(strain, axis=0)).all()
 
 
+def test_progress_knows_the_track_behind_the_last_axle_is_empty_long_before_the_record(layout):
+    """At 50 km/h an axle 5.5 m behind the last one would reach the first grating 180 ms
+    after the last one has left the array; its pulse there would end 0.6 m later.  The
+    progress events say there is none soon after, and their promise holds."""
+    blocks, truths = simulate(scenario([train("emu8", 50, "+x", 1)]))
+    seg = Segmenter(layout)
+    events, emitted_at = [], []
+    for b in blocks:
+        out = seg.feed(b.group, b.first_sample_index, b.t0_s, b.wavelengths_nm)
+        events += out
+        emitted_at += [b.t0_s + len(b.wavelengths_nm) / layout.group(b.group).rate_hz] * len(out)
+    events += seg.flush()
+    assert_progress_is_certain(events, truths)
+    record = split(events)[2][0]
+    last = record.axles[-1]
+    v = last.speed_kmh / 3.6
+    known = next(i for i, e in enumerate(events)
+                 if isinstance(e, PassageProgress) and e.t_known_s >= last.t_s + 5.5 / v)
+    assert events[known].axles_published == record.axle_count
+    after_leaving_s = emitted_at[known] - (last.t_s + 1.5 / v)
+    assert (5.5 - 3.0 + 0.6) / v - 0.02 < after_leaving_s < 0.35  # measured 0.30 s
+    assert known < events.index(record)
+
+
 def test_chunking_does_not_change_a_single_bit(layout):
     blocks, _ = simulate(scenario([train("metro6", 100, "-x", 1)],
                                   faults={"lost_peak_fraction": 0.01, "dead_sensors": ["SF11"],

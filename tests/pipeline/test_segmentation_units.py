@@ -11,6 +11,7 @@ from pipeline.segmentation import SegmentationParams, Segmenter, parse_train
 from pipeline.segmentation.axles import fit_line
 from pipeline.segmentation.baseline import ReferenceLine, refit_reference
 from pipeline.segmentation.grouping import axle_positions_m, group_axles
+from pipeline.segmentation.progress import entry_gratings, least_travel_s
 from pipeline.segmentation.pulses import PulseFinder, pulse_centroids
 from pipeline.segmentation.stream import GroupStream
 from schemas.layout import hybrid_layout, parse_layout
@@ -91,6 +92,24 @@ def test_pulse_centroid_is_the_bump_centre_despite_a_spike():
     assert spans.column.tolist() == [0]
     assert abs(centroid[0] - 200.3) < 1.5
     assert peak[0] == pytest.approx(strain[230])
+
+
+# ----------------------------------------------------------------------------- progress
+def test_least_travel_time_follows_the_kinematics_and_the_top_speed():
+    assert least_travel_s(11.0, 10.0, 2.0, 100.0) == pytest.approx(1.0)  # 10 t + t^2 = 11
+    assert least_travel_s(11.0, 10.0, 0.0, 100.0) == pytest.approx(1.1)
+    assert least_travel_s(11.0, 10.0, 2.0, 5.0) == pytest.approx(2.2)  # never above 5 m/s
+    assert least_travel_s(-1.0, 10.0, 2.0, 5.0) == pytest.approx(-0.2)
+
+
+def test_entry_gratings_skip_unusable_ones_on_each_rail():
+    x = np.array([0.0, 0.15, 0.3, 0.0, 0.15, 0.3])
+    rails = np.array(["north"] * 3 + ["south"] * 3)
+    usable = np.array([False, True, True, True, True, True])
+    plus = entry_gratings(x, rails, usable, 0.15, 1)
+    minus = entry_gratings(x, rails, usable, 0.15, -1)
+    assert plus.columns.tolist() == [1, 3] and plus.distance_m == pytest.approx(0.0)
+    assert minus.columns.tolist() == [2, 5] and minus.distance_m == pytest.approx(0.15)
 
 
 # ----------------------------------------------------------------------------- stream
