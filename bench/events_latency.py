@@ -13,6 +13,9 @@ axle passes the middle of the array, at what speed), and prints per train:
   its axle passed the last grating;
 * the first alarm event of the train minus the time the train's last axle passed the last
   grating (negative: the alarm came while the train was still on the array);
+* beside each, the same for the wheel's first alarm and its first verdict as they appeared on
+  the bus (``trackside/<site>/alarm/**``, ``verdict/**``: what the detector worker published,
+  before the API), so a late alarm can be placed in the worker or in the API;
 
 then median and max over trains.  Both clocks are this machine's: the simulator stamps frames
 with Unix time from its start, the event arrival is ``time.time()`` here.
@@ -71,13 +74,21 @@ class Seen:
     """What arrived, with this machine's arrival time (Unix s)."""
 
     truths: list[PassageTruth] = field(default_factory=list)  # times shifted to Unix s
+    on_bus: dict[tuple[str, str, int, str], float] = field(default_factory=dict)  # (stage, pid, axle, side) -> first
     alarm_events: list[tuple[float, str, dict]] = field(default_factory=list)  # (arrival, kind, alarm row)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
 
-def listen_truth(hub: str, seen: Seen):
-    """Subscribe to every site's ground truth; returns the session (close it at the end)."""
+def listen_bus(hub: str, seen: Seen):
+    """Subscribe to every site's ground truth, alarms and verdicts; returns the session (close it at the end)."""
     session = open_session("client", connect=[hub])
+
+    def on_result(sample) -> None:
+        arrived = time.time()
+        msg = json.loads(sample.payload.to_bytes())
+        wheel = (str(sample.key_expr).split("/")[2], msg["passage_id"], msg["axle_index"], msg["side"])
+        with seen.lock:
+            seen.on_bus.setdefault(wheel, arrived)
 
     def on_truth(sample) -> None:
         msg = json.loads(sample.payload.to_bytes())
@@ -90,6 +101,8 @@ def listen_truth(hub: str, seen: Seen):
             seen.truths.append(shifted)
 
     session.declare_subscriber(keys.all_sites("truth"), on_truth)
+    for stage in ("alarm", "verdict"):
+        session.declare_subscriber(keys.all_sites(stage), on_result)
     return session
 
 
@@ -138,25 +151,32 @@ def train_of(row: dict, truths: list[PassageTruth]) -> PassageTruth | None:
     return None
 
 
+def _since(t: float | None, left_s: float) -> str:
+    return "-" if t is None else f"{t - left_s:+.3f}"
+
+
 def report(seen: Seen, defective: list[tuple[int, str]]) -> None:
     with seen.lock:
         truths = sorted(seen.truths, key=lambda t: t.t_first_axle_s)
         events = list(seen.alarm_events)
+        on_bus = dict(seen.on_bus)
     after_wheel: list[float] = []
     after_last: list[float] = []
-    print(f"{'train':>8} {'km/h':>6} {'wheel':>9} {'first alarm event after the wheel left, s':>44}")
+    print("seconds after the wheel's axle left the array (last grating):")
+    print(f"{'train':>8} {'km/h':>6} {'wheel':>9} {'alarm on /events':>17} {'alarm on bus':>13} {'verdict on bus':>15}")
     for truth in truths:
         mine = [(t, kind, row) for t, kind, row in events if train_of(row, truths) is truth]
+        pid = next((row["passage_id"] for _, _, row in mine), None)
         speed = truth.axles[0].speed_kmh
         for axle, side in defective:
             firsts = [t for t, _, row in mine if (row["axle_index"], row["side"]) == (axle, side)]
+            left_s = leaves_array_s(truth, axle)
             if firsts:
-                lat = min(firsts) - leaves_array_s(truth, axle)
-                after_wheel.append(lat)
-                text = f"{lat:+.3f}"
-            else:
-                text = "no alarm"
-            print(f"{truth.train_id or truth.train_index:>8} {speed:6.1f} {f'{axle}/{side}':>9} {text:>44}")
+                after_wheel.append(min(firsts) - left_s)
+            print(f"{truth.train_id or truth.train_index:>8} {speed:6.1f} {f'{axle}/{side}':>9} "
+                  f"{_since(min(firsts) if firsts else None, left_s):>17} "
+                  f"{_since(on_bus.get(('alarm', pid, axle, side)), left_s):>13} "
+                  f"{_since(on_bus.get(('verdict', pid, axle, side)), left_s):>15}")
         last_left = leaves_array_s(truth, len(truth.axles))
         if mine:
             lat = min(t for t, _, _ in mine) - last_left
@@ -194,7 +214,7 @@ def main() -> int:
         seen, stop = Seen(), threading.Event()
         reader = threading.Thread(target=listen_events, args=(base, seen, stop), daemon=True)
         reader.start()
-        truth_session = listen_truth(hub, seen)
+        truth_session = listen_bus(hub, seen)
         t0 = time.monotonic()
         try:
             while time.monotonic() - t0 < args.timeout_s:
