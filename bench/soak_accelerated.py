@@ -37,7 +37,9 @@ import zenoh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from services.detect import REPLAY_ATTACHMENT  # noqa: E402
 from services.transport import zenoh_config  # noqa: E402
+from services.workers import live_detect_instances  # noqa: E402
 
 FOOT_HZ = 5000.0
 _HEAD = struct.Struct("<4sHHQqdIH")  # start of the trackside.frames/1 fixed header
@@ -99,6 +101,8 @@ class Services:
             self.counters[f"{msg['role']}/{msg['instance']}"] = msg["counters"]
 
     def _on_recording(self, sample: zenoh.Sample) -> None:
+        if sample.attachment is not None and sample.attachment.to_bytes() == REPLAY_ATTACHMENT:
+            return  # published again for a results subscriber that came back: not a second recording
         with self._lock:
             self.recordings[str(sample.key_expr)] += 1
 
@@ -115,7 +119,7 @@ class Services:
         log = open(self.data_dir / f"{name}.log", "ab")
         self.procs[name] = subprocess.Popen([sys.executable, "-m", "services.cli", *args, "--connect", self.endpoint],
                                             stdout=log, stderr=subprocess.STDOUT,
-                                            env={**os.environ, "TRACKSIDE_LOG_LEVEL": "WARNING"})
+                                            env={**os.environ, "TRACKSIDE_LOG_LEVEL": "INFO"})
         log.close()
 
     def sample_rss(self) -> None:
@@ -126,8 +130,8 @@ class Services:
                 stat = Path(f"/proc/{proc.pid}/stat").read_text()
             except OSError:
                 continue
-            hwm = next(int(line.split()[1]) for line in status.splitlines() if line.startswith("VmHWM:"))
-            self.peak_rss_kb[name] = max(self.peak_rss_kb.get(name, 0), hwm)
+            hwm = next((int(line.split()[1]) for line in status.splitlines() if line.startswith("VmHWM:")), 0)
+            self.peak_rss_kb[name] = max(self.peak_rss_kb.get(name, 0), hwm)  # 0: a zombie has no memory
             utime, stime = stat.rsplit(")", 1)[1].split()[11:13]  # fields 14 and 15 of proc(5)
             self.cpu_s[name] = (int(utime) + int(stime)) / os.sysconf("SC_CLK_TCK")
 
@@ -184,6 +188,8 @@ def main() -> None:
             for i in range(args.workers):
                 svc.start(f"detect-{i + 1}", "detect", "--data-dir", str(data), "--instance", f"soak-{i + 1}")
             svc.start("segment", "segment")
+            while len(live_detect_instances(svc.hub)) < args.workers and not svc.dead():
+                time.sleep(0.5)  # every worker sees the first passage's start
             svc.start("sim", "sim", *pace, "--wait-for", "segment", "--wait-for", "detect")
             t0 = time.monotonic()
             traffic_s = 0.0

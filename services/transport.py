@@ -37,8 +37,12 @@ from schemas import keys
 logger = logging.getLogger(__name__)
 
 DEFAULT_HUB = "tcp/127.0.0.1:7447"
+# A session that has heard nothing from its peer for this long closes the link (Zenoh's
+# lease, default 10 s).  A session whose callback waits for room reads nothing meanwhile,
+# not even keep-alives, so the lease must outlast the longest wait (SampleQueue.block_s).
+LINK_LEASE_S = 30.0
 # How long a publisher may be held up by a full subscriber before Zenoh closes the link.
-BLOCKED_PUT_CLOSES_LINK_S = 30.0
+BLOCKED_PUT_CLOSES_LINK_S = 60.0
 _LOOPBACK = re.compile(r"^tcp/127\.0\.0\.1:(\d{1,5})$")
 
 Mode = Literal["client", "peer", "router"]
@@ -71,10 +75,11 @@ def zenoh_config(mode: Mode = "client", listen: list[str] | None = None,
     # and a subscriber whose queue is full slows the publisher down (SampleQueue).
     conf.insert_json5("qos/publication", json.dumps(
         [{"key_exprs": [f"{keys.ROOT}/**"], "config": {"congestion_control": "block"}}]))
-    # A blocked put closes the whole link after this long (Zenoh's default is 5 s); it must
-    # outlast the longest a subscriber's callback may wait for room (SampleQueue.block_s).
+    # A blocked put closes the whole link after this long (Zenoh's default is 5 s), and so
+    # does a lease without news: both must outlast a subscriber's wait for room.
     conf.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close",
                       str(round(BLOCKED_PUT_CLOSES_LINK_S * 1e6)))
+    conf.insert_json5("transport/link/tx/lease", str(round(LINK_LEASE_S * 1e3)))
     # A client keeps retrying its hub forever instead of giving up at start.
     if mode == "client":
         conf.insert_json5("connect/exit_on_failure", "false")
@@ -112,8 +117,9 @@ class SampleQueue:
     Parameters
     ----------
     maxsize : messages held before the callback waits.
-    block_s : longest wait for room, seconds; below ``BLOCKED_PUT_CLOSES_LINK_S``, after
-        which Zenoh would close the publisher's link instead.  The default is above the
+    block_s : longest wait for room, seconds; below ``LINK_LEASE_S``, after which Zenoh
+        would close this session's link instead (it reads nothing while it waits, and so
+        hears no keep-alive), losing what is in flight.  The default is above the
         longest a detector worker was seen busy with one passage (11 s: writing a long
         passage's file on two loaded cores, bench/soak_accelerated.py).
     """
@@ -126,8 +132,8 @@ class SampleQueue:
     _shedding: bool = field(default=False, init=False)
 
     def __post_init__(self) -> None:
-        if not 0 < self.block_s < BLOCKED_PUT_CLOSES_LINK_S:
-            raise ValueError(f"block_s must be in (0, {BLOCKED_PUT_CLOSES_LINK_S:g}) s, got {self.block_s}")
+        if not 0 < self.block_s < LINK_LEASE_S:
+            raise ValueError(f"block_s must be in (0, {LINK_LEASE_S:g}) s, got {self.block_s}")
         self._q = queue.Queue(self.maxsize)
 
     def callback(self, sample: zenoh.Sample) -> None:

@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import pytest
 import zenoh
 
-from services.transport import BLOCKED_PUT_CLOSES_LINK_S, SampleQueue, zenoh_config
+from services.transport import BLOCKED_PUT_CLOSES_LINK_S, LINK_LEASE_S, SampleQueue, zenoh_config
 
 
 def _sample(i: int) -> SimpleNamespace:
@@ -77,21 +77,54 @@ def test_a_wedged_consumer_costs_one_wait_then_drops_without_waiting_until_it_ta
     assert [q.get(timeout=0.1).key for _ in range(2)] == ["trackside/a/raw/1", "trackside/a/raw/100"]
 
 
-@pytest.mark.parametrize("block_s", [0.0, -1.0, BLOCKED_PUT_CLOSES_LINK_S])
+@pytest.mark.parametrize("block_s", [0.0, -1.0, LINK_LEASE_S])
 def test_a_wait_zenoh_would_end_by_closing_the_link_is_refused(block_s):
     with pytest.raises(ValueError, match="block_s"):
         SampleQueue(block_s=block_s)
 
 
-def test_a_blocked_put_closes_the_link_only_after_the_longest_callback_wait():
-    conf = zenoh_config("client", connect=["tcp/127.0.0.1:7447"])
-    wait_us = int(conf.get_json("transport/link/tx/queue/congestion_control/block/wait_before_close"))
-    assert wait_us == BLOCKED_PUT_CLOSES_LINK_S * 1e6 > SampleQueue().block_s * 1e6
+def _link_limits_s(conf: zenoh.Config) -> tuple[float, float]:
+    """(lease, wait before a blocked put closes the link) of a Zenoh config, seconds."""
+    return (int(conf.get_json("transport/link/tx/lease")) / 1e3,
+            int(conf.get_json("transport/link/tx/queue/congestion_control/block/wait_before_close")) / 1e6)
+
+
+def test_links_outlast_the_longest_callback_wait():
+    lease_s, close_s = _link_limits_s(zenoh_config("client", connect=["tcp/127.0.0.1:7447"]))
+    assert (lease_s, close_s) == (LINK_LEASE_S, BLOCKED_PUT_CLOSES_LINK_S)
+    assert min(lease_s, close_s) > SampleQueue().block_s
+
+
+def test_a_callback_waiting_longer_than_zenohs_default_lease_loses_nothing(loopback_endpoint):
+    # Zenoh's default 10 s lease would close the waiting session's link (it reads nothing,
+    # keep-alives included) and lose what is in flight; 12 s is above it.
+    hub = zenoh.open(zenoh_config("router", listen=[loopback_endpoint]))
+    subscriber = zenoh.open(zenoh_config("client", connect=[loopback_endpoint]))
+    publisher = zenoh.open(zenoh_config("client", connect=[loopback_endpoint]))
+    got: list[int] = []
+
+    def wedged_then_fast(sample) -> None:
+        got.append(int.from_bytes(sample.payload.to_bytes()[:4], "little"))
+        if len(got) == 1:
+            time.sleep(12.0)
+
+    try:
+        sub = subscriber.declare_subscriber("trackside/a/raw/*", wedged_then_fast)
+        pub = publisher.declare_publisher("trackside/a/raw/foot")
+        time.sleep(0.5)
+        for i in range(4000):  # about 70 MB: more than the links buffer while the callback waits
+            pub.put(i.to_bytes(4, "little") + bytes(17_000))
+        wait_until = time.monotonic() + 10
+        while len(got) < 4000 and time.monotonic() < wait_until:
+            time.sleep(0.05)
+        sub.undeclare()
+    finally:
+        for s in (publisher, subscriber, hub):
+            s.close()
+    assert got == list(range(4000))
 
 
 @pytest.mark.parametrize("router", ["site-router.json5", "control-room-router.json5"])
-def test_deployed_routers_close_a_blocked_link_no_sooner_than_the_services(router):
+def test_deployed_routers_close_links_no_sooner_than_the_services(router):
     path = Path(__file__).resolve().parents[2] / "deploy" / "zenoh" / router
-    conf = zenoh.Config.from_file(str(path))
-    wait_us = int(conf.get_json("transport/link/tx/queue/congestion_control/block/wait_before_close"))
-    assert wait_us == BLOCKED_PUT_CLOSES_LINK_S * 1e6
+    assert _link_limits_s(zenoh.Config.from_file(str(path))) == (LINK_LEASE_S, BLOCKED_PUT_CLOSES_LINK_S)
