@@ -343,9 +343,14 @@ class Store:
         return tier, escalation, vehicle, axle_in_vehicle
 
     def add_recording(self, r: RecordingIndex) -> list[Event]:
+        """Index a recording.  Its ``train_id`` (the worker's match from the train describer)
+        names the passage's wheels when the passage record came without one."""
         with self.conn() as c:
             c.execute("INSERT OR REPLACE INTO recordings VALUES (?,?,?,?,?,?,?,?)",
                       (r.passage_id, r.site, r.path, r.t_start_s, r.t_end_s, r.axle_count, r.alarms, r.train_id))
+            passage = self._passage(c, r.passage_id)
+        if r.train_id is not None and passage is not None and passage.train_id is None:
+            return self.add_passage(passage.model_copy(update={"train_id": r.train_id}))
         return []
 
     def acknowledge(self, alarm_id: str, operator: str, comment: str, at_s: float) -> tuple[dict, list[Event]] | None:

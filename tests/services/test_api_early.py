@@ -8,7 +8,7 @@ from fastapi.testclient import TestClient
 from schemas import keys
 from schemas.messages import PassageProgress, PolygonResult, dumps
 from services.api.app import create_app
-from tests.services.test_api_fixtures import make_alarm, make_passage, make_verdict, publish, wheels
+from tests.services.test_api_fixtures import make_alarm, make_passage, make_verdict, publish, recording_index, wheels
 
 KEY = "correct-horse-battery-staple"
 
@@ -123,3 +123,19 @@ def test_a_passage_record_without_train_id_does_not_erase_the_described_identity
                     dumps(described.model_copy(update={"train_id": None})))  # the segmenter's, late
     assert store.passage(described.passage_id).train_id == "EMU-0420"
     assert store.alarm(make_alarm(make_verdict(described, 1, "left", "watch")).alarm_id)["vehicle"] == "EMU-0420-1"
+
+
+def test_the_recording_index_names_the_wheels_of_a_passage_recorded_without_train_id(tmp_path):
+    app = create_app(tmp_path / "s.sqlite")
+    ingestor, store = app.state.ingestor, app.state.store
+    for n in range(2):  # two earlier passages of the same train on which the wheel alarmed
+        p = make_passage(t_start_s=1_797_149_702.12 + 86_400 * n)
+        publish(ingestor, p, wheels(p, {(1, "left"): ("maintenance", 0.12)}))
+    p = make_passage(t_start_s=1_797_149_702.12 + 2 * 86_400)
+    anonymous = p.model_copy(update={"train_id": None})  # the segmenter's record, as published live
+    publish(ingestor, anonymous, wheels(p, {(1, "left"): ("maintenance", 0.14)}),
+            recording=recording_index(p, tmp_path / "x.mcap", alarms=1))  # the worker's index has the id
+    assert store.passage(p.passage_id).train_id == "EMU-0420"
+    alarm = store.alarm(f"{p.passage_id}/1/left")
+    assert (alarm["vehicle"], alarm["tier"]) == ("EMU-0420-1", "urgent")  # repeat offender, third time
+    assert _event_kinds(store)[-1] == "escalation"
