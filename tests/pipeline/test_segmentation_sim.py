@@ -203,6 +203,7 @@ def test_stream_faults_are_counted_and_flag_the_passage(layout):
     events += seg.flush()
     _, windows, records = split(events)
     assert len(records) == 1 and records[0].axle_count == 4 and len(windows) == 8
+    assert_progress_is_certain(events, truths)  # dropped batches hide the entry gratings
     c = seg.counters
     assert c["foot.duplicate_batches"] > 0 and c["foot.gaps"] > 0
     assert c["foot.clock_jumps"] == 0  # 50 us jitter is not a clock jump
@@ -270,8 +271,10 @@ def test_a_nan_storm_inside_a_passage_is_survived_and_reported(layout):
     events = []
     for item in stormy:
         events += seg.feed(*item)
-    _, _, records = split(events + seg.flush())
+    events += seg.flush()
+    _, _, records = split(events)
     assert len(records) == 1 and records[0].axle_count == 4
+    assert_progress_is_certain(events, truths)
     assert any("lost peaks" in note for note in records[0].degraded)
     assert seg.counters["foot.nan_samples"] > 0.3 * 5000 * 42
 
