@@ -8,8 +8,9 @@ verdicts are one code path.
 
 Early judgement (``judged_on: site``) uses what the site learned from earlier passages:
 each grating's posterior (:class:`FlatSiteState.posteriors`) and ideal round-wheel response
-(:class:`FlatSiteState.ideals`).  A wheel whose rail lacks them for ``min_gratings`` of its
-usable gratings (the first train at a new site, a state from before the ideal was learned)
+(:class:`FlatSiteState.ideals`, once it holds ``ideal_min_wheels`` reference wheels).  A
+wheel whose rail lacks them for ``min_gratings`` of its usable gratings (the first trains at
+a new site, a state from before the ideal was learned)
 is judged at passage end as before (``judged_on: passage``): ideal fused over the passage's
 wheels, posterior updated with the passage's inliers.  Either way the passage's inliers
 update the posterior and its fused ideal is blended into the site's at :meth:`finish`.
