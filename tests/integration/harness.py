@@ -173,8 +173,8 @@ def raw_coverage(path: Path) -> dict[str, tuple[int, int]]:
     from services.recorder import read_messages
     spans: dict[str, list[tuple[int, int]]] = {}
     for m in read_messages(path, topics=["/raw/foot", "/raw/web"]):
-        batch = frames.decode(m.data)
-        spans.setdefault(batch.group, []).append((batch.first_sample_index, batch.frame_count))
+        for batch in frames.decode_all(m.data, convert=False):
+            spans.setdefault(batch.group, []).append((batch.first_sample_index, batch.frame_count))
     out = {}
     for group, items in spans.items():
         items.sort()
