@@ -150,9 +150,6 @@ class SampleQueue:
         else:
             self._shedding = False
 
-    def put(self, item: QueuedSample) -> None:
-        self._q.put(item)
-
     def get(self, timeout: float) -> QueuedSample | None:
         try:
             return self._q.get(timeout=timeout)
