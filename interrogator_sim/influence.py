@@ -3,11 +3,16 @@
 Each mount type has its own strain model on top of the rail's static section forces:
 
 * ``foot``: bending strain M y0 / EI (tension positive under a sagging moment);
-* ``web_rosette``: the +-45 deg gauges see +-gamma/2, gamma = V S / (I b G), so the sign
-  flips as the load passes the section (V = sum of upward forces on the -x side: negative
-  while the load is on the -x side, so the +45 deg gauge is then compressed);
-* ``web_vertical``: web compression above a support, a narrow negative bell
+* ``web_rosette``: the +-45 deg gauges see eps_z / 2 +- gamma / 2, gamma = V S / (I b G), so
+  the shear part flips sign as the load passes the section (V = sum of upward forces on the
+  -x side: negative while the load is on the -x side, so the +45 deg gauge is then
+  compressed); eps_z is the web's local vertical compression under a load near the section;
+* ``web_vertical``: web compression eps_z at the grating, a narrow negative bell
   -P phi(x - x_s) / (E b h), phi(u) = 1 / (1 + (u/a)^2)^2.
+
+The two web faces differ by lateral bending of the web: the contact band on the railhead
+sits off the web's centre line, so the load bends the web sideways and the faces see
+eps_z (1 +- r) (gauge face +, field face -), r = ``RailParams.web_face_bending_ratio``.
 """
 
 from __future__ import annotations
@@ -55,16 +60,22 @@ class InfluenceTable:
         return (table[:, i0] * (1 - frac) + table[:, i0 + 1] * frac) * inside
 
 
+FACE_SIGN = {"gauge": 1.0, "field": -1.0}
+
+
 def sensor_strain_per_kn(sensor, load_x_m: np.ndarray, section_forces, rail: RailParams = RAIL):
     """Strain (microstrain per kN) of one grating for loads at ``load_x_m``."""
     if sensor.mount == "foot":
         return section_forces.moment(sensor.x_m) * rail.foot_lever_m / rail.bending_stiffness * 1e9
+    bell = 1 / (1 + ((load_x_m - sensor.x_m) / rail.web_vertical_spread_m) ** 2) ** 2
+    compression = -bell / (rail.youngs_modulus_pa * rail.web_thickness_m
+                           * rail.web_vertical_height_m) * 1e9
+    on_face = compression * (1 + FACE_SIGN[sensor.face] * rail.web_face_bending_ratio)
     if sensor.mount == "web_rosette":
         gamma = section_forces.shear(sensor.x_m) * rail.first_moment_m3 / (
             rail.second_moment_m4 * rail.web_thickness_m * rail.shear_modulus_pa)
-        return np.sign(sensor.angle_deg) * gamma / 2 * 1e9
-    bell = 1 / (1 + ((load_x_m - sensor.x_m) / rail.web_vertical_spread_m) ** 2) ** 2
-    return -bell / (rail.youngs_modulus_pa * rail.web_thickness_m * rail.web_vertical_height_m) * 1e9
+        return on_face / 2 + np.sign(sensor.angle_deg) * gamma / 2 * 1e9
+    return on_face
 
 
 def influence_table(layout: Layout, sensors: list, rail: RailParams = RAIL) -> InfluenceTable:

@@ -77,6 +77,7 @@ class _Group:
     rails: np.ndarray  # shape (n_sensors,), 0 north / 1 south
     x_m: np.ndarray  # shape (n_sensors,)
     is_foot: np.ndarray  # shape (n_sensors,), bool
+    rosette_sign: np.ndarray  # shape (n_sensors,): +-1 for a +-45 deg web rosette, else 0
     influence: InfluenceTable
     rail_influence: tuple[InfluenceTable, InfluenceTable]  # rows of the sensors on each rail
     readout: Readout
@@ -130,7 +131,9 @@ class Simulator:
             self._groups.append(_Group(group.name, gi, float(group.rate_hz),
                                        [s.id for s in sensors], rails,
                                        np.array([s.x_m for s in sensors]),
-                                       np.array([s.mount == "foot" for s in sensors]), table,
+                                       np.array([s.mount == "foot" for s in sensors]),
+                                       np.array([np.sign(s.angle_deg) if s.mount == "web_rosette"
+                                                 else 0.0 for s in sensors]), table,
                                        per_rail, readout))
 
     # -- schedule ------------------------------------------------------------------------------
@@ -164,8 +167,7 @@ class Simulator:
                 share = np.where(group.rails == train.rail_of_side[ev.side], 1.0, kappa)
                 g = group.influence.at(train.axle_x_m(t_event)[ev.axle])
                 change_ue = g * ev.force.delta_force_n[None] * 1e-3
-                if group.is_foot.any():
-                    change_ue += self._dynamic_foot_strain(group, ev)
+                change_ue += self._dynamic_strain(group, ev)
                 peak_pm = np.abs(change_ue).max(1) * share * group.readout.k_pm_per_ue
                 seen += [sid for sid, p in zip(group.sensor_ids, peak_pm) if p > threshold_pm]
             ev.hit.seen_by = seen
@@ -220,8 +222,10 @@ class Simulator:
         """Add the strain of flat impact forces, averaged over each sample.
 
         Every grating gets the quasi-static part (force deviation times its influence line
-        at the moving contact); foot gratings also get the dynamic part, the difference
-        between the rail's dynamic and static curvature response to the force history.
+        at the moving contact); foot gratings and web rosettes also get the dynamic part, the
+        difference between the rail's dynamic and static response (curvature, shear force)
+        to the force history.  Web verticals need none: their compression follows the
+        contact force itself (the web's own resonances are far above the read-out band).
         """
         rate = group.rate_hz
         t_first, t_last = first / rate, (first + count - 1) / rate
@@ -249,18 +253,19 @@ class Simulator:
                 dforce_kn = (averaged[i0] * (1 - frac) + averaged[i0 + 1] * frac) * 1e-3
                 g = group.influence.at(train.axle_x_m(tk)[ev.axle])  # (n_sensors, n_k)
                 strain[k - first] += (g * share[:, None] * dforce_kn[None]).T
-                if group.is_foot.any():
-                    dynamic = uniform_filter1d(self._dynamic_foot_strain(group, ev), width,
-                                               axis=1, mode="nearest")
-                    sampled = dynamic[:, i0] * (1 - frac) + dynamic[:, i0 + 1] * frac
-                    strain[k - first] += (sampled * share[:, None]).T
+                dynamic = uniform_filter1d(self._dynamic_strain(group, ev), width, axis=1,
+                                           mode="nearest")
+                sampled = dynamic[:, i0] * (1 - frac) + dynamic[:, i0 + 1] * frac
+                strain[k - first] += (sampled * share[:, None]).T
 
-    def _dynamic_foot_strain(self, group: _Group, ev) -> np.ndarray:
-        """Dynamic minus static foot strain (microstrain) of one hit's force history.
+    def _dynamic_strain(self, group: _Group, ev) -> np.ndarray:
+        """Dynamic minus static strain (microstrain) of one hit's force history.
 
-        The force is held at the hit position (it moves < 0.1 m during the impulse).
-        Returns shape (n_sensors_of_group, n_event); zero for other mounts and for gratings
-        more than CURVATURE_NODES elements from the hit.
+        Foot gratings: bending strain -y0 w''; web rosettes: +-gamma/2 with
+        gamma = V S / (I b G), as in the static influence lines.  The force is held at the hit
+        position (it moves < 0.1 m during the impulse).  Returns shape
+        (n_sensors_of_group, n_event); zero for web verticals and for gratings more than
+        CURVATURE_NODES elements from the hit.
         """
         dyn = self.dynamics
         force = ev.force.delta_force_n
@@ -268,15 +273,22 @@ class Simulator:
         bays = np.round((ev.x_m - first_sleeper - dyn.offsets_m[ev.bay_index]) / dyn.pitch_m)
         load_x = first_sleeper + dyn.offsets_m[ev.bay_index] + bays * dyn.pitch_m
         rel = np.round((group.x_m - load_x) / ELEMENT_M).astype(int)
-        use = group.is_foot & (np.abs(rel) <= CURVATURE_NODES)
+        near = np.abs(rel) <= CURVATURE_NODES
         out = np.zeros((group.rails.size, len(force)))
-        if not use.any():
-            return out
-        h = dyn.curvature[ev.bay_index, CURVATURE_NODES + rel[use]]
-        h_static = dyn.static_curvature[ev.bay_index, CURVATURE_NODES + rel[use]]
-        curvature = fftconvolve(force[None], h, axes=1)[:, :len(force)] * IMPULSE_DT_S \
-            - h_static[:, None] * force[None]
-        out[use] = -RAIL.foot_lever_m * curvature * 1e6
+        shear_to_gamma = RAIL.first_moment_m3 / (RAIL.second_moment_m4 * RAIL.web_thickness_m
+                                                 * RAIL.shear_modulus_pa)
+        for use, kernels, static, to_ue in (
+                (group.is_foot & near, dyn.curvature, dyn.static_curvature,
+                 np.full(group.rails.size, -RAIL.foot_lever_m * 1e6)),
+                ((group.rosette_sign != 0) & near, dyn.shear, dyn.static_shear,
+                 group.rosette_sign * shear_to_gamma / 2 * 1e6)):
+            if not use.any():
+                continue
+            nodes = CURVATURE_NODES + rel[use]
+            h, h_static = kernels[ev.bay_index, nodes], static[ev.bay_index, nodes]
+            response = fftconvolve(force[None], h, axes=1)[:, :len(force)] * IMPULSE_DT_S \
+                - h_static[:, None] * force[None]
+            out[use] = to_ue[use, None] * response
         return out
 
     # -- stream --------------------------------------------------------------------------------

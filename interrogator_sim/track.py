@@ -6,8 +6,9 @@ dashpots at the sleepers) is solved once per layout and cached:
 * static: for a unit load at every position of a 5 mm grid, the support reactions, from
   which the bending moment and shear force at any section follow exactly by equilibrium;
 * dynamic: the impulse response of the rail at every 5 cm of one sleeper bay (Newmark time
-  stepping): displacement under the load (the track's driving-point receptance in time)
-  and curvature around it (the dynamic part of the foot strain of an impact).
+  stepping): displacement under the load (the track's driving-point receptance in time),
+  and curvature and shear force around it (the dynamic part of the foot and web-shear
+  strain of an impact).
 """
 
 from __future__ import annotations
@@ -39,6 +40,12 @@ class RailParams:
     web_vertical_height_m, web_vertical_spread_m : float
         Effective height (m) over which the web carries a wheel load in compression, and the
         half-width (m) of the compression bell above the support.
+    web_face_bending_ratio : float
+        Lateral bending strain of the web on each face per unit of its local vertical
+        compression (field and gauge faces read eps_z (1 -+ r)).  An assumption: the contact
+        band sits a few mm off the web's centre line and the head's torsional stiffness
+        spreads the moment, so the faces differ by some tens of per cent of the local
+        compression, not by the ~6 e / b of a bare web plate.
     rail_loss_factor, loss_reference_hz : float
         Loss factor of the rail steel (thesis Ch. 4 track set: eta_r = 0.01) and the frequency
         (Hz) at which the stiffness-proportional damping that models it equals it.
@@ -55,6 +62,7 @@ class RailParams:
     first_moment_m3: float = 2.3e-4
     web_vertical_height_m: float = 0.1
     web_vertical_spread_m: float = 0.08
+    web_face_bending_ratio: float = 0.1
     rail_loss_factor: float = 0.01
     loss_reference_hz: float = 1000.0
 
@@ -221,6 +229,9 @@ class ImpulseResponses:
         ELEMENT_M apart around the load.
     static_curvature : ndarray, shape (n_q, 2 * CURVATURE_NODES + 1)
         The same for a static unit force, 1/m per N, from the same mesh.
+    shear, static_shear : ndarray, shapes as ``curvature`` and ``static_curvature``
+        Shear force V = -EI w''' at the same nodes (upward forces on the -x side of the
+        section, the sign of :meth:`StaticResponse.shear`): N per N s, and N per N.
     receptance_freq_hz, receptance : ndarray, shape (n_f,)
         Bay-averaged driving-point receptance (complex, m/N) on a 1 Hz grid.
     """
@@ -230,6 +241,8 @@ class ImpulseResponses:
     point: np.ndarray
     curvature: np.ndarray
     static_curvature: np.ndarray
+    shear: np.ndarray
+    static_shear: np.ndarray
     receptance_freq_hz: np.ndarray
     receptance: np.ndarray
 
@@ -243,16 +256,19 @@ class ImpulseResponses:
 CURVATURE_NODES = 60  # +-3 m at ELEMENT_M: the impact strain beyond is below the noise
 
 
-def _nodal_curvature_matrix(nodes: np.ndarray) -> sp.csr_matrix:
-    """Sparse map from DOFs (w, w') to w'' at every node, averaging the two elements."""
+def _nodal_derivative_matrix(nodes: np.ndarray, order: int) -> sp.csr_matrix:
+    """Sparse map from DOFs (w, w') to w'' (order 2) or w''' (order 3) at every node,
+    averaging the two elements that meet there."""
     n = len(nodes)
     lengths = np.diff(nodes)
     rows, cols, vals = [], [], []
     for e, length in enumerate(lengths):
-        l2 = length**2
         dofs = [2 * e, 2 * e + 1, 2 * e + 2, 2 * e + 3]
-        at_start = np.array([-6, -4 * length, 6, -2 * length]) / l2  # w'' at xi = 0
-        at_end = np.array([6, 2 * length, -6, 4 * length]) / l2      # w'' at xi = 1
+        if order == 2:
+            at_start = np.array([-6, -4 * length, 6, -2 * length]) / length**2  # w'' at xi = 0
+            at_end = np.array([6, 2 * length, -6, 4 * length]) / length**2      # w'' at xi = 1
+        else:  # w''' is constant along a cubic Hermite element
+            at_start = at_end = np.array([12, 6 * length, -12, 6 * length]) / length**3
         for node, coeff in ((e, at_start), (e + 1, at_end)):
             weight = 0.5 if 0 < node < n - 1 else 1.0
             rows.extend([node] * 4)
@@ -276,12 +292,14 @@ def impulse_responses(sleepers_x_m: tuple[float, ...], rail: RailParams = RAIL) 
     f = model.load_vectors(x0 + offsets).toarray()
     load_nodes = np.searchsorted(model.nodes_m, np.round(x0 + offsets, 9))
     around = load_nodes[:, None] + np.arange(-CURVATURE_NODES, CURVATURE_NODES + 1)[None]
-    curv = _nodal_curvature_matrix(model.nodes_m)
+    curv = _nodal_derivative_matrix(model.nodes_m, 2)
+    shear_of = -rail.bending_stiffness * _nodal_derivative_matrix(model.nodes_m, 3)
     cols = np.arange(len(offsets))[:, None]
     dt = IMPULSE_DT_S
     m, c, k = model.mass, model.damping, model.stiffness
     static = spla.splu(k).solve(f)
     static_curvature = (curv @ static)[around, cols]
+    static_shear = (shear_of @ static)[around, cols]
     mass_lu = spla.splu(m)
     u = np.zeros_like(f)
     v = mass_lu.solve(f)
@@ -290,6 +308,7 @@ def impulse_responses(sleepers_x_m: tuple[float, ...], rail: RailParams = RAIL) 
     n_steps = int(round(IMPULSE_DURATION_S / dt))
     point = np.zeros((len(offsets), n_steps))
     curvature = np.zeros((len(offsets), around.shape[1], n_steps))
+    shear = np.zeros_like(curvature)
     for n in range(1, n_steps):
         rhs = m @ (4 / dt**2 * u + 4 / dt * v + a) + c @ (2 / dt * u + v)
         u_new = k_eff.solve(rhs)
@@ -298,8 +317,9 @@ def impulse_responses(sleepers_x_m: tuple[float, ...], rail: RailParams = RAIL) 
         u, v = u_new, v_new
         point[:, n] = np.einsum("ij,ij->j", f, u)
         curvature[:, :, n] = (curv @ u)[around, cols]
+        shear[:, :, n] = (shear_of @ u)[around, cols]
     freq = np.arange(0.0, RECEPTANCE_MAX_HZ + 1.0)
-    return ImpulseResponses(offsets, pitch, point, curvature, static_curvature, freq,
+    return ImpulseResponses(offsets, pitch, point, curvature, static_curvature, shear, static_shear, freq,
                             receptance(point.mean(0), freq))
 
 
