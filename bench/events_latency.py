@@ -20,10 +20,16 @@ axle passes the middle of the array, at what speed), and prints per train:
 then median and max over trains.  Both clocks are this machine's: the simulator stamps frames
 with Unix time from its start, the event arrival is ``time.time()`` here.
 
+The site is warmed up first as one in service would be: ``--warm-trains`` healthy trains run
+through the offline pipeline (the same code) to learn the site's detector state, which the
+worker loads from its data directory; a site that has seen no train judges its first trains
+only when they have left.  At the end it prints the worker's own figure, from the receipt of
+the message that decided a wheel to its early verdict's publication (``/metrics``).
+
 Bounded: the chain is stopped (SIGINT, then kill) after every train's truth and alarms are in,
 or after ``--timeout-s``.  Loopback only.
 
-    .venv/bin/python bench/events_latency.py [--speeds 40 80 120] [--vehicles 2] [--timeout-s 240]
+    .venv/bin/python bench/events_latency.py [--speeds 40 80 120] [--vehicles 2] [--warm-trains 2] [--timeout-s 240]
 """
 
 from __future__ import annotations
@@ -43,10 +49,14 @@ from pathlib import Path
 import httpx
 import numpy as np
 
+from interrogator_sim import Simulator, SimBlock, load_scenario
 from interrogator_sim.consists import CONSISTS
+from pipeline.detect import DetectorConfig
 from schemas import keys
 from schemas.layout import default_layout
 from schemas.truth import PassageTruth
+from services.offline import run_pipeline
+from services.runtime import SOFTWARE_VERSION
 from services.transport import open_session
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -67,6 +77,17 @@ def scenario(speeds: list[float], vehicles: int, gap_s: float) -> tuple[dict, li
               for i, v in enumerate(speeds)]
     return ({"schema": "trackside.scenario/1", "seed": 11, "quiet_before_s": 1.0, "quiet_after_s": 30.0,
              "trains": trains}, defective)
+
+
+def learned_site_state(trains: int) -> dict:
+    """The site state after ``trains`` healthy 8-car trains at 50-70 km/h (offline pipeline)."""
+    layout = default_layout()
+    warm = {"schema": "trackside.scenario/1", "seed": 6, "quiet_before_s": 12.0, "quiet_after_s": 4.0,
+            "trains": [{"consist": CONSIST, "speed_kmh": 50 + 20 * (i % 2), "direction": "+x",
+                        "gap_before_s": 10} for i in range(trains)]}
+    blocks = [(b.group, b.first_sample_index, b.t0_s, b.wavelengths_nm)
+              for b in Simulator(load_scenario(warm), layout).stream(1.0) if isinstance(b, SimBlock)]
+    return run_pipeline(layout, blocks, DetectorConfig(), SOFTWARE_VERSION).site_state.to_json()
 
 
 @dataclass
@@ -200,9 +221,15 @@ def main() -> int:
     ap.add_argument("--vehicles", type=int, default=2, help="emu8 vehicles per train (4 axles each)")
     ap.add_argument("--gap-s", type=float, default=10.0, help="quiet track between trains")
     ap.add_argument("--timeout-s", type=float, default=240.0, help="hard stop of the whole run")
+    ap.add_argument("--warm-trains", type=int, default=2,
+                    help="healthy 8-car trains the site has learned from before the run (0: a new site)")
     args = ap.parse_args()
     data, defective = scenario(args.speeds, args.vehicles, args.gap_s)
     with tempfile.TemporaryDirectory(prefix="events-latency-") as tmp:
+        if args.warm_trains:
+            (Path(tmp) / "data" / "state").mkdir(parents=True)
+            (Path(tmp) / "data" / "state" / "demo-site.json").write_text(
+                json.dumps(learned_site_state(args.warm_trains)))
         scenario_file = Path(tmp) / "scenario.json"
         scenario_file.write_text(json.dumps(data))
         hub, port = f"tcp/127.0.0.1:{free_port()}", free_port()
@@ -230,6 +257,12 @@ def main() -> int:
                 time.sleep(0.5)
             else:
                 print(f"stopped after --timeout-s {args.timeout_s:g} s; reporting what arrived")
+            try:
+                metrics = httpx.get(f"{base}/metrics", timeout=5).text
+                worker = [line for line in metrics.splitlines()
+                          if "early_verdict" in line and not line.startswith("#")]
+            except httpx.HTTPError:
+                worker = []
         finally:
             stop.set()
             truth_session.close()
@@ -242,6 +275,8 @@ def main() -> int:
             reader.join(timeout=10)
         print(f"run took {time.monotonic() - t0:.0f} s")
         report(seen, defective)
+        print("detector worker, receipt of the deciding message to the early verdict's publication:")
+        print("\n".join(f"  {line}" for line in worker) or "  (no early verdicts reported)")
     return 0
 
 

@@ -94,6 +94,7 @@ class TrackedPassage:
     record: PassageRecord | None = None
     recorder: PassageRecorder | None = None  # only while this worker owns the passage
     preview_baseline_nm: dict[str, np.ndarray] | None = None
+    preview_backlog: int = 0  # spooled batches recorded at ownership whose preview is still to write
     last_raw_ns: int = 0
     ended_mono: float | None = None
     holders: frozenset[str] = frozenset()  # claimants as last seen
@@ -502,16 +503,21 @@ class DetectService:
         # Buffered messages decide verdicts now: their latency counts from the passage start's
         # receipt, which bounds the deciding message's from above.
         self._received = p.opened_mono
-        # The first 2 s of batches (both groups) hold the preview's quiet second.
-        p.preview_baseline_nm = self._quiet_baseline(ctx.layout, [frames.decode(b) for b in islice(p.raw, 400)])
-        for stored in p.raw:  # streamed from the spool: a long train is never all in memory
-            self._record_raw(ctx, p, frames.decode(stored), stored)
         p.recorder.add_model(rec.TOPIC_PASSAGE_START, int(p.started.t_start_s * 1e9), p.started)
         for w in p.windows:
             p.recorder.add_model(rec.TOPIC_WINDOW, int(w.header.t_center_s * 1e9), w.header)
             self._early(ctx, p, p.detector.add_window(w))
         for progress in p.progress:
             self._early(ctx, p, p.detector.add_progress(progress))
+        # The first 2 s of batches (both groups) hold the preview's quiet second.
+        p.preview_baseline_nm = self._quiet_baseline(ctx.layout, [frames.decode(b) for b in islice(p.raw, 400)])
+        # The raw stretch before now is recorded at once (replay reads raw in file order); its
+        # preview (~0.8 s of CPU for the 14 s margin) waits until the verdicts are out, so the
+        # windows arriving meanwhile are not held up behind it.
+        for stored in p.raw:  # streamed from the spool: a long train is never all in memory
+            batch = frames.decode(stored)
+            p.recorder.add_raw(batch.group, batch.t0_ns, stored)
+            p.preview_backlog += 1
 
     @staticmethod
     def _quiet_baseline(layout: Layout, batches: list[frames.FrameBatch]) -> dict[str, np.ndarray]:
@@ -536,6 +542,14 @@ class DetectService:
         sensors = ctx.layout.sensors_in(batch.group)
         p.recorder.add_strain_preview(batch, [s.id for s in sensors], p.preview_baseline_nm[batch.group],
                                       np.array([s.k_pm_per_ue for s in sensors]))
+
+    def _write_preview_backlog(self, ctx: SiteContext, p: TrackedPassage) -> None:
+        for stored in islice(p.raw, p.preview_backlog):
+            batch = frames.decode(stored)
+            sensors = ctx.layout.sensors_in(batch.group)
+            p.recorder.add_strain_preview(batch, [s.id for s in sensors], p.preview_baseline_nm[batch.group],
+                                          np.array([s.k_pm_per_ue for s in sensors]))
+        p.preview_backlog = 0
 
     def _abandon_file(self, p: TrackedPassage) -> None:
         p.recorder.finish().unlink(missing_ok=True)
@@ -571,12 +585,15 @@ class DetectService:
                        {"axle_index": v.axle_index, "side": v.side, **result.evidence[(v.axle_index, v.side)]})
         for a in result.alarms:
             r.add_model(rec.TOPIC_ALARM, int(a.t_s * 1e9), a)
-        path = self._place(ctx, p)
         messages = [(keys.verdict(ctx.site, p.pkey, v.axle_index, v.side), dumps(v)) for v in result.verdicts]
         messages += [(keys.alarm(ctx.site, p.pkey, a.axle_index, a.side), dumps(a)) for a in result.alarms]
-        messages.append(self._index_message(ctx, p, path, passage.t_end_s, passage.axle_count,
-                                            len(result.alarms), passage.train_id))
-        self._publish(ctx, p, messages, also_replayed=[(keys.passage(ctx.site, p.pkey), dumps(passage))])
+        self._put(messages)  # the verdicts first; the file is finished right after
+        self._write_preview_backlog(ctx, p)
+        path = self._place(ctx, p)
+        index = self._index_message(ctx, p, path, passage.t_end_s, passage.axle_count,
+                                    len(result.alarms), passage.train_id)
+        self._put([index])
+        self._remember(ctx, p, [*messages, index], also_replayed=[(keys.passage(ctx.site, p.pkey), dumps(passage))])
         self._save_state(ctx)
         self.session.put(keys.detect_state(ctx.site), json.dumps(ctx.site_state.to_json()))
         ctx.counters.add("passages_finished")
@@ -588,9 +605,12 @@ class DetectService:
         """Keep the raw data of a passage that cannot get verdicts, and say why in the file."""
         # PassageRecorder takes its metadata at creation; this reason is only known now.
         p.recorder.add_metadata(META_INCOMPLETE, {"reason": reason, "verdicts": "none"})
+        self._write_preview_backlog(ctx, p)
         path = self._place(ctx, p)
         t_end_s = max(p.last_raw_ns / 1e9, p.started.t_start_s)
-        self._publish(ctx, p, [self._index_message(ctx, p, path, t_end_s, 0, 0, None)])
+        index = self._index_message(ctx, p, path, t_end_s, 0, 0, None)
+        self._put([index])
+        self._remember(ctx, p, [index])
         ctx.counters.add("passages_incomplete")
         logger.warning("passage %s: %s; raw data kept in %s, no verdicts", p.started.passage_id, reason, path)
         self._drop(ctx, p)
@@ -603,12 +623,14 @@ class DetectService:
             "t_start_s": p.started.t_start_s, "t_end_s": t_end_s, "axle_count": axle_count,
             "alarms": alarms, "train_id": train_id}).encode()
 
-    def _publish(self, ctx: SiteContext, p: TrackedPassage, messages: list[tuple[str, bytes]],
-                 also_replayed: list[tuple[str, bytes]] = ()) -> None:
-        """Publish a finished passage's results and remember them, with ``also_replayed``
-        (the segmentation's passage record), for a results subscriber that comes back."""
+    def _put(self, messages: list[tuple[str, bytes]]) -> None:
         for key, payload in messages:
             self.session.put(key, payload, **_RELIABLE)
+
+    def _remember(self, ctx: SiteContext, p: TrackedPassage, messages: list[tuple[str, bytes]],
+                  also_replayed: list[tuple[str, bytes]] = ()) -> None:
+        """Keep a finished passage's published results, with ``also_replayed`` (the
+        segmentation's passage record), for a results subscriber that comes back."""
         with ctx.published_lock:
             ctx.published.append([*also_replayed, *messages])
         # The claim stays a while: see CLAIM_LINGER_S.
