@@ -14,7 +14,7 @@ flat) per speed, then, on a site state learned from that passage:
 Run it on an otherwise idle core: the figures are measured in one run, not a promise.
 
     .venv/bin/python bench/flat_throughput.py                 # 10 and 50 km/h
-    .venv/bin/python bench/flat_throughput.py --speeds 30 --repeat 5
+    .venv/bin/python bench/flat_throughput.py --speeds 10 30 50 80 120 --set ringing_reach_m=10.18
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from harness import simulate_and_segment  # noqa: E402
 
 from interrogator_sim.thesis import thesis_test1_scenario  # noqa: E402
-from pipeline.flat import FlatParams, FlatPassage, detect_flats  # noqa: E402
+from pipeline.flat import FlatParams, FlatPassage, context_distance_m, detect_flats  # noqa: E402
 from schemas.layout import default_layout  # noqa: E402
 from schemas.messages import PassageProgress, PassageStarted, WheelWindow  # noqa: E402
 
@@ -74,10 +74,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--speeds", type=float, nargs="+", default=[10.0, 50.0])
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
+                        help="FlatParams fields to override (numbers), e.g. ringing_reach_m=10.18")
     args = parser.parse_args()
     warnings.simplefilter("ignore", UserWarning)
     layout = default_layout()
-    params = FlatParams()
+    params = FlatParams(**{k: float(v) for k, v in (item.split("=", 1) for item in args.set)})
+    half_array_m = 0.5 * float(np.ptp([s.x_m for s in layout.sensors if s.mount == "foot"]))
+    print(f"context reach {context_distance_m(params):.2f} m")
     for speed in args.speeds:
         passages, _ = simulate_and_segment(layout, thesis_test1_scenario(speed, 1))
         passage, windows = max(passages, key=lambda p: len(p[1]))
@@ -96,7 +100,8 @@ def main() -> None:
             print(f"  early verdicts: {released} of {len(windows)} wheels before the passage end; releasing "
                   f"call CPU median {np.median(cpu) * 1e3:.1f} ms, max {max(cpu) * 1e3:.1f} ms; released "
                   f"{np.median(waits):.2f} s (median), {max(waits):.2f} s (max) of stream time after "
-                  "the axle passed the array middle")
+                  f"the axle passed the array middle, {max(waits) - half_array_m / (speed / 3.6):.2f} s (max) "
+                  "after it left the array")
 
 
 if __name__ == "__main__":

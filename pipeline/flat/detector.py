@@ -11,7 +11,7 @@ Steps:
    (:mod:`.chauvenet`); hits = at least 3 gratings together (:mod:`.confirmation`);
 5. drop hits not under their own wheel, too weak, echoes of a stronger coincident hit on
    another wheel (the axle-mate, a bogie neighbour; :mod:`.opposite`), or ringing of another
-   wheel's detected defect striking the rail outside the array one revolution away;
+   wheel's detected defect striking the rail outside the array whole revolutions away;
 6. per wheel: group hits one revolution apart into defects, estimate size and force.
 
 Steps 1 and 4 and the side-lobe check are per wheel; the echo and ringing checks of step 5
@@ -196,23 +196,36 @@ def mark_side_lobes(j: Judged, params: FlatParams) -> None:
                 break
 
 
-def mark_echoes(judged: dict[WheelKey, Judged], params: FlatParams, targets: set[WheelKey]) -> None:
+def wheel_spacing_m(timing: dict[WheelKey, tuple[float, float]], target: WheelKey, other: WheelKey) -> float:
+    """Distance (m) along the rail between two wheels: the target's speed times their middle-time gap.
+
+    ``timing`` maps a wheel to its axle's (array-middle time s, speed m/s), the same figures
+    :class:`pipeline.flat.passage.FlatPassage` takes an axle's context with, so a wheel
+    farther than a reach from the target is outside any context that long.
+    """
+    t_target, speed_mps = timing[target]
+    return speed_mps * abs(timing[other][0] - t_target)
+
+
+def mark_echoes(judged: dict[WheelKey, Judged], timing: dict[WheelKey, tuple[float, float]],
+                params: FlatParams, targets: set[WheelKey]) -> None:
     """Reject hits of the ``targets`` wheels that are a weaker copy of a coincident hit on another wheel.
 
-    The other wheels of ``judged`` are context whose decisions are final (not changed).
+    The other wheels of ``judged`` are context whose decisions are final (not changed); only
+    those within ``params.echo_reach_m`` of the target (:func:`wheel_spacing_m`) count.
 
     The axle-mate's hits count even when they are not its own defect (e.g. placed away from
     it): the wheelset still carried that impact to this rail.
     """
-    kept = [(j.wheel.rail, j.summaries[i]) for j in judged.values() for i in range(len(j.hits))
-            if i not in j.rejected]
-    confirmed = [(j.wheel.rail, h) for j in judged.values() for h in j.summaries]
-    for j in (judged[key] for key in sorted(targets)):
+    for key in sorted(targets):
+        j = judged[key]
+        near = [o for k, o in judged.items() if wheel_spacing_m(timing, key, k) <= params.echo_reach_m]
+        kept = [(o.wheel.rail, o.summaries[i]) for o in near for i in range(len(o.hits)) if i not in o.rejected]
         coincidence_s = params.opposite_coincidence_m / j.wheel.speed_mps
         same_rail = [h for rail, h in kept if rail == j.wheel.rail]
-        mate = [h for rail, h in confirmed if rail != j.wheel.rail and h.wheel[0] == j.wheel.key[0]]
+        mate = [h for o in near if o.wheel.rail != j.wheel.rail and o.wheel.key[0] == key[0] for h in o.summaries]
         # Another axle's impact reaches this rail only as its mate's echo ringing along the rail.
-        other_axles = [h for rail, h in kept if rail != j.wheel.rail and h.wheel[0] != j.wheel.key[0]]
+        other_axles = [h for rail, h in kept if rail != j.wheel.rail and h.wheel[0] != key[0]]
         for i, hit in enumerate(j.summaries):
             if i in j.rejected:
                 continue
@@ -229,13 +242,27 @@ def _rolled_m(j: Judged, i: int) -> float:
     return j.wheel.speed_mps * (j.summaries[i].t_s - j.wheel.t_mid_s)
 
 
+def ringing_turns(shortest_m: float, half_array_m: float, params: FlatParams) -> int:
+    """Most whole revolutions between a defect's observed hit and a strike whose ringing can pass for a hit.
+
+    The observed hit is within ``half_array + own_zone`` of the array middle, so is the
+    wheel seeing the strike n revolutions later, and the strike is at most
+    ``ringing_reach_m`` from that wheel: n C - tolerance <= reach + 2 (half_array + own_zone),
+    C the shortest circumference (m).  2 with the 3 m array at reaches of 1.2-4.6 m.
+    """
+    visible_m = 2.0 * (half_array_m + params.own_zone_m)
+    return int((params.ringing_reach_m + visible_m + params.revolution_tolerance_m) // shortest_m)
+
+
 def mark_ringing(judged: dict[WheelKey, Judged], circumferences: dict[WheelKey, tuple[float, float]],
+                 timing: dict[WheelKey, tuple[float, float]], half_array_m: float,
                  params: FlatParams, targets: set[WheelKey]) -> None:
     """Reject hits of the ``targets`` wheels that coincide with another wheel's defect striking outside the array.
 
     A defect seen once under the array strikes the rail again every circumference; those
     strikes fall outside the gratings' reach of their own wheel, but their ringing reaches
-    the gratings under the neighbouring wheels of the bogie.  Without a known diameter the
+    the gratings under wheels within ``params.ringing_reach_m`` (:func:`wheel_spacing_m`),
+    over as many revolutions as :func:`ringing_turns` allows.  Without a known diameter the
     strike can be anywhere in the span the possible circumferences allow (0.17 s wide two
     revolutions out at 20 km/h), so the whole span is taken.
     """
@@ -244,13 +271,14 @@ def mark_ringing(judged: dict[WheelKey, Judged], circumferences: dict[WheelKey, 
     for key, j in judged.items():
         kept = [i for i in range(len(j.hits)) if i not in j.rejected]
         shortest, longest = circumferences[key]
+        most = ringing_turns(shortest, half_array_m, params)
         rolled = np.array([_rolled_m(j, i) for i in kept])
         for group in group_by_revolution(rolled, (shortest, longest), params.revolution_tolerance_m):
             members = [kept[g] for g in group]
             strongest = max(members, key=lambda i: j.summaries[i].peak_ue)
             s0 = _rolled_m(j, strongest)
             spans = []
-            for turns in (-2, -1, 1, 2):
+            for turns in [t for n in range(1, most + 1) for t in (-n, n)]:
                 near, far = sorted((s0 + turns * shortest, s0 + turns * longest))
                 near -= params.revolution_tolerance_m
                 far += params.revolution_tolerance_m
@@ -262,6 +290,8 @@ def mark_ringing(judged: dict[WheelKey, Judged], circumferences: dict[WheelKey, 
         if strongest in judged[source].rejected:
             continue
         for key in sorted(targets - {source}):
+            if wheel_spacing_m(timing, key, source) > params.ringing_reach_m:
+                continue
             j = judged[key]
             for i, hit in enumerate(j.summaries):
                 if i in j.rejected or hit.peak_ue > params.ringing_ratio * peak:

@@ -125,11 +125,29 @@ class FlatParams(BaseModel):
                     "impact's echo only when weaker than this fraction of it: the impact reaches "
                     "this rail through its axle-mate (~30 % of the force) ringing along the rail "
                     "(<= ~80 %), so a hit stronger than that is this wheel's own")
+    echo_reach_m: float = Field(
+        default=2.6, gt=0,
+        description="farthest distance (m) along the rail between two wheels for a hit of one to "
+                    "be taken as the echo of a coincident hit of the other: the bending wave along "
+                    "the soft-padded rail keeps 0.4-0.65 of an impact 0.45-2.5 m away, so the "
+                    "axle-mate (0 m) and the bogie neighbour (1.83-2.5 m wheelbase, 2.47 m across "
+                    "freight wagons) echo it; 2.6 m is the smallest that keeps bench/flat_reach.py "
+                    "at its 3.9 m (geometric bound) figures, 2.0 m lets 32 echoes through in blind "
+                    "test I")
+    ringing_reach_m: float = Field(
+        default=2.6, gt=0,
+        description="farthest distance (m) along the rail between a wheel whose detected defect "
+                    "strikes the rail outside the array and another wheel on whose gratings that "
+                    "strike's ringing can still pass for a hit; which revolutions can strike this "
+                    "close follows from it (pipeline.flat.detector.ringing_turns: 2 at 2.6 m).  "
+                    "2.6 m (the bogie wheelbase plus margin) keeps blind test I at 0 FP / 0 FN and the "
+                    "random benchmark's figures of any reach up to 4 m (bench/flat_reach.py); 2.5 m "
+                    "lets the bogie neighbour's ringing through (54 FP)")
     ringing_ratio: float = Field(
         default=1.0, gt=0,
         description="a hit on one wheel at the moment another wheel of the same rail has a "
                     "stronger hit, or another wheel's detected defect strikes the rail again "
-                    "outside the array (one or two revolutions before or after its observed hit), "
+                    "outside the array (whole revolutions before or after its observed hit), "
                     "is that impact ringing through the rail unless its peak exceeds this "
                     "multiple of the other's; the simulated rail carries an impact metres away "
                     "at up to ~80 % of its strength")

@@ -61,25 +61,20 @@ WheelKey = tuple[int, str]
 SIDES = ("left", "right")
 
 
-def context_distance_m(params: FlatParams, half_array_m: float) -> float:
+def context_distance_m(params: FlatParams) -> float:
     """Farthest distance (m) behind a wheel at which another wheel can reject its hits.
 
-    A hit is seen while its wheel is within ``own_zone_m`` of a grating, i.e. within
-    ``half_array_m + own_zone_m`` of the array middle.  The ringing check rejects it when
-    another wheel's defect, seen one or two revolutions later, strikes at that moment: that
-    wheel is then at most 2 pi D_max + revolution tolerance further along the rail, and is
-    itself within the same reach of the middle.  The echo check (coincident hits) reaches
-    less far.  So
+    The echo check looks only at wheels within ``echo_reach_m`` of the wheel, the ringing
+    check only at wheels within ``ringing_reach_m``, both measured as
+    :func:`pipeline.flat.detector.wheel_spacing_m` from the axles' window headers, as the
+    context is taken.  So
 
-        context = 2 pi D_max + revolution_tolerance + 2 (half_array + own_zone) + opposite_coincidence
+        context = max(echo_reach, ringing_reach)
 
-    with D_max the largest of ``unknown_diameter_range_m`` and ``nominal_wheel_diameter_m``
-    (10.2 m at the defaults on the 3 m array).  A header diameter above D_max rings farther
-    than this; such wheels (> 0.96 m) are not in the consists simulated.
+    holds for any wheel diameter; which revolutions of a defect can ring that far follows
+    from the reach (:func:`pipeline.flat.detector.ringing_turns`).
     """
-    longest_m = np.pi * max(params.unknown_diameter_range_m[1], params.nominal_wheel_diameter_m)
-    return float(2.0 * longest_m + params.revolution_tolerance_m
-                 + 2.0 * (half_array_m + params.own_zone_m) + params.opposite_coincidence_m)
+    return float(max(params.echo_reach_m, params.ringing_reach_m))
 
 
 def _fresh(judged: Judged) -> Judged:
@@ -127,7 +122,8 @@ class FlatPassage:
                           "starting from scratch", stacklevel=2)
             state = FlatSiteState(site=layout.site, layout_id=layout_id)
         self.state = state
-        self.context_m = context_distance_m(params, _half_array_m(layout))
+        self.context_m = context_distance_m(params)
+        self._half_array_m = _half_array_m(layout)
         self._site_ideal = site_ideal_responses(state, params.own_zone_m)
         self._site_posteriors = {g: p for g, p in state.posteriors.items()
                                  if p.is_informative and g in state.ideals
@@ -345,8 +341,9 @@ class FlatPassage:
 
     def _mark_context(self, judged: dict[WheelKey, Judged], targets: set[WheelKey]) -> None:
         circumferences = {key: self._circumference_m(key) for key in judged}
-        mark_echoes(judged, self.params, targets)
-        mark_ringing(judged, circumferences, self.params, targets)
+        timing = {key: self._timing(key[0]) for key in judged}
+        mark_echoes(judged, timing, self.params, targets)
+        mark_ringing(judged, circumferences, timing, self._half_array_m, self.params, targets)
 
     def _decide(self, judged: dict[WheelKey, Judged], keys: list[WheelKey]) -> dict[WheelKey, FlatWheelResult]:
         for key in keys:

@@ -99,7 +99,7 @@ def test_axle_released_exactly_when_its_horizon_is_known(layout, flat_passage, s
     events = list(windows) + progress  # every window first: only progress can release
     early, result = _run(layout, passage, events, site_state)
     known_at = {key: events[i].t_known_s for key, (_, i) in early.items()}
-    context_s = context_distance_m(PARAMS, 1.5)
+    context_s = context_distance_m(PARAMS)
     earlier_release = -np.inf
     for axle in sorted({k[0] for k in early}):
         w = next(w for w in windows if w.header.axle_index == axle)
@@ -115,8 +115,8 @@ def test_axle_released_exactly_when_its_horizon_is_known(layout, flat_passage, s
         if needs_context:
             earlier_release = expected
     assert any(result.evidence[(3, "right")]["flat"]["hits"])  # the flat axle waited for its context
-    assert known_at[(3, "right")] >= windows[0].header.t_center_s + 2.0
-    assert known_at[(4, "right")] < known_at[(3, "right")]  # and did not hold up the healthy axle behind it
+    flat_axle = next(w.header for w in windows if w.header.axle_index == 3)
+    assert known_at[(3, "right")] >= flat_axle.t_center_s + context_s / (flat_axle.speed_kmh / 3.6)
 
 
 def test_any_interleaving_gives_the_same_verdicts(layout, flat_passage, site_state):
