@@ -98,9 +98,11 @@ class PassageRecorder:
         self._add(cid, first_ns, b"".join(batches))
 
     def add_model(self, topic: str, log_time_ns: int, model: BaseModel) -> None:
-        schema_name = getattr(model, "schema_", None) or type(model).__name__
-        cid = self._channel(topic, MessageEncoding.JSON, schema_name,
-                            type(model).model_json_schema(by_alias=True))
+        cid = self._channels.get(topic)
+        if cid is None:  # a model's JSON Schema costs milliseconds: built once per channel
+            schema_name = getattr(model, "schema_", None) or type(model).__name__
+            cid = self._channel(topic, MessageEncoding.JSON, schema_name,
+                                type(model).model_json_schema(by_alias=True))
         self._add(cid, log_time_ns, model.model_dump_json(by_alias=True).encode())
 
     def add_json(self, topic: str, log_time_ns: int, schema_name: str, data: dict,
@@ -124,10 +126,13 @@ class PassageRecorder:
         rows = np.round(rows, 2)
         times = batch.frame_times_ns()[:n:factor]
         topic = rec.preview_topic(batch.group)
-        schema = rec.preview_schema(sensor_ids)
+        cid = self._channels.get(topic)
+        if cid is None:
+            cid = self._channel(topic, MessageEncoding.JSON, "trackside.strain_preview/1",
+                                rec.preview_schema(sensor_ids))
         for t, row in zip(times, rows.tolist()):
             data = {sid: (None if v != v else v) for sid, v in zip(sensor_ids, row)}
-            self.add_json(topic, int(t), "trackside.strain_preview/1", data, schema)
+            self._add(cid, int(t), json.dumps(data, allow_nan=False).encode())
 
     def finish(self) -> Path:
         if not self.finished:
