@@ -185,7 +185,7 @@ class DetectService:
         self.spool_dir = self.data_dir / "spool" / self.instance
         self.throttled = ThrottledLog(logger)
         self.claims = ClaimBook()
-        self._received = time.monotonic()  # receipt of the message being handled
+        self._received: float | None = time.monotonic()  # receipt of the message being handled
         self.sites: dict[str, SiteContext] = {}
         for layout in layouts:
             state_path = self.data_dir / "state" / f"{layout.site}.json"
@@ -417,7 +417,10 @@ class DetectService:
             self.session.put(keys.alarm(ctx.site, p.pkey, a.axle_index, a.side), dumps(a), **_RELIABLE)
         ctx.counters.add("early_verdicts", len(early.verdicts))
         ctx.counters.add("early_alarms", len(early.alarms))
-        ctx.early_latency_s.append(time.monotonic() - self._received)
+        if self._received is None:
+            ctx.counters.add("early_verdicts_at_ownership", len(early.verdicts))
+        else:
+            ctx.early_latency_s.append(time.monotonic() - self._received)
 
     def _on_passage(self, ctx: SiteContext, passage: PassageRecord) -> None:
         if self._refuse_foreign(ctx, passage.site, passage.layout_id, "passage"):
@@ -500,9 +503,9 @@ class DetectService:
         })
         p.detector = PassageDetector(ctx.layout, p.started, p.config, ctx.site_state, SOFTWARE_VERSION,
                                      train=p.train)
-        # Buffered messages decide verdicts now: their latency counts from the passage start's
-        # receipt, which bounds the deciding message's from above.
-        self._received = p.opened_mono
+        # Buffered messages decide verdicts now, when ownership is settled (CLAIM_SETTLE_S after
+        # the start): counted apart from the live latency.
+        self._received = None
         p.recorder.add_model(rec.TOPIC_PASSAGE_START, int(p.started.t_start_s * 1e9), p.started)
         for w in p.windows:
             p.recorder.add_model(rec.TOPIC_WINDOW, int(w.header.t_center_s * 1e9), w.header)
