@@ -64,9 +64,11 @@ class FlatParams(BaseModel):
                     "the high-pass leaves lobes about one cut-off wavelength before and after "
                     "a big hit")
     side_lobe_min_s: float = Field(
-        default=0.02, ge=0,
+        default=0.025, ge=0,
         description="the side-lobe reach is at least this long (s): above ~60 km/h the rail's "
-                    "ringing after a big impact outlasts side_lobe_m of rolling")
+                    "ringing after a big impact outlasts side_lobe_m of rolling; 0.02 s let one "
+                    "ring 21 ms after a 75 ue impact at 110 km/h through (bench/flat_reach.py, "
+                    "random seed 1), 0.025 s changes nothing else")
     side_lobe_ratio: float = Field(
         default=0.5, gt=0, le=1, description="see side_lobe_m")
     hit_merge_min_s: float = Field(default=0.003, ge=0, description="lower bound (s) of that gap")
