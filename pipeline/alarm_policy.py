@@ -28,10 +28,22 @@ THRESHOLD_NAMES = ("flat_depth_urgent", "flat_depth_maintenance", "impact_urgent
                    "polygon_level_maintenance", "polygon_level_watch")
 
 
+# (lower tier, higher tier) pairs of thresholds of one quantity.
+_TIER_ORDER = (("flat_depth_maintenance", "flat_depth_urgent"), ("impact_maintenance", "impact_urgent"),
+               ("polygon_level_watch", "polygon_level_maintenance"))
+
+
+def _check_sizes(thresholds: dict[str, Threshold]) -> None:
+    """Flat depths and impact forces are sizes: a threshold at or below zero alarms every wheel."""
+    for name, t in thresholds.items():
+        if not name.startswith("polygon") and t.value <= 0:
+            raise ValueError(f"{name} must be positive ({t.unit}), got {t.value:g}")
+
+
 class Threshold(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    value: float
+    value: float = Field(allow_inf_nan=False)
     unit: str
     source: str
     status: Literal["verified", "unverified", "site_choice"]
@@ -49,6 +61,7 @@ class PolicyRule(BaseModel):
 
     @model_validator(mode="after")
     def _known_thresholds(self) -> PolicyRule:
+        _check_sizes(self.thresholds)
         unknown = sorted(set(self.thresholds) - set(THRESHOLD_NAMES))
         if unknown:
             raise ValueError(f"rule {self.name!r}: unknown threshold(s) {unknown}; "
@@ -121,6 +134,15 @@ class AlarmPolicy(BaseModel):
         default=(), description="per-site / per-vehicle-type overrides, applied in order (later wins)")
     repeat_offender: RepeatOffender = Field(default_factory=RepeatOffender)
     damage: DamageScore = Field(default_factory=DamageScore)
+
+    @model_validator(mode="after")
+    def _ordered_tiers(self) -> AlarmPolicy:
+        _check_sizes({name: getattr(self, name) for name in THRESHOLD_NAMES})
+        for lower, upper in _TIER_ORDER:
+            if getattr(self, lower).value > getattr(self, upper).value:
+                raise ValueError(f"{lower} ({getattr(self, lower).value:g}) is above {upper} "
+                                 f"({getattr(self, upper).value:g}): the lower tier must trigger first")
+        return self
 
     def for_context(self, site: str | None, vehicle_type: str | None = None) -> AlarmPolicy:
         """The policy for one passage: every matching rule's thresholds replace the defaults."""
