@@ -66,7 +66,7 @@ def fit_line(x_m: np.ndarray, t_s: np.ndarray, x_mid_m: float) -> tuple[float, f
         if residual.max() <= 0.03:
             break  # every point on the line: nothing to reject
         r_in = residual[inliers]
-        mad = np.median(np.abs(r_in - np.median(r_in)))
+        mad = _median(np.abs(r_in - _median(r_in)))
         keep = residual <= max(5 * 1.4826 * mad, 0.03)
         if keep.sum() < 2 or np.array_equal(keep, inliers):
             break
@@ -74,6 +74,13 @@ def fit_line(x_m: np.ndarray, t_s: np.ndarray, x_mid_m: float) -> tuple[float, f
     t_mid = t_bar + (x_mid_m - x_bar) / v if v != 0 else t_bar
     t_mid, v = _with_curvature(x_m[inliers], t_s[inliers], x_mid_m, float(t_mid), float(v))
     return t_mid, v, inliers
+
+
+def _median(values: np.ndarray) -> float:
+    """``np.median`` of a short finite 1-D array (a sort costs a tenth of its overhead)."""
+    ordered = np.sort(values)
+    half = ordered.size // 2
+    return float(ordered[half]) if ordered.size % 2 else float((ordered[half - 1] + ordered[half]) / 2)
 
 
 def _with_curvature(x_m: np.ndarray, t_s: np.ndarray, x_mid_m: float, t_mid: float,
@@ -87,7 +94,8 @@ def _with_curvature(x_m: np.ndarray, t_s: np.ndarray, x_mid_m: float, t_mid: flo
     if x_m.size < 6 or v == 0:
         return t_mid, v
     tau = t_s - t_mid
-    scale = max(float(np.abs(tau).max()), 1e-9)  # normal equations in a well-scaled variable
+    tau_min, tau_max = float(tau.min()), float(tau.max())
+    scale = max(abs(tau_min), abs(tau_max), 1e-9)  # normal equations in a well-scaled variable
     u = tau / scale
     u2 = u * u
     y = x_m - x_mid_m
@@ -107,10 +115,11 @@ def _with_curvature(x_m: np.ndarray, t_s: np.ndarray, x_mid_m: float, t_mid: flo
     disc = c1 * c1 - 4 * c2 * c0
     if disc < 0:
         return t_mid, v
-    roots = (-c1 + np.array([1.0, -1.0]) * np.sqrt(disc)) / (2 * c2)
-    root = float(roots[np.argmin(np.abs(roots))])
-    v_mid = float(c1 + 2 * c2 * root)
-    if np.sign(v_mid) != np.sign(v) or abs(v_mid - v) > 0.5 * abs(v) or abs(root) > np.ptp(tau):
+    # plain floats: a handful of scalar operations, where numpy's per-call cost dominates
+    root_a, root_b = (-c1 + math.sqrt(disc)) / (2 * c2), (-c1 - math.sqrt(disc)) / (2 * c2)
+    root = root_a if abs(root_a) <= abs(root_b) else root_b
+    v_mid = c1 + 2 * c2 * root
+    if not v_mid * v > 0 or abs(v_mid - v) > 0.5 * abs(v) or abs(root) > tau_max - tau_min:
         return t_mid, v
     return t_mid + root, v_mid
 
