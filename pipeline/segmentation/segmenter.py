@@ -120,6 +120,8 @@ class _Passage:
     foot_enabled: np.ndarray
     start_status: dict[str, np.ndarray] = field(default_factory=dict)
     references: dict[str, ReferenceLine] = field(default_factory=dict)
+    # (group, rail) -> the columns (and their ids) of that rail's windows
+    window_columns: dict[tuple[str, str], tuple[np.ndarray, list[str]]] = field(default_factory=dict)
     next_check: float | None = None
     axles: list[AxlePass] = field(default_factory=list)  # times: seconds since the trigger
     axle_times: list[float] = field(default_factory=list)  # when each axle passed the middle
@@ -151,6 +153,7 @@ class _Passage:
     windows_ended: int = 0  # leading axles whose windows end before the latest step
     t_known: float = -np.inf
     health: list[SensorHealth] = field(default_factory=list)
+    health_state: list[tuple[str, str]] = field(default_factory=list)  # (id, status) of ``health``
     health_tally: dict[str, HealthSoFar] = field(default_factory=dict)
     last_progress: tuple | None = None
 
@@ -682,8 +685,9 @@ class Segmenter:
         p.t_known = max(p.t_known, t_known)
         if step.check_health or p.last_progress is None:
             p.health = self._health_so_far(p, step.t_s)
+            p.health_state = [(h.sensor_id, h.status) for h in p.health]
         direction = direction_of(p.axles) if step.axles else None
-        state = (p.t_known, published, direction, [(h.sensor_id, h.status) for h in p.health])
+        state = (p.t_known, published, direction, p.health_state)
         if state == p.last_progress:
             return None
         p.last_progress = state
@@ -895,7 +899,10 @@ class Segmenter:
         if not s.started:
             return GroupPart(0, plan.t_lo_s, [], np.empty((0, 0)))
         reference, status = self._group_state(p, g)
-        columns = np.flatnonzero((g.rails == plan.rail) & (status == "ok"))
+        if (g.name, plan.rail) not in p.window_columns:  # the status is fixed for the passage
+            columns = np.flatnonzero((g.rails == plan.rail) & (status == "ok"))
+            p.window_columns[g.name, plan.rail] = columns, [g.ids[c] for c in columns]
+        columns, ids = p.window_columns[g.name, plan.rail]
         if g is self._foot:
             reference = plan.foot_reference
             lo, hi = plan.foot_range
@@ -903,7 +910,7 @@ class Segmenter:
             reference = self._group_reference(p, g, plan.refits)
             lo, hi = sample_range(plan.t_lo_s, plan.t_hi_s, s.index_of)
         values = s.read(lo, hi + 1, columns)
-        return GroupPart(lo, s.time_of(lo), [g.ids[c] for c in columns],
+        return GroupPart(lo, s.time_of(lo), list(ids),
                          strain_of(values, np.arange(lo, hi + 1), reference, columns, g.k))
 
     def _emit_ready(self, force: bool) -> list[tuple[float, int, Event]]:
