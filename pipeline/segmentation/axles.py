@@ -161,10 +161,14 @@ class AxleTracker:
     max_speed_mps, slack_m : float
         Top speed of any train, and how far a wheel may be past a grating when its pulse
         there is placed (for :meth:`earliest_middle_s`).
+    column_rails : np.ndarray
+        str, shape (m,): the rail of every column a pulse can come from.
     """
 
     def __init__(self, x_min_m: float, x_max_m: float, min_gratings: int, split_m: float,
-                 finalize_m: float, min_speed_mps: float, max_speed_mps: float, slack_m: float):
+                 finalize_m: float, min_speed_mps: float, max_speed_mps: float, slack_m: float,
+                 column_rails: np.ndarray):
+        self.column_rails = np.asarray(column_rails)
         self.x_mid = 0.5 * (x_min_m + x_max_m)
         self.half_span = 0.5 * (x_max_m - x_min_m)
         self.min_gratings = min_gratings
@@ -179,24 +183,23 @@ class AxleTracker:
         self._x = np.empty(0)
         self._t = np.empty(0)
         self._col = np.empty(0, dtype=np.int64)
-        self._rail = np.empty(0, dtype="<U5")
-        self._queued: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        self._queued: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         # pulses dropped as too few for an axle since the last axle: they may be the next
         # axle's first ones (a train standing on the array), so they still bound it
         self._dropped_x = np.empty(0)
         self._dropped_t = np.empty(0)
         self._bound: float | None = np.inf  # earliest_middle_s; None: to be recomputed
 
-    def add(self, x_m: np.ndarray, t_s: np.ndarray, column: np.ndarray, rail: np.ndarray) -> None:
+    def add(self, x_m: np.ndarray, t_s: np.ndarray, column: np.ndarray) -> None:
         """Queue pulses (arrays of shape (p,)); they join the pool at the next update."""
-        self._queued.append((x_m, t_s, column, rail))
+        self._queued.append((x_m, t_s, column))
         if self._bound is not None and t_s.size:
             self._bound = min(self._bound, self._middle_bound(x_m, t_s))
 
     def _merge_queue(self) -> None:
         if self._queued:
-            parts = [(self._x, self._t, self._col, self._rail)] + self._queued
-            self._x, self._t, self._col, self._rail = (np.concatenate(a) for a in zip(*parts))
+            parts = [(self._x, self._t, self._col)] + self._queued
+            self._x, self._t, self._col = (np.concatenate(a) for a in zip(*parts))
             self._queued = []
 
     @property
@@ -279,7 +282,7 @@ class AxleTracker:
             t_mid, v, inliers = fit
             used = members[inliers]
             out.append(AxlePass(t_mid, v, self._distinct(used),
-                                tuple(sorted(set(self._rail[used])))))
+                                tuple(sorted(set(self.column_rails[self._col[used]].tolist())))))
             self.velocity_hint = v
             if self.direction is None:
                 self.direction = 1 if v > 0 else -1
@@ -323,5 +326,4 @@ class AxleTracker:
         self._bound = None
         keep = np.ones(self._t.size, dtype=bool)
         keep[members] = False
-        self._x, self._t, self._col, self._rail = (self._x[keep], self._t[keep], self._col[keep],
-                                                   self._rail[keep])
+        self._x, self._t, self._col = self._x[keep], self._t[keep], self._col[keep]

@@ -444,7 +444,7 @@ class Segmenter:
         status = self._start_status(foot, t_start)
         tracker = AxleTracker(self._x_span[0], self._x_span[1], prm.min_axle_gratings,
                               prm.axle_split_m, prm.finalize_m, prm.min_speed_kmh / 3.6,
-                              self._max_speed, self._slack_m)
+                              self._max_speed, self._slack_m, foot.rails)
         reference = foot.history.reference(t_start, prm.baseline_fit_s, exclude)
         idle = self._epoch_ref[1]
         unknown = np.isnan(reference.level_nm) & ~np.isnan(idle)
@@ -585,7 +585,7 @@ class Segmenter:
             a, b = cut_l[k], cut_l[k + 1]
             if b > a:
                 cols = spans.column[a:b]
-                p.tracker.add(foot.x[cols], pulse_time[a:b], cols, foot.rails[cols])
+                p.tracker.add(foot.x[cols], pulse_time[a:b], cols)
             t_now, rel_now = t_next_l[k], rel_next_l[k]
             if (b > a and p.next_check is None) or (p.next_check is not None and rel_now >= p.next_check):
                 axles, p.next_check = p.tracker.update(rel_now)
