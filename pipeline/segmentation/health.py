@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+_STATUS_NAMES = np.array(["ok", "stuck", "dead", "excluded"], dtype="<U8")
+
 
 def grating_status(lost_fraction: np.ndarray, max_ptp_nm: np.ndarray, faulty: np.ndarray,
                    dead_lost_fraction: float, stuck_nm: float) -> np.ndarray:
@@ -26,13 +28,10 @@ def grating_status(lost_fraction: np.ndarray, max_ptp_nm: np.ndarray, faulty: np
     np.ndarray
         str (``<U8``), shape (m,): ``"ok"``, ``"dead"``, ``"stuck"`` or ``"excluded"``.
     """
-    status = np.full(lost_fraction.shape, "ok", dtype="<U8")
     dead = lost_fraction >= dead_lost_fraction
-    stuck = ~dead & (max_ptp_nm <= stuck_nm)
-    status[stuck] = "stuck"
-    status[dead] = "dead"
-    status[faulty] = "excluded"
-    return status
+    stuck = max_ptp_nm <= stuck_nm
+    # status codes first: one string gather instead of a string write per status
+    return _STATUS_NAMES[np.where(faulty, 3, np.where(dead, 2, np.where(stuck, 1, 0)))]
 
 
 class HealthSoFar:
