@@ -67,6 +67,8 @@ def test_two_sites_two_workers_each_passage_once_and_a_killed_owner_is_taken_ove
         assert len(published) == 8 * expected
         assert set(published.values()) == {1}, "a verdict was published twice"
 
+        # Verdicts go out before their file is finished; the recording index comes after it.
+        assert wait_until(lambda: len({r["passage_id"] for r in bus.recording_index()}) >= expected, 60)
         recordings = sorted((bus.data_dir / "recordings").rglob("*.mcap"))
         assert len(recordings) == expected, recordings
         for path in recordings:
