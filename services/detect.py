@@ -186,6 +186,13 @@ class DetectService:
         self.throttled = ThrottledLog(logger)
         self.claims = ClaimBook()
         self._received: float | None = time.monotonic()  # receipt of the message being handled
+        # Claims and "done" notices act on arrival, on Zenoh's thread, not when the worker's
+        # queue reaches them: under backpressure two workers' queues lag by tens of seconds,
+        # and a lagging worker must neither miss a claim decision nor re-own a finished passage.
+        self._arrival_lock = threading.Lock()
+        self._claims_on_arrival: dict[tuple[str, str], zenoh.LivelinessToken] = {}
+        self._done_on_arrival: set[tuple[str, str]] = set()
+        self._done_order: deque = deque()
         self.sites: dict[str, SiteContext] = {}
         for layout in layouts:
             state_path = self.data_dir / "state" / f"{layout.site}.json"
@@ -199,7 +206,8 @@ class DetectService:
         for ctx in self.sites.values():
             site = ctx.site
             self.subs += [self.session.declare_subscriber(keys.stage(site, stage), self.queue.callback)
-                          for stage in ("raw", "wheel", "recording")]
+                          for stage in ("raw", "wheel")]
+            self.subs.append(self.session.declare_subscriber(keys.stage(site, "recording"), self._done_arrives))
             self.subs.append(self.session.declare_subscriber(keys.stage(site, "passage"),
                                                              self._live_passage_messages))
             self.subs.append(self.session.declare_subscriber(keys.detect_state(site), self.queue.callback))
@@ -286,7 +294,7 @@ class DetectService:
             elif stage == "config":
                 self._on_config(ctx, ConfigChange.model_validate_json(payload))
             elif key.endswith("/start"):
-                self._on_start(ctx, PassageStarted.model_validate_json(payload))
+                self._on_start(ctx, PassageStarted.model_validate_json(payload), parts[3])
             elif key.endswith("/progress"):
                 self._on_progress(ctx, PassageProgress.model_validate_json(payload))
             else:
@@ -296,6 +304,8 @@ class DetectService:
             # JSON of the wrong shape raises on indexing.
             ctx.counters.add(f"malformed_{stage}")
             self.throttled.warn(f"malformed {stage} message", f"{key}: {type(err).__name__}: {err}")
+            if key.endswith("/start"):
+                self._undeclare(self._take_claim(parts[1], parts[3]))
 
     def _on_raw(self, ctx: SiteContext, payload: bytes) -> None:
         batch = frames.decode(payload)
@@ -357,18 +367,26 @@ class DetectService:
         logger.warning("site %s: detector configuration %s in force for passages from now on "
                        "(changed by %s: %s)", ctx.site, change.version, change.changed_by, change.comment or "-")
 
-    def _on_start(self, ctx: SiteContext, started: PassageStarted) -> None:
+    def _on_start(self, ctx: SiteContext, started: PassageStarted, key_pkey: str) -> None:
+        claim = self._take_claim(ctx.site, key_pkey)
         if self._refuse_foreign(ctx, started.site, started.layout_id, "passage start"):
+            self._undeclare(claim)
             return
         pkey = keys.passage_key(started.passage_id)
-        if pkey in ctx.passages or pkey in ctx.done:
+        if pkey != key_pkey:
+            self._undeclare(claim)
+            ctx.counters.add("refused_start")
+            self.throttled.warn("refused passage start", f"{started.passage_id} on the key of passage {key_pkey}")
+            return
+        if pkey in ctx.passages or pkey in ctx.done or self._done_elsewhere(ctx, pkey):
+            self._undeclare(claim)
             return
         t_from_ns = int(started.t_start_s * 1e9) - RECORDED_BEFORE_START_S * 1e9
         earlier = [b for b in ctx.raw_ring if b[1] >= t_from_ns]
         spool = RawSpool(self.spool_dir / f"{ctx.site}_{pkey}.raw")
         for _group, _t0_ns, stored in earlier:
             spool.append(stored)
-        claim = self.session.liveliness().declare_token(keys.claim(ctx.site, pkey, self.instance))
+        claim = claim or self.session.liveliness().declare_token(keys.claim(ctx.site, pkey, self.instance))
         ctx.passages[pkey] = TrackedPassage(started, pkey, claim, time.monotonic(), spool, ctx.config,
                                             self._train_for(ctx, started),
                                             last_raw_ns=max((b[1] for b in earlier), default=0))
@@ -464,6 +482,9 @@ class DetectService:
             while ctx.lingering and ctx.lingering[0][0] <= now:
                 ctx.lingering.popleft()[1].undeclare()
             for p in list(ctx.passages.values()):
+                if self._done_elsewhere(ctx, p.pkey):
+                    self._on_done(ctx, p.started.passage_id)  # its message is still in the queue
+                    continue
                 owner = self._owns(ctx, p, now)
                 if owner is None:
                     continue
@@ -640,6 +661,11 @@ class DetectService:
         ctx.lingering.append((time.monotonic() + CLAIM_LINGER_S, p.claim))
         p.claim = None
 
+    @staticmethod
+    def _undeclare(token: zenoh.LivelinessToken | None) -> None:
+        if token is not None:
+            token.undeclare()
+
     def _drop(self, ctx: SiteContext, p: TrackedPassage) -> None:
         p.raw.delete()
         if p.claim is not None:
@@ -648,9 +674,38 @@ class DetectService:
         ctx.done.append(p.pkey)
 
     def _live_passage_messages(self, sample: zenoh.Sample) -> None:
-        """Subscriber callback: queue passage messages, except another worker's replays."""
-        if sample.attachment is None or sample.attachment.to_bytes() != REPLAY_ATTACHMENT:
-            self.queue.callback(sample)
+        """Subscriber callback: queue passage messages, except another worker's replays; claim
+        a new passage at once."""
+        if sample.attachment is not None and sample.attachment.to_bytes() == REPLAY_ATTACHMENT:
+            return
+        parts = str(sample.key_expr).split("/")
+        if len(parts) == 5 and parts[4] == "start" and parts[1] in self.sites:
+            wanted = (parts[1], parts[3])
+            with self._arrival_lock:
+                if wanted not in self._claims_on_arrival and wanted not in self._done_on_arrival:
+                    self._claims_on_arrival[wanted] = self.session.liveliness().declare_token(
+                        keys.claim(*wanted, self.instance))
+        self.queue.callback(sample)
+
+    def _take_claim(self, site: str, pkey: str) -> zenoh.LivelinessToken | None:
+        with self._arrival_lock:
+            return self._claims_on_arrival.pop((site, pkey), None)
+
+    def _done_arrives(self, sample: zenoh.Sample) -> None:
+        """Subscriber callback of recording index messages: the passage is done from now on."""
+        parts = str(sample.key_expr).split("/")
+        if len(parts) == 4:
+            with self._arrival_lock:
+                if (parts[1], parts[3]) not in self._done_on_arrival:
+                    self._done_on_arrival.add((parts[1], parts[3]))
+                    self._done_order.append((parts[1], parts[3]))
+                    if len(self._done_order) > REMEMBERED_DONE:
+                        self._done_on_arrival.discard(self._done_order.popleft())
+        self.queue.callback(sample)
+
+    def _done_elsewhere(self, ctx: SiteContext, pkey: str) -> bool:
+        with self._arrival_lock:
+            return (ctx.site, pkey) in self._done_on_arrival
 
     def _answer_query(self, ctx: SiteContext):
         """Queryable callback: the remembered results of recent passages whose keys match,
@@ -736,6 +791,10 @@ class DetectService:
         for ctx in self.sites.values():
             for _due, token in ctx.lingering:
                 token.undeclare()
+        with self._arrival_lock:
+            unprocessed, self._claims_on_arrival = list(self._claims_on_arrival.values()), {}
+        for token in unprocessed:
+            token.undeclare()
         for t in self.tokens:
             t.undeclare()
         for s in self.subs:
