@@ -48,6 +48,11 @@ RECORDED_BEFORE_START_S = 14.0
 # workers' claims reach every worker within milliseconds on one bus, so the decision is
 # taken once, and a finished passage's "done" message overtakes the owner's claim going.
 CLAIM_SETTLE_S = 0.5
+# Ownership also waits until every detector worker that was alive when this worker took the
+# passage start has claimed it (or died), up to this long: under backpressure a worker's
+# claim reaches the others as late as its receive thread is behind, and deciding without it
+# would let two workers each own the passage.
+CLAIM_WAIT_S = 30.0
 # A finished passage's claim outlives it this long, so that the others have read the
 # recording index (and stopped buffering) before the claim set changes under them.
 CLAIM_LINGER_S = 10.0
@@ -99,6 +104,7 @@ class TrackedPassage:
     ended_mono: float | None = None
     holders: frozenset[str] = frozenset()  # claimants as last seen
     holders_since: float = 0.0  # time.monotonic() they were first seen so
+    expected: frozenset[str] = frozenset()  # detector workers alive at the start, this one included
 
 
 @dataclass
@@ -185,6 +191,7 @@ class DetectService:
         self.spool_dir = self.data_dir / "spool" / self.instance
         self.throttled = ThrottledLog(logger)
         self.claims = ClaimBook()
+        self.alive = ClaimBook()  # live instances per (site, role), from the alive tokens
         self._received: float | None = time.monotonic()  # receipt of the message being handled
         # Claims and "done" notices act on arrival, on Zenoh's thread, not when the worker's
         # queue reaches them: under backpressure two workers' queues lag by tens of seconds,
@@ -215,6 +222,8 @@ class DetectService:
                           for key in (keys.describer(site), keys.detector_config(site))]
             self.subs.append(self.session.liveliness().declare_subscriber(
                 keys.claim_prefix(site), self.claims.callback, history=True))
+            self.subs.append(self.session.liveliness().declare_subscriber(
+                keys.alive_prefix(site), self.alive.callback, history=True))
             self.subs += [self.session.declare_queryable(keys.stage(site, stage), self._answer_query(ctx))
                           for stage in ("passage", "verdict", "alarm", "recording")]
             ctx.listener_probe = self.session.declare_publisher(keys.listener_probe(site))
@@ -389,7 +398,9 @@ class DetectService:
         claim = claim or self.session.liveliness().declare_token(keys.claim(ctx.site, pkey, self.instance))
         ctx.passages[pkey] = TrackedPassage(started, pkey, claim, time.monotonic(), spool, ctx.config,
                                             self._train_for(ctx, started),
-                                            last_raw_ns=max((b[1] for b in earlier), default=0))
+                                            last_raw_ns=max((b[1] for b in earlier), default=0),
+                                            expected=frozenset(self.alive.holders(ctx.site, "detect")
+                                                               | {self.instance}))
         ctx.counters.add("passages_claimed")
 
     def _on_window(self, ctx: SiteContext, window: WheelWindow) -> None:
@@ -468,11 +479,15 @@ class DetectService:
 
     # -- ownership -----------------------------------------------------------------------------
     def _owns(self, ctx: SiteContext, p: TrackedPassage, now: float) -> bool | None:
-        """Whether this worker owns the passage; ``None`` while the claim set is changing."""
+        """Whether this worker owns the passage; ``None`` while the claim set is changing or a
+        worker that was alive at the start has not claimed it yet."""
         holders = frozenset(self.claims.holders(ctx.site, p.pkey) | {self.instance})
         if holders != p.holders:
             p.holders, p.holders_since = holders, now
         if now - p.holders_since < CLAIM_SETTLE_S:
+            return None
+        still_alive = self.alive.holders(ctx.site, "detect") | {self.instance}
+        if not (p.expected & still_alive) <= holders and now - p.opened_mono < CLAIM_WAIT_S:
             return None
         return rendezvous_owner(p.started.passage_id, holders) == self.instance
 
