@@ -18,7 +18,7 @@ from pipeline.alarm_policy import AlarmPolicy, wheel_tier
 from pipeline.flat import FlatParams, FlatPassage, FlatSiteState, FlatWheelResult
 from pipeline.polygon import PolygonParams, PolygonSiteState, detect_polygons
 from schemas.layout import Layout
-from schemas.messages import (Alarm, PassageProgress, PassageRecord, PassageStarted, PolygonResult, WheelVerdict,
+from schemas.messages import (Alarm, FlatResult, PassageProgress, PassageRecord, PassageStarted, PolygonResult, WheelVerdict,
                              WheelWindow, alarm_id)
 
 
@@ -123,11 +123,13 @@ class PassageDetector:
         polygons, polygon_state = detect_polygons(self.layout, passage, windows, self.config.polygon,
                                                   self.site_state.polygon, train=self.train)
         axles = {a.index: a for a in passage.axles}
+        polygon_verdicts = masked_by_flats({k: p.polygon for k, p in polygons.items()},
+                                           {k: f.flat for k, f in flats.items()})
         result = DetectionResult([], [], SiteState(flat_state, polygon_state))
         for w in windows:
             key = (w.header.axle_index, w.header.side)
             axle = axles[key[0]]
-            verdict, alarm = self._verdict(w, flats[key], polygons[key].polygon, axle.t_s, axle.speed_kmh)
+            verdict, alarm = self._verdict(w, flats[key], polygon_verdicts[key], axle.t_s, axle.speed_kmh)
             result.verdicts.append(verdict)
             result.alarms += alarm
             result.evidence[key] = {"flat": flats[key].evidence, "polygon_spectrum": polygons[key].spectrum}
@@ -160,6 +162,32 @@ class PassageDetector:
         return verdict, [Alarm(alarm_id=alarm_id(h.passage_id, h.axle_index, h.side), passage_id=h.passage_id,
                                site=h.site, axle_index=h.axle_index, side=h.side, tier=tier, t_s=t_s,
                                reason=reason)]
+
+
+def masked_by_flats(polygons: dict[tuple[int, str], PolygonResult],
+                    flats: dict[tuple[int, str], FlatResult]) -> dict[tuple[int, str], PolygonResult]:
+    """Polygon verdicts with those a detected flat explains set to ``insufficient_data``.
+
+    A flat strikes the rail once per revolution: its impacts put lines at every order of
+    its wheel's force and, through the axle, of the axle-mate's, which the polygon detector
+    cannot tell from out-of-roundness (the demo's loaded freight read "order 5 at 15 dB" on
+    the healthy mate of a 0.2 mm flat).  The wheelset is alarmed for the flat anyway; a real
+    polygon on it is judged again on the next passage after the flat is gone.
+    """
+    out = {}
+    for key, polygon in polygons.items():
+        axle, side = key
+        mate = (axle, "left" if side == "right" else "right")
+        flat_on = [k for k in (key, mate) if k in flats and flats[k].detected]
+        if not (polygon.detected and flat_on):
+            out[key] = polygon
+            continue
+        where = "this wheel" if key in flat_on else f"the axle-mate ({mate[1]})"
+        level = "" if polygon.level_db is None else f" at {polygon.level_db:.1f} dB"
+        out[key] = PolygonResult(status="insufficient_data", detected=False, diameter_source=polygon.diameter_source,
+                                 reason=f"order {polygon.order}{level} not judged: the flat on {where} strikes "
+                                        "once per revolution and puts lines at every order")
+    return out
 
 
 def detect_passage(layout: Layout, passage: PassageRecord, windows: list[WheelWindow],
