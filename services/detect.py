@@ -334,8 +334,9 @@ class DetectService:
                 if p.recorder is not None:
                     self._record_raw(ctx, p, batch, stored)
 
-    def _refuse_foreign(self, ctx: SiteContext, site: str, layout_id: int, what: str) -> bool:
-        if site != ctx.site or layout_id != ctx.layout_id:
+    def _refuse_foreign(self, ctx: SiteContext, site: str, layout_id: int | None, what: str) -> bool:
+        """Count and log a message of another site (or, when it names one, another layout)."""
+        if site != ctx.site or layout_id not in (None, ctx.layout_id):
             ctx.counters.add("refused_foreign")
             self.throttled.warn("refused message", f"{what} from site {site!r} layout {layout_id} "
                                 f"on the keys of site {ctx.site!r} (layout {ctx.layout_id})")
@@ -343,9 +344,7 @@ class DetectService:
         return False
 
     def _on_announcement(self, ctx: SiteContext, announcement: TrainAnnouncement) -> None:
-        if announcement.site != ctx.site:
-            ctx.counters.add("refused_foreign")
-            self.throttled.warn("refused announcement", f"for site {announcement.site!r} on {ctx.site!r}'s key")
+        if self._refuse_foreign(ctx, announcement.site, None, "train announcement"):
             return
         ctx.announcements.append(announcement)
         ctx.counters.add("trains_announced")
@@ -361,9 +360,7 @@ class DetectService:
         return chosen.train
 
     def _on_config(self, ctx: SiteContext, change: ConfigChange) -> None:
-        if change.site != ctx.site:
-            ctx.counters.add("refused_foreign")
-            self.throttled.warn("refused configuration", f"for site {change.site!r} on {ctx.site!r}'s key")
+        if self._refuse_foreign(ctx, change.site, None, "configuration change"):
             return
         if ctx.config_change is not None and change.t_s <= ctx.config_change.t_s:
             return  # the query's answer after the live message, or a repeat
@@ -554,7 +551,7 @@ class DetectService:
         # preview (~0.8 s of CPU for the 14 s margin) waits until the verdicts are out, so the
         # windows arriving meanwhile are not held up behind it.
         for stored in p.raw:  # streamed from the spool: a long train is never all in memory
-            batch = frames.decode(stored)
+            batch = frames.decode(stored, convert=False)  # only its group and time are needed
             p.recorder.add_raw(batch.group, batch.t0_ns, stored)
             p.preview_backlog += 1
 
