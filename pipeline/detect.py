@@ -166,27 +166,27 @@ class PassageDetector:
 
 def masked_by_flats(polygons: dict[tuple[int, str], PolygonResult],
                     flats: dict[tuple[int, str], FlatResult]) -> dict[tuple[int, str], PolygonResult]:
-    """Polygon verdicts with those a detected flat explains set to ``insufficient_data``.
+    """Polygon verdicts with those an axle-mate's flat explains set to ``insufficient_data``.
 
-    A flat strikes the rail once per revolution: its impacts put lines at every order of
-    its wheel's force and, through the axle, of the axle-mate's, which the polygon detector
-    cannot tell from out-of-roundness (the demo's loaded freight read "order 5 at 15 dB" on
-    the healthy mate of a 0.2 mm flat).  The wheelset is alarmed for the flat anyway; a real
-    polygon on it is judged again on the next passage after the flat is gone.
+    A flat strikes the rail once per revolution, and through the axle its impacts put lines
+    at the orders of the healthy mate's wheel force, which the polygon detector cannot tell
+    from out-of-roundness (the demo's loaded freight read "order 5 at 15 dB" on the mate of a
+    0.2 mm flat).  The wheel with the flat keeps its polygon verdict: its tier is the worse
+    of the two anyway, and a strong polygon can itself look like a small flat, whose verdict
+    must then not hide the polygon's.
     """
     out = {}
     for key, polygon in polygons.items():
         axle, side = key
         mate = (axle, "left" if side == "right" else "right")
-        flat_on = [k for k in (key, mate) if k in flats and flats[k].detected]
-        if not (polygon.detected and flat_on):
+        own_flat = key in flats and flats[key].detected
+        if not polygon.detected or own_flat or not (mate in flats and flats[mate].detected):
             out[key] = polygon
             continue
-        where = "this wheel" if key in flat_on else f"the axle-mate ({mate[1]})"
         level = "" if polygon.level_db is None else f" at {polygon.level_db:.1f} dB"
         out[key] = PolygonResult(status="insufficient_data", detected=False, diameter_source=polygon.diameter_source,
-                                 reason=f"order {polygon.order}{level} not judged: the flat on {where} strikes "
-                                        "once per revolution and puts lines at every order")
+                                 reason=f"order {polygon.order}{level} not judged: the flat on the axle-mate "
+                                        f"({mate[1]}) strikes once per revolution and puts lines at every order")
     return out
 
 
