@@ -34,7 +34,7 @@ from schemas.messages import (ConfigChange, PassageProgress, PassageRecord, Pass
 from services.recorder import PassageRecorder, recover_unfinished
 from services.runtime import SOFTWARE_VERSION, Counters, ThrottledLog
 from services.transport import CounterPublisher, SampleQueue, instance_name, open_session
-from services.workers import (ClaimBook, RawSpool, live_detect_instances,
+from services.workers import (ClaimBook, RawSpool, SpoolReader, live_detect_instances,
                               recover_dead_spools, rendezvous_owner)
 
 logger = logging.getLogger(__name__)
@@ -67,6 +67,9 @@ REPLAY_ATTACHMENT = b"trackside-replay"
 REMEMBERED_DONE = 1024
 META_INCOMPLETE = "trackside.incomplete"
 HOUSEKEEPING_S = 0.2
+# Spooled raw batches copied into an owner's file per message handled (~70 us each): the
+# 14 s margin is in the file within ~1 s of ownership, a message waits at most ~1 ms for it.
+RAW_COPIED_PER_TURN = 16
 # Messages queued between Zenoh and the worker, per site: 50 s of raw batches (~0.9 MB/s),
 # so a stalled worker drops (and counts) instead of growing without bound.
 QUEUE_PER_SITE = 5_000
@@ -100,6 +103,8 @@ class TrackedPassage:
     recorder: PassageRecorder | None = None  # only while this worker owns the passage
     preview_baseline_nm: dict[str, np.ndarray] | None = None
     preview_backlog: int = 0  # spooled batches recorded at ownership whose preview is still to write
+    raw_copy: SpoolReader | None = None  # the owner's position in copying the spool to the file
+    margin_batches: int = 0  # batches spooled before ownership (their preview waits for the verdicts)
     last_raw_ns: int = 0
     ended_mono: float | None = None
     holders: frozenset[str] = frozenset()  # claimants as last seen
@@ -331,8 +336,8 @@ class DetectService:
             if p.record is None:
                 p.raw.append(stored)
                 p.last_raw_ns = max(p.last_raw_ns, batch.t0_ns)
-                if p.recorder is not None:
-                    self._record_raw(ctx, p, batch, stored)
+                if p.recorder is not None and p.raw_copy.pending == 1:  # caught up: record it now
+                    self._copy_raw(ctx, p, 1)
 
     def _refuse_foreign(self, ctx: SiteContext, site: str, layout_id: int | None, what: str) -> bool:
         """Count and log a message of another site (or, when it names one, another layout)."""
@@ -547,13 +552,11 @@ class DetectService:
             self._early(ctx, p, p.detector.add_progress(progress))
         # The first 2 s of batches (both groups) hold the preview's quiet second.
         p.preview_baseline_nm = self._quiet_baseline(ctx.layout, [frames.decode(b) for b in islice(p.raw, 400)])
-        # The raw stretch before now is recorded at once (replay reads raw in file order); its
-        # preview (~0.8 s of CPU for the 14 s margin) waits until the verdicts are out, so the
-        # windows arriving meanwhile are not held up behind it.
-        for stored in p.raw:  # streamed from the spool: a long train is never all in memory
-            batch = frames.decode(stored, convert=False)  # only its group and time are needed
-            p.recorder.add_raw(batch.group, batch.t0_ns, stored)
-            p.preview_backlog += 1
+        # The raw stretch spooled so far (the 14 s margin: ~0.2 s to write) is copied into the
+        # file a few batches per message (:meth:`_copy_pending_raw`), in spool order (replay reads
+        # raw in file order); its preview (~0.8 s of CPU) waits until the verdicts are out.
+        p.raw_copy = p.raw.reader()
+        p.margin_batches = p.raw.count
 
     @staticmethod
     def _quiet_baseline(layout: Layout, batches: list[frames.FrameBatch]) -> dict[str, np.ndarray]:
@@ -573,11 +576,30 @@ class DetectService:
                 out[g.name] = lam0
         return out
 
-    def _record_raw(self, ctx: SiteContext, p: TrackedPassage, batch: frames.FrameBatch, stored: bytes) -> None:
-        p.recorder.add_raw(batch.group, batch.t0_ns, stored)
-        sensors = ctx.layout.sensors_in(batch.group)
-        p.recorder.add_strain_preview(batch, [s.id for s in sensors], p.preview_baseline_nm[batch.group],
-                                      np.array([s.k_pm_per_ue for s in sensors]))
+    def _copy_raw(self, ctx: SiteContext, p: TrackedPassage, limit: int | None) -> None:
+        """Copy up to ``limit`` (default: all) spooled batches not yet in the owner's file."""
+        first = p.raw_copy.taken
+        for position, stored in enumerate(p.raw_copy.take(limit), start=first):
+            if position < p.margin_batches:
+                batch = frames.decode(stored, convert=False)  # only its group and time are needed
+                p.recorder.add_raw(batch.group, batch.t0_ns, stored)
+                p.preview_backlog += 1
+            else:
+                batch = frames.decode(stored)
+                p.recorder.add_raw(batch.group, batch.t0_ns, stored)
+                sensors = ctx.layout.sensors_in(batch.group)
+                p.recorder.add_strain_preview(batch, [s.id for s in sensors], p.preview_baseline_nm[batch.group],
+                                              np.array([s.k_pm_per_ue for s in sensors]))
+
+    def _copy_pending_raw(self) -> bool:
+        """Copy a slice of every owned passage's pending raw; whether any is still pending."""
+        pending = False
+        for ctx in self.sites.values():
+            for p in ctx.passages.values():
+                if p.raw_copy is not None and p.raw_copy.pending:
+                    self._copy_raw(ctx, p, RAW_COPIED_PER_TURN)
+                    pending = pending or p.raw_copy.pending > 0
+        return pending
 
     def _write_preview_backlog(self, ctx: SiteContext, p: TrackedPassage) -> None:
         for stored in islice(p.raw, p.preview_backlog):
@@ -591,9 +613,15 @@ class DetectService:
         p.recorder.finish().unlink(missing_ok=True)
         p.recorder = None
         p.detector = None
+        p.raw_copy.close()
+        p.raw_copy = None
 
     def _place(self, ctx: SiteContext, p: TrackedPassage) -> Path:
         """Finish the spool file and move it where the passage's recording belongs."""
+        self._copy_raw(ctx, p, None)
+        self._write_preview_backlog(ctx, p)
+        p.raw_copy.close()
+        p.raw_copy = None
         final = _recording_path(self.data_dir, ctx.site, p.pkey)
         final.parent.mkdir(parents=True, exist_ok=True)
         p.recorder.finish().replace(final)
@@ -624,7 +652,6 @@ class DetectService:
         messages = [(keys.verdict(ctx.site, p.pkey, v.axle_index, v.side), dumps(v)) for v in result.verdicts]
         messages += [(keys.alarm(ctx.site, p.pkey, a.axle_index, a.side), dumps(a)) for a in result.alarms]
         self._put(messages)  # the verdicts first; the file is finished right after
-        self._write_preview_backlog(ctx, p)
         path = self._place(ctx, p)
         index = self._index_message(ctx, p, path, passage.t_end_s, passage.axle_count,
                                     len(result.alarms), passage.train_id)
@@ -641,7 +668,6 @@ class DetectService:
         """Keep the raw data of a passage that cannot get verdicts, and say why in the file."""
         # PassageRecorder takes its metadata at creation; this reason is only known now.
         p.recorder.add_metadata(META_INCOMPLETE, {"reason": reason, "verdicts": "none"})
-        self._write_preview_backlog(ctx, p)
         path = self._place(ctx, p)
         t_end_s = max(p.last_raw_ns / 1e9, p.started.t_start_s)
         index = self._index_message(ctx, p, path, t_end_s, 0, 0, None)
@@ -775,10 +801,12 @@ class DetectService:
         logger.info("detector worker %s for site(s) %s (config %s), data in %s", self.instance,
                     ", ".join(self.sites), self.config.version(), self.data_dir)
         next_review = 0.0
+        copying = False
         while not stop.is_set():
-            item = self.queue.get(timeout=HOUSEKEEPING_S)
+            item = self.queue.get(timeout=0.0 if copying else HOUSEKEEPING_S)
             if item is not None:
                 self.handle(item.key, item.payload, item.received)
+            copying = self._copy_pending_raw()
             now = time.monotonic()
             if now >= next_review:
                 next_review = now + HOUSEKEEPING_S

@@ -115,6 +115,10 @@ def recover_dead_spools(spool_root: Path, recordings_root: Path, live: set[str],
     return moved
 
 
+# Each spooled payload is preceded by its length.
+_SPOOL_LENGTH = struct.Struct("<I")
+
+
 class RawSpool:
     """The raw batches of one open passage, appended to a file instead of kept in memory.
 
@@ -124,8 +128,6 @@ class RawSpool:
     payloads (each carries its group and time).
     """
 
-    _LENGTH = struct.Struct("<I")
-
     def __init__(self, path: Path):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -133,18 +135,56 @@ class RawSpool:
         self.count = 0
 
     def append(self, payload: bytes) -> None:
-        self._file.write(self._LENGTH.pack(len(payload)))
+        self._file.write(_SPOOL_LENGTH.pack(len(payload)))
         self._file.write(payload)
         self.count += 1
 
     def __iter__(self) -> Iterator[bytes]:
         """Every payload appended so far, in order."""
+        reader = self.reader()
+        try:
+            for _ in range(self.count):  # one at a time: a long train is never all in memory
+                yield from reader.take(1)
+        finally:
+            reader.close()
+
+    def reader(self) -> SpoolReader:
+        """A reader from the first payload on that resumes where it stopped."""
+        return SpoolReader(self)
+
+    def flush(self) -> None:
         self._file.flush()
-        with open(self.path, "rb") as f:
-            for _ in range(self.count):
-                (n,) = self._LENGTH.unpack(f.read(self._LENGTH.size))
-                yield f.read(n)
 
     def delete(self) -> None:
         self._file.close()
         self.path.unlink(missing_ok=True)
+
+
+class SpoolReader:
+    """Reads a :class:`RawSpool`'s payloads in order, a few at a time, while it grows: the
+    owner copies the spooled margin into the recording between messages instead of all at
+    once, so the verdicts of windows arriving meanwhile are not held up behind it."""
+
+    def __init__(self, spool: RawSpool):
+        self._spool = spool
+        self._file = open(spool.path, "rb")
+        self.taken = 0
+
+    @property
+    def pending(self) -> int:
+        """Payloads appended and not yet taken."""
+        return self._spool.count - self.taken
+
+    def take(self, limit: int | None = None) -> list[bytes]:
+        """Up to ``limit`` (default: all) of the pending payloads, in order."""
+        self._spool.flush()
+        n = self.pending if limit is None else min(limit, self.pending)
+        out = []
+        for _ in range(n):
+            (length,) = _SPOOL_LENGTH.unpack(self._file.read(_SPOOL_LENGTH.size))
+            out.append(self._file.read(length))
+        self.taken += n
+        return out
+
+    def close(self) -> None:
+        self._file.close()

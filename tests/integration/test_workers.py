@@ -95,3 +95,21 @@ def test_raw_spool_gives_back_every_batch_in_order_and_deletes_its_file(tmp_path
     assert list(spool) == payloads
     spool.delete()
     assert not spool.path.exists()
+
+
+def test_spool_reader_resumes_where_it_stopped_while_the_spool_grows(tmp_path):
+    """The owner copies a passage's spooled margin into its file a few batches at a time."""
+    spool = RawSpool(tmp_path / "site-a_20261213T080000000Z.raw")
+    payloads = [bytes([i]) * (7 * i + 1) for i in range(10)]
+    for p in payloads[:6]:
+        spool.append(p)
+    reader = spool.reader()
+    assert reader.take(4) == payloads[:4]
+    assert reader.pending == 2
+    for p in payloads[6:]:
+        spool.append(p)
+    assert reader.take(3) == payloads[4:7]
+    assert reader.take() == payloads[7:]
+    assert reader.pending == 0 and reader.take() == []
+    reader.close()
+    spool.delete()
