@@ -55,7 +55,7 @@ from pipeline.flat.normalise import (blended_ideals, fuse_ideal_responses, norma
                                      site_ideal_responses)
 from pipeline.flat.params import FlatParams
 from pipeline.flat.state import FlatSiteState
-from pipeline.flat.wheel import PreparedWheel, prepare_wheel
+from pipeline.flat.wheel import PreparedWheel, prepare_wheels
 
 WheelKey = tuple[int, str]
 SIDES = ("left", "right")
@@ -317,27 +317,41 @@ class FlatPassage:
         return self._decide(judged, keys)
 
     def _prepare(self, axle: int, t_mid: float) -> bool:
-        """Prepare and judge alone the axle's wheels with the health known at its t_mid; False if not known yet."""
-        keys = self._keys_of(axle)
-        if all(k in self._wheels for k in keys):
+        """Prepare and judge alone the axle's wheels with the health known at its t_mid; False if not known yet.
+
+        At :meth:`finish` no message can arrive any more, so the health of every wheel still
+        waiting is settled: they are all prepared now, in one stacked pass per health.
+        """
+        if all(k in self._wheels for k in self._keys_of(axle)):
             return True
-        known = self._known_at(t_mid)
-        if known is None:
+        if self._known_at(t_mid) is None:
             return False
-        unusable = unusable_gratings(self.layout, known.sensor_health)
-        for key in keys:
-            wheel = prepare_wheel(self.layout, self._windows[key], unusable, self.params)
-            self._wheels[key] = wheel
-            self._alone[key] = None
-            usable = set(wheel.grating_ids)
-            if (len(usable & self._site_posteriors.keys()) >= self.params.min_gratings
-                    or len(usable) < self.params.min_gratings):
-                y = normalised_strain(wheel, self._site_ideal, self.params.own_zone_m)
-                judged = judge_wheel(wheel, y, self._site_posteriors, self.params)
-                mark_side_lobes(judged, self.params)
-                self._normalised[key] = y
-                self._alone[key] = judged
+        axles = [axle] if self._final is None else sorted({a for a, _ in self._windows})
+        by_health: dict[int, tuple[PassageProgress, list[WheelKey]]] = {}
+        for a in axles:
+            keys = [k for k in self._keys_of(a) if k not in self._wheels]
+            if keys:
+                known = self._known_at(t_mid if a == axle else self._timing(a)[0])
+                by_health.setdefault(id(known), (known, []))[1].extend(keys)
+        for known, keys in by_health.values():
+            unusable = unusable_gratings(self.layout, known.sensor_health)
+            wheels = prepare_wheels(self.layout, [self._windows[k] for k in keys], unusable, self.params)
+            for key, wheel in zip(keys, wheels):
+                self._wheels[key] = wheel
+                self._judge_alone(key, wheel)
         return True
+
+    def _judge_alone(self, key: WheelKey, wheel: PreparedWheel) -> None:
+        """Judge a wheel on the site's learning alone, if it is site-ready (else ``_alone`` is None)."""
+        self._alone[key] = None
+        usable = set(wheel.grating_ids)
+        if (len(usable & self._site_posteriors.keys()) >= self.params.min_gratings
+                or len(usable) < self.params.min_gratings):
+            y = normalised_strain(wheel, self._site_ideal, self.params.own_zone_m)
+            judged = judge_wheel(wheel, y, self._site_posteriors, self.params)
+            mark_side_lobes(judged, self.params)
+            self._normalised[key] = y
+            self._alone[key] = judged
 
     def _mark_context(self, judged: dict[WheelKey, Judged], targets: set[WheelKey]) -> None:
         circumferences = {key: self._circumference_m(key) for key in judged}

@@ -181,6 +181,108 @@ def _peak_offsets(smooth: np.ndarray, centre_row: int, half_width: int) -> np.nd
     return np.where(inner, lo + i + shift - centre_row, np.nan)
 
 
+@dataclass(frozen=True)
+class _RailGeometry:
+    """Foot gratings of a layout, looked up once per batch of wheels."""
+
+    sensors: dict
+    x_mid_m: dict[str, float]
+    foot_ids: dict[str, tuple[str, ...]]
+
+    @classmethod
+    def of(cls, layout: Layout) -> _RailGeometry:
+        foot = {rail: [s for s in layout.sensors if s.rail == rail and s.mount == "foot"]
+                for rail in {s.rail for s in layout.sensors}}
+        return cls(sensors={s.id: s for s in layout.sensors},
+                   x_mid_m={rail: float(np.mean([s.x_m for s in on_rail])) for rail, on_rail in foot.items() if on_rail},
+                   foot_ids={rail: tuple(s.id for s in on_rail) for rail, on_rail in foot.items()})
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """Which window columns one wheel's segments take, where they are centred and how long they are."""
+
+    window: WheelWindow
+    strain: np.ndarray
+    t0_s: float
+    frame_count: int
+    sensor_ids: list[str]
+    rate_hz: float
+    direction: float
+    speed0_mps: float
+    x_mid_m: float
+    columns: np.ndarray
+    x_g: np.ndarray
+    centres: np.ndarray
+    excluded: dict[str, str]
+    passes: int
+    zone: int
+    pad: int
+    length: int
+
+    @property
+    def shape_key(self) -> tuple:
+        """Wheels with the same key are filtered together in one stacked pass."""
+        return self.rate_hz, self.length, self.passes, self.zone, self.pad
+
+
+def _plan(geometry: _RailGeometry, layout: Layout, window: WheelWindow, unusable: dict[str, str],
+          params: FlatParams) -> _Plan:
+    """Check one window and plan its segments (see :func:`prepare_wheels`)."""
+    header = window.header
+    try:
+        group = next(g for g in header.groups if g.group == FOOT_GROUP)
+    except StopIteration:
+        raise ValueError(f"window of axle {header.axle_index} {header.side} has no "
+                         f"'{FOOT_GROUP}' group") from None
+    strain = np.asarray(window.strain_ue[FOOT_GROUP], dtype=float)
+    if strain.shape != (group.frame_count, len(group.sensor_ids)):
+        raise ValueError(f"window foot strain has shape {strain.shape}, header says "
+                         f"{(group.frame_count, len(group.sensor_ids))}")
+    if not header.speed_kmh > 0:
+        raise ValueError(f"window of axle {header.axle_index} {header.side}: speed_kmh must be "
+                         f"> 0, got {header.speed_kmh}")
+    if group.frame_count < 5:
+        raise ValueError(f"window of axle {header.axle_index} {header.side} has only "
+                         f"{group.frame_count} foot samples")
+    sensors = geometry.sensors
+    direction = 1.0 if header.direction == "+x" else -1.0
+    rate = group.rate_hz
+    speed0 = header.speed_kmh / 3.6
+    x_mid = geometry.x_mid_m.get(header.rail, np.nan)
+
+    excluded: dict[str, str] = {}
+    columns = []
+    for j, sid in enumerate(group.sensor_ids):
+        sensor = sensors.get(sid)
+        if sensor is None:
+            raise ValueError(f"window sensor {sid!r} is not in the layout of site {layout.site!r}")
+        if sensor.rail != header.rail or sensor.mount != "foot":
+            continue
+        if sid in unusable:
+            excluded[sid] = unusable[sid]
+            continue
+        columns.append(j)
+    x_g = np.array([sensors[group.sensor_ids[j]].x_m for j in columns])
+    in_window = set(group.sensor_ids)
+    for sid in geometry.foot_ids.get(header.rail, ()):
+        if sid not in in_window:
+            excluded[sid] = unusable.get(sid, "not in the window")
+
+    # Segments centred on the crossings the header predicts, long enough for the own zone,
+    # the crossing search and the filter's impulse response on both sides.
+    passes = passes_for_wavelength(max(speed0, params.min_speed_kmh / 3.6), rate,
+                                   params.cutoff_wavelength_m)
+    zone = int(np.ceil((params.own_zone_m + CROSSING_SEARCH_M) * rate
+                       / max(speed0, params.min_speed_kmh / 3.6)))
+    pad = impulse_response_half_length(passes)
+    centres = np.rint((header.t_center_s + direction * (x_g - x_mid) / speed0 - group.t0_s) * rate).astype(int)
+    # A 5-smooth segment length keeps the FFT fast (a prime length costs 5x).
+    length = scipy.fft.next_fast_len(2 * (zone + pad) + 1, real=True)
+    return _Plan(window, strain, group.t0_s, group.frame_count, group.sensor_ids, rate, direction, speed0,
+                 x_mid, np.array(columns, dtype=int), x_g, centres, excluded, passes, zone, pad, length)
+
+
 def prepare_wheel(layout: Layout, window: WheelWindow, unusable: dict[str, str],
                   params: FlatParams) -> PreparedWheel:
     """Fit timing, high-pass and static load of one wheel's foot gratings.
@@ -199,58 +301,53 @@ def prepare_wheel(layout: Layout, window: WheelWindow, unusable: dict[str, str],
     -------
     PreparedWheel
     """
-    header = window.header
-    try:
-        group = next(g for g in header.groups if g.group == FOOT_GROUP)
-    except StopIteration:
-        raise ValueError(f"window of axle {header.axle_index} {header.side} has no "
-                         f"'{FOOT_GROUP}' group") from None
-    strain = np.asarray(window.strain_ue[FOOT_GROUP], dtype=float)
-    if strain.shape != (group.frame_count, len(group.sensor_ids)):
-        raise ValueError(f"window foot strain has shape {strain.shape}, header says "
-                         f"{(group.frame_count, len(group.sensor_ids))}")
-    if not header.speed_kmh > 0:
-        raise ValueError(f"window of axle {header.axle_index} {header.side}: speed_kmh must be "
-                         f"> 0, got {header.speed_kmh}")
-    if group.frame_count < 5:
-        raise ValueError(f"window of axle {header.axle_index} {header.side} has only "
-                         f"{group.frame_count} foot samples")
-    sensors = {s.id: s for s in layout.sensors}
-    direction = 1.0 if header.direction == "+x" else -1.0
-    rate = group.rate_hz
-    speed0 = header.speed_kmh / 3.6
-    x_mid = float(np.mean([s.x_m for s in layout.sensors if s.rail == header.rail and s.mount == "foot"]))
+    return prepare_wheels(layout, [window], unusable, params)[0]
 
-    excluded: dict[str, str] = {}
-    columns = []
-    for j, sid in enumerate(group.sensor_ids):
-        sensor = sensors.get(sid)
-        if sensor is None:
-            raise ValueError(f"window sensor {sid!r} is not in the layout of site {layout.site!r}")
-        if sensor.rail != header.rail or sensor.mount != "foot":
-            continue
-        if sid in unusable:
-            excluded[sid] = unusable[sid]
-            continue
-        columns.append(j)
-    x_g = np.array([sensors[group.sensor_ids[j]].x_m for j in columns])
-    in_window = set(group.sensor_ids)
-    for s in layout.sensors:
-        if s.rail == header.rail and s.mount == "foot" and s.id not in in_window:
-            excluded[s.id] = unusable.get(s.id, "not in the window")
 
-    # Segments centred on the crossings the header predicts, long enough for the own zone,
-    # the crossing search and the filter's impulse response on both sides.
-    passes = passes_for_wavelength(max(speed0, params.min_speed_kmh / 3.6), rate,
-                                   params.cutoff_wavelength_m)
-    zone = int(np.ceil((params.own_zone_m + CROSSING_SEARCH_M) * rate
-                       / max(speed0, params.min_speed_kmh / 3.6)))
-    pad = impulse_response_half_length(passes)
+def prepare_wheels(layout: Layout, windows: list[WheelWindow], unusable: dict[str, str],
+                   params: FlatParams) -> list[PreparedWheel]:
+    """:func:`prepare_wheel` of several wheels, in one stacked pass per segment shape.
+
+    Every step is column by column (a grating's segment never mixes with another's), so
+    wheels whose segments have the same length, filter and zone are stacked side by side
+    and filtered, searched and fitted together: the same numbers as one wheel at a time,
+    without the per-call cost 21 gratings at a time.
+
+    Parameters
+    ----------
+    layout : Layout
+    windows : list of WheelWindow, length n_w
+    unusable : dict of str to str
+        As for :func:`prepare_wheel`, the same for every window.
+    params : FlatParams
+
+    Returns
+    -------
+    list of PreparedWheel, length n_w, in the order of ``windows``.
+    """
+    geometry = _RailGeometry.of(layout)
+    plans = [_plan(geometry, layout, window, unusable, params) for window in windows]
+    by_shape: dict[tuple, list[int]] = {}
+    for i, plan in enumerate(plans):
+        by_shape.setdefault(plan.shape_key, []).append(i)
+    prepared: list[PreparedWheel | None] = [None] * len(plans)
+    for members in by_shape.values():
+        for i, wheel in zip(members, _prepare_stack(layout, [plans[i] for i in members], params)):
+            prepared[i] = wheel
+    return prepared
+
+
+def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> list[PreparedWheel]:
+    """Prepare wheels of one segment shape: their gratings' segments side by side, shape (length, sum n_g)."""
+    first = plans[0]
+    rate, length, passes, zone, pad = first.shape_key
     half = zone + pad
-    centres = np.rint((header.t_center_s + direction * (x_g - x_mid) / speed0 - group.t0_s) * rate).astype(int)
-    # A 5-smooth segment length keeps the FFT fast (a prime length costs 5x).
-    raw, start = _segments(strain, np.array(columns, dtype=int), centres, half,
-                           scipy.fft.next_fast_len(2 * half + 1, real=True))
+    bounds = np.cumsum([0] + [len(p.columns) for p in plans])
+    raw = np.empty((length, bounds[-1]))
+    start = np.empty(bounds[-1], dtype=int)
+    for p, a, b in zip(plans, bounds[:-1], bounds[1:]):
+        if b > a:
+            raw[:, a:b], start[a:b] = _segments(p.strain, p.columns, p.centres, half, length)
     lost = np.isnan(raw)
     judged_rows = slice(pad, pad + 2 * zone + 1)
 
@@ -261,61 +358,86 @@ def prepare_wheel(layout: Layout, window: WheelWindow, unusable: dict[str, str],
              - np.min(np.where(seen, part, np.inf), axis=0, initial=np.inf))
     keep = lost_fraction <= params.max_lost_fraction
     flat_line = keep & ~((seen.sum(axis=0) > 1) & (swing > 1e-6))  # stuck or dead: no wheel seen
-    for j in np.flatnonzero(~keep | flat_line):
-        excluded[group.sensor_ids[columns[j]]] = (
-            f"lost {lost_fraction[j]:.0%} of samples near the wheel" if not keep[j]
-            else "no strain response (stuck or dead)")
-    keep &= ~flat_line
-    ids = tuple(group.sensor_ids[c] for c, k in zip(columns, keep) if k)
-    x_g, raw, lost, start = x_g[keep], raw[:, keep], lost[:, keep], start[keep]
-    if header.speed_kmh < params.min_speed_kmh:
-        excluded.update({g: f"wheel speed {header.speed_kmh:.1f} km/h is below "
-                            f"{params.min_speed_kmh} km/h" for g in ids})
-        ids = ()
-    if not ids:
-        empty = np.zeros((2 * zone + 1, 0))
-        return PreparedWheel((header.axle_index, header.side), header.rail, ids, x_g, direction, x_mid,
-                             group.t0_s, group.frame_count, start + pad, rate, speed0, header.t_center_s,
-                             empty, empty, np.nan, np.zeros(0), passes, excluded)
-
+    # Columns left out are filtered too (each column alone), their values never read.
     filled = _fill_lost(raw)
     smooth = repeated_savgol_periodic(filled, passes, axis=0)[judged_rows]
     residual = np.where(lost, np.nan, filled)[judged_rows] - smooth
     raw, lost, start = raw[judged_rows], lost[judged_rows], start + pad
+    peak_offsets: dict[int, np.ndarray] = {}  # by search half-width: wheels of one shape share one or two
+    x_all = np.concatenate([p.x_g for p in plans])
+    influence = influence_peak(sleeper_offsets(x_all, layout.sleepers_x_m), params) if x_all.size else x_all
 
-    # Crossing line t = a + b x from the peaks of the low-passed strain.
-    search = int(np.ceil(CROSSING_SEARCH_M * rate / speed0))
-    t_peaks = (start + zone + _peak_offsets(smooth, zone, search)) / rate + group.t0_s
+    wheels = []
+    for p, a, b in zip(plans, bounds[:-1], bounds[1:]):
+        header = p.window.header
+        excluded = dict(p.excluded)
+        for j in np.flatnonzero(~keep[a:b] | flat_line[a:b]):
+            excluded[p.sensor_ids[p.columns[j]]] = (
+                f"lost {lost_fraction[a + j]:.0%} of samples near the wheel" if not keep[a + j]
+                else "no strain response (stuck or dead)")
+        kept = a + np.flatnonzero(keep[a:b] & ~flat_line[a:b])
+        ids = tuple(p.sensor_ids[p.columns[j - a]] for j in kept)
+        if header.speed_kmh < params.min_speed_kmh:
+            excluded.update({g: f"wheel speed {header.speed_kmh:.1f} km/h is below "
+                                f"{params.min_speed_kmh} km/h" for g in ids})
+            ids = ()
+        x_g = x_all[kept]
+        if not ids:
+            empty = np.zeros((2 * zone + 1, 0))
+            wheels.append(PreparedWheel((header.axle_index, header.side), header.rail, ids, x_g, p.direction,
+                                        p.x_mid_m, p.t0_s, p.frame_count, start[kept], rate, p.speed0_mps,
+                                        header.t_center_s, empty, empty, np.nan, np.zeros(0), passes, excluded))
+            continue
+        search = int(np.ceil(CROSSING_SEARCH_M * rate / p.speed0_mps))
+        if search not in peak_offsets:
+            peak_offsets[search] = _peak_offsets(smooth, zone, search)
+        # Crossing line t = a + b x from the peaks of the low-passed strain.
+        t_peaks = (start[kept] + zone + peak_offsets[search][kept]) / rate + p.t0_s
+        slope, intercept = _crossing_line(p, x_g, t_peaks, len(ids))
+        speed = 1.0 / abs(slope)
+        t_cross = intercept + slope * x_g
+        t_rows = p.t0_s + (start[kept][None, :] + np.arange(raw.shape[0])[:, None]) / rate
+        u = speed * (t_rows - t_cross[None, :])
+        raw_g, lost_g = raw[:, kept], lost[:, kept]
+
+        # Crossing load: raw strain within +-1 cm of the crossing, over the influence peak.
+        at_crossing = (np.abs(u) <= 0.01) & ~lost_g
+        with np.errstate(invalid="ignore"):
+            crossing_strain = (np.where(at_crossing, raw_g, 0.0).sum(axis=0)
+                               / at_crossing.sum(axis=0))  # NaN where no sample near the crossing
+        crossing_loads = crossing_strain / influence[kept]
+        finite_loads = crossing_loads[np.isfinite(crossing_loads)]
+        static_load = float(np.median(finite_loads)) if finite_loads.size else np.nan
+        wheels.append(PreparedWheel(
+            key=(header.axle_index, header.side), rail=header.rail, grating_ids=ids, grating_x_m=x_g,
+            direction=p.direction, x_mid_m=p.x_mid_m, t0_s=p.t0_s, window_samples=p.frame_count,
+            segment_start=start[kept], rate_hz=rate, speed_mps=float(speed),
+            t_mid_s=float(intercept + slope * p.x_mid_m), u_m=u, residual_ue=residual[:, kept],
+            static_load_kN=static_load, crossing_loads_kN=crossing_loads, passes=passes, excluded=excluded))
+    return wheels
+
+
+def _crossing_line(plan: _Plan, x_g: np.ndarray, t_peaks: np.ndarray, usable: int) -> tuple[float, float]:
+    """Slope (s/m) and intercept (s) of the crossing line t = a + b x fitted to the peak times.
+
+    The header's timing when the peaks are not the wheel's crossings (fewer than 3, wrong
+    direction, speed off by more than MAX_SPEED_MISMATCH).
+    """
+    header = plan.window.header
+    speed0, direction = plan.speed0_mps, plan.direction
     found = np.isfinite(t_peaks)
     slope = np.nan
     if found.sum() >= 3:
         slope, intercept = _line(x_g[found], t_peaks[found])
         misfit = np.abs(t_peaks - (intercept + slope * x_g))
-        good = found & (misfit <= max(5.0 * np.median(misfit[found]), 2.0 / rate))
+        good = found & (misfit <= max(5.0 * np.median(misfit[found]), 2.0 / plan.rate_hz))
         if good.sum() >= 3:
             slope, intercept = _line(x_g[good], t_peaks[good])
     consistent = (found.sum() >= 3 and slope * direction > 0
                   and abs(abs(slope) * speed0 - 1.0) <= MAX_SPEED_MISMATCH)
     if not consistent:
-        if len(ids) >= 3:  # with fewer the wheel is not judged anyway, and says so
+        if usable >= 3:  # with fewer the wheel is not judged anyway, and says so
             warnings.warn(f"axle {header.axle_index} {header.side}: no consistent crossing peaks; "
-                          "using the window header's timing", stacklevel=2)
-        slope, intercept = direction / speed0, header.t_center_s - direction * x_mid / speed0
-    speed = 1.0 / abs(slope)
-    t_cross = intercept + slope * x_g
-    t_rows = group.t0_s + (start[None, :] + np.arange(raw.shape[0])[:, None]) / rate
-    u = speed * (t_rows - t_cross[None, :])
-
-    # Crossing load: raw strain within +-1 cm of the crossing, over the influence peak.
-    at_crossing = (np.abs(u) <= 0.01) & ~lost
-    with np.errstate(invalid="ignore"):
-        crossing_strain = (np.where(at_crossing, raw, 0.0).sum(axis=0)
-                           / at_crossing.sum(axis=0))  # NaN where no sample near the crossing
-    crossing_loads = crossing_strain / influence_peak(sleeper_offsets(x_g, layout.sleepers_x_m), params)
-    static_load = float(np.nanmedian(crossing_loads)) if np.isfinite(crossing_loads).any() else np.nan
-    return PreparedWheel(
-        key=(header.axle_index, header.side), rail=header.rail, grating_ids=ids, grating_x_m=x_g,
-        direction=direction, x_mid_m=x_mid, t0_s=group.t0_s, window_samples=group.frame_count,
-        segment_start=start, rate_hz=rate, speed_mps=float(speed),
-        t_mid_s=float(intercept + slope * x_mid), u_m=u, residual_ue=residual,
-        static_load_kN=static_load, crossing_loads_kN=crossing_loads, passes=passes, excluded=excluded)
+                          "using the window header's timing", stacklevel=4)
+        slope, intercept = direction / speed0, header.t_center_s - direction * plan.x_mid_m / speed0
+    return slope, intercept
