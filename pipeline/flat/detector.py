@@ -34,7 +34,7 @@ from pipeline.flat.estimates import chord_length_mm, depth_mm, impact_kN
 from pipeline.flat.opposite import HitSummary, echo_source
 from pipeline.flat.params import FlatParams
 from pipeline.flat.posterior import GratingPosterior
-from pipeline.flat.proximity import outlier_mask
+from pipeline.flat.proximity import outlier_masks
 from pipeline.flat.state import FlatSiteState
 from pipeline.flat.wheel import PreparedWheel
 
@@ -108,9 +108,9 @@ def update_posteriors(datasets: dict[str, list[np.ndarray]], state: FlatSiteStat
                        params: FlatParams) -> tuple[dict[str, GratingPosterior], dict[str, int]]:
     posteriors = dict(state.posteriors)
     outliers = {}
-    for gid in sorted(datasets):
+    ids = sorted(datasets)
+    for gid, is_outlier in zip(ids, outlier_masks([datasets[g] for g in ids], params.outlier_proximity_fraction)):
         sets = datasets[gid]
-        is_outlier = outlier_mask(sets, params.outlier_proximity_fraction)
         prior = posteriors.get(gid, GratingPosterior()).tempered(params.prior_max_samples)
         # One batch update with all inliers equals updating wheel by wheel (conjugacy).
         inliers = [y for y, out in zip(sets, is_outlier) if not out]

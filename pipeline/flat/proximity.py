@@ -29,26 +29,29 @@ def _student_t_pdf(x: np.ndarray, df: np.ndarray, loc: np.ndarray, scale: np.nda
     return np.exp(log_norm - (df + 1) / 2 * np.log1p(z * z / df))
 
 
-def dataset_pdfs(datasets: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """Posterior predictive PDF of every dataset on one common grid.
+def grouped_dataset_pdfs(groups: list[list[np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """Posterior predictive PDF of every dataset, on one grid per group of datasets.
 
     From the non-informative prior, the predictive of dataset i (n samples, mean ybar,
     standard deviation s) is Student-t with n - 1 degrees of freedom, location ybar and
     scale s sqrt(1 + 1/n) (:class:`~pipeline.flat.posterior.GratingPosterior` after one
-    update).
+    update).  All groups (gratings) are computed in one pass; each group's grid covers its
+    own datasets only, so a group's PDFs do not depend on the other groups.
 
     Parameters
     ----------
-    datasets : list of ndarray, each shape (n_i,), n_i >= 3
-        Finite normalised strain samples (microstrain).
+    groups : list of list of ndarray, each shape (n_i,), n_i >= 3
+        Per group (grating), its datasets: finite normalised strain samples (microstrain).
+        Every group holds at least one dataset.
 
     Returns
     -------
-    grid : ndarray, shape (128,)
-        Strain values (microstrain).
-    pdfs : ndarray, shape (len(datasets), 128)
-        PDF values (1/microstrain).
+    grids : ndarray, shape (n_groups, 128)
+        Strain values (microstrain) of each group's grid.
+    pdfs : ndarray, shape (total datasets, 128)
+        PDF values (1/microstrain), datasets in group order, each on its group's grid.
     """
+    datasets = [y for group in groups for y in group]
     counts = np.array([np.asarray(y).size for y in datasets])
     if np.any(counts < 3):
         raise ValueError(f"dataset {int(np.argmax(counts < 3))} has fewer than 3 samples")
@@ -60,25 +63,36 @@ def dataset_pdfs(datasets: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     spread = np.sqrt(squares / (sizes - 1.0))
     df = sizes - 1.0
     scale = np.maximum(spread, 1e-12) * np.sqrt(1.0 + 1.0 / sizes)
-    # Cover every PDF to its 0.1 % tails.
+    # Cover every PDF of the group to its 0.1 % tails.
     reach = scale * scipy.special.stdtrit(df, 0.999)
-    grid = np.linspace(np.min(loc - reach), np.max(loc + reach), _GRID_POINTS)
-    pdfs = _student_t_pdf(grid[None, :], df[:, None], loc[:, None], scale[:, None])
-    return grid, pdfs
+    group_sizes = [len(group) for group in groups]
+    first = np.concatenate([[0], np.cumsum(group_sizes)[:-1]]).astype(int)
+    grids = np.linspace(np.minimum.reduceat(loc - reach, first), np.maximum.reduceat(loc + reach, first),
+                        _GRID_POINTS, axis=-1)
+    owner = np.repeat(np.arange(len(groups)), group_sizes)
+    pdfs = _student_t_pdf(grids[owner], df[:, None], loc[:, None], scale[:, None])
+    return grids, pdfs
 
 
 def similarity_matrix(pdfs: np.ndarray) -> np.ndarray:
-    """Pairwise PDF-overlap proximity, shape (n, n), ones on the diagonal.
+    """Pairwise PDF-overlap proximity, shape (..., n, n), ones on the diagonal.
 
     Parameters
     ----------
-    pdfs : ndarray, shape (n, n_grid)
-        PDFs sampled on one uniform grid.
+    pdfs : ndarray, shape (..., n, n_grid)
+        PDFs sampled on one uniform grid (per leading index).
     """
-    shared = np.minimum(pdfs[:, None, :], pdfs[None, :, :]).sum(axis=2)
-    area = pdfs.sum(axis=1)
+    n = pdfs.shape[-2]
+    area = pdfs.sum(axis=-1)
+    shared = np.empty(pdfs.shape[:-1] + (n,))
+    shared[..., np.arange(n), np.arange(n)] = area  # min(p, p) = p
+    # The overlap is symmetric: one row of pairs per dataset, half the work of all n * n.
+    for i in range(n - 1):
+        row = np.minimum(pdfs[..., i:i + 1, :], pdfs[..., i + 1:, :]).sum(axis=-1)
+        shared[..., i, i + 1:] = row
+        shared[..., i + 1:, i] = row
     # max(p, q) = p + q - min(p, q)
-    return shared / (area[:, None] + area[None, :] - shared)
+    return shared / (area[..., :, None] + area[..., None, :] - shared)
 
 
 def outlier_mask(datasets: list[np.ndarray], min_fraction_of_median: float) -> np.ndarray:
@@ -97,10 +111,31 @@ def outlier_mask(datasets: list[np.ndarray], min_fraction_of_median: float) -> n
     ndarray of bool, shape (len(datasets),)
         True for outliers.  With fewer than 3 datasets nothing can be called an outlier.
     """
-    n = len(datasets)
-    if n < 3:
-        return np.zeros(n, dtype=bool)
-    _, pdfs = dataset_pdfs(datasets)
-    similarity = similarity_matrix(pdfs)
-    to_medoid = similarity[int(np.argmax(similarity.sum(axis=0)))]
-    return to_medoid < min_fraction_of_median * np.median(to_medoid)
+    return outlier_masks([datasets], min_fraction_of_median)[0]
+
+
+def outlier_masks(groups: list[list[np.ndarray]], min_fraction_of_median: float) -> list[np.ndarray]:
+    """:func:`outlier_mask` of every group (grating) at once: groups with as many datasets are stacked.
+
+    Returns
+    -------
+    list of ndarray of bool, one per group, shape (len(group),)
+    """
+    masks = [np.zeros(len(group), dtype=bool) for group in groups]
+    judged = [i for i, group in enumerate(groups) if len(group) >= 3]
+    if not judged:
+        return masks
+    _, pdfs = grouped_dataset_pdfs([groups[i] for i in judged])
+    first = np.concatenate([[0], np.cumsum([len(groups[i]) for i in judged])]).astype(int)
+    by_size: dict[int, list[int]] = {}
+    for k, i in enumerate(judged):
+        by_size.setdefault(len(groups[i]), []).append(k)
+    for n, members in by_size.items():
+        rows = (first[members][:, None] + np.arange(n)[None, :]).ravel()
+        similarity = similarity_matrix(pdfs[rows].reshape(len(members), n, -1))
+        medoid = np.argmax(similarity.sum(axis=-2), axis=-1)
+        to_medoid = similarity[np.arange(len(members)), medoid]
+        outliers = to_medoid < min_fraction_of_median * np.median(to_medoid, axis=-1, keepdims=True)
+        for k, mask in zip(members, outliers):
+            masks[judged[k]] = mask
+    return masks
