@@ -165,6 +165,57 @@ def _decode_at(payload: bytes, offset: int, convert: bool) -> tuple[FrameBatch, 
                       layout_id=layout_id, wavelengths_nm=values), offset + size
 
 
+def join_contiguous(payloads: list[bytes]) -> list[bytes]:
+    """Encoded batches with every run that continues exactly joined into one batch.
+
+    A batch continues the one before when it has the same magic, site, group, layout, rate
+    and columns, its ``first_sample_index`` is the next one and its ``t0_ns`` is where the
+    nominal rate puts that frame (``round(n * 1e9 / rate_hz)`` after the run's ``t0_ns``):
+    then the joined batch decodes to the very same frames, indices and frame times, in
+    one header instead of many.  Anything else (a gap, jitter, another group, a payload that
+    does not parse) starts a new run and is kept as it came.
+    """
+    out: list[bytes] = []
+    run_head: tuple | None = None  # fields of the run's first batch
+    run_values: list[bytes] = []
+    run_frames = 0
+
+    def close_run() -> None:
+        if run_head is None:
+            return
+        magic, version, header_size, first, t0_ns, rate, _n, n_sensors, layout_id, site_len, group_len, names = run_head
+        head = _FIXED.pack(magic, version, header_size, first, t0_ns, rate, run_frames, n_sensors, layout_id,
+                           site_len, group_len)
+        out.append(head + names + b"".join(run_values))
+
+    for payload in payloads:
+        try:
+            batch, end = _decode_at(payload, 0, convert=False)
+        except FrameFormatError:
+            batch, end = None, -1
+        if batch is None or end != len(payload):
+            close_run()
+            run_head, run_values, run_frames = None, [], 0
+            out.append(payload)
+            continue
+        fields = _FIXED.unpack_from(payload, 0)
+        header_size = fields[2]
+        names = payload[_FIXED.size:header_size]
+        if run_head is not None:
+            same = (fields[0], fields[5], fields[7], fields[8], names) == \
+                (run_head[0], run_head[5], run_head[7], run_head[8], run_head[11])
+            continues = (fields[3] == run_head[3] + run_frames and
+                         fields[4] == run_head[4] + round(run_frames * 1e9 / run_head[5]))
+            if same and continues and run_frames + fields[6] <= MAX_FRAMES:
+                run_values.append(payload[header_size:])
+                run_frames += fields[6]
+                continue
+            close_run()
+        run_head, run_values, run_frames = (*fields, names), [payload[header_size:]], fields[6]
+    close_run()
+    return out
+
+
 def to_nm(stored: np.ndarray) -> np.ndarray:
     """Wavelengths in nm from values as stored: int32 0.01 pm units (lost = ``-2**31``), or float64 nm."""
     if stored.dtype.kind == "f":

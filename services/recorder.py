@@ -25,6 +25,7 @@ import numpy as np
 from pydantic import BaseModel
 
 from schemas import recording as rec
+from schemas import frames
 from schemas.frames import FrameBatch
 
 logger = logging.getLogger(__name__)
@@ -95,7 +96,8 @@ class PassageRecorder:
     def _flush_raw(self, group: str) -> None:
         first_ns, _last_ns, batches = self._raw_pending.pop(group)
         cid = self._channel(rec.raw_topic(group), rec.RAW_ENCODING, None, None)
-        self._add(cid, first_ns, b"".join(batches))
+        # Exactly continuing batches become one (one header to parse on replay, not ten).
+        self._add(cid, first_ns, b"".join(frames.join_contiguous(batches)))
 
     def add_model(self, topic: str, log_time_ns: int, model: BaseModel) -> None:
         cid = self._channels.get(topic)

@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -91,3 +93,46 @@ def test_batches_joined_back_to_back_decode_one_by_one():
         frames.decode_all(joined[:-5])
     with pytest.raises(frames.FrameFormatError, match="header announces"):
         frames.decode(joined)
+
+
+def _stream(batches: int = 6, frames_each: int = 50, rate_hz: float = 5000.0) -> list[FrameBatch]:
+    """Consecutive batches of one group, each on the exact nominal clock, values to 0.01 pm."""
+    rng = np.random.default_rng(3)
+    out = []
+    for i in range(batches):
+        values = np.round(1527.0 + rng.normal(0, 1e-3, (frames_each, 42)), 5)
+        values[i, i] = np.nan
+        out.append(FrameBatch(site="demo-site", group="foot", first_sample_index=1000 + i * frames_each,
+                              t0_ns=1_765_000_000_000_000_000 + round(i * frames_each * 1e9 / rate_hz),
+                              rate_hz=rate_hz, layout_id=3180380020, wavelengths_nm=values))
+    return out
+
+
+def _frames_of(payloads: list[bytes]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every frame's sample index, nominal time and values, over all batches of the payloads."""
+    batches = [b for p in payloads for b in frames.decode_all(p)]
+    return (np.concatenate([b.first_sample_index + np.arange(b.frame_count) for b in batches]),
+            np.concatenate([b.frame_times_ns() for b in batches]),
+            np.vstack([b.wavelengths_nm for b in batches]))
+
+
+def test_joining_contiguous_batches_keeps_every_frame_index_time_and_value():
+    payloads = [frames.encode_compact(b) for b in _stream()]
+    joined = frames.join_contiguous(payloads)
+    assert len(joined) == 1
+    for before, after in zip(_frames_of(payloads), _frames_of(joined)):
+        assert np.array_equal(before, after, equal_nan=True)
+
+
+def test_a_gap_a_jittered_clock_or_another_form_starts_a_new_batch():
+    stream = _stream()
+    gap = dataclasses.replace(stream[2], first_sample_index=stream[2].first_sample_index + 1)
+    jitter = dataclasses.replace(stream[4], t0_ns=stream[4].t0_ns + 1000)
+    payloads = [frames.encode_compact(b) for b in (stream[0], stream[1], gap, stream[3])]
+    payloads += [frames.encode_compact(jitter), frames.encode(stream[5]), b"not a batch"]
+    joined = frames.join_contiguous(payloads)
+    # runs: [0 1] [gap] [3] [jitter] [5 in float64] [junk kept as it came]
+    assert [len(frames.decode_all(p)) if p != b"not a batch" else 0 for p in joined] == [1, 1, 1, 1, 1, 0]
+    assert joined[-1] == b"not a batch" and joined[1] == payloads[2]
+    for before, after in zip(_frames_of(payloads[:-1]), _frames_of(joined[:-1])):
+        assert np.array_equal(before, after, equal_nan=True)

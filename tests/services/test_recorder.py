@@ -13,6 +13,18 @@ def _raw(i):
     return frames.encode(FrameBatch("demo-site", "foot", 50 * i, 10_000_000 * i, 5000.0, 1, values))
 
 
+def _frames(payloads: list[bytes]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every frame's sample index, time and values in the batches of the payloads, in order."""
+    batches = [b for p in payloads for b in frames.decode_all(p)]
+    return (np.concatenate([b.first_sample_index + np.arange(b.frame_count) for b in batches]),
+            np.concatenate([b.frame_times_ns() for b in batches]),
+            np.vstack([b.wavelengths_nm for b in batches]))
+
+
+def _same_frames(a: list[bytes], b: list[bytes]) -> bool:
+    return all(np.array_equal(x, y) for x, y in zip(_frames(a), _frames(b), strict=True))
+
+
 def test_a_finished_recording_reads_back_every_message_and_the_metadata(tmp_path):
     path = tmp_path / "p.mcap"
     r = PassageRecorder(path, {"trackside.software": {"version": "0.1.0"}})
@@ -24,9 +36,10 @@ def test_a_finished_recording_reads_back_every_message_and_the_metadata(tmp_path
     assert not path.exists()  # only the .part exists until finished
     r.finish()
     msgs = list(read_messages(path))
-    raw = b"".join(m.data for m in msgs if m.topic == "/raw/foot")
-    assert raw == b"".join(_raw(i) for i in range(20)), "every batch back, in order, intact"
-    assert [m.topic for m in msgs].count("/raw/foot") == 2, "10 ms batches joined to 0.1 s messages"
+    raw = [m.data for m in msgs if m.topic == "/raw/foot"]
+    assert _same_frames(raw, [_raw(i) for i in range(20)]), "every frame back, in order, intact"
+    assert len(raw) == 2, "10 ms batches joined to 0.1 s messages"
+    assert [len(frames.decode_all(m)) for m in raw] == [1, 1], "each an exactly continuing run: one batch"
     assert Alarm.model_validate_json(msgs[-1].data) == alarm
     assert read_metadata(path)["trackside.software"]["version"] == "0.1.0"
 
@@ -43,9 +56,9 @@ def test_a_crashed_recording_is_recovered_at_start_up(tmp_path):
     [recovered] = recover_unfinished(tmp_path)
     assert recovered == path
     msgs = list(read_messages(path, topics=["/raw/foot"]))
-    joined = b"".join(m.data for m in msgs)
-    assert 0 < len(msgs) <= 40
-    assert joined == b"".join(_raw(k) for k in range(len(frames.decode_all(joined))))  # complete chunks, in order
+    kept = sum(b.frame_count for m in msgs for b in frames.decode_all(m.data)) // 50
+    assert 0 < len(msgs) <= 40 and kept == 10 * len(msgs)
+    assert _same_frames([m.data for m in msgs], [_raw(k) for k in range(kept)])  # complete chunks, in order
     assert read_metadata(path)["trackside.recovered"]["from"] == "crash.mcap.part"
 
 
