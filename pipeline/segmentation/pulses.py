@@ -155,23 +155,22 @@ class PulseFinder:
         return spans
 
     def _pair(self, index: np.ndarray, column: np.ndarray, rising: np.ndarray) -> PulseSpan:
-        """Match each fall with the rise before it (transitions sorted by column, time)."""
-        cols, starts, ends = [], [], []
-        open_start = self.open_start
-        for i, c, r in zip(index.tolist(), column.tolist(), rising.tolist()):
-            if r:
-                open_start[c] = i
-            else:
-                start = int(open_start[c])
-                if i - start >= self.min_samples:
-                    cols.append(c)
-                    starts.append(start)
-                    ends.append(i)
-        column = np.array(cols, dtype=np.int64)
-        start = np.array(starts, dtype=np.int64)
-        end = np.array(ends, dtype=np.int64)
-        order = np.lexsort((column, end))
-        return PulseSpan(column[order], start[order], end[order])
+        """Match each fall with the rise before it (transitions sorted by column, time).
+
+        A fall's pulse starts at the latest rise of its column before it, or where the
+        column's pulse opened in an earlier run; the last rise of a column opens its next.
+        """
+        position = np.arange(index.size)
+        latest_rise = np.maximum.accumulate(np.where(rising, position, -1))
+        column_first = np.searchsorted(column, column, side="left")  # column-sorted
+        own_rise = latest_rise >= column_first
+        start = np.where(own_rise, index[np.maximum(latest_rise, 0)], self.open_start[column])
+        last_of_column = np.flatnonzero(np.append(column[1:] != column[:-1], index.size > 0))
+        opened = last_of_column[own_rise[last_of_column]]
+        self.open_start[column[opened]] = index[latest_rise[opened]]
+        pulse = ~rising & (index - start >= self.min_samples)
+        order = np.lexsort((column[pulse], index[pulse]))
+        return PulseSpan(column[pulse][order], start[pulse][order], index[pulse][order])
 
 
 def pulse_centroids(span: PulseSpan, strain_of_samples, off_ue: float,

@@ -223,6 +223,7 @@ class Segmenter:
         self._health_len = max(1, round(p.progress_health_s / (step_blocks * foot.block_s))) * self._progress_len
         self._max_steps = math.ceil(2 * p.ring_s / (step_blocks * foot.block_s))
         self._max_speed = p.max_speed_kmh / 3.6
+        self._speed_factor = 1 + p.speed_margin  # an unseen axle's speed over its train's last one
         # an ended pulse is seen up to one detection sample late
         self._slack_m = self._max_speed * foot.step / foot.rate
         self._n_passages = 0
@@ -603,7 +604,7 @@ class Segmenter:
             if blind_l[k]:
                 self._blind(p, block_start_l[k], [d for d in (1, -1) if blind[d][k]])
             if step_l[k]:
-                self._add_step(p, block_start_l[k] + bl, rel_now)
+                self._add_step(p, block_start_l[k] + bl, t_now, rel_now)
             if block_start_l[k] >= p.trigger_index:
                 if p.quiet_s >= prm.quiet_min_s and p.quiet_s >= self._quiet_needed(p, rel_now):
                     closed_at = block_start_l[k] + bl
@@ -644,27 +645,28 @@ class Segmenter:
             p.blind_bound[d] = min(p.blind_bound[d],
                                    rel + (p.entry[d].distance_m - self._slack_m) / self._max_speed)
 
-    def _add_step(self, p: _Passage, index: int, rel_now: float) -> None:
+    def _add_step(self, p: _Passage, index: int, t_s: float, rel_s: float) -> None:
         """Fix the foot-side facts of the progress step at foot sample ``index``.
 
-        ``rel_now`` is its time in seconds since the trigger (see :mod:`.progress`)."""
+        ``t_s`` is its time, ``rel_s`` the same in seconds since the trigger (see
+        :mod:`.progress`).  Plain floats: this runs every 20 ms of stream time."""
         prm = self.params
-        directions = (1, -1)
-        speed = self._max_speed
         if p.axles:
-            directions = (1,) if p.axles[0].velocity_mps > 0 else (-1,)
+            direction = 1 if p.axles[0].velocity_mps > 0 else -1
             last = p.axles[-1]
-            speed = min(speed, (1 + prm.speed_margin) * abs(last.velocity_mps)
-                        + prm.max_accel_mps2 * max(rel_now - last.t_mid_s, 0.0))
-        entry = min(p.entry[d].distance_m for d in directions)
-        unseen = rel_now + least_travel_s(entry - prm.pulse_lag_m - self._slack_m, speed,
-                                          prm.max_accel_mps2, self._max_speed)
-        bound = min(unseen, p.tracker.earliest_middle_s(), *(p.blind_bound[d] for d in directions))
-        step = ProgressStep(p.key, index, self._foot.stream.time_of(index), len(p.axles), bound,
-                            index % self._health_len == 0)
-        self._progress.append(step)
+            speed = min(self._max_speed, self._speed_factor * abs(last.velocity_mps)
+                        + prm.max_accel_mps2 * max(rel_s - last.t_mid_s, 0.0))
+            entry, blind = p.entry[direction].distance_m, p.blind_bound[direction]
+        else:  # either direction can come, at any speed
+            speed = self._max_speed
+            entry = min(p.entry[1].distance_m, p.entry[-1].distance_m)
+            blind = min(p.blind_bound[1], p.blind_bound[-1])
+        unseen = rel_s + least_travel_s(entry - prm.pulse_lag_m - self._slack_m, speed,
+                                        prm.max_accel_mps2, self._max_speed)
+        bound = min(unseen, p.tracker.earliest_middle_s(), blind)
+        self._progress.append(ProgressStep(p.key, index, t_s, len(p.axles), bound, index % self._health_len == 0))
         p.open_steps += 1
-        p.last_step_t = step.t_s
+        p.last_step_t = t_s
 
     def _progress_event(self, step: ProgressStep) -> PassageProgress | None:
         """The progress event of a step whose data every group has processed (None: no news).
@@ -827,14 +829,16 @@ class Segmenter:
             block_pos, half_block = h.t_mid, 0.5 * g.block_s
         fit_from = float(position(anchor_s - prm.baseline_fit_s))
         rows = np.flatnonzero(~np.isnan(h.t_mid) & (block_pos >= fit_from))
-        at = block_pos[rows][:, None]
+        at_lo, at_hi = block_pos[rows] - half_block, block_pos[rows] + half_block
         before = np.isin(rows, h.rows_in(p.t_start - prm.baseline_fit_s, p.t_start, p.exclude))
         quiet = np.repeat(before[:, None], len(g.ids), axis=1)
         for prev, new in p.quiet_gaps[:n_gaps]:
             lo, hi = self._gap_span(prev, new, g.x)
             lo, hi = position(lo), position(hi)
             if hi.max() >= fit_from:
-                quiet |= (at - half_block >= lo) & (at + half_block <= hi)
+                # only blocks inside the gap's widest span can be quiet for some grating
+                inside = np.flatnonzero((at_lo >= lo.min()) & (at_hi <= hi.max()))
+                quiet[inside] |= (at_lo[inside, None] >= lo) & (at_hi[inside, None] <= hi)
         return refit_reference(base, h.index_mid[rows], h.mean[rows], quiet,
                                0.25 * prm.baseline_fit_s * g.rate)
 
