@@ -33,7 +33,7 @@ from pipeline.flat.confirmation import Hit, confirm_hits, group_by_revolution
 from pipeline.flat.estimates import chord_length_mm, depth_mm, impact_kN
 from pipeline.flat.opposite import HitSummary, echo_source
 from pipeline.flat.params import FlatParams
-from pipeline.flat.posterior import GratingPosterior
+from pipeline.flat.posterior import GratingPosterior, predictives
 from pipeline.flat.proximity import outlier_masks
 from pipeline.flat.state import FlatSiteState
 from pipeline.flat.wheel import PreparedWheel
@@ -124,18 +124,18 @@ def judge_wheel(wheel: PreparedWheel, y: np.ndarray, posteriors: dict[str, Grati
     """Chauvenet anomalies, confirmed hits and the per-wheel plausibility checks."""
     neighbourhood = int(round(params.anomaly_neighbourhood_s * wheel.rate_hz))
     counts = np.isfinite(y).sum(axis=0)
-    columns = [j for j, gid in enumerate(wheel.grating_ids)
-               if counts[j] >= _MIN_DATASET_SAMPLES and gid in posteriors
+    columns = [j for j, (gid, count) in enumerate(zip(wheel.grating_ids, counts.tolist()))
+               if count >= _MIN_DATASET_SAMPLES and gid in posteriors
                and posteriors[gid].is_informative]
     used = [wheel.grating_ids[j] for j in columns]
     if len(used) < params.min_gratings:
         return Judged(wheel, used, [], [], [], {})
-    df, loc, scales = np.array([posteriors[g].predictive() for g in used]).T
+    df, loc, scales = predictives([posteriors[g] for g in used])
     half_widths = chauvenet_half_widths(df, scales, counts[columns])
-    bounds = np.column_stack([loc - half_widths, loc + half_widths])
-    limits = {g: (float(lo), float(hi)) for g, (lo, hi) in zip(used, bounds)}
-    series = y[:, columns].T
-    masks = anomaly_mask(series, bounds[:, :1], bounds[:, 1:], neighbourhood)
+    lower, upper = loc - half_widths, loc + half_widths
+    limits = dict(zip(used, zip(lower.tolist(), upper.tolist())))
+    series = y.T[columns]  # (n_used, n_seg), each grating's samples contiguous
+    masks = anomaly_mask(series, lower[:, None], upper[:, None], neighbourhood)
     centred_arr = series - loc[:, None]
     # Gratings' segments start at different window samples: confirm on one time axis.
     starts = wheel.segment_start[columns]
@@ -144,16 +144,15 @@ def judge_wheel(wheel: PreparedWheel, y: np.ndarray, posteriors: dict[str, Grati
                           * wheel.rate_hz))
     hits = confirm_hits(masks, centred_arr / scales[:, None], starts - origin,
                         params.min_gratings, merge_gap)
-    magnitude = np.abs(centred_arr)
     summaries, peaks, rejected = [], [], {}
     for i, hit in enumerate(hits):
         per_grating = {}
         for g in hit.gratings:
             lo = max(hit.start - (starts[g] - origin), 0)
             hi = max(hit.stop - (starts[g] - origin), 0)
-            span = magnitude[g, lo:hi]
+            span = np.abs(centred_arr[g, lo:hi])
             if np.isfinite(span).any():
-                per_grating[used[g]] = float(np.nanmax(span))
+                per_grating[used[g]] = float(np.fmax.reduce(span))  # the largest finite one
         t_hit = wheel.time_s(origin + hit.sample)
         summaries.append(HitSummary(wheel=wheel.key, t_s=t_hit, t_start_s=wheel.time_s(origin + hit.start),
                                     t_stop_s=wheel.time_s(origin + hit.stop - 1),

@@ -93,7 +93,18 @@ class GratingPosterior(BaseModel):
         (df, loc, scale) : tuple of float
             Degrees of freedom, location (microstrain), scale (microstrain).
         """
-        if not self.is_informative:
-            raise ValueError("posterior is not yet informative: update it with data first")
-        scale = np.sqrt(self.beta * (self.k + 1.0) / (self.alpha * self.k))
-        return 2.0 * self.alpha, self.mu, float(scale)
+        df, loc, scale = predictives([self])
+        return float(df[0]), float(loc[0]), float(scale[0])
+
+
+def predictives(posteriors: list[GratingPosterior]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:meth:`GratingPosterior.predictive` of several posteriors in one pass.
+
+    Returns
+    -------
+    (df, loc, scale) : tuple of ndarray, each shape (len(posteriors),)
+    """
+    if not all(p.is_informative for p in posteriors):
+        raise ValueError("posterior is not yet informative: update it with data first")
+    mu, k, alpha, beta = np.array([(p.mu, p.k, p.alpha, p.beta) for p in posteriors], dtype=float).reshape(-1, 4).T
+    return 2.0 * alpha, mu, np.sqrt(beta * (k + 1.0) / (alpha * k))

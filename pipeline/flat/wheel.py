@@ -161,9 +161,11 @@ def _segments(values: np.ndarray, columns: np.ndarray, centres: np.ndarray, befo
 
 def _line(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
     """Least-squares slope and intercept of y against x (closed form; >= 2 distinct x)."""
-    dx = x - x.mean()
-    slope = float(np.dot(dx, y - y.mean()) / np.dot(dx, dx))
-    return slope, float(y.mean() - slope * x.mean())
+    # Means as sum / n: np.mean's value without its per-call overhead.
+    x_mean, y_mean = np.add.reduce(x) / x.size, np.add.reduce(y) / y.size
+    dx = x - x_mean
+    slope = float(np.dot(dx, y - y_mean) / np.dot(dx, dx))
+    return slope, float(y_mean - slope * x_mean)
 
 
 def _peak_offsets(smooth: np.ndarray, centre_row: int, half_width: int) -> np.ndarray:
@@ -339,35 +341,34 @@ def prepare_wheels(layout: Layout, windows: list[WheelWindow], unusable: dict[st
 
 def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> list[PreparedWheel]:
     """Prepare wheels of one segment shape: their gratings' segments side by side, shape (length, sum n_g)."""
-    first = plans[0]
-    rate, length, passes, zone, pad = first.shape_key
-    half = zone + pad
+    rate, length, passes, zone, pad = plans[0].shape_key
     bounds = np.cumsum([0] + [len(p.columns) for p in plans])
     raw = np.empty((length, bounds[-1]))
     start = np.empty(bounds[-1], dtype=int)
     for p, a, b in zip(plans, bounds[:-1], bounds[1:]):
         if b > a:
-            raw[:, a:b], start[a:b] = _segments(p.strain, p.columns, p.centres, half, length)
+            raw[:, a:b], start[a:b] = _segments(p.strain, p.columns, p.centres, zone + pad, length)
     lost = np.isnan(raw)
     judged_rows = slice(pad, pad + 2 * zone + 1)
 
     lost_fraction = lost[judged_rows].mean(axis=0)
-    seen = ~lost[judged_rows]
     part = raw[judged_rows]
-    swing = (np.max(np.where(seen, part, -np.inf), axis=0, initial=-np.inf)
-             - np.min(np.where(seen, part, np.inf), axis=0, initial=np.inf))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns: excluded below
+        swing = np.fmax.reduce(part, axis=0) - np.fmin.reduce(part, axis=0)  # over the samples seen
     keep = lost_fraction <= params.max_lost_fraction
-    flat_line = keep & ~((seen.sum(axis=0) > 1) & (swing > 1e-6))  # stuck or dead: no wheel seen
+    with np.errstate(invalid="ignore"):
+        flat_line = keep & ~(((~lost[judged_rows]).sum(axis=0) > 1) & (swing > 1e-6))  # stuck or dead
     # Columns left out are filtered too (each column alone), their values never read.
     filled = _fill_lost(raw)
     smooth = repeated_savgol_periodic(filled, passes, axis=0)[judged_rows]
-    residual = np.where(lost, np.nan, filled)[judged_rows] - smooth
-    raw, lost, start = raw[judged_rows], lost[judged_rows], start + pad
-    peak_offsets: dict[int, np.ndarray] = {}  # by search half-width: wheels of one shape share one or two
+    lost, start = lost[judged_rows], start + pad
+    residual = np.where(lost, np.nan, filled[judged_rows]) - smooth
     x_all = np.concatenate([p.x_g for p in plans])
-    influence = influence_peak(sleeper_offsets(x_all, layout.sleepers_x_m), params) if x_all.size else x_all
 
-    wheels = []
+    fitted = []  # (slot, plan, stack columns, ids, excluded, slope s/m, intercept s) of wheels with gratings
+    wheels: list[PreparedWheel | None] = []
+    peak_offsets: dict[int, np.ndarray] = {}  # by search half-width: wheels of one shape share one or two
     for p, a, b in zip(plans, bounds[:-1], bounds[1:]):
         header = p.window.header
         excluded = dict(p.excluded)
@@ -381,40 +382,64 @@ def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> li
             excluded.update({g: f"wheel speed {header.speed_kmh:.1f} km/h is below "
                                 f"{params.min_speed_kmh} km/h" for g in ids})
             ids = ()
-        x_g = x_all[kept]
         if not ids:
             empty = np.zeros((2 * zone + 1, 0))
-            wheels.append(PreparedWheel((header.axle_index, header.side), header.rail, ids, x_g, p.direction,
-                                        p.x_mid_m, p.t0_s, p.frame_count, start[kept], rate, p.speed0_mps,
-                                        header.t_center_s, empty, empty, np.nan, np.zeros(0), passes, excluded))
+            wheels.append(PreparedWheel((header.axle_index, header.side), header.rail, ids, x_all[kept],
+                                        p.direction, p.x_mid_m, p.t0_s, p.frame_count, start[kept], rate,
+                                        p.speed0_mps, header.t_center_s, empty, empty, np.nan, np.zeros(0),
+                                        passes, excluded))
             continue
         search = int(np.ceil(CROSSING_SEARCH_M * rate / p.speed0_mps))
         if search not in peak_offsets:
             peak_offsets[search] = _peak_offsets(smooth, zone, search)
         # Crossing line t = a + b x from the peaks of the low-passed strain.
         t_peaks = (start[kept] + zone + peak_offsets[search][kept]) / rate + p.t0_s
-        slope, intercept = _crossing_line(p, x_g, t_peaks, len(ids))
-        speed = 1.0 / abs(slope)
-        t_cross = intercept + slope * x_g
-        t_rows = p.t0_s + (start[kept][None, :] + np.arange(raw.shape[0])[:, None]) / rate
-        u = speed * (t_rows - t_cross[None, :])
-        raw_g, lost_g = raw[:, kept], lost[:, kept]
+        slope, intercept = _crossing_line(p, x_all[kept], t_peaks, len(ids))
+        fitted.append((len(wheels), p, kept, ids, excluded, slope, intercept))
+        wheels.append(None)
+    if not fitted:
+        return wheels
 
-        # Crossing load: raw strain within +-1 cm of the crossing, over the influence peak.
-        at_crossing = (np.abs(u) <= 0.01) & ~lost_g
-        with np.errstate(invalid="ignore"):
-            crossing_strain = (np.where(at_crossing, raw_g, 0.0).sum(axis=0)
-                               / at_crossing.sum(axis=0))  # NaN where no sample near the crossing
-        crossing_loads = crossing_strain / influence[kept]
-        finite_loads = crossing_loads[np.isfinite(crossing_loads)]
-        static_load = float(np.median(finite_loads)) if finite_loads.size else np.nan
-        wheels.append(PreparedWheel(
-            key=(header.axle_index, header.side), rail=header.rail, grating_ids=ids, grating_x_m=x_g,
+    # Every fitted wheel's columns at once: u and the crossing loads.
+    columns = np.concatenate([f[2] for f in fitted])
+    widths = [f[2].size for f in fitted]
+    per_column = lambda values: np.repeat(np.array(values, dtype=float), widths)  # noqa: E731
+    slope, intercept = per_column([f[5] for f in fitted]), per_column([f[6] for f in fitted])
+    speed = 1.0 / np.abs(slope)
+    x_g = x_all[columns]
+    t_cross = intercept + slope * x_g
+    t_rows = per_column([f[1].t0_s for f in fitted]) + (start[columns][None, :]
+                                                        + np.arange(residual.shape[0])[:, None]) / rate
+    u = speed * (t_rows - t_cross)
+    # Crossing load: raw strain within +-1 cm of the crossing, over the influence peak.
+    at_crossing = (np.abs(u) <= 0.01) & ~lost[:, columns]
+    with np.errstate(invalid="ignore"):
+        crossing_strain = (np.where(at_crossing, raw[judged_rows][:, columns], 0.0).sum(axis=0)
+                           / at_crossing.sum(axis=0))  # NaN where no sample near the crossing
+    crossing_loads = crossing_strain / influence_peak(sleeper_offsets(x_g, layout.sleepers_x_m), params)
+    residual = residual[:, columns]
+    done = iter(np.cumsum([0] + widths))
+    lo = next(done)
+    for (slot, p, kept, ids, excluded, wheel_slope, wheel_intercept), hi in zip(fitted, done):
+        header = p.window.header
+        loads = crossing_loads[lo:hi]
+        finite_loads = loads[np.isfinite(loads)]
+        wheels[slot] = PreparedWheel(
+            key=(header.axle_index, header.side), rail=header.rail, grating_ids=ids, grating_x_m=x_g[lo:hi],
             direction=p.direction, x_mid_m=p.x_mid_m, t0_s=p.t0_s, window_samples=p.frame_count,
-            segment_start=start[kept], rate_hz=rate, speed_mps=float(speed),
-            t_mid_s=float(intercept + slope * p.x_mid_m), u_m=u, residual_ue=residual[:, kept],
-            static_load_kN=static_load, crossing_loads_kN=crossing_loads, passes=passes, excluded=excluded))
+            segment_start=start[kept], rate_hz=rate, speed_mps=float(speed[lo]),
+            t_mid_s=float(wheel_intercept + wheel_slope * p.x_mid_m), u_m=u[:, lo:hi],
+            residual_ue=residual[:, lo:hi], static_load_kN=_median(finite_loads) if finite_loads.size else np.nan,
+            crossing_loads_kN=loads, passes=passes, excluded=excluded)
+        lo = hi
     return wheels
+
+
+def _median(values: np.ndarray) -> float:
+    """Median of a short finite 1-D array by one sort (np.median's value, without its overhead)."""
+    ordered = np.sort(values)
+    half = ordered.size // 2
+    return float(ordered[half] if ordered.size % 2 else (ordered[half - 1] + ordered[half]) / 2.0)
 
 
 def _crossing_line(plan: _Plan, x_g: np.ndarray, t_peaks: np.ndarray, usable: int) -> tuple[float, float]:
@@ -430,7 +455,7 @@ def _crossing_line(plan: _Plan, x_g: np.ndarray, t_peaks: np.ndarray, usable: in
     if found.sum() >= 3:
         slope, intercept = _line(x_g[found], t_peaks[found])
         misfit = np.abs(t_peaks - (intercept + slope * x_g))
-        good = found & (misfit <= max(5.0 * np.median(misfit[found]), 2.0 / plan.rate_hz))
+        good = found & (misfit <= max(5.0 * _median(misfit[found]), 2.0 / plan.rate_hz))
         if good.sum() >= 3:
             slope, intercept = _line(x_g[good], t_peaks[good])
     consistent = (found.sum() >= 3 and slope * direction > 0
