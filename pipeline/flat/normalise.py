@@ -21,26 +21,31 @@ from pipeline.flat.state import IDEAL_DECIMALS, FlatSiteState, LearnedIdeal, ide
 from pipeline.flat.wheel import PreparedWheel
 
 
-def _sample_columns(values: np.ndarray, rows: np.ndarray) -> np.ndarray:
-    """Linear interpolation of every column of ``values`` at fractional ``rows``.
+def _sample_columns(values: np.ndarray, rows: np.ndarray, columns: np.ndarray | None = None) -> np.ndarray:
+    """Linear interpolation of columns of ``values`` at fractional ``rows``.
 
     Parameters
     ----------
-    values : ndarray, shape (n, m)
+    values : ndarray, shape (n, m_all)
     rows : ndarray, shape (k, m)
         Fractional row index per output sample and column.
+    columns : ndarray of int, shape (m,), optional
+        Which column of ``values`` each column of ``rows`` reads; all m_all = m in order
+        by default.
 
     Returns
     -------
     ndarray, shape (k, m); NaN outside [0, n - 1].
     """
-    n = values.shape[0]
+    n, m_all = values.shape
     base = np.floor(rows)
     inside = (base >= 0) & (base <= n - 2)
     i0 = np.clip(base, 0, n - 2).astype(int)
     frac = rows - i0
-    cols = np.arange(values.shape[1])[None, :]
-    out = values[i0, cols] * (1.0 - frac) + values[i0 + 1, cols] * frac
+    # Flat indices into the raveled values: one 1-D take is cheaper than 2-D fancy indexing.
+    at = i0 * m_all + (np.arange(rows.shape[1]) if columns is None else columns)[None, :]
+    flat = np.ascontiguousarray(values).ravel()
+    out = flat.take(at) * (1.0 - frac) + flat.take(at + m_all) * frac
     return np.where(inside, out, np.nan)
 
 
@@ -91,26 +96,42 @@ def fuse_ideal_responses(wheels: list[PreparedWheel], own_zone_m: float,
     return {g: (grid, median[:, i]) for g, i in column_of.items() if seen_by[i] >= min_wheels}
 
 
-def normalised_strain(wheel: PreparedWheel, ideal: dict[str, tuple[np.ndarray, np.ndarray]],
-                      own_zone_m: float) -> np.ndarray:
-    """Normalised strain of one wheel, shape (n_seg, n_g); NaN outside its own zone and where lost.
+def normalised_strains(wheels: list[PreparedWheel], ideal: dict[str, tuple[np.ndarray, np.ndarray]],
+                       own_zone_m: float) -> list[np.ndarray]:
+    """Normalised strain of each wheel, shape (n_seg, n_g) each; NaN outside its own zone and where lost.
 
-    Gratings without an ideal response keep the plain high-pass residual.
+    Gratings without an ideal response keep the plain high-pass residual.  The ideal curves
+    are stacked once for all ``wheels`` (one table per curve length).
     """
-    y = wheel.residual_ue.copy()
-    with_ideal = [j for j, g in enumerate(wheel.grating_ids) if g in ideal]
-    if with_ideal and np.isfinite(wheel.static_load_kN):
-        grid = ideal[wheel.grating_ids[with_ideal[0]]][0]
-        curves = np.column_stack([ideal[wheel.grating_ids[j]][1] for j in with_ideal])
-        rows = (wheel.u_m[:, with_ideal] - grid[0]) / (grid[1] - grid[0])
-        template = _sample_columns(curves, rows)
-        y[:, with_ideal] -= wheel.static_load_kN * np.nan_to_num(template)
-    y[np.abs(wheel.u_m) > own_zone_m] = np.nan
-    return y
+    columns_by_length: dict[int, dict[str, int]] = {}
+    for gid, (_, curve) in ideal.items():
+        column_of = columns_by_length.setdefault(curve.size, {})
+        column_of[gid] = len(column_of)
+    # By curve length: the (n_grid, n_curves) table of the curves and each grating's column in it.
+    tables = {n: (np.column_stack([ideal[g][1] for g in column_of]), column_of)
+              for n, column_of in columns_by_length.items()}
+    results = []
+    for wheel in wheels:
+        y = wheel.residual_ue.copy()
+        with_ideal = [j for j, g in enumerate(wheel.grating_ids) if g in ideal]
+        if with_ideal and np.isfinite(wheel.static_load_kN):
+            grid = ideal[wheel.grating_ids[with_ideal[0]]][0]
+            curves, column_of = tables[ideal[wheel.grating_ids[with_ideal[0]]][1].size]
+            columns = np.array([column_of[wheel.grating_ids[j]] for j in with_ideal])
+            every = len(with_ideal) == len(wheel.grating_ids)
+            rows = ((wheel.u_m if every else wheel.u_m[:, with_ideal]) - grid[0]) / (grid[1] - grid[0])
+            correction = wheel.static_load_kN * np.nan_to_num(_sample_columns(curves, rows, columns))
+            if every:
+                y -= correction
+            else:
+                y[:, with_ideal] -= correction
+        y[np.abs(wheel.u_m) > own_zone_m] = np.nan
+        results.append(y)
+    return results
 
 
 def site_ideal_responses(state: FlatSiteState, own_zone_m: float) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """The site's learned ideal responses in the form :func:`normalised_strain` takes.
+    """The site's learned ideal responses in the form :func:`normalised_strains` takes.
 
     Empty when none was learned or it was learned with another own zone (its grid would
     not cover the zone judged now).  NaN where no passage has seen that u.

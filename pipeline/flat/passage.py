@@ -51,7 +51,7 @@ from schemas.messages import PassageProgress, PassageRecord, PassageStarted, Whe
 from pipeline.flat.detector import (FlatWheelResult, Judged, datasets_by_grating, judge_wheel, mark_echoes,
                                     mark_ringing, mark_side_lobes, unusable_gratings, update_posteriors,
                                     wheel_result)
-from pipeline.flat.normalise import (blended_ideals, fuse_ideal_responses, normalised_strain, passage_ideal_weight,
+from pipeline.flat.normalise import (blended_ideals, fuse_ideal_responses, normalised_strains, passage_ideal_weight,
                                      site_ideal_responses)
 from pipeline.flat.params import FlatParams
 from pipeline.flat.state import FlatSiteState
@@ -203,9 +203,9 @@ class FlatPassage:
             passage_ideal.update(ideal)
             weight = passage_ideal_weight(on_rail, params.ideal_reference_load_kN)
             ideal_weights.update(dict.fromkeys(ideal, weight))
-            for w in on_rail:
-                if w.key in late:
-                    self._normalised[w.key] = normalised_strain(w, ideal, params.own_zone_m)
+            judged_late = [w for w in on_rail if w.key in late]
+            for w, y in zip(judged_late, normalised_strains(judged_late, ideal, params.own_zone_m)):
+                self._normalised[w.key] = y
         posteriors, outliers = update_posteriors(datasets_by_grating(self._normalised, self._wheels),
                                                  self.state, params)
         judged = dict(self._decided)
@@ -336,19 +336,22 @@ class FlatPassage:
         for known, keys in by_health.values():
             unusable = unusable_gratings(self.layout, known.sensor_health)
             wheels = prepare_wheels(self.layout, [self._windows[k] for k in keys], unusable, self.params)
-            for key, wheel in zip(keys, wheels):
-                self._wheels[key] = wheel
-                self._judge_alone(key, wheel)
+            self._wheels.update(zip(keys, wheels))
+            self._judge_alone(keys)
         return True
 
-    def _judge_alone(self, key: WheelKey, wheel: PreparedWheel) -> None:
-        """Judge a wheel on the site's learning alone, if it is site-ready (else ``_alone`` is None)."""
-        self._alone[key] = None
-        usable = set(wheel.grating_ids)
-        if (len(usable & self._site_posteriors.keys()) >= self.params.min_gratings
-                or len(usable) < self.params.min_gratings):
-            y = normalised_strain(wheel, self._site_ideal, self.params.own_zone_m)
-            judged = judge_wheel(wheel, y, self._site_posteriors, self.params)
+    def _judge_alone(self, keys: list[WheelKey]) -> None:
+        """Judge prepared wheels on the site's learning alone, those that are site-ready (else ``_alone`` is None)."""
+        ready = []
+        for key in keys:
+            self._alone[key] = None
+            usable = set(self._wheels[key].grating_ids)
+            if (len(usable & self._site_posteriors.keys()) >= self.params.min_gratings
+                    or len(usable) < self.params.min_gratings):
+                ready.append(key)
+        wheels = [self._wheels[k] for k in ready]
+        for key, y in zip(ready, normalised_strains(wheels, self._site_ideal, self.params.own_zone_m)):
+            judged = judge_wheel(self._wheels[key], y, self._site_posteriors, self.params)
             mark_side_lobes(judged, self.params)
             self._normalised[key] = y
             self._alone[key] = judged
