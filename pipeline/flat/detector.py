@@ -21,6 +21,7 @@ wheel can be decided early and stay decided.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -96,11 +97,13 @@ def datasets_by_grating(normalised: dict[WheelKey, np.ndarray],
     """Finite normalised samples of every (grating, wheel), wheels in sorted order."""
     datasets: dict[str, list[np.ndarray]] = {}
     for key in sorted(wheels):
-        for j, gid in enumerate(wheels[key].grating_ids):
-            y = normalised[key][:, j]
-            y = y[np.isfinite(y)]
-            if y.size >= _MIN_DATASET_SAMPLES:
-                datasets.setdefault(gid, []).append(y)
+        y = normalised[key].T  # (n_g, n_seg): each grating's samples in time order
+        finite = np.isfinite(y)
+        counts = finite.sum(axis=1)
+        for gid, samples, count in zip(wheels[key].grating_ids, np.split(y[finite], np.cumsum(counts)[:-1]),
+                                       counts.tolist()):
+            if count >= _MIN_DATASET_SAMPLES:
+                datasets.setdefault(gid, []).append(samples)
     return datasets
 
 
@@ -339,8 +342,8 @@ def wheel_result(j: Judged, diameter_m: float, circumference_m: tuple[float, flo
         "savgol_passes": wheel.passes,
         "gratings_excluded": dict(sorted(wheel.excluded.items())),
         "limits_ue": {g: list(v) for g, v in j.limits.items()},
-        "crossing_loads_kN": {g: float(v) for g, v in zip(wheel.grating_ids, wheel.crossing_loads_kN)
-                              if np.isfinite(v)},
+        "crossing_loads_kN": {g: v for g, v in zip(wheel.grating_ids, wheel.crossing_loads_kN.tolist())
+                              if math.isfinite(v)},
         "hits": [{"t_s": j.summaries[i].t_s,
                   "x_m": wheel.position_m(j.summaries[i].t_s),
                   "peak_ue": j.summaries[i].peak_ue,
