@@ -150,13 +150,17 @@ def _segments(values: np.ndarray, columns: np.ndarray, centres: np.ndarray, befo
     n = values.shape[0]
     start = centres - before
     rows = start[None, :] + np.arange(length)[:, None]
-    if start.min() >= 0 and start.max() + length <= n:
+    if start.min() < 0 or start.max() + length > n:
+        # Even reflection keeps the quasi-static curve smooth where a segment leaves the window.
+        period = 2 * n
+        rows = np.mod(rows, period)
+        rows = np.where(rows < n, rows, period - 1 - rows)
+    if not (values.flags.c_contiguous or values.flags.f_contiguous):
         return values[rows, columns[None, :]], start
-    # Even reflection keeps the quasi-static curve smooth where a segment leaves the window.
-    period = 2 * n
-    rows_mod = np.mod(rows, period)
-    rows_in = np.where(rows_mod < n, rows_mod, period - 1 - rows_mod)
-    return values[rows_in, columns[None, :]], start
+    # Flat indices into the window's memory (C or Fortran order, no copy): one 1-D take is
+    # cheaper than 2-D fancy indexing.
+    row_step, column_step = (s // values.itemsize for s in values.strides)
+    return values.ravel(order="K").take(rows * row_step + columns[None, :] * column_step), start
 
 
 def _line(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
