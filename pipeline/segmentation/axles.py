@@ -57,11 +57,13 @@ def fit_line(x_m: np.ndarray, t_s: np.ndarray, x_mid_m: float) -> tuple[float, f
         bool, shape (n,); points within 5 robust sigmas (at least 3 cm) of the line.
     """
     inliers = np.ones(x_m.size, dtype=bool)
+    t_in, x_in = t_s, x_m
     for _ in range(3):
-        t_bar, x_bar = t_s[inliers].mean(), x_m[inliers].mean()
-        dt = t_s[inliers] - t_bar
+        # sum / size is what ndarray.mean computes, without its Python-level overhead
+        t_bar, x_bar = t_in.sum() / t_in.size, x_in.sum() / x_in.size
+        dt = t_in - t_bar
         sxx = dt @ dt
-        v = (dt @ (x_m[inliers] - x_bar)) / sxx if sxx > 0 else 0.0
+        v = (dt @ (x_in - x_bar)) / sxx if sxx > 0 else 0.0
         residual = np.abs(x_m - (x_bar + v * (t_s - t_bar)))
         if residual.max() <= 0.03:
             break  # every point on the line: nothing to reject
@@ -71,6 +73,7 @@ def fit_line(x_m: np.ndarray, t_s: np.ndarray, x_mid_m: float) -> tuple[float, f
         if keep.sum() < 2 or np.array_equal(keep, inliers):
             break
         inliers = keep
+        t_in, x_in = t_s[inliers], x_m[inliers]
     t_mid = t_bar + (x_mid_m - x_bar) / v if v != 0 else t_bar
     t_mid, v = _with_curvature(x_m[inliers], t_s[inliers], x_mid_m, float(t_mid), float(v))
     return t_mid, v, inliers
@@ -239,8 +242,10 @@ class AxleTracker:
     def _first_cluster(self, velocity: float) -> np.ndarray:
         tau = self._t - (self._x - self.x_mid) / velocity
         order = np.argsort(tau, kind="stable")
-        breaks = np.flatnonzero(np.diff(tau[order]) > self.split_m / abs(velocity))
-        return order[: breaks[0] + 1] if breaks.size else order
+        ordered = tau[order]
+        apart = ordered[1:] - ordered[:-1] > self.split_m / abs(velocity)
+        first_break = int(apart.argmax()) if apart.size else 0
+        return order[: first_break + 1] if apart.size and apart[first_break] else order
 
     def update(self, t_now_s: float, final: bool = False) -> tuple[list[AxlePass], float | None]:
         """Complete every axle that has left the array by ``t_now_s`` (all when ``final``).
@@ -297,9 +302,13 @@ class AxleTracker:
         axles together (a train that speeds up hard), the first pulse per grating is the
         front one; the rest stay in the pool for the next axle.
         """
-        order = members[np.lexsort((self._t[members], self._col[members]))]
-        first = np.concatenate([[True], np.diff(self._col[order]) != 0])
-        return np.sort(order[first])
+        # a few dozen pulses: plain Python beats a lexsort's per-call cost; ties keep the
+        # first in ``members`` order, as a stable sort would
+        earliest: dict[int, tuple[float, int]] = {}
+        for i, c, t in zip(members.tolist(), self._col[members].tolist(), self._t[members].tolist()):
+            if c not in earliest or t < earliest[c][0]:
+                earliest[c] = (t, i)
+        return np.array(sorted(i for _, i in earliest.values()), dtype=np.int64)
 
     def _distinct(self, members: np.ndarray) -> int:
         """Number of distinct gratings among pulses ``members``."""

@@ -200,6 +200,7 @@ class Segmenter:
             raise ValueError(f"layout {layout.site!r}: the foot gratings must form exactly one "
                              f"sampling group, found them in {[g.name for g in feet]}")
         self._foot = feet[0]
+        self._others = [g for g in self._groups.values() if g is not self._foot]
         foot = self._foot
         self._foot_usable = foot.is_foot & ~foot.faulty
         self._foot_scale = 1000.0 / foot.k
@@ -564,6 +565,7 @@ class Segmenter:
         else:
             pulse_time = pulse_block = np.empty(0)
         cut = np.searchsorted(pulse_block, np.arange(n_blocks + 1), side="left")
+        pulse_x = foot.x[spans.column]
         active = self._rank_largest((stats.maximum - ref_a) * self._foot_scale, p.foot_enabled)
         all_lost = (stats.lost == n_detect)[:, self._foot_usable].all(axis=1)
         block_s = foot.block_s
@@ -585,8 +587,7 @@ class Segmenter:
         for k in range(n_blocks):
             a, b = cut_l[k], cut_l[k + 1]
             if b > a:
-                cols = spans.column[a:b]
-                p.tracker.add(foot.x[cols], pulse_time[a:b], cols)
+                p.tracker.add(pulse_x[a:b], pulse_time[a:b], spans.column[a:b])
             t_now, rel_now = t_next_l[k], rel_next_l[k]
             if (b > a and p.next_check is None) or (p.next_check is not None and rel_now >= p.next_check):
                 axles, p.next_check = p.tracker.update(rel_now)
@@ -668,34 +669,44 @@ class Segmenter:
         p.open_steps += 1
         p.last_step_t = t_s
 
-    def _progress_event(self, step: ProgressStep) -> PassageProgress | None:
-        """The progress event of a step whose data every group has processed (None: no news).
+    def _progress_events(self, p: _Passage, steps: list[ProgressStep]) -> list[tuple[float, PassageProgress]]:
+        """The progress events (and their times) of consecutive steps of passage ``p`` whose
+        data every group has processed; a step with no news has none.
 
         Counts only axles whose windows are out; ``t_known_s`` never goes back."""
-        p = self._passage_by_key(step.passage_key)
-        p.open_steps -= 1
+        p.open_steps -= len(steps)
         foot = self._foot
-        # steps come in order, so the count of axles whose windows end before them only grows
-        while p.windows_ended < step.axles and p.window_ends[p.windows_ended] < step.index:
-            p.windows_ended += 1
-        published = min(p.windows_ended, p.windows_out // 2)
-        bound = step.bound_rel_s
-        if published < step.axles:
-            bound = min(bound, p.axles[published].t_mid_s)
+        index = np.array([step.index for step in steps])
+        axles = np.array([step.axles for step in steps])
+        bound = np.array([step.bound_rel_s for step in steps])
+        # leading axles whose windows end before each step: a prefix, found on the running
+        # maximum of the window ends (steps come in order, so the count only grows)
+        ends = np.maximum.accumulate(np.array(p.window_ends, dtype=np.int64)) if p.window_ends else np.empty(0)
+        ended = np.maximum.accumulate(np.maximum(np.minimum(np.searchsorted(ends, index, side="left"), axles),
+                                                 p.windows_ended))
+        p.windows_ended = int(ended[-1])
+        published = np.minimum(ended, p.windows_out // 2)
+        unpublished = published < axles
+        if unpublished.any():
+            t_mid = np.array([a.t_mid_s for a in p.axles])
+            bound[unpublished] = np.minimum(bound[unpublished], t_mid[published[unpublished]])
         # strictly before the bound on the recording clock, whatever the rounding
-        t_known = math.nextafter(foot.stream.time_of(p.trigger_index + bound * foot.rate), -math.inf)
-        p.t_known = max(p.t_known, t_known)
-        if step.check_health or p.last_progress is None:
-            p.health = self._health_so_far(p, step.t_s)
-            p.health_state = [(h.sensor_id, h.status) for h in p.health]
-        direction = direction_of(p.axles) if step.axles else None
-        state = (p.t_known, published, direction, p.health_state)
-        if state == p.last_progress:
-            return None
-        p.last_progress = state
-        return PassageProgress(passage_id=p.pid, site=self.layout.site, layout_id=self._layout_id,
-                               t_known_s=p.t_known, axles_published=published, direction=direction,
-                               sensor_health=list(p.health))
+        t_known = np.nextafter(foot.stream.times_of(p.trigger_index + bound * foot.rate), -np.inf)
+        t_known = np.maximum.accumulate(np.maximum(t_known, p.t_known))
+        p.t_known = float(t_known[-1])
+        direction = direction_of(p.axles)
+        out = []
+        for step, known, n_published in zip(steps, t_known.tolist(), published.tolist()):
+            if step.check_health or p.last_progress is None:
+                p.health = self._health_so_far(p, step.t_s)
+                p.health_state = [(h.sensor_id, h.status) for h in p.health]
+            state = (known, n_published, direction if step.axles else None, p.health_state)
+            if state != p.last_progress:
+                p.last_progress = state
+                out.append((step.t_s, PassageProgress(
+                    passage_id=p.pid, site=self.layout.site, layout_id=self._layout_id, t_known_s=known,
+                    axles_published=n_published, direction=state[2], sensor_health=list(p.health))))
+        return out
 
     def _health_so_far(self, p: _Passage, t_s: float) -> list[SensorHealth]:
         """Gratings judged unusable from the passage start to ``t_s``, by the record's rule."""
@@ -942,17 +953,20 @@ class Segmenter:
             events.append(self._event(plan.t_hi_s, self._window(plan)))
         # a group that stopped delivering holds steps back for at most twice the ring
         overflow = len(self._progress) - self._max_steps
-        while self._progress:
-            step = self._progress[0]
+        ready = 0
+        for step in self._progress:
             foot_done = self._foot.stream.started and step.index <= self._foot.stream.next_block
-            if not (force or overflow > 0 or (foot_done and all(
-                    g.processed_past(step.t_s) for g in self._groups.values() if g is not self._foot))):
+            if not (force or ready < overflow or (foot_done and all(
+                    g.processed_past(step.t_s) for g in self._others))):
                 break
-            overflow -= 1
-            self._progress.pop(0)
-            progress = self._progress_event(step)
-            if progress is not None:
-                events.append(self._event(step.t_s, progress))
+            ready += 1
+        while ready:  # the ready steps, passage by passage
+            key = self._progress[0].passage_key
+            n = next((i for i, step in enumerate(self._progress[:ready]) if step.passage_key != key), ready)
+            steps = self._progress[:n]
+            del self._progress[:n]
+            ready -= n
+            events += [self._event(t, e) for t, e in self._progress_events(self._passage_by_key(key), steps)]
         while self._closing:
             p = self._closing[0]
             if p.open_windows or p.open_steps or not (
