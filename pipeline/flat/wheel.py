@@ -355,19 +355,22 @@ def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> li
     lost = np.isnan(raw)
     judged_rows = slice(pad, pad + 2 * zone + 1)
 
-    lost_fraction = lost[judged_rows].mean(axis=0)
+    judged_count = 2 * zone + 1
+    lost_count = lost[judged_rows].sum(axis=0)
+    lost_fraction = lost_count / judged_count
     part = raw[judged_rows]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns: excluded below
         swing = np.fmax.reduce(part, axis=0) - np.fmin.reduce(part, axis=0)  # over the samples seen
     keep = lost_fraction <= params.max_lost_fraction
     with np.errstate(invalid="ignore"):
-        flat_line = keep & ~(((~lost[judged_rows]).sum(axis=0) > 1) & (swing > 1e-6))  # stuck or dead
+        flat_line = keep & ~((judged_count - lost_count > 1) & (swing > 1e-6))  # stuck or dead: no wheel seen
     # Columns left out are filtered too (each column alone), their values never read.
     filled = _fill_lost(raw)
     smooth = repeated_savgol_periodic(filled, passes, axis=0)[judged_rows]
+    any_lost = bool(lost_count.any())
     lost, start = lost[judged_rows], start + pad
-    residual = np.where(lost, np.nan, filled[judged_rows]) - smooth
+    residual = (np.where(lost, np.nan, filled[judged_rows]) if any_lost else raw[judged_rows]) - smooth
     x_all = np.concatenate([p.x_g for p in plans])
 
     fitted = []  # (slot, plan, stack columns, ids, excluded, slope s/m, intercept s) of wheels with gratings
@@ -416,7 +419,9 @@ def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> li
                                                         + np.arange(residual.shape[0])[:, None]) / rate
     u = speed * (t_rows - t_cross)
     # Crossing load: raw strain within +-1 cm of the crossing, over the influence peak.
-    at_crossing = (np.abs(u) <= 0.01) & ~lost[:, columns]
+    at_crossing = np.abs(u) <= 0.01
+    if any_lost:
+        at_crossing &= ~lost[:, columns]
     with np.errstate(invalid="ignore"):
         crossing_strain = (np.where(at_crossing, raw[judged_rows][:, columns], 0.0).sum(axis=0)
                            / at_crossing.sum(axis=0))  # NaN where no sample near the crossing
