@@ -16,10 +16,8 @@ import logging
 import struct
 import threading
 import time
-import warnings
 from collections import deque
 from dataclasses import dataclass, field
-from itertools import islice
 from pathlib import Path
 
 import numpy as np
@@ -31,10 +29,11 @@ from schemas import recording as rec
 from schemas.layout import Layout
 from schemas.messages import (ConfigChange, PassageProgress, PassageRecord, PassageStarted,
                               TrainAnnouncement, WheelWindow, dumps)
-from services.recorder import PassageRecorder, recover_unfinished
+from services.passage_file import PassageFile
+from services.recorder import recover_unfinished
 from services.runtime import SOFTWARE_VERSION, Counters, ThrottledLog
 from services.transport import CounterPublisher, SampleQueue, instance_name, open_session
-from services.workers import (ClaimBook, RawSpool, SpoolReader, live_detect_instances,
+from services.workers import (ClaimBook, RawSpool, live_detect_instances,
                               recover_dead_spools, rendezvous_owner)
 
 logger = logging.getLogger(__name__)
@@ -100,11 +99,7 @@ class TrackedPassage:
     progress: list[PassageProgress] = field(default_factory=list)
     detector: PassageDetector | None = None  # only while this worker owns the passage
     record: PassageRecord | None = None
-    recorder: PassageRecorder | None = None  # only while this worker owns the passage
-    preview_baseline_nm: dict[str, np.ndarray] | None = None
-    preview_backlog: int = 0  # spooled batches recorded at ownership whose preview is still to write
-    raw_copy: SpoolReader | None = None  # the owner's position in copying the spool to the file
-    margin_batches: int = 0  # batches spooled before ownership (their preview waits for the verdicts)
+    recorder: PassageFile | None = None  # only while this worker owns the passage
     last_raw_ns: int = 0
     ended_mono: float | None = None
     holders: frozenset[str] = frozenset()  # claimants as last seen
@@ -336,8 +331,8 @@ class DetectService:
             if p.record is None:
                 p.raw.append(stored)
                 p.last_raw_ns = max(p.last_raw_ns, batch.t0_ns)
-                if p.recorder is not None and p.raw_copy.pending == 1:  # caught up: record it now
-                    self._copy_raw(ctx, p, 1)
+                if p.recorder is not None and p.recorder.raw_pending == 1:  # caught up: record it now
+                    p.recorder.copy_raw(1)
 
     def _refuse_foreign(self, ctx: SiteContext, site: str, layout_id: int | None, what: str) -> bool:
         """Count and log a message of another site (or, when it names one, another layout)."""
@@ -532,13 +527,13 @@ class DetectService:
     # -- files -----------------------------------------------------------------------------------
     def _open_file(self, ctx: SiteContext, p: TrackedPassage) -> None:
         self.spool_dir.mkdir(parents=True, exist_ok=True)
-        p.recorder = PassageRecorder(self.spool_dir / f"{ctx.site}_{p.pkey}.mcap", {
+        p.recorder = PassageFile(self.spool_dir / f"{ctx.site}_{p.pkey}.mcap", {
             rec.META_LAYOUT: {"layout": ctx.layout.model_dump(by_alias=True, mode="json")},
             rec.META_CONFIG: {"version": p.config.version(), "config": p.config.model_dump(mode="json"),
                               "train": p.train or {}},
             rec.META_SITE_STATE: {"state": ctx.site_state.to_json() if ctx.site_state else None},
             rec.META_SOFTWARE: {"version": SOFTWARE_VERSION, "worker": self.instance},
-        })
+        }, ctx.layout, p.raw)
         p.detector = PassageDetector(ctx.layout, p.started, p.config, ctx.site_state, SOFTWARE_VERSION,
                                      train=p.train)
         # Buffered messages decide verdicts now, when ownership is settled (CLAIM_SETTLE_S after
@@ -550,78 +545,25 @@ class DetectService:
             self._early(ctx, p, p.detector.add_window(w))
         for progress in p.progress:
             self._early(ctx, p, p.detector.add_progress(progress))
-        # The first 2 s of batches (both groups) hold the preview's quiet second.
-        p.preview_baseline_nm = self._quiet_baseline(ctx.layout, [frames.decode(b) for b in islice(p.raw, 400)])
-        # The raw stretch spooled so far (the 14 s margin: ~0.2 s to write) is copied into the
-        # file a few batches per message (:meth:`_copy_pending_raw`), in spool order (replay reads
-        # raw in file order); its preview (~0.8 s of CPU) waits until the verdicts are out.
-        p.raw_copy = p.raw.reader()
-        p.margin_batches = p.raw.count
-
-    @staticmethod
-    def _quiet_baseline(layout: Layout, batches: list[frames.FrameBatch]) -> dict[str, np.ndarray]:
-        """Per group, the median reading over the first second of the file: the zero of the
-        strain preview (the detectors use the segmentation's own baseline, not this)."""
-        out = {}
-        for g in layout.groups:
-            n = max(1, round(g.rate_hz / 100))  # batches of 10 ms in one second
-            first = [b.wavelengths_nm for b in batches if b.group == g.name][:n]
-            lam0 = np.array([s.lambda0_nm for s in layout.sensors_in(g.name)])
-            if first:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN column: dead grating
-                    base = np.nanmedian(np.vstack(first), axis=0)
-                out[g.name] = np.where(np.isnan(base), lam0, base)
-            else:
-                out[g.name] = lam0
-        return out
-
-    def _copy_raw(self, ctx: SiteContext, p: TrackedPassage, limit: int | None) -> None:
-        """Copy up to ``limit`` (default: all) spooled batches not yet in the owner's file."""
-        first = p.raw_copy.taken
-        for position, stored in enumerate(p.raw_copy.take(limit), start=first):
-            if position < p.margin_batches:
-                batch = frames.decode(stored, convert=False)  # only its group and time are needed
-                p.recorder.add_raw(batch.group, batch.t0_ns, stored)
-                p.preview_backlog += 1
-            else:
-                batch = frames.decode(stored)
-                p.recorder.add_raw(batch.group, batch.t0_ns, stored)
-                sensors = ctx.layout.sensors_in(batch.group)
-                p.recorder.add_strain_preview(batch, [s.id for s in sensors], p.preview_baseline_nm[batch.group],
-                                              np.array([s.k_pm_per_ue for s in sensors]))
+        # The spooled margin follows a few batches per message (:meth:`_copy_pending_raw`).
 
     def _copy_pending_raw(self) -> bool:
         """Copy a slice of every owned passage's pending raw; whether any is still pending."""
         pending = False
         for ctx in self.sites.values():
             for p in ctx.passages.values():
-                if p.raw_copy is not None and p.raw_copy.pending:
-                    self._copy_raw(ctx, p, RAW_COPIED_PER_TURN)
-                    pending = pending or p.raw_copy.pending > 0
+                if p.recorder is not None and p.recorder.raw_pending:
+                    p.recorder.copy_raw(RAW_COPIED_PER_TURN)
+                    pending = pending or p.recorder.raw_pending > 0
         return pending
 
-    def _write_preview_backlog(self, ctx: SiteContext, p: TrackedPassage) -> None:
-        for stored in islice(p.raw, p.preview_backlog):
-            batch = frames.decode(stored)
-            sensors = ctx.layout.sensors_in(batch.group)
-            p.recorder.add_strain_preview(batch, [s.id for s in sensors], p.preview_baseline_nm[batch.group],
-                                          np.array([s.k_pm_per_ue for s in sensors]))
-        p.preview_backlog = 0
-
     def _abandon_file(self, p: TrackedPassage) -> None:
-        p.recorder.finish().unlink(missing_ok=True)
+        p.recorder.abandon()
         p.recorder = None
         p.detector = None
-        p.raw_copy.close()
-        p.raw_copy = None
 
     def _place(self, ctx: SiteContext, p: TrackedPassage) -> Path:
         """Finish the spool file and move it where the passage's recording belongs."""
-        self._copy_raw(ctx, p, None)
-        self._write_preview_backlog(ctx, p)
-        p.raw_copy.close()
-        p.raw_copy = None
         final = _recording_path(self.data_dir, ctx.site, p.pkey)
         final.parent.mkdir(parents=True, exist_ok=True)
         p.recorder.finish().replace(final)
