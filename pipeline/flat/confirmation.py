@@ -86,9 +86,14 @@ def confirm_hits(masks: np.ndarray, standardised: np.ndarray, offsets: np.ndarra
                          minlength=length)
     stretch = np.searchsorted(starts, when, side="right") - 1
     inside = (stretch >= 0) & (when < stops[np.maximum(stretch, 0)])
+    # Distinct (stretch, grating) pairs, sorted: each stretch's gratings ascending, in one pass.
+    pairs = np.unique(stretch[inside] * masks.shape[0] + grating[inside])
+    pair_stretch, pair_grating = np.divmod(pairs, masks.shape[0])
+    first_pair = np.searchsorted(pair_stretch, np.arange(starts.size + 1)).tolist()
+    pair_grating = pair_grating.tolist()
     hits = []
     for number, (start, stop) in enumerate(zip(starts.tolist(), stops.tolist())):
-        gratings = tuple(int(g) for g in np.unique(grating[inside & (stretch == number)]))
+        gratings = tuple(pair_grating[first_pair[number]:first_pair[number + 1]])
         sample = start + int(np.argmax(energy[start:stop]))
         hits.append(Hit(sample=sample, start=start, stop=stop, gratings=gratings))
     return hits

@@ -41,6 +41,9 @@ from pipeline.flat.wheel import PreparedWheel
 
 WheelKey = tuple[int, str]
 _MIN_DATASET_SAMPLES = 3
+_STACKED_SAMPLES = 100_000
+"""Padded samples :func:`judge_wheels` stacks in one pass: ~0.8 MB per array stays in cache (larger
+stacks measured slower, 10-120 km/h)."""
 
 
 @dataclass(frozen=True)
@@ -123,37 +126,128 @@ def update_posteriors(datasets: dict[str, list[np.ndarray]], state: FlatSiteStat
 
 
 def judge_wheel(wheel: PreparedWheel, y: np.ndarray, posteriors: dict[str, GratingPosterior],
-                 params: FlatParams) -> Judged:
+                params: FlatParams) -> Judged:
     """Chauvenet anomalies, confirmed hits and the per-wheel plausibility checks."""
-    neighbourhood = int(round(params.anomaly_neighbourhood_s * wheel.rate_hz))
-    counts = np.isfinite(y).sum(axis=0)
-    columns = [j for j, (gid, count) in enumerate(zip(wheel.grating_ids, counts.tolist()))
-               if count >= _MIN_DATASET_SAMPLES and gid in posteriors
-               and posteriors[gid].is_informative]
-    used = [wheel.grating_ids[j] for j in columns]
-    if len(used) < params.min_gratings:
-        return Judged(wheel, used, [], [], [], {})
-    df, loc, scales = predictives([posteriors[g] for g in used])
-    half_widths = chauvenet_half_widths(df, scales, counts[columns])
+    return judge_wheels([wheel], [y], posteriors, params)[0]
+
+
+def judge_wheels(wheels: list[PreparedWheel], ys: list[np.ndarray], posteriors: dict[str, GratingPosterior],
+                 params: FlatParams) -> list[Judged]:
+    """:func:`judge_wheel` of several wheels, their gratings judged in stacked passes.
+
+    The used gratings of all wheels are the rows of one NaN-padded array (a padded sample
+    is never anomalous and dilates nothing into the wheel's own samples), limits come from
+    one predictive pass, and hits are confirmed in one call on a time axis where the
+    wheels lie apart by more than the merge gap, so no hit can join two wheels.  Each
+    wheel gets the same result as alone.
+
+    Parameters
+    ----------
+    wheels : list of PreparedWheel
+    ys : list of ndarray, shape (n_seg, n_g) each
+        Their normalised strain.
+    posteriors : dict of str to GratingPosterior
+    params : FlatParams
+
+    Returns
+    -------
+    list of Judged, in the order of ``wheels``.
+    """
+    judged: list[Judged | None] = [None] * len(wheels)
+    batch = []  # (index, used grating ids, their columns, their finite sample counts)
+    for i, (wheel, y) in enumerate(zip(wheels, ys)):
+        counts = np.isfinite(y).sum(axis=0)
+        columns = [j for j, (gid, count) in enumerate(zip(wheel.grating_ids, counts.tolist()))
+                   if count >= _MIN_DATASET_SAMPLES and gid in posteriors
+                   and posteriors[gid].is_informative]
+        used = [wheel.grating_ids[j] for j in columns]
+        if len(used) < params.min_gratings:
+            judged[i] = Judged(wheel, used, [], [], [], {})
+        else:
+            batch.append((i, used, columns, counts[columns]))
+    chunk: list[tuple] = []
+    rows = longest = 0  # of the chunk being filled
+    for item in batch + [None]:
+        if chunk and (item is None or (rows + len(item[1])) * max(longest, ys[item[0]].shape[0])
+                      > _STACKED_SAMPLES):
+            for i, result in zip([c[0] for c in chunk], _judge_stack(chunk, wheels, ys, posteriors, params)):
+                judged[i] = result
+            chunk, rows, longest = [], 0, 0
+        if item is not None:
+            chunk.append(item)
+            rows, longest = rows + len(item[1]), max(longest, ys[item[0]].shape[0])
+    return judged
+
+
+def _judge_stack(chunk: list[tuple], wheels: list[PreparedWheel], ys: list[np.ndarray],
+                 posteriors: dict[str, GratingPosterior], params: FlatParams) -> list[Judged]:
+    """Judge the wheels of one chunk of :func:`judge_wheels` (see there)."""
+    sizes = [len(used) for _, used, _, _ in chunk]
+    first = np.concatenate([[0], np.cumsum(sizes)]).tolist()
+    n_seg = [ys[i].shape[0] for i, _, _, _ in chunk]
+    series = np.full((first[-1], max(n_seg)), np.nan)  # (all used gratings, samples)
+    for (i, _, columns, _), r0, r1, n in zip(chunk, first[:-1], first[1:], n_seg):
+        series[r0:r1, :n] = ys[i].T[columns]
+    df, loc, scales = predictives([posteriors[g] for _, used, _, _ in chunk for g in used])
+    half_widths = chauvenet_half_widths(df, scales, np.concatenate([counts for _, _, _, counts in chunk]))
     lower, upper = loc - half_widths, loc + half_widths
-    limits = dict(zip(used, zip(lower.tolist(), upper.tolist())))
-    series = y.T[columns]  # (n_used, n_seg), each grating's samples contiguous
-    masks = anomaly_mask(series, lower[:, None], upper[:, None], neighbourhood)
-    centred_arr = series - loc[:, None]
-    # Gratings' segments start at different window samples: confirm on one time axis.
-    starts = wheel.segment_start[columns]
-    origin = int(starts.min())
-    merge_gap = int(round(max(params.hit_merge_min_s, params.hit_merge_m / wheel.speed_mps)
-                          * wheel.rate_hz))
-    hits = confirm_hits(masks, centred_arr / scales[:, None], starts - origin,
-                        params.min_gratings, merge_gap)
+    masks = np.empty(series.shape, dtype=bool)
+    centred = series - loc[:, None]
+    standardised = centred / scales[:, None]
+    starts, origins, rows_of, groups = [], [], [], {}
+    for k, ((i, _, columns, _), r0, r1) in enumerate(zip(chunk, first[:-1], first[1:])):
+        wheel = wheels[i]
+        starts.append(wheel.segment_start[columns])
+        # Gratings' segments start at different window samples: confirm on one time axis.
+        origins.append(int(starts[-1].min()))
+        rows_of.append(np.arange(r0, r1))
+        neighbourhood = int(round(params.anomaly_neighbourhood_s * wheel.rate_hz))
+        merge_gap = int(round(max(params.hit_merge_min_s, params.hit_merge_m / wheel.speed_mps)
+                              * wheel.rate_hz))
+        groups.setdefault((neighbourhood, merge_gap), []).append(k)
+    hits: list[list[Hit]] = [[] for _ in chunk]
+    for (neighbourhood, merge_gap), members in groups.items():
+        # Usually one group: every row, no copies.
+        rows = np.concatenate([rows_of[k] for k in members]) if len(groups) > 1 else slice(None)
+        masks[rows] = anomaly_mask(series[rows], lower[rows, None], upper[rows, None], neighbourhood)
+        # Each wheel's time axis placed after the previous one's end plus more than the merge gap.
+        local = [starts[k] - origins[k] for k in members]
+        extents = [int(offsets.max()) + series.shape[1] + merge_gap + 1 for offsets in local]
+        bases = np.concatenate([[0], np.cumsum(extents)[:-1]]).astype(int)
+        row_bases = np.concatenate([[0], np.cumsum([sizes[k] for k in members])[:-1]]).astype(int)
+        found = confirm_hits(masks[rows], standardised[rows], np.concatenate(
+            [base + offsets for base, offsets in zip(bases, local)]), params.min_gratings, merge_gap)
+        for hit in found:
+            m = int(np.searchsorted(bases, hit.start, side="right")) - 1
+            base = int(bases[m])
+            hits[members[m]].append(Hit(sample=hit.sample - base, start=hit.start - base, stop=hit.stop - base,
+                                        gratings=tuple(g - int(row_bases[m]) for g in hit.gratings)))
+    results = []
+    for k, (i, used, columns, _) in enumerate(chunk):
+        r0, r1 = first[k], first[k + 1]
+        results.append(_checked_hits(wheels[i], used, columns, hits[k], centred[r0:r1, :n_seg[k]],
+                                     starts[k] - origins[k], origins[k], half_widths[r0:r1],
+                                     dict(zip(used, zip(lower[r0:r1].tolist(), upper[r0:r1].tolist()))),
+                                     params))
+    return results
+
+
+def _checked_hits(wheel: PreparedWheel, used: list[str], columns: list[int], hits: list[Hit],
+                  centred: np.ndarray, offsets: np.ndarray, origin: int, half_widths: np.ndarray,
+                  limits: dict[str, tuple[float, float]], params: FlatParams) -> Judged:
+    """One wheel's confirmed hits with their peaks and the per-wheel plausibility checks.
+
+    ``centred`` is the used gratings' strain minus the predictive location, shape
+    (n_used, n_seg); ``offsets`` their segments' start on the hits' time axis, whose
+    sample 0 is window sample ``origin``.
+    """
     summaries, peaks, rejected = [], [], {}
     for i, hit in enumerate(hits):
         per_grating = {}
         for g in hit.gratings:
-            lo = max(hit.start - (starts[g] - origin), 0)
-            hi = max(hit.stop - (starts[g] - origin), 0)
-            span = np.abs(centred_arr[g, lo:hi])
+            lo = max(hit.start - offsets[g], 0)
+            hi = max(hit.stop - offsets[g], 0)
+            span = np.abs(centred[g, lo:hi])
             if np.isfinite(span).any():
                 per_grating[used[g]] = float(np.fmax.reduce(span))  # the largest finite one
         t_hit = wheel.time_s(origin + hit.sample)

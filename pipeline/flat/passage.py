@@ -48,7 +48,7 @@ import numpy as np
 from schemas.layout import Layout
 from schemas.messages import PassageProgress, PassageRecord, PassageStarted, WheelWindow
 
-from pipeline.flat.detector import (FlatWheelResult, Judged, datasets_by_grating, judge_wheel, mark_echoes,
+from pipeline.flat.detector import (FlatWheelResult, Judged, datasets_by_grating, judge_wheels, mark_echoes,
                                     mark_ringing, mark_side_lobes, unusable_gratings, update_posteriors,
                                     wheel_result)
 from pipeline.flat.normalise import (blended_ideals, fuse_ideal_responses, normalised_strains, passage_ideal_weight,
@@ -210,9 +210,10 @@ class FlatPassage:
         posteriors, outliers = update_posteriors(datasets_by_grating(self._normalised, self._wheels),
                                                  self.state, params)
         judged = dict(self._decided)
-        for key in late:
-            judged[key] = judge_wheel(self._wheels[key], self._normalised[key], posteriors, params)
-            mark_side_lobes(judged[key], params)
+        for key, late_judged in zip(late, judge_wheels([self._wheels[k] for k in late],
+                                                        [self._normalised[k] for k in late], posteriors, params)):
+            mark_side_lobes(late_judged, params)
+            judged[key] = late_judged
         self._mark_context(judged, set(late))
         for key in late:
             self._results[key] = self._result(judged[key], outliers, "passage: ideal fused over this "
@@ -355,8 +356,8 @@ class FlatPassage:
                     or len(usable) < self.params.min_gratings):
                 ready.append(key)
         wheels = [self._wheels[k] for k in ready]
-        for key, y in zip(ready, normalised_strains(wheels, self._site_ideal, self.params.own_zone_m)):
-            judged = judge_wheel(self._wheels[key], y, self._site_posteriors, self.params)
+        ys = normalised_strains(wheels, self._site_ideal, self.params.own_zone_m)
+        for key, y, judged in zip(ready, ys, judge_wheels(wheels, ys, self._site_posteriors, self.params)):
             mark_side_lobes(judged, self.params)
             self._normalised[key] = y
             self._alone[key] = judged
