@@ -103,10 +103,11 @@ def datasets_by_grating(normalised: dict[WheelKey, np.ndarray],
         y = normalised[key].T  # (n_g, n_seg): each grating's samples in time order
         finite = np.isfinite(y)
         counts = finite.sum(axis=1)
-        for gid, samples, count in zip(wheels[key].grating_ids, np.split(y[finite], np.cumsum(counts)[:-1]),
-                                       counts.tolist()):
+        samples = y[finite]
+        ends = np.cumsum(counts).tolist()
+        for gid, end, count in zip(wheels[key].grating_ids, ends, counts.tolist()):
             if count >= _MIN_DATASET_SAMPLES:
-                datasets.setdefault(gid, []).append(samples)
+                datasets.setdefault(gid, []).append(samples[end - count:end])
     return datasets
 
 
