@@ -17,6 +17,11 @@ Steps:
 Steps 1 and 4 and the side-lobe check are per wheel; the echo and ringing checks of step 5
 change only the ``targets`` they are given and read the other wheels as final context, so a
 wheel can be decided early and stay decided.
+
+Per-wheel and per-grating steps run on every wheel (grating) at hand in stacked passes
+(:func:`~pipeline.flat.wheel.prepare_wheels`, :func:`~pipeline.flat.normalise.normalised_strains`,
+:func:`judge_wheels`, :func:`~pipeline.flat.proximity.outlier_masks`): each wheel gets the
+same numbers, bit for bit, as alone; the batch only saves the per-call cost.
 """
 
 from __future__ import annotations
