@@ -17,7 +17,7 @@ travel) of the wheel past its grating; the round-wheel response is a function of
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.fft
@@ -194,6 +194,7 @@ class _RailGeometry:
     sensors: dict
     x_mid_m: dict[str, float]
     foot_ids: dict[str, tuple[str, ...]]
+    columns: dict = field(default_factory=dict)  # (rail, window sensor ids): see _rail_columns
 
     @classmethod
     def of(cls, layout: Layout) -> _RailGeometry:
@@ -232,6 +233,37 @@ class _Plan:
         return self.rate_hz, self.length, self.passes, self.zone, self.pad
 
 
+def _rail_columns(geometry: _RailGeometry, layout: Layout, rail: str, sensor_ids: tuple[str, ...],
+                  unusable: dict[str, str]) -> tuple[np.ndarray, np.ndarray, dict[str, str]]:
+    """Window columns of the rail's usable foot gratings, their positions (m), and the gratings left out.
+
+    Cached per batch (:attr:`_RailGeometry.columns`): every wheel of a rail has the same columns.
+    """
+    key = (rail, sensor_ids)
+    if key not in geometry.columns:
+        sensors = geometry.sensors
+        excluded: dict[str, str] = {}
+        columns = []
+        for j, sid in enumerate(sensor_ids):
+            sensor = sensors.get(sid)
+            if sensor is None:
+                raise ValueError(f"window sensor {sid!r} is not in the layout of site {layout.site!r}")
+            if sensor.rail != rail or sensor.mount != "foot":
+                continue
+            if sid in unusable:
+                excluded[sid] = unusable[sid]
+                continue
+            columns.append(j)
+        in_window = set(sensor_ids)
+        for sid in geometry.foot_ids.get(rail, ()):
+            if sid not in in_window:
+                excluded[sid] = unusable.get(sid, "not in the window")
+        geometry.columns[key] = (np.array(columns, dtype=int),
+                                 np.array([sensors[sensor_ids[j]].x_m for j in columns]), excluded)
+    columns, x_g, excluded = geometry.columns[key]
+    return columns, x_g, dict(excluded)
+
+
 def _plan(geometry: _RailGeometry, layout: Layout, window: WheelWindow, unusable: dict[str, str],
           params: FlatParams) -> _Plan:
     """Check one window and plan its segments (see :func:`prepare_wheels`)."""
@@ -251,29 +283,12 @@ def _plan(geometry: _RailGeometry, layout: Layout, window: WheelWindow, unusable
     if group.frame_count < 5:
         raise ValueError(f"window of axle {header.axle_index} {header.side} has only "
                          f"{group.frame_count} foot samples")
-    sensors = geometry.sensors
     direction = 1.0 if header.direction == "+x" else -1.0
     rate = group.rate_hz
     speed0 = header.speed_kmh / 3.6
     x_mid = geometry.x_mid_m.get(header.rail, np.nan)
 
-    excluded: dict[str, str] = {}
-    columns = []
-    for j, sid in enumerate(group.sensor_ids):
-        sensor = sensors.get(sid)
-        if sensor is None:
-            raise ValueError(f"window sensor {sid!r} is not in the layout of site {layout.site!r}")
-        if sensor.rail != header.rail or sensor.mount != "foot":
-            continue
-        if sid in unusable:
-            excluded[sid] = unusable[sid]
-            continue
-        columns.append(j)
-    x_g = np.array([sensors[group.sensor_ids[j]].x_m for j in columns])
-    in_window = set(group.sensor_ids)
-    for sid in geometry.foot_ids.get(header.rail, ()):
-        if sid not in in_window:
-            excluded[sid] = unusable.get(sid, "not in the window")
+    columns, x_g, excluded = _rail_columns(geometry, layout, header.rail, tuple(group.sensor_ids), unusable)
 
     # Segments centred on the crossings the header predicts, long enough for the own zone,
     # the crossing search and the filter's impulse response on both sides.
@@ -286,7 +301,7 @@ def _plan(geometry: _RailGeometry, layout: Layout, window: WheelWindow, unusable
     # A 5-smooth segment length keeps the FFT fast (a prime length costs 5x).
     length = scipy.fft.next_fast_len(2 * (zone + pad) + 1, real=True)
     return _Plan(window, strain, group.t0_s, group.frame_count, group.sensor_ids, rate, direction, speed0,
-                 x_mid, np.array(columns, dtype=int), x_g, centres, excluded, passes, zone, pad, length)
+                 x_mid, columns, x_g, centres, excluded, passes, zone, pad, length)
 
 
 def prepare_wheel(layout: Layout, window: WheelWindow, unusable: dict[str, str],
@@ -460,14 +475,16 @@ def _crossing_line(plan: _Plan, x_g: np.ndarray, t_peaks: np.ndarray, usable: in
     header = plan.window.header
     speed0, direction = plan.speed0_mps, plan.direction
     found = np.isfinite(t_peaks)
+    n_found = int(found.sum())
     slope = np.nan
-    if found.sum() >= 3:
+    if n_found >= 3:
         slope, intercept = _line(x_g[found], t_peaks[found])
         misfit = np.abs(t_peaks - (intercept + slope * x_g))
         good = found & (misfit <= max(5.0 * _median(misfit[found]), 2.0 / plan.rate_hz))
-        if good.sum() >= 3:
+        n_good = int(good.sum())
+        if 3 <= n_good < n_found:  # with every peak good the refit would repeat the fit
             slope, intercept = _line(x_g[good], t_peaks[good])
-    consistent = (found.sum() >= 3 and slope * direction > 0
+    consistent = (n_found >= 3 and slope * direction > 0
                   and abs(abs(slope) * speed0 - 1.0) <= MAX_SPEED_MISMATCH)
     if not consistent:
         if usable >= 3:  # with fewer the wheel is not judged anyway, and says so
