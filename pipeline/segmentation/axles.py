@@ -186,29 +186,48 @@ class AxleTracker:
         self._x = np.empty(0)
         self._t = np.empty(0)
         self._col = np.empty(0, dtype=np.int64)
-        self._queued: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        # the pulses of the latest run of blocks (see offer), the first _released of them
+        # found so far and the first _merged of those in the pool
+        self._offered = (np.empty(0), np.empty(0), np.empty(0, dtype=np.int64))
+        self._released = self._merged = 0
+        self._offered_bound: tuple[int | None, list[float]] | None = None  # (direction, per pulse)
         # pulses dropped as too few for an axle since the last axle: they may be the next
         # axle's first ones (a train standing on the array), so they still bound it
         self._dropped_x = np.empty(0)
         self._dropped_t = np.empty(0)
         self._bound: float | None = np.inf  # earliest_middle_s; None: to be recomputed
 
-    def add(self, x_m: np.ndarray, t_s: np.ndarray, column: np.ndarray) -> None:
-        """Queue pulses (arrays of shape (p,)); they join the pool at the next update."""
-        self._queued.append((x_m, t_s, column))
-        if self._bound is not None and t_s.size:
-            self._bound = min(self._bound, self._middle_bound(x_m, t_s))
+    def offer(self, x_m: np.ndarray, t_s: np.ndarray, column: np.ndarray) -> None:
+        """The pulses of a run of blocks, in the order they were found (arrays of shape (p,)).
+
+        :meth:`release` lets them in, a growing prefix at a time; those never released by
+        the next ``offer`` are forgotten (the run was looked at again).
+        """
+        self._merge_queue()
+        self._offered = (x_m, t_s, column)
+        self._released = self._merged = 0
+        self._offered_bound = None
+
+    def release(self, n: int) -> None:
+        """The first ``n`` offered pulses are found; they join the pool at the next update."""
+        if self._bound is not None and n > self._released:
+            if self._offered_bound is None or self._offered_bound[0] != self.direction:
+                x, t, _ = self._offered
+                self._offered_bound = (self.direction, self._middle_bounds(x, t).tolist())
+            self._bound = min(self._bound, min(self._offered_bound[1][self._released:n]))
+        self._released = n
 
     def _merge_queue(self) -> None:
-        if self._queued:
-            parts = [(self._x, self._t, self._col)] + self._queued
-            self._x, self._t, self._col = (np.concatenate(a) for a in zip(*parts))
-            self._queued = []
+        if self._released > self._merged:
+            fresh = slice(self._merged, self._released)
+            self._x, self._t, self._col = (np.concatenate([pool, offered[fresh]]) for pool, offered
+                                           in zip((self._x, self._t, self._col), self._offered))
+            self._merged = self._released
 
     @property
     def pending(self) -> int:
         """Pulses not yet assigned to a completed axle."""
-        return self._t.size + sum(q[1].size for q in self._queued)
+        return self._t.size + self._released - self._merged
 
     def earliest_middle_s(self) -> float:
         """Lower bound of the middle time of any axle still to come from the pooled pulses, s.
@@ -221,20 +240,18 @@ class AxleTracker:
         """
         if self._bound is None:
             self._merge_queue()
-            self._bound = min(self._middle_bound(self._x, self._t),
-                              self._middle_bound(self._dropped_x, self._dropped_t))
+            self._bound = float(np.min(self._middle_bounds(np.concatenate([self._x, self._dropped_x]),
+                                                           np.concatenate([self._t, self._dropped_t])),
+                                       initial=np.inf))
         return self._bound
 
-    def _middle_bound(self, x_m: np.ndarray, t_s: np.ndarray) -> float:
-        # a handful of pulses per call: plain floats beat numpy's per-call cost
-        bound = math.inf
-        for x, t in zip(x_m.tolist(), t_s.tolist()):
-            if self.direction is not None:
-                ahead = self.direction * (self.x_mid - x) - self.slack_m
-            else:
-                ahead = -abs(x - self.x_mid) - self.slack_m
-            bound = min(bound, t + ahead / (self.max_speed if ahead >= 0 else self.min_speed))
-        return bound
+    def _middle_bounds(self, x_m: np.ndarray, t_s: np.ndarray) -> np.ndarray:
+        """The bound of :meth:`earliest_middle_s` from each pulse alone, s, shape (p,)."""
+        if self.direction is not None:
+            ahead = self.direction * (self.x_mid - x_m) - self.slack_m
+        else:
+            ahead = -np.abs(x_m - self.x_mid) - self.slack_m
+        return t_s + ahead / np.where(ahead >= 0, self.max_speed, self.min_speed)
 
     def _clip(self, v: float) -> float:
         return math.copysign(max(abs(v), self.min_speed), v)
@@ -268,13 +285,18 @@ class AxleTracker:
                         self.dropped_clusters += 1
                         self._drop(np.arange(self._t.size))
                     return out, None
-            members = self._leading(self._first_cluster(self._clip(hint)))
+            cluster = self._first_cluster(self._clip(hint))
+            members = self._leading(cluster)
             fit = self._fit(members)
             if fit is not None:
-                own = self._leading(self._first_cluster(self._clip(fit[1])))
-                if own.size != members.size or (own != members).any():  # its own speed splits differently
-                    members = own
-                    fit = self._fit(members)
+                own_cluster = self._first_cluster(self._clip(fit[1]))
+                # the earliest pulse per grating depends only on which pulses the cluster holds
+                # (a grating's pulses never share a time)
+                if own_cluster.size != cluster.size or (np.sort(own_cluster) != np.sort(cluster)).any():
+                    own = self._leading(own_cluster)
+                    if own.size != members.size or (own != members).any():  # its own speed splits differently
+                        members = own
+                        fit = self._fit(members)
             horizon = self._exit_time(members, fit, hint)
             if not final and t_now_s < horizon:
                 return out, horizon

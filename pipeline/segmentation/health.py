@@ -59,16 +59,18 @@ class HealthSoFar:
         before ``t_s``), so a long passage costs no more per call than a short one."""
         if self.next_push is None:
             self.next_push = max(0, history.pushed - history.capacity)
-        slots = np.arange(self.next_push, history.pushed) % history.capacity
+        a, n = self.next_push % history.capacity, history.pushed - self.next_push
+        # the new blocks as a slice of the history ring unless they wrap around its end
+        slots = slice(a, a + n) if a + n <= history.capacity else np.arange(a, a + n) % history.capacity
         t_mid = history.t_mid[slots]
         before = np.flatnonzero(t_mid < t_s)
         if before.size:
             self.next_push += int(before[-1]) + 1
-        rows = slots[(t_mid >= self.t_upto_s) & (t_mid < t_s)]
+        counted = (t_mid >= self.t_upto_s) & (t_mid < t_s)
         self.t_upto_s = max(self.t_upto_s, t_s)
-        self.blocks += rows.size
-        self.lost += history.lost[rows].sum(axis=0)
-        self.ptp = np.fmax(self.ptp, np.fmax.reduce(history.ptp[rows], axis=0, initial=-np.inf))
+        self.blocks += int(np.count_nonzero(counted))
+        self.lost += history.lost[slots][counted].sum(axis=0)
+        self.ptp = np.fmax(self.ptp, np.fmax.reduce(history.ptp[slots][counted], axis=0, initial=-np.inf))
 
     def lost_fraction(self, block_len: int) -> np.ndarray:
         """Share of samples lost per grating, shape (m,); NaN before any block."""

@@ -325,9 +325,10 @@ class Segmenter:
         if not final and s.started and s.received_end - s.next_block < g.process_len and s.received_end < g.due:
             return events
         while (run := g.stream.next_ready_run(final)) is not None:
-            self._counters[g.counter["nan_samples"]] += (int(np.count_nonzero(np.isnan(run.values)))
-                                                         - run.missing_rows * len(g.ids))
             stats = g.stats(run.values)
+            # on a full-rate detection grid the block statistics have counted every NaN already
+            nan = int(stats.lost.sum()) if g.step == 1 else int(np.count_nonzero(np.isnan(run.values)))
+            self._counters[g.counter["nan_samples"]] += nan - run.missing_rows * len(g.ids)
             starts = run.start_index + g.block_len * np.arange(stats.mean.shape[0])
             mid = starts + 0.5 * g.block_len
             g.history.push(g.stream.times_of(mid), mid, stats)
@@ -373,9 +374,12 @@ class Segmenter:
     def _rank_largest(self, strain_ue: np.ndarray, columns: np.ndarray) -> np.ndarray:
         """The ``trigger_rank``-largest value of each row over ``columns`` (-inf for NaN)."""
         vals = strain_ue[:, columns]
-        vals = np.where(np.isnan(vals), -np.inf, vals)
-        rank = min(self.params.trigger_rank, vals.shape[1])
-        return np.partition(vals, vals.shape[1] - rank, axis=1)[:, vals.shape[1] - rank]
+        vals[np.isnan(vals)] = -np.inf
+        # the rank is small: taking out the largest value rank - 1 times beats a partition
+        rows = np.arange(vals.shape[0])
+        for _ in range(min(self.params.trigger_rank, vals.shape[1]) - 1):
+            vals[rows, vals.argmax(axis=1)] = -np.inf
+        return vals.max(axis=1)
 
     def _idle_reference(self, epoch: int) -> np.ndarray | None:
         """Trigger baseline of one epoch (the last one found when no quiet block is left)."""
@@ -565,7 +569,7 @@ class Segmenter:
         else:
             pulse_time = pulse_block = np.empty(0)
         cut = np.searchsorted(pulse_block, np.arange(n_blocks + 1), side="left")
-        pulse_x = foot.x[spans.column]
+        p.tracker.offer(foot.x[spans.column], pulse_time, spans.column)
         active = self._rank_largest((stats.maximum - ref_a) * self._foot_scale, p.foot_enabled)
         all_lost = (stats.lost == n_detect)[:, self._foot_usable].all(axis=1)
         block_s = foot.block_s
@@ -587,7 +591,7 @@ class Segmenter:
         for k in range(n_blocks):
             a, b = cut_l[k], cut_l[k + 1]
             if b > a:
-                p.tracker.add(pulse_x[a:b], pulse_time[a:b], spans.column[a:b])
+                p.tracker.release(b)
             t_now, rel_now = t_next_l[k], rel_next_l[k]
             if (b > a and p.next_check is None) or (p.next_check is not None and rel_now >= p.next_check):
                 axles, p.next_check = p.tracker.update(rel_now)
@@ -715,7 +719,9 @@ class Segmenter:
         for g in self._groups.values():
             if not g.stream.started:
                 continue
-            tally = p.health_tally.setdefault(g.name, HealthSoFar(len(g.ids), p.t_start))
+            if g.name not in p.health_tally:
+                p.health_tally[g.name] = HealthSoFar(len(g.ids), p.t_start)
+            tally = p.health_tally[g.name]
             tally.extend(g.history, t_s)
             status, lost = grating_health(tally.lost_fraction(g.history.block_len), tally.max_ptp(), g.faulty,
                                           self._group_state(p, g)[1], prm.dead_lost_fraction,
@@ -850,7 +856,9 @@ class Segmenter:
                 # only blocks inside the gap's widest span can be quiet for some grating
                 inside = np.flatnonzero((at_lo >= lo.min()) & (at_hi <= hi.max()))
                 quiet[inside] |= (at_lo[inside, None] >= lo) & (at_hi[inside, None] <= hi)
-        return refit_reference(base, h.index_mid[rows], h.mean[rows], quiet,
+        # blocks unloaded for no grating add only zeros to the fit's sums: left out
+        used = np.flatnonzero(quiet.any(axis=1))
+        return refit_reference(base, h.index_mid[rows[used]], h.mean[rows[used]], quiet[used],
                                0.25 * prm.baseline_fit_s * g.rate)
 
     def _group_reference(self, p: _Passage, g: _Group, refits: int) -> ReferenceLine:

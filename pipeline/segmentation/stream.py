@@ -222,25 +222,27 @@ class GroupStream:
             n_blocks += 1
         if n_blocks == 0:
             return None
-        slots = np.arange(self.next_block, self.next_block + n_blocks * bl) % self.ring_len
-        complete = self._filled[slots].reshape(n_blocks, bl).all(axis=1)
-        stops = self.next_block + bl * np.arange(1, n_blocks + 1)
+        start = self.next_block
+        a = start % self.ring_len
+        # the blocks lie in one piece of the ring unless they wrap around its end
+        slots = (None if a + n_blocks * bl <= self.ring_len
+                 else np.arange(start, start + n_blocks * bl) % self.ring_len)
+        filled = self._filled[a:a + n_blocks * bl] if slots is None else self._filled[slots]
+        complete = filled.reshape(n_blocks, bl).all(axis=1)
+        stops = start + bl * np.arange(1, n_blocks + 1)
         complete |= final | (self.received_end >= stops + self.reorder_len)
         waiting = np.flatnonzero(~complete)
         n_ready = int(waiting[0]) if waiting.size else n_blocks
         if n_ready == 0:
             return None
-        start = self.next_block
         n = n_ready * bl
         received = min(n, self.received_end - start)
-        a = start % self.ring_len
-        filled = self._filled[a:a + n] if a + n <= self.ring_len else self._filled[slots[:n]]
-        complete = received == n and filled.all()
-        if complete and a + n <= self.ring_len:
+        filled = filled[:n]
+        if received == n and filled.all() and slots is None:
             values = self._ring[a:a + n]  # a view: used before the ring moves on
             missing = 0
         else:
-            values = self._ring.take(slots[:n], axis=0)
+            values = self._ring[a:a + n].copy() if slots is None else self._ring.take(slots[:n], axis=0)
             values[~filled] = np.nan
             values[received:] = np.nan  # padding of a final partial block
             lost = int((~filled[:received]).sum())
