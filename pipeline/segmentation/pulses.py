@@ -122,27 +122,23 @@ class PulseFinder:
         # transitions: (absolute sample, column, rising?)
         t_index, t_col, t_rise = [], [], []
         block_start = start_index + block_len * np.arange(n_blocks)
-        fall0 = low & start_state
-        rise0 = high & ~start_state
-        for mask, rising in ((fall0, False), (rise0, True)):
-            b, c = np.nonzero(mask)
-            first = np.zeros(b.size, dtype=np.int64)  # the transition is at the first read sample
-            holed = np.flatnonzero(lost[b, c] > 0)
-            if holed.size:
-                first[holed] = np.argmax(~np.isnan(cell_strain(b[holed], c[holed])), axis=1)
-            t_index.append(block_start[b] + first)
-            t_col.append(c)
-            t_rise.append(np.full(b.size, rising))
+        # decided cells that change the state (fall in a low cell, rise in a high one)
+        b, c = np.nonzero((low | high) & (high != start_state))
+        first = np.zeros(b.size, dtype=np.int64)  # the transition is at the first read sample
+        holed = np.flatnonzero(lost[b, c] > 0)
+        if holed.size:
+            first[holed] = np.argmax(~np.isnan(cell_strain(b[holed], c[holed])), axis=1)
+        t_index.append(block_start[b] + first)
+        t_col.append(c)
+        t_rise.append(high[b, c])
         if ub.size:
             s0 = start_state[ub, uc]
-            st = np.where(last >= 0, np.take_along_axis(event, np.maximum(last, 0), axis=1) == 1,
-                          s0[:, None])
+            st = np.where(last >= 0, event[np.arange(ub.size)[:, None], np.maximum(last, 0)] == 1, s0[:, None])
             prev = np.hstack([s0[:, None], st[:, :-1]])
-            for mask, rising in ((st & ~prev, True), (~st & prev, False)):
-                i, r = np.nonzero(mask)
-                t_index.append(block_start[ub[i]] + r)
-                t_col.append(uc[i])
-                t_rise.append(np.full(i.size, rising))
+            i, r = np.nonzero(st != prev)
+            t_index.append(block_start[ub[i]] + r)
+            t_col.append(uc[i])
+            t_rise.append(st[i, r])
         final_decided = decided[-1]
         self_active_after = np.where(final_decided >= 0,
                                      end_state[np.maximum(final_decided, 0), cols] == 1, self.active)

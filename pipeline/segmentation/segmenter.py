@@ -306,7 +306,7 @@ class Segmenter:
             raise bad(f"wavelengths must be numbers, got dtype {values.dtype}")
         if isinstance(first, bool) or not isinstance(first, (int, np.integer)) or first < 0:
             raise bad(f"first_sample_index must be a non-negative integer, got {first!r}")
-        if not isinstance(t0_s, (int, float, np.floating, np.integer)) or not np.isfinite(t0_s):
+        if not isinstance(t0_s, (int, float, np.floating, np.integer)) or not math.isfinite(t0_s):
             raise bad(f"t0_s must be a finite number, got {t0_s!r}")
         return values.astype(np.float64, copy=False)
 
