@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from pipeline.segmentation import SegmentationParams, Segmenter, parse_train
-from pipeline.segmentation.axles import fit_line
+from pipeline.segmentation.axles import AxleTracker, fit_line
 from pipeline.segmentation.baseline import ReferenceLine, refit_reference
 from pipeline.segmentation.grouping import axle_positions_m, group_axles
 from pipeline.segmentation.progress import entry_gratings, least_travel_s
@@ -299,3 +299,30 @@ def test_a_train_on_drifting_rails_is_found_with_its_speed_and_direction():
     # baseline removed: the strain before the wheel arrives is near zero, the peak near 120 ue
     assert abs(np.nanmedian(foot_part[:20])) < 3
     assert 100 < np.nanmax(foot_part) < 140
+
+
+@pytest.mark.parametrize("stepped, passages", [(2, 0), (3, 1)])
+def test_activity_is_the_trigger_rank_largest_strain_so_two_bad_gratings_never_trigger(layout, stepped,
+                                                                                      passages):
+    # a 100 ue step on two gratings (a bad connector, a loose clamp) is not a train; on three it is
+    foot = synthetic_foot(layout, 6.0, [], drift_pm_per_s=0.0)
+    k = np.array([s.k_pm_per_ue for s in layout.sensors_in("foot")])
+    columns = [3, 17, 30][:stepped]
+    foot[3 * 5000:, columns] += 100.0 * k[columns] * 1e-3
+    events = feed_foot_only(layout, foot)
+    assert [type(e) for e in events].count(PassageStarted) == passages
+
+
+def test_axle_tracker_bounds_only_the_pulses_released_to_it():
+    tracker = AxleTracker(0.0, 3.0, 6, 0.9, 1.0, 0.3, 110.0, 0.1, np.array(["north", "south"]))
+    x, t = np.array([0.0, 3.0, 1.0]), np.array([2.0, 2.1, -10.0])
+    tracker.offer(x, t, np.array([0, 1, 0]))
+    assert tracker.earliest_middle_s() == np.inf and tracker.pending == 0
+    tracker.release(2)
+    # before the first axle every pulse counts as past the middle, at the slowest speed
+    past = t - (np.abs(x - 1.5) + 0.1) / 0.3
+    assert tracker.earliest_middle_s() == pytest.approx(past[:2].min()) and tracker.pending == 2
+    tracker.offer(np.array([0.0]), np.array([1.0]), np.array([1]))  # the unreleased third is gone
+    tracker.release(1)
+    assert tracker.pending == 3
+    assert tracker.earliest_middle_s() == pytest.approx(1.0 - 1.6 / 0.3)
