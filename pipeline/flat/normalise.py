@@ -21,7 +21,8 @@ from pipeline.flat.state import IDEAL_DECIMALS, FlatSiteState, LearnedIdeal, ide
 from pipeline.flat.wheel import PreparedWheel
 
 
-def _sample_columns(values: np.ndarray, rows: np.ndarray, columns: np.ndarray | None = None) -> np.ndarray:
+def _sample_columns(values: np.ndarray, rows: np.ndarray, columns: np.ndarray | None = None,
+                    outside: float = np.nan) -> np.ndarray:
     """Linear interpolation of columns of ``values`` at fractional ``rows``.
 
     Parameters
@@ -32,21 +33,24 @@ def _sample_columns(values: np.ndarray, rows: np.ndarray, columns: np.ndarray | 
     columns : ndarray of int, shape (m,), optional
         Which column of ``values`` each column of ``rows`` reads; all m_all = m in order
         by default.
+    outside : float
+        Value outside [0, n - 1].
 
     Returns
     -------
-    ndarray, shape (k, m); NaN outside [0, n - 1].
+    ndarray, shape (k, m)
     """
     n, m_all = values.shape
     base = np.floor(rows)
-    inside = (base >= 0) & (base <= n - 2)
-    i0 = np.clip(base, 0, n - 2).astype(int)
+    clipped = np.minimum(np.maximum(base, 0), n - 2)
+    inside = clipped == base
+    i0 = clipped.astype(int)
     frac = rows - i0
     # Flat indices into the raveled values: one 1-D take is cheaper than 2-D fancy indexing.
     at = i0 * m_all + (np.arange(rows.shape[1]) if columns is None else columns)[None, :]
     flat = np.ascontiguousarray(values).ravel()
     out = flat.take(at) * (1.0 - frac) + flat.take(at + m_all) * frac
-    return np.where(inside, out, np.nan)
+    return np.where(inside, out, outside)
 
 
 def _nan_median_first_axis(stack: np.ndarray) -> np.ndarray:
@@ -120,7 +124,9 @@ def normalised_strains(wheels: list[PreparedWheel], ideal: dict[str, tuple[np.nd
             columns = np.array([column_of[wheel.grating_ids[j]] for j in with_ideal])
             every = len(with_ideal) == len(wheel.grating_ids)
             rows = ((wheel.u_m if every else wheel.u_m[:, with_ideal]) - grid[0]) / (grid[1] - grid[0])
-            correction = wheel.static_load_kN * np.nan_to_num(_sample_columns(curves, rows, columns))
+            # Zero where the ideal is unknown (outside its grid, or not seen there yet).
+            template = np.nan_to_num(_sample_columns(curves, rows, columns, outside=0.0), copy=False)
+            correction = wheel.static_load_kN * template
             if every:
                 y -= correction
             else:
