@@ -52,10 +52,10 @@ def grouped_dataset_pdfs(groups: list[list[np.ndarray]]) -> tuple[np.ndarray, np
         PDF values (1/microstrain), datasets in group order, each on its group's grid.
     """
     datasets = [y for group in groups for y in group]
-    counts = np.array([np.asarray(y).size for y in datasets])
+    counts = np.array([np.size(y) for y in datasets])
     if np.any(counts < 3):
         raise ValueError(f"dataset {int(np.argmax(counts < 3))} has fewer than 3 samples")
-    samples = np.concatenate([np.asarray(y, dtype=float).ravel() for y in datasets])
+    samples = np.concatenate(datasets, axis=None, dtype=float)  # each flattened, one after another
     offsets = np.concatenate([[0], np.cumsum(counts)[:-1]])
     sizes = counts.astype(float)
     loc = np.add.reduceat(samples, offsets) / sizes
