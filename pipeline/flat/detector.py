@@ -160,12 +160,12 @@ def judge_wheels(wheels: list[PreparedWheel], ys: list[np.ndarray], posteriors: 
     list of Judged, in the order of ``wheels``.
     """
     judged: list[Judged | None] = [None] * len(wheels)
+    informative = {g for g, p in posteriors.items() if p.is_informative}
     batch = []  # (index, used grating ids, their columns, their finite sample counts)
     for i, (wheel, y) in enumerate(zip(wheels, ys)):
         counts = np.isfinite(y).sum(axis=0)
         columns = [j for j, (gid, count) in enumerate(zip(wheel.grating_ids, counts.tolist()))
-                   if count >= _MIN_DATASET_SAMPLES and gid in posteriors
-                   and posteriors[gid].is_informative]
+                   if count >= _MIN_DATASET_SAMPLES and gid in informative]
         used = [wheel.grating_ids[j] for j in columns]
         if len(used) < params.min_gratings:
             judged[i] = Judged(wheel, used, [], [], [], {})
@@ -194,7 +194,11 @@ def _judge_stack(chunk: list[tuple], wheels: list[PreparedWheel], ys: list[np.nd
     series = np.full((first[-1], max(n_seg)), np.nan)  # (all used gratings, samples)
     for (i, _, columns, _), r0, r1, n in zip(chunk, first[:-1], first[1:], n_seg):
         series[r0:r1, :n] = ys[i].T[columns]
-    df, loc, scales = predictives([posteriors[g] for _, used, _, _ in chunk for g in used])
+    # Each grating's predictive once, then one row per (wheel, grating).
+    ids = sorted({g for _, used, _, _ in chunk for g in used})
+    row_of = {g: r for r, g in enumerate(ids)}
+    predictive_rows = [row_of[g] for _, used, _, _ in chunk for g in used]
+    df, loc, scales = (values[predictive_rows] for values in predictives([posteriors[g] for g in ids]))
     half_widths = chauvenet_half_widths(df, scales, np.concatenate([counts for _, _, _, counts in chunk]))
     lower, upper = loc - half_widths, loc + half_widths
     masks = np.empty(series.shape, dtype=bool)
