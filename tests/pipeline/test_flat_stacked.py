@@ -70,3 +70,12 @@ def test_outliers_of_all_gratings_together_equal_each_alone():
     assert sum(mask.sum() for mask in alone) >= 3
     for a, b in zip(together, alone):
         assert np.array_equal(a, b)
+
+
+def test_wheel_with_every_grating_unusable_is_prepared_empty_and_says_why(layout, passage_and_windows):
+    _, windows = passage_and_windows
+    window = windows[0]
+    on_rail = [s.id for s in layout.sensors if s.rail == window.header.rail and s.mount == "foot"]
+    wheel = prepare_wheel(layout, window, {g: "marked faulty in the layout" for g in on_rail}, FlatParams())
+    assert wheel.grating_ids == () and wheel.residual_ue.shape[1] == 0
+    assert wheel.excluded == {g: "marked faulty in the layout" for g in on_rail}
