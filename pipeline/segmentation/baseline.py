@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.segmentation.stream import ring_slots
+
 
 @dataclass(frozen=True)
 class BlockStats:
@@ -162,7 +164,7 @@ class BlockHistory:
 
     def push(self, t_mid_s: np.ndarray, index_mid: np.ndarray, stats: BlockStats) -> None:
         """Append a run of blocks (mid times and sample indices, shape (K,), K <= capacity)."""
-        slots = (self._count + np.arange(t_mid_s.size)) % self.capacity
+        slots = ring_slots(self._count, t_mid_s.size, self.capacity)
         self.t_mid[slots] = t_mid_s
         self.index_mid[slots] = index_mid
         self.mean[slots] = stats.mean

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.segmentation.stream import ring_slots
+
 _STATUS_NAMES = np.array(["ok", "stuck", "dead", "excluded"], dtype="<U8")
 
 
@@ -59,9 +61,7 @@ class HealthSoFar:
         before ``t_s``), so a long passage costs no more per call than a short one."""
         if self.next_push is None:
             self.next_push = max(0, history.pushed - history.capacity)
-        a, n = self.next_push % history.capacity, history.pushed - self.next_push
-        # the new blocks as a slice of the history ring unless they wrap around its end
-        slots = slice(a, a + n) if a + n <= history.capacity else np.arange(a, a + n) % history.capacity
+        slots = ring_slots(self.next_push, history.pushed - self.next_push, history.capacity)
         t_mid = history.t_mid[slots]
         before = np.flatnonzero(t_mid < t_s)
         if before.size:

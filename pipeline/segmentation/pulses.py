@@ -169,9 +169,8 @@ class PulseFinder:
         return PulseSpan(column[pulse][order], start[pulse][order], index[pulse][order])
 
 
-def pulse_centroids(span: PulseSpan, strain_of_samples, off_ue: float,
-                    step: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """Centroid index and peak strain of every pulse, from every ``step``-th sample.
+def pulse_centroids(span: PulseSpan, strain_of_samples, off_ue: float, step: int = 1) -> np.ndarray:
+    """Centroid index of every pulse, from every ``step``-th sample.
 
     Parameters
     ----------
@@ -186,10 +185,8 @@ def pulse_centroids(span: PulseSpan, strain_of_samples, off_ue: float,
 
     Returns
     -------
-    centroid_index : np.ndarray
+    np.ndarray
         Fractional absolute sample index, shape (p,).
-    peak_ue : np.ndarray
-        Shape (p,).
     """
     lengths = (span.end - span.start + step - 1) // step
     seg = np.concatenate([[0], np.cumsum(lengths)[:-1]])
@@ -198,6 +195,4 @@ def pulse_centroids(span: PulseSpan, strain_of_samples, off_ue: float,
     weight = np.where(strain > off_ue, strain - off_ue, 0.0)
     w = np.add.reduceat(weight, seg)
     wi = np.add.reduceat(weight * offset, seg)
-    peak = np.maximum.reduceat(np.where(np.isnan(strain), -np.inf, strain), seg)
-    centroid = span.start + np.where(w > 0, wi / np.where(w > 0, w, 1.0), 0.5 * (span.end - span.start))
-    return centroid, peak
+    return span.start + np.where(w > 0, wi / np.where(w > 0, w, 1.0), 0.5 * (span.end - span.start))

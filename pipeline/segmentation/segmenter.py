@@ -31,6 +31,7 @@ end, progress step, passage end).
 
 from __future__ import annotations
 
+import bisect
 import math
 import sys
 from collections import Counter
@@ -561,7 +562,7 @@ class Segmenter:
                                 p.foot_enabled, cell_strain)
         spans = PulseSpan(grid.column, grid.start * step, grid.end * step)
         if spans.end.size:
-            centroid, _ = pulse_centroids(spans, sample_strain, prm.pulse_off_ue, step)
+            centroid = pulse_centroids(spans, sample_strain, prm.pulse_off_ue, step)
             # the tracker works in seconds since the trigger, counted in samples, so speeds
             # do not depend on which batch set the clock
             pulse_time = (centroid - p.trigger_index) / foot.rate
@@ -959,15 +960,7 @@ class Segmenter:
                     f"axle {plan.axle_index} {plan.side}: window published before every group "
                     f"had delivered its data")
             events.append(self._event(plan.t_hi_s, self._window(plan)))
-        # a group that stopped delivering holds steps back for at most twice the ring
-        overflow = len(self._progress) - self._max_steps
-        ready = 0
-        for step in self._progress:
-            foot_done = self._foot.stream.started and step.index <= self._foot.stream.next_block
-            if not (force or ready < overflow or (foot_done and all(
-                    g.processed_past(step.t_s) for g in self._others))):
-                break
-            ready += 1
+        ready = self._ready_steps(force)
         while ready:  # the ready steps, passage by passage
             key = self._progress[0].passage_key
             n = next((i for i, step in enumerate(self._progress[:ready]) if step.passage_key != key), ready)
@@ -983,6 +976,22 @@ class Segmenter:
             self._closing.pop(0)
             events.append(self._event(max(p.t_end, p.last_window_end, p.last_step_t), self._record(p)))
         return events
+
+    def _ready_steps(self, force: bool) -> int:
+        """How many queued progress steps every group has processed (all when ``force``; a
+        group that stopped delivering holds steps back for at most twice the ring)."""
+        steps = self._progress
+        foot = self._foot.stream
+
+        def waiting(step: ProgressStep) -> bool:
+            return not (foot.started and step.index <= foot.next_block
+                        and all(g.processed_past(step.t_s) for g in self._others))
+
+        forced = len(steps) if force else max(0, len(steps) - self._max_steps)
+        if all(g.stream.linear_clock for g in self._groups.values()):
+            # steps come in stream order: once one waits, every later one does
+            return bisect.bisect_left(steps, True, lo=forced, key=waiting)
+        return next((i for i in range(forced, len(steps)) if waiting(steps[i])), len(steps))
 
     def _window(self, plan: WindowPlan) -> WheelWindow:
         p = self._passage_by_key(plan.passage_key)

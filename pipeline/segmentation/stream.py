@@ -14,6 +14,13 @@ from dataclasses import dataclass
 import numpy as np
 
 
+def ring_slots(first: int, n: int, capacity: int) -> slice | np.ndarray:
+    """Slots of ring positions ``first .. first + n - 1`` in a ring of ``capacity``: a
+    slice (one piece, a view when indexing) unless they wrap around its end."""
+    a = first % capacity
+    return slice(a, a + n) if a + n <= capacity else np.arange(first, first + n) % capacity
+
+
 @dataclass(frozen=True)
 class Run:
     """Consecutive internal blocks of one group, ready to be processed.
@@ -108,6 +115,11 @@ class GroupStream:
     @property
     def started(self) -> bool:
         return self.next_block is not None
+
+    @property
+    def linear_clock(self) -> bool:
+        """Is time a linear function of sample index (no clock jump kept)?"""
+        return len(self._anchors) <= 1
 
     @property
     def covered_until_s(self) -> float:
@@ -223,11 +235,8 @@ class GroupStream:
         if n_blocks == 0:
             return None
         start = self.next_block
-        a = start % self.ring_len
-        # the blocks lie in one piece of the ring unless they wrap around its end
-        slots = (None if a + n_blocks * bl <= self.ring_len
-                 else np.arange(start, start + n_blocks * bl) % self.ring_len)
-        filled = self._filled[a:a + n_blocks * bl] if slots is None else self._filled[slots]
+        slots = ring_slots(start, n_blocks * bl, self.ring_len)
+        filled = self._filled[slots]
         complete = filled.reshape(n_blocks, bl).all(axis=1)
         stops = start + bl * np.arange(1, n_blocks + 1)
         complete |= final | (self.received_end >= stops + self.reorder_len)
@@ -238,11 +247,13 @@ class GroupStream:
         n = n_ready * bl
         received = min(n, self.received_end - start)
         filled = filled[:n]
-        if received == n and filled.all() and slots is None:
-            values = self._ring[a:a + n]  # a view: used before the ring moves on
+        # a view where the ring is in one piece: used before the ring moves on
+        values = self._ring[slots][:n] if isinstance(slots, slice) else self._ring.take(slots[:n], axis=0)
+        if received == n and filled.all():
             missing = 0
         else:
-            values = self._ring[a:a + n].copy() if slots is None else self._ring.take(slots[:n], axis=0)
+            if isinstance(slots, slice):
+                values = values.copy()  # the holes are marked in a copy, not in the ring
             values[~filled] = np.nan
             values[received:] = np.nan  # padding of a final partial block
             lost = int((~filled[:received]).sum())

@@ -88,10 +88,9 @@ def test_pulse_centroid_is_the_bump_centre_despite_a_spike():
     part = strain.reshape(8, 50, 1)
     spans = finder.run(0, 50, part.min(axis=1), part.max(axis=1), np.zeros((8, 1), int),
                        np.ones(1, bool), lambda b, c: part[b, :, c])
-    centroid, peak = pulse_centroids(spans, lambda i, c: strain[i], 5.0)
+    centroid = pulse_centroids(spans, lambda i, c: strain[i], 5.0)
     assert spans.column.tolist() == [0]
     assert abs(centroid[0] - 200.3) < 1.5
-    assert peak[0] == pytest.approx(strain[230])
 
 
 # ----------------------------------------------------------------------------- progress
