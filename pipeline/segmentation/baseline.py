@@ -183,10 +183,15 @@ class BlockHistory:
 
     def rows_in(self, lo_s: float, hi_s: float, exclude: list[tuple[float, float]]) -> np.ndarray:
         """Slots of the blocks with mid time in ``[lo_s, hi_s)`` outside ``exclude``."""
+        return np.flatnonzero(self.in_interval(lo_s, hi_s, exclude))
+
+    def in_interval(self, lo_s: float, hi_s: float, exclude: list[tuple[float, float]]) -> np.ndarray:
+        """bool, shape (capacity,): does the slot hold a block with mid time in
+        ``[lo_s, hi_s)`` outside ``exclude``?"""
         mask = (self.t_mid >= lo_s) & (self.t_mid < hi_s)
         for a, b in exclude:
             mask &= ~((self.t_mid >= a) & (self.t_mid <= b))
-        return np.flatnonzero(mask)
+        return mask
 
     def reference(self, t_start_s: float, fit_s: float,
                   exclude: list[tuple[float, float]]) -> ReferenceLine:

@@ -848,7 +848,7 @@ class Segmenter:
         fit_from = float(position(anchor_s - prm.baseline_fit_s))
         rows = np.flatnonzero(~np.isnan(h.t_mid) & (block_pos >= fit_from))
         at_lo, at_hi = block_pos[rows] - half_block, block_pos[rows] + half_block
-        before = np.isin(rows, h.rows_in(p.t_start - prm.baseline_fit_s, p.t_start, p.exclude))
+        before = h.in_interval(p.t_start - prm.baseline_fit_s, p.t_start, p.exclude)[rows]
         quiet = np.repeat(before[:, None], len(g.ids), axis=1)
         for prev, new in p.quiet_gaps[:n_gaps]:
             lo, hi = self._gap_span(prev, new, g.x)

@@ -237,11 +237,7 @@ class GroupStream:
         start = self.next_block
         slots = ring_slots(start, n_blocks * bl, self.ring_len)
         filled = self._filled[slots]
-        complete = filled.reshape(n_blocks, bl).all(axis=1)
-        stops = start + bl * np.arange(1, n_blocks + 1)
-        complete |= final | (self.received_end >= stops + self.reorder_len)
-        waiting = np.flatnonzero(~complete)
-        n_ready = int(waiting[0]) if waiting.size else n_blocks
+        n_ready = n_blocks if filled.all() else self._ready_blocks(start, filled.reshape(n_blocks, bl), final)
         if n_ready == 0:
             return None
         n = n_ready * bl
@@ -261,6 +257,14 @@ class GroupStream:
             missing = lost + n - received
         self.next_block = start + n
         return Run(start, values, missing)
+
+    def _ready_blocks(self, start: int, filled: np.ndarray, final: bool) -> int:
+        """How many leading blocks (``filled``: bool, shape (K, block_len)) are complete or
+        given up for late data."""
+        stops = start + self.block_len * np.arange(1, filled.shape[0] + 1)
+        complete = filled.all(axis=1) | final | (self.received_end >= stops + self.reorder_len)
+        waiting = np.flatnonzero(~complete)
+        return int(waiting[0]) if waiting.size else filled.shape[0]
 
     def read_samples(self, index: np.ndarray, column: np.ndarray) -> np.ndarray:
         """Single samples (NaN where outside the ring's received data), shape of ``index``."""
