@@ -203,7 +203,7 @@ class AxleTracker:
         :meth:`release` lets them in, a growing prefix at a time; those never released by
         the next ``offer`` are forgotten (the run was looked at again).
         """
-        self._merge_queue()
+        self._merge_released()
         self._offered = (x_m, t_s, column)
         self._released = self._merged = 0
         self._offered_bound = None
@@ -217,7 +217,7 @@ class AxleTracker:
             self._bound = min(self._bound, min(self._offered_bound[1][self._released:n]))
         self._released = n
 
-    def _merge_queue(self) -> None:
+    def _merge_released(self) -> None:
         if self._released > self._merged:
             fresh = slice(self._merged, self._released)
             self._x, self._t, self._col = (np.concatenate([pool, offered[fresh]]) for pool, offered
@@ -239,7 +239,7 @@ class AxleTracker:
         since the last completed axle count too.  inf when there are none.
         """
         if self._bound is None:
-            self._merge_queue()
+            self._merge_released()
             self._bound = float(np.min(self._middle_bounds(np.concatenate([self._x, self._dropped_x]),
                                                            np.concatenate([self._t, self._dropped_t])),
                                        initial=np.inf))
@@ -274,7 +274,7 @@ class AxleTracker:
         next_check_s : float or None
             Nothing can complete before this time unless pulses are added (None: unknown).
         """
-        self._merge_queue()
+        self._merge_released()
         out: list[AxlePass] = []
         while self._t.size:
             hint = self.velocity_hint
