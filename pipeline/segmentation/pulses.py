@@ -99,25 +99,19 @@ class PulseFinder:
         unsure = ~(low | high | carry)
         ub, uc = np.nonzero(unsure)
 
-        # state at the end of every cell: 0/1, or -1 when the cell leaves it unchanged
-        end_state = np.full((n_blocks, m), -1, dtype=np.int8)
-        end_state[low] = 0
-        end_state[high] = 1
-        rows = np.arange(block_len)
+        # states are set as 2 * position + state (-1: left unchanged), so that a running
+        # maximum gives the latest setting so far and its lowest bit the state it set
+        two_k = 2 * np.arange(n_blocks)[:, None]
+        latest = np.where(low, two_k, np.where(high, two_k + 1, -1))  # per cell
         if ub.size:
             s = cell_strain(ub, uc)
-            event = np.where(s > on, 1, np.where(s < off, 0, -1)).astype(np.int8)
-            last = np.where(event >= 0, rows, -1)
-            np.maximum.accumulate(last, axis=1, out=last)
-            end_state[ub, uc] = np.where(last[:, -1] >= 0,
-                                         event[np.arange(ub.size), np.maximum(last[:, -1], 0)], -1)
-        # state at the start of every cell: the last decided end state before it
-        decided = np.where(end_state >= 0, np.arange(n_blocks)[:, None], -1)
-        np.maximum.accumulate(decided, axis=0, out=decided)
-        cols = np.arange(m)
-        before = np.vstack([np.full((1, m), -1), decided[:-1]])
-        start_state = np.where(before >= 0, end_state[np.maximum(before, 0), cols], self.active)
-        start_state = start_state.astype(bool)
+            rows = np.arange(block_len)
+            in_cell = np.where(s > on, 2 * rows + 1, np.where(s < off, 2 * rows, -1))
+            np.maximum.accumulate(in_cell, axis=1, out=in_cell)
+            latest[ub, uc] = np.where(in_cell[:, -1] >= 0, two_k[ub, 0] + (in_cell[:, -1] & 1), -1)
+        np.maximum.accumulate(latest, axis=0, out=latest)
+        state_after = np.where(latest >= 0, (latest & 1) == 1, self.active)  # after every cell
+        start_state = np.vstack([self.active[None, :], state_after[:-1]])
 
         # transitions: (absolute sample, column, rising?)
         t_index, t_col, t_rise = [], [], []
@@ -133,21 +127,18 @@ class PulseFinder:
         t_rise.append(high[b, c])
         if ub.size:
             s0 = start_state[ub, uc]
-            st = np.where(last >= 0, event[np.arange(ub.size)[:, None], np.maximum(last, 0)] == 1, s0[:, None])
+            st = np.where(in_cell >= 0, (in_cell & 1) == 1, s0[:, None])
             prev = np.hstack([s0[:, None], st[:, :-1]])
             i, r = np.nonzero(st != prev)
             t_index.append(block_start[ub[i]] + r)
             t_col.append(uc[i])
             t_rise.append(st[i, r])
-        final_decided = decided[-1]
-        self_active_after = np.where(final_decided >= 0,
-                                     end_state[np.maximum(final_decided, 0), cols] == 1, self.active)
         index = np.concatenate(t_index)
         column = np.concatenate(t_col)
         rising = np.concatenate(t_rise)
         order = np.lexsort((index, column))
         spans = self._pair(index[order], column[order], rising[order])
-        self.active = self_active_after.astype(bool)
+        self.active = state_after[-1].copy()
         return spans
 
     def _pair(self, index: np.ndarray, column: np.ndarray, rising: np.ndarray) -> PulseSpan:
@@ -161,7 +152,9 @@ class PulseFinder:
         column_first = np.searchsorted(column, column, side="left")  # column-sorted
         own_rise = latest_rise >= column_first
         start = np.where(own_rise, index[np.maximum(latest_rise, 0)], self.open_start[column])
-        last_of_column = np.flatnonzero(np.append(column[1:] != column[:-1], index.size > 0))
+        is_last = np.ones(index.size, dtype=bool)
+        is_last[:-1] = column[1:] != column[:-1]
+        last_of_column = np.flatnonzero(is_last)
         opened = last_of_column[own_rise[last_of_column]]
         self.open_start[column[opened]] = index[latest_rise[opened]]
         pulse = ~rising & (index - start >= self.min_samples)
