@@ -749,7 +749,7 @@ class Segmenter:
         speed = abs(last.velocity_mps) + p.braking[1] * (t_now - last.t_mid_s)
         if speed <= prm.min_speed_kmh / 3.6:
             return prm.quiet_max_s
-        return float(np.clip(prm.end_gap_m / speed, prm.quiet_min_s, prm.quiet_max_s))
+        return min(max(prm.end_gap_m / speed, prm.quiet_min_s), prm.quiet_max_s)
 
     def _add_axle(self, p: _Passage, axle: AxlePass) -> None:
         prm = self.params
