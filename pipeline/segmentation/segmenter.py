@@ -580,7 +580,9 @@ class Segmenter:
         stop_at = None
         k = 0
         # the per-block decisions run on plain Python numbers
-        cut_l, t_next_l, t_first_l = cut.tolist(), t_next.tolist(), t_first.tolist()
+        cut_l, t_next_l = cut.tolist(), t_next.tolist()
+        after_trigger_l = (block_start >= p.trigger_index).tolist()
+        over_cap_l = (t_first - p.t_start > prm.max_passage_s).tolist()
         quiet_l = (active < prm.trigger_off_ue).tolist()
         all_lost_l, block_start_l = all_lost.tolist(), block_start.tolist()
         rel_next_l = ((block_start + bl - p.trigger_index) / foot.rate).tolist()
@@ -611,12 +613,12 @@ class Segmenter:
                 self._blind(p, block_start_l[k], [d for d in (1, -1) if blind[d][k]])
             if step_l[k]:
                 self._add_step(p, block_start_l[k] + bl, t_now, rel_now)
-            if block_start_l[k] >= p.trigger_index:
+            if after_trigger_l[k]:
                 if p.quiet_s >= prm.quiet_min_s and p.quiet_s >= self._quiet_needed(p, rel_now):
                     closed_at = block_start_l[k] + bl
                     reason = None if p.axles or p.tracker.pending else "no axle found (false trigger)"
                     break
-                if t_first_l[k] - p.t_start > prm.max_passage_s:
+                if over_cap_l[k]:
                     closed_at = block_start_l[k] + bl
                     reason = (f"passage longer than the {prm.max_passage_s:g} s cap: closed and the "
                               f"unloaded baseline relearned")
