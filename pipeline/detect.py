@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pydantic import BaseModel, ConfigDict, Field
 
 from pipeline.alarm_policy import AlarmPolicy, wheel_tier
-from pipeline.flat import FlatParams, FlatPassage, FlatSiteState, FlatWheelResult
+from pipeline.flat import FlatParams, FlatPassage, FlatSiteState, FlatWheelResult, context_distance_m
 from pipeline.polygon import PolygonParams, PolygonSiteState, detect_polygons
 from schemas.layout import Layout
 from schemas.messages import (Alarm, FlatResult, PassageProgress, PassageRecord, PassageStarted, PolygonResult, WheelVerdict,
@@ -124,7 +124,9 @@ class PassageDetector:
                                                   self.site_state.polygon, train=self.train)
         axles = {a.index: a for a in passage.axles}
         polygon_verdicts = masked_by_flats({k: p.polygon for k, p in polygons.items()},
-                                           {k: f.flat for k, f in flats.items()})
+                                           {k: f.flat for k, f in flats.items()},
+                                           {a.index: (a.t_s, a.speed_kmh / 3.6) for a in passage.axles},
+                                           context_distance_m(self.config.flat))
         result = DetectionResult([], [], SiteState(flat_state, polygon_state))
         for w in windows:
             key = (w.header.axle_index, w.header.side)
@@ -165,29 +167,62 @@ class PassageDetector:
 
 
 def masked_by_flats(polygons: dict[tuple[int, str], PolygonResult],
-                    flats: dict[tuple[int, str], FlatResult]) -> dict[tuple[int, str], PolygonResult]:
-    """Polygon verdicts with those an axle-mate's flat explains set to ``insufficient_data``.
+                    flats: dict[tuple[int, str], FlatResult],
+                    axle_timing: dict[int, tuple[float, float]] | None = None,
+                    reach_m: float = 0.0) -> dict[tuple[int, str], PolygonResult]:
+    """Polygon verdicts with those another wheel's flat explains set to ``insufficient_data``.
 
     A flat strikes the rail once per revolution, and through the axle its impacts put lines
     at the orders of the healthy mate's wheel force, which the polygon detector cannot tell
     from out-of-roundness (the demo's loaded freight read "order 5 at 15 dB" on the mate of a
-    0.2 mm flat).  The wheel with the flat keeps its polygon verdict: its tier is the worse
-    of the two anyway, and a strong polygon can itself look like a small flat, whose verdict
-    must then not hide the polygon's.
+    0.2 mm flat).  The same impacts ring along the rail into the gratings under the wheels of
+    that rail within ``reach_m`` (the bogie neighbour: 2.5 m away, a 0.3 mm flat at 40 km/h
+    read as "order 4 at 20.5 dB" on it, bench/events_latency.py), so their polygon verdicts
+    are not judged either.  The wheel with the flat keeps its polygon verdict: its tier is the
+    worse of the two anyway, and a strong polygon can itself look like a small flat, whose
+    verdict must then not hide the polygon's.
+
+    Parameters
+    ----------
+    polygons, flats : dict of (axle_index, side) to PolygonResult / FlatResult
+    axle_timing : dict of axle_index to (t_s, speed m/s), optional
+        When each axle passes the array middle, and its speed; the distance along the rail
+        between two axles is the first one's speed times their time gap.  Without it only
+        axle-mates are masked.
+    reach_m : float
+        Farthest distance (m) along the rail at which a flat's impacts still ring into a
+        wheel's gratings (:func:`pipeline.flat.context_distance_m`).
     """
+    flat_wheels = sorted(k for k, f in flats.items() if f.detected)
     out = {}
     for key, polygon in polygons.items():
         axle, side = key
         mate = (axle, "left" if side == "right" else "right")
-        own_flat = key in flats and flats[key].detected
-        if not polygon.detected or own_flat or not (mate in flats and flats[mate].detected):
+        if not polygon.detected or key in flat_wheels:
             out[key] = polygon
             continue
         level = "" if polygon.level_db is None else f" at {polygon.level_db:.1f} dB"
+        near = _nearest_flat_on_rail(key, flat_wheels, axle_timing) if axle_timing is not None else None
+        if mate in flat_wheels:
+            cause = f"the flat on the axle-mate ({mate[1]}) strikes once per revolution and puts lines at every order"
+        elif near is not None and near[0] <= reach_m:
+            cause = (f"the flat on axle {near[1]} {side}, {near[0]:.1f} m away on this rail, strikes once per "
+                     "revolution and its impacts ring into this wheel's gratings, putting lines at every order")
+        else:
+            out[key] = polygon
+            continue
         out[key] = PolygonResult(status="insufficient_data", detected=False, diameter_source=polygon.diameter_source,
-                                 reason=f"order {polygon.order}{level} not judged: the flat on the axle-mate "
-                                        f"({mate[1]}) strikes once per revolution and puts lines at every order")
+                                 reason=f"order {polygon.order}{level} not judged: {cause}")
     return out
+
+
+def _nearest_flat_on_rail(key: tuple[int, str], flat_wheels: list[tuple[int, str]],
+                          axle_timing: dict[int, tuple[float, float]]) -> tuple[float, int] | None:
+    """(distance m, axle) of the nearest other wheel on ``key``'s side (its rail) with a flat, or None."""
+    axle, side = key
+    t_s, speed_mps = axle_timing[axle]
+    return min(((speed_mps * abs(axle_timing[a][0] - t_s), a) for a, s in flat_wheels if s == side and a != axle),
+               default=None)
 
 
 def detect_passage(layout: Layout, passage: PassageRecord, windows: list[WheelWindow],

@@ -28,6 +28,7 @@ import numpy as np
 from schemas.layout import Layout
 from schemas.messages import FlatDefect, FlatResult, SensorHealth
 
+from pipeline.flat.background import periodic_background_ue
 from pipeline.flat.chauvenet import anomaly_mask, chauvenet_half_widths
 from pipeline.flat.confirmation import Hit, confirm_hits, group_by_revolution
 from pipeline.flat.estimates import chord_length_mm, depth_mm, impact_kN
@@ -80,6 +81,7 @@ class Judged:
     peaks_by_grating: list[dict[str, float]]
     limits: dict[str, tuple[float, float]]
     rejected: dict[int, str] = field(default_factory=dict)
+    background_ue: float = float("nan")
 
 
 def unusable_gratings(layout: Layout, sensor_health: list[SensorHealth]) -> dict[str, str]:
@@ -145,37 +147,51 @@ def judge_wheel(wheel: PreparedWheel, y: np.ndarray, posteriors: dict[str, Grati
     hits = confirm_hits(masks, centred_arr / scales[:, None], starts - origin,
                         params.min_gratings, merge_gap)
     magnitude = np.abs(centred_arr)
+    background = periodic_background_ue(centred_arr, starts - origin, params.min_gratings)
+    impact_half = max(int(round(0.5 * params.hit_merge_m / wheel.speed_mps * wheel.rate_hz)), 1)
     summaries, peaks, rejected = [], [], {}
     for i, hit in enumerate(hits):
-        per_grating = {}
+        per_grating, rms = {}, {}
         for g in hit.gratings:
             lo = max(hit.start - (starts[g] - origin), 0)
             hi = max(hit.stop - (starts[g] - origin), 0)
             span = magnitude[g, lo:hi]
             if np.isfinite(span).any():
                 per_grating[used[g]] = float(np.nanmax(span))
+            at = hit.sample - (starts[g] - origin)
+            impact = magnitude[g, max(at - impact_half, lo, 0):max(min(at + impact_half + 1, hi), 0)]
+            if np.isfinite(impact).any():
+                rms[g] = float(np.sqrt(np.nanmean(impact ** 2)))
         t_hit = wheel.time_s(origin + hit.sample)
         summaries.append(HitSummary(wheel=wheel.key, t_s=t_hit, t_start_s=wheel.time_s(origin + hit.start),
                                     t_stop_s=wheel.time_s(origin + hit.stop - 1),
                                     peak_ue=max(per_grating.values(), default=0.0)))
         peaks.append(per_grating)
-        if not per_grating:
+        if not per_grating or not rms:
             rejected[i] = "no finite samples"
             continue
         strongest = max(per_grating, key=per_grating.get)
         g = used.index(strongest)
-        # At high speed two gratings either side of the impact can peak within a few per
-        # cent of each other; the nearer of those places the hit.
-        near_peak = [used.index(n) for n, v in per_grating.items()
-                     if v >= params.location_peak_fraction * per_grating[strongest]]
-        offset = min(abs(wheel.grating_x_m[columns[n]] - wheel.position_m(t_hit)) for n in near_peak)
+        # The hit is placed by the RMS over the impact itself (hit_merge_m of rolling around
+        # the excitation time), not by the largest sample of the whole anomaly: above
+        # ~100 km/h an impact rings the rail at 1-2.5 kHz, barely damped over the array, and
+        # which grating's 5 kHz samples catch a crest of that ringing is chance (a grating
+        # 0.42 m away peaked 14 % above the one under the impact).  Gratings either side of
+        # the impact can be within a few per cent of each other; the nearer of those places it.
+        loudest = max(rms.values())
+        near = [n for n, v in rms.items() if v >= params.location_peak_fraction * loudest]
+        offset = min(abs(wheel.grating_x_m[columns[n]] - wheel.position_m(t_hit)) for n in near)
         if offset > params.hit_location_tolerance_m:
-            rejected[i] = (f"gratings peaking within {params.location_peak_fraction:.0%} of the strongest "
-                           f"({strongest}) are >= {offset:.2f} m from the wheel")
+            rejected[i] = (f"gratings within {params.location_peak_fraction:.0%} of the hit's largest RMS "
+                           f"({used[max(rms, key=rms.get)]}) are >= {offset:.2f} m from the wheel")
         elif per_grating[strongest] < params.min_peak_over_limit * half_widths[g]:
             rejected[i] = (f"peak {per_grating[strongest]:.2f} ue is below {params.min_peak_over_limit} "
                            f"x the {strongest} limit")
-    return Judged(wheel, used, hits, summaries, peaks, limits, rejected)
+        elif per_grating[strongest] < params.min_peak_over_background * background:
+            rejected[i] = (f"peak {per_grating[strongest]:.2f} ue is below {params.min_peak_over_background} "
+                           f"x the wheel's periodic background ({background:.2f} ue): out-of-roundness "
+                           "acting all along its path, not an impact")
+    return Judged(wheel, used, hits, summaries, peaks, limits, rejected, background)
 
 
 def mark_side_lobes(j: Judged, params: FlatParams) -> None:
@@ -340,6 +356,7 @@ def wheel_result(j: Judged, diameter_m: float, circumference_m: tuple[float, flo
         "savgol_passes": wheel.passes,
         "gratings_excluded": dict(sorted(wheel.excluded.items())),
         "limits_ue": {g: list(v) for g, v in j.limits.items()},
+        "periodic_background_ue": j.background_ue if np.isfinite(j.background_ue) else None,
         "crossing_loads_kN": {g: float(v) for g, v in zip(wheel.grating_ids, wheel.crossing_loads_kN)
                               if np.isfinite(v)},
         "hits": [{"t_s": j.summaries[i].t_s,

@@ -104,14 +104,25 @@ class FlatParams(BaseModel):
                     "location_peak_fraction)")
     location_peak_fraction: float = Field(
         default=0.95, gt=0, le=1,
-        description="the hit's place is the grating nearest the wheel among those peaking at "
-                    "least this fraction of the strongest; at 100 km/h the two gratings either "
-                    "side of an impact peak within a few per cent of each other")
+        description="the hit's place is the grating nearest the wheel among those whose RMS "
+                    "strain over the hit is at least this fraction of the largest (the name is "
+                    "kept for recorded configurations; the largest sample was used before, and "
+                    "above ~100 km/h the rail's 1-2.5 kHz ringing puts it on a grating 0.4 m "
+                    "away by chance); the two gratings either side of an impact come within a "
+                    "few per cent of each other")
     min_peak_over_limit: float = Field(
         default=2.0, ge=1,
         description="a hit's strongest excursion must exceed this multiple of its grating's "
                     "Chauvenet half-width; noise that just grazes the limits on three gratings "
                     "at once is not an impact")
+    min_peak_over_background: float = Field(
+        default=3.0, ge=1,
+        description="a hit's strongest excursion must exceed this multiple of the wheel's "
+                    "periodic background (pipeline.flat.background: the median over the wheel's "
+                    "path of its largest anomaly across gratings); a polygon's periodic force "
+                    "keeps the anomaly up all along the path and its crests are ~1.5-2x that "
+                    "median, while noise's median is ~1.7 sigma and a flat that passes "
+                    "min_peak_over_limit peaks at >= ~7 sigma")
     opposite_coincidence_m: float = Field(
         default=0.1, gt=0,
         description="hits on different wheels closer than this rolled distance (m) are one "

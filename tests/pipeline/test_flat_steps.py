@@ -6,6 +6,7 @@ import scipy.ndimage
 import scipy.signal
 import scipy.stats
 
+from pipeline.flat.background import periodic_background_ue
 from pipeline.flat.chauvenet import anomaly_mask, chauvenet_limits
 from pipeline.flat.confirmation import confirm_hits, group_by_revolution
 from pipeline.flat.posterior import GratingPosterior
@@ -257,3 +258,25 @@ def test_dilation_and_merging_equal_scipy_ndimage_morphology():
         spans = [(s[0].start, s[0].stop) for s in scipy.ndimage.find_objects(labels)]
         hits = confirm_hits(np.tile(confirmed, (3, 1)), rng.normal(size=(3, n)), np.zeros(3, dtype=int), 3, gap)
         assert [(h.start, h.stop) for h in hits] == spans
+
+
+# --------------------------------------------------------------------------- periodic background
+def test_periodic_background_is_the_median_largest_anomaly_where_enough_gratings_see_the_wheel():
+    # three gratings see the wheel in turn (segments offset by 300 samples): a sinusoid of
+    # amplitude 1, 2 and 3 ue; from sample 600 to 999 all three see it, the third the largest
+    phase = np.linspace(0, 100 * np.pi, 1000)
+    rows = np.array([1.0, 2.0, 3.0])[:, None] * np.sin(phase)[None, :]
+    offsets = np.array([0, 300, 600])
+    expected = np.median(np.abs(rows[2, :400]))
+    assert periodic_background_ue(rows, offsets, 3) == pytest.approx(expected)
+    assert expected == pytest.approx(3 * np.sqrt(0.5), rel=0.02)  # median |sin| = 1/sqrt(2)
+    # an isolated impact, 5 samples of 50 ue, does not move it
+    struck = rows.copy()
+    struck[:, 700:705] = 50.0
+    assert periodic_background_ue(struck, offsets, 3) == pytest.approx(expected, rel=0.05)
+    assert np.isnan(periodic_background_ue(rows, offsets, 4))
+
+
+def test_periodic_background_refuses_offsets_that_do_not_match_the_rows():
+    with pytest.raises(ValueError, match="offsets"):
+        periodic_background_ue(np.zeros((3, 10)), np.array([0, 1]), 3)
