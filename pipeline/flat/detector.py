@@ -9,9 +9,11 @@ Steps:
    (:mod:`.proximity`, :mod:`.posterior`);
 4. per wheel and grating: Chauvenet limits from the posterior predictive, anomaly masks
    (:mod:`.chauvenet`); hits = at least 3 gratings together (:mod:`.confirmation`);
-5. drop hits not under their own wheel, too weak, echoes of a stronger coincident hit on
-   another wheel (the axle-mate, a bogie neighbour; :mod:`.opposite`), or ringing of another
-   wheel's detected defect striking the rail outside the array whole revolutions away;
+5. drop hits not under their own wheel, too weak, not above the wheel's periodic background
+   (a polygon's force all along its path; :mod:`.background`), echoes of a stronger
+   coincident hit on another wheel (the axle-mate, a bogie neighbour; :mod:`.opposite`), or
+   ringing of another wheel's detected defect striking the rail outside the array whole
+   revolutions away;
 6. per wheel: group hits one revolution apart into defects, estimate size and force.
 
 Steps 1 and 4 and the side-lobe check are per wheel; the echo and ringing checks of step 5

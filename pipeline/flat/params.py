@@ -56,7 +56,8 @@ class FlatParams(BaseModel):
     hit_merge_m: float = Field(
         default=0.06, ge=0,
         description="confirmed stretches closer than this rolled distance (m) are one hit: the "
-                    "impacts at the two edges of one flat")
+                    "impacts at the two edges of one flat; the hit is placed by each grating's "
+                    "RMS over this much rolling around its excitation time")
     side_lobe_m: float = Field(
         default=0.35, ge=0,
         description="a hit on the same wheel within this rolled distance (m) of a stronger one "
@@ -120,9 +121,10 @@ class FlatParams(BaseModel):
         description="a hit's strongest excursion must exceed this multiple of the wheel's "
                     "periodic background (pipeline.flat.background: the median over the wheel's "
                     "path of its largest anomaly across gratings); a polygon's periodic force "
-                    "keeps the anomaly up all along the path and its crests are ~1.5-2x that "
-                    "median, while noise's median is ~1.7 sigma and a flat that passes "
-                    "min_peak_over_limit peaks at >= ~7 sigma")
+                    "keeps the anomaly up all along the path, and the demo's 26 dB order-20 "
+                    "polygon's one merged 'hit' peaked at 1.9-2.5x it (20-80 km/h), while the "
+                    "random benchmark's flats peaked at >= 5.4x theirs (seed 2; a round wheel's "
+                    "background is ~0.9 ue, noise)")
     opposite_coincidence_m: float = Field(
         default=0.1, gt=0,
         description="hits on different wheels closer than this rolled distance (m) are one "
