@@ -73,7 +73,9 @@ class FlatWheelResult:
 class Judged:
     """Per-wheel intermediate results between steps 4 and 6.
 
-    ``rejected`` maps a confirmed hit's index to why it is not this wheel's defect.
+    ``rejected`` maps a confirmed hit's index to why it is not this wheel's defect;
+    ``background_ue`` is the wheel's periodic background (:mod:`.background`, microstrain),
+    NaN when no hit came as far as being compared with it.
     """
 
     wheel: PreparedWheel
@@ -149,7 +151,7 @@ def judge_wheel(wheel: PreparedWheel, y: np.ndarray, posteriors: dict[str, Grati
     hits = confirm_hits(masks, centred_arr / scales[:, None], starts - origin,
                         params.min_gratings, merge_gap)
     magnitude = np.abs(centred_arr)
-    background = periodic_background_ue(centred_arr, starts - origin, params.min_gratings)
+    background = None  # computed for the first hit that needs it: most wheels have none
     impact_half = max(int(round(0.5 * params.hit_merge_m / wheel.speed_mps * wheel.rate_hz)), 1)
     summaries, peaks, rejected = [], [], {}
     for i, hit in enumerate(hits):
@@ -162,8 +164,9 @@ def judge_wheel(wheel: PreparedWheel, y: np.ndarray, posteriors: dict[str, Grati
                 per_grating[used[g]] = float(np.nanmax(span))
             at = hit.sample - (starts[g] - origin)
             impact = magnitude[g, max(at - impact_half, lo, 0):max(min(at + impact_half + 1, hi), 0)]
-            if np.isfinite(impact).any():
-                rms[g] = float(np.sqrt(np.nanmean(impact ** 2)))
+            impact = impact[np.isfinite(impact)]
+            if impact.size:
+                rms[g] = float(np.sqrt(impact @ impact / impact.size))
         t_hit = wheel.time_s(origin + hit.sample)
         summaries.append(HitSummary(wheel=wheel.key, t_s=t_hit, t_start_s=wheel.time_s(origin + hit.start),
                                     t_stop_s=wheel.time_s(origin + hit.stop - 1),
@@ -189,11 +192,15 @@ def judge_wheel(wheel: PreparedWheel, y: np.ndarray, posteriors: dict[str, Grati
         elif per_grating[strongest] < params.min_peak_over_limit * half_widths[g]:
             rejected[i] = (f"peak {per_grating[strongest]:.2f} ue is below {params.min_peak_over_limit} "
                            f"x the {strongest} limit")
-        elif per_grating[strongest] < params.min_peak_over_background * background:
-            rejected[i] = (f"peak {per_grating[strongest]:.2f} ue is below {params.min_peak_over_background} "
-                           f"x the wheel's periodic background ({background:.2f} ue): out-of-roundness "
-                           "acting all along its path, not an impact")
-    return Judged(wheel, used, hits, summaries, peaks, limits, rejected, background)
+        else:
+            if background is None:
+                background = periodic_background_ue(centred_arr, starts - origin, params.min_gratings)
+            if per_grating[strongest] < params.min_peak_over_background * background:
+                rejected[i] = (f"peak {per_grating[strongest]:.2f} ue is below {params.min_peak_over_background} "
+                               f"x the wheel's periodic background ({background:.2f} ue): out-of-roundness "
+                               "acting all along its path, not an impact")
+    return Judged(wheel, used, hits, summaries, peaks, limits, rejected,
+                  float("nan") if background is None else background)
 
 
 def mark_side_lobes(j: Judged, params: FlatParams) -> None:
