@@ -9,9 +9,11 @@ Steps:
    (:mod:`.proximity`, :mod:`.posterior`);
 4. per wheel and grating: Chauvenet limits from the posterior predictive, anomaly masks
    (:mod:`.chauvenet`); hits = at least 3 gratings together (:mod:`.confirmation`);
-5. drop hits not under their own wheel, too weak, echoes of a stronger coincident hit on
-   another wheel (the axle-mate, a bogie neighbour; :mod:`.opposite`), or ringing of another
-   wheel's detected defect striking the rail outside the array whole revolutions away;
+5. drop hits not under their own wheel, too weak, not above the wheel's periodic background
+   (a polygon's force all along its path; :mod:`.background`), echoes of a stronger
+   coincident hit on another wheel (the axle-mate, a bogie neighbour; :mod:`.opposite`), or
+   ringing of another wheel's detected defect striking the rail outside the array whole
+   revolutions away;
 6. per wheel: group hits one revolution apart into defects, estimate size and force.
 
 Steps 1 and 4 and the side-lobe check are per wheel; the echo and ringing checks of step 5
@@ -34,6 +36,7 @@ import numpy as np
 from schemas.layout import Layout
 from schemas.messages import FlatDefect, FlatResult, SensorHealth
 
+from pipeline.flat.background import periodic_background_ue
 from pipeline.flat.chauvenet import anomaly_mask, chauvenet_half_widths
 from pipeline.flat.confirmation import Hit, confirm_hits, group_by_revolution
 from pipeline.flat.estimates import chord_length_mm, depth_mm, impact_kN
@@ -79,7 +82,9 @@ class FlatWheelResult:
 class Judged:
     """Per-wheel intermediate results between steps 4 and 6.
 
-    ``rejected`` maps a confirmed hit's index to why it is not this wheel's defect.
+    ``rejected`` maps a confirmed hit's index to why it is not this wheel's defect;
+    ``background_ue`` is the wheel's periodic background (:mod:`.background`, microstrain),
+    NaN when no hit came as far as being compared with it.
     """
 
     wheel: PreparedWheel
@@ -89,6 +94,7 @@ class Judged:
     peaks_by_grating: list[dict[str, float]]
     limits: dict[str, tuple[float, float]]
     rejected: dict[int, str] = field(default_factory=dict)
+    background_ue: float = float("nan")
 
 
 def unusable_gratings(layout: Layout, sensor_health: list[SensorHealth]) -> dict[str, str]:
@@ -247,37 +253,56 @@ def _checked_hits(wheel: PreparedWheel, used: list[str], columns: list[int], hit
     (n_used, n_seg); ``offsets`` their segments' start on the hits' time axis, whose
     sample 0 is window sample ``origin``.
     """
+    background = None  # computed for the first hit that needs it: most wheels have none
+    impact_half = max(int(round(0.5 * params.hit_merge_m / wheel.speed_mps * wheel.rate_hz)), 1)
     summaries, peaks, rejected = [], [], {}
     for i, hit in enumerate(hits):
-        per_grating = {}
+        per_grating, rms = {}, {}
         for g in hit.gratings:
             lo = max(hit.start - offsets[g], 0)
             hi = max(hit.stop - offsets[g], 0)
             span = np.abs(centred[g, lo:hi])
             if np.isfinite(span).any():
                 per_grating[used[g]] = float(np.fmax.reduce(span))  # the largest finite one
+            at = hit.sample - offsets[g]
+            impact = np.abs(centred[g, max(at - impact_half, lo, 0):max(min(at + impact_half + 1, hi), 0)])
+            impact = impact[np.isfinite(impact)]
+            if impact.size:
+                rms[g] = float(np.sqrt(impact @ impact / impact.size))
         t_hit = wheel.time_s(origin + hit.sample)
         summaries.append(HitSummary(wheel=wheel.key, t_s=t_hit, t_start_s=wheel.time_s(origin + hit.start),
                                     t_stop_s=wheel.time_s(origin + hit.stop - 1),
                                     peak_ue=max(per_grating.values(), default=0.0)))
         peaks.append(per_grating)
-        if not per_grating:
+        if not per_grating or not rms:
             rejected[i] = "no finite samples"
             continue
         strongest = max(per_grating, key=per_grating.get)
         g = used.index(strongest)
-        # At high speed two gratings either side of the impact can peak within a few per
-        # cent of each other; the nearer of those places the hit.
-        near_peak = [used.index(n) for n, v in per_grating.items()
-                     if v >= params.location_peak_fraction * per_grating[strongest]]
-        offset = min(abs(wheel.grating_x_m[columns[n]] - wheel.position_m(t_hit)) for n in near_peak)
+        # The hit is placed by the RMS over the impact itself (hit_merge_m of rolling around
+        # the excitation time), not by the largest sample of the whole anomaly: above
+        # ~100 km/h an impact rings the rail at 1-2.5 kHz, barely damped over the array, and
+        # which grating's 5 kHz samples catch a crest of that ringing is chance (a grating
+        # 0.42 m away peaked 14 % above the one under the impact).  Gratings either side of
+        # the impact can be within a few per cent of each other; the nearer of those places it.
+        loudest = max(rms.values())
+        near = [n for n, v in rms.items() if v >= params.location_peak_fraction * loudest]
+        offset = min(abs(wheel.grating_x_m[columns[n]] - wheel.position_m(t_hit)) for n in near)
         if offset > params.hit_location_tolerance_m:
-            rejected[i] = (f"gratings peaking within {params.location_peak_fraction:.0%} of the strongest "
-                           f"({strongest}) are >= {offset:.2f} m from the wheel")
+            rejected[i] = (f"gratings within {params.location_peak_fraction:.0%} of the hit's largest RMS "
+                           f"({used[max(rms, key=rms.get)]}) are >= {offset:.2f} m from the wheel")
         elif per_grating[strongest] < params.min_peak_over_limit * half_widths[g]:
             rejected[i] = (f"peak {per_grating[strongest]:.2f} ue is below {params.min_peak_over_limit} "
                            f"x the {strongest} limit")
-    return Judged(wheel, used, hits, summaries, peaks, limits, rejected)
+        else:
+            if background is None:
+                background = periodic_background_ue(centred, offsets, params.min_gratings)
+            if per_grating[strongest] < params.min_peak_over_background * background:
+                rejected[i] = (f"peak {per_grating[strongest]:.2f} ue is below {params.min_peak_over_background} "
+                               f"x the wheel's periodic background ({background:.2f} ue): out-of-roundness "
+                               "acting all along its path, not an impact")
+    return Judged(wheel, used, hits, summaries, peaks, limits, rejected,
+                  float("nan") if background is None else background)
 
 
 def mark_side_lobes(j: Judged, params: FlatParams) -> None:
@@ -442,6 +467,7 @@ def wheel_result(j: Judged, diameter_m: float, circumference_m: tuple[float, flo
         "savgol_passes": wheel.passes,
         "gratings_excluded": dict(sorted(wheel.excluded.items())),
         "limits_ue": {g: list(v) for g, v in j.limits.items()},
+        "periodic_background_ue": j.background_ue if math.isfinite(j.background_ue) else None,
         "crossing_loads_kN": {g: v for g, v in zip(wheel.grating_ids, wheel.crossing_loads_kN.tolist())
                               if math.isfinite(v)},
         "hits": [{"t_s": j.summaries[i].t_s,

@@ -1,6 +1,7 @@
 """The stacked passes of the flat detector give every wheel and grating exactly what it gets alone."""
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -27,6 +28,8 @@ def _same(a, b) -> bool:
         return a.shape == b.shape and np.array_equal(a, b, equal_nan=True)
     if dataclasses.is_dataclass(a):
         return all(_same(getattr(a, f.name), getattr(b, f.name)) for f in dataclasses.fields(a))
+    if isinstance(a, float) and isinstance(b, float):
+        return a == b or (math.isnan(a) and math.isnan(b))
     return a == b
 
 
