@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.segmentation.stream import ring_slots
+
 
 @dataclass(frozen=True)
 class BlockStats:
@@ -162,7 +164,7 @@ class BlockHistory:
 
     def push(self, t_mid_s: np.ndarray, index_mid: np.ndarray, stats: BlockStats) -> None:
         """Append a run of blocks (mid times and sample indices, shape (K,), K <= capacity)."""
-        slots = (self._count + np.arange(t_mid_s.size)) % self.capacity
+        slots = ring_slots(self._count, t_mid_s.size, self.capacity)
         self.t_mid[slots] = t_mid_s
         self.index_mid[slots] = index_mid
         self.mean[slots] = stats.mean
@@ -181,10 +183,15 @@ class BlockHistory:
 
     def rows_in(self, lo_s: float, hi_s: float, exclude: list[tuple[float, float]]) -> np.ndarray:
         """Slots of the blocks with mid time in ``[lo_s, hi_s)`` outside ``exclude``."""
+        return np.flatnonzero(self.in_interval(lo_s, hi_s, exclude))
+
+    def in_interval(self, lo_s: float, hi_s: float, exclude: list[tuple[float, float]]) -> np.ndarray:
+        """bool, shape (capacity,): does the slot hold a block with mid time in
+        ``[lo_s, hi_s)`` outside ``exclude``?"""
         mask = (self.t_mid >= lo_s) & (self.t_mid < hi_s)
         for a, b in exclude:
             mask &= ~((self.t_mid >= a) & (self.t_mid <= b))
-        return np.flatnonzero(mask)
+        return mask
 
     def reference(self, t_start_s: float, fit_s: float,
                   exclude: list[tuple[float, float]]) -> ReferenceLine:
