@@ -56,7 +56,8 @@ class FlatParams(BaseModel):
     hit_merge_m: float = Field(
         default=0.06, ge=0,
         description="confirmed stretches closer than this rolled distance (m) are one hit: the "
-                    "impacts at the two edges of one flat")
+                    "impacts at the two edges of one flat; the hit is placed by each grating's "
+                    "RMS over this much rolling around its excitation time")
     side_lobe_m: float = Field(
         default=0.35, ge=0,
         description="a hit on the same wheel within this rolled distance (m) of a stronger one "
@@ -104,14 +105,26 @@ class FlatParams(BaseModel):
                     "location_peak_fraction)")
     location_peak_fraction: float = Field(
         default=0.95, gt=0, le=1,
-        description="the hit's place is the grating nearest the wheel among those peaking at "
-                    "least this fraction of the strongest; at 100 km/h the two gratings either "
-                    "side of an impact peak within a few per cent of each other")
+        description="the hit's place is the grating nearest the wheel among those whose RMS "
+                    "strain over the hit is at least this fraction of the largest (the name is "
+                    "kept for recorded configurations; the largest sample was used before, and "
+                    "above ~100 km/h the rail's 1-2.5 kHz ringing puts it on a grating 0.4 m "
+                    "away by chance); the two gratings either side of an impact come within a "
+                    "few per cent of each other")
     min_peak_over_limit: float = Field(
         default=2.0, ge=1,
         description="a hit's strongest excursion must exceed this multiple of its grating's "
                     "Chauvenet half-width; noise that just grazes the limits on three gratings "
                     "at once is not an impact")
+    min_peak_over_background: float = Field(
+        default=3.0, ge=1,
+        description="a hit's strongest excursion must exceed this multiple of the wheel's "
+                    "periodic background (pipeline.flat.background: the median over the wheel's "
+                    "path of its largest anomaly across gratings); a polygon's periodic force "
+                    "keeps the anomaly up all along the path, and the demo's 26 dB order-20 "
+                    "polygon's one merged 'hit' peaked at 1.9-2.5x it (20-80 km/h), while the "
+                    "random benchmark's flats peaked at >= 5.4x theirs (seed 2; a round wheel's "
+                    "background is ~0.9 ue, noise)")
     opposite_coincidence_m: float = Field(
         default=0.1, gt=0,
         description="hits on different wheels closer than this rolled distance (m) are one "
