@@ -153,7 +153,9 @@ def main() -> None:
     if depth_errors:
         e = np.abs(np.array(depth_errors))
         print(f"depth error, defects >= 0.1 mm ({len(e)}): median {np.median(e):.0%}, 90th pct "
-              f"{np.percentile(e, 90):.0%}, within 30 %: {np.mean(e <= 0.3):.0%}")
+              f"{np.percentile(e, 90):.0%}, within 30 %: {np.mean(e <= 0.3):.0%} "
+              f"({np.sum(e > 0.3)} outside; signed errors beyond 25 %: "
+              f"{sorted(round(100 * x, 1) for x in depth_errors if abs(x) > 0.25)} %)")
     if passage_s:
         print(f"detection: {detect_s:.1f} s CPU for {passage_s:.0f} s of passages = "
               f"{passage_s / detect_s:.0f}x real time")
