@@ -85,7 +85,7 @@ def passes_for_wavelength(speed_mps: float, rate_hz: float, cutoff_wavelength_m:
     return passes_for_cutoff(speed_mps / cutoff_wavelength_m, rate_hz)
 
 
-def repeated_savgol_periodic(signal: np.ndarray, passes: int, axis: int = 0) -> np.ndarray:
+def repeated_savgol_periodic(signal: np.ndarray, passes, axis: int = 0) -> np.ndarray:
     """``passes`` circular 5-point quadratic S-G passes in one FFT pair.
 
     Equals ``passes`` iterations of ``scipy.signal.savgol_filter(x, 5, 2, mode='wrap')``
@@ -95,8 +95,9 @@ def repeated_savgol_periodic(signal: np.ndarray, passes: int, axis: int = 0) -> 
     ----------
     signal : ndarray
         Real samples, any shape; filtered along ``axis`` (length n >= 5).
-    passes : int
-        Number of passes m >= 1.
+    passes : int or ndarray of int, shape (signal.shape[-1],)
+        Number of passes m >= 1; an array gives each column (last axis, ``axis`` 0 of a
+        2-D signal) its own, the same numbers as filtering that column alone.
     axis : int
         Time axis.
 
@@ -105,16 +106,28 @@ def repeated_savgol_periodic(signal: np.ndarray, passes: int, axis: int = 0) -> 
     ndarray
         Smoothed samples, same shape as ``signal``.
     """
-    if passes < 1:
-        raise ValueError(f"passes must be >= 1, got {passes}")
     x = np.asarray(signal, dtype=float)
     n = x.shape[axis]
     if n < 5:
         raise ValueError(f"need at least 5 samples along axis {axis}, got {n}")
-    shape = [1] * x.ndim
-    shape[axis] = n // 2 + 1
-    spectrum = scipy.fft.rfft(x, axis=axis) * _cascade_gain(n, passes).reshape(shape)
-    return scipy.fft.irfft(spectrum, n=n, axis=axis)
+    if np.ndim(passes):
+        if x.ndim != 2 or axis != 0 or np.shape(passes) != x.shape[1:]:
+            raise ValueError(f"passes per column need a 2-D signal filtered along axis 0 and one count per "
+                             f"column; got signal shape {x.shape}, axis {axis}, passes shape {np.shape(passes)}")
+        distinct, column_of = np.unique(passes, return_inverse=True)
+        gains = [_cascade_gain(n, _checked_passes(m)) for m in distinct.tolist()]
+        gain = np.stack(gains, axis=1)[:, column_of] if gains else np.empty((n // 2 + 1, 0))
+    else:
+        shape = [1] * x.ndim
+        shape[axis] = n // 2 + 1
+        gain = _cascade_gain(n, _checked_passes(passes)).reshape(shape)
+    return scipy.fft.irfft(scipy.fft.rfft(x, axis=axis) * gain, n=n, axis=axis)
+
+
+def _checked_passes(passes: int) -> int:
+    if passes < 1:
+        raise ValueError(f"passes must be >= 1, got {passes}")
+    return int(passes)
 
 
 @functools.lru_cache(maxsize=256)

@@ -31,6 +31,9 @@ from pipeline.flat.smoothing import impulse_response_half_length, passes_for_wav
 FOOT_GROUP = "foot"
 CROSSING_SEARCH_M = 0.08
 """How far (m) the fitted crossing may lie from the one the window header predicts."""
+_STACKED_SAMPLES = 400_000
+"""Segment samples :func:`prepare_wheels` filters in one stack: larger stacks leave the cache
+(64 wheels at 10 km/h in one stack, 31 MB an array, measured 25 % slower)."""
 MAX_SPEED_MISMATCH = 0.1
 """Largest relative difference between fitted and header speed; beyond it the peaks are
 not the wheel's crossings (a neighbouring wheel, a stuck grating) and the header is used."""
@@ -229,8 +232,8 @@ class _Plan:
 
     @property
     def shape_key(self) -> tuple:
-        """Wheels with the same key are filtered together in one stacked pass."""
-        return self.rate_hz, self.length, self.passes, self.zone, self.pad
+        """Wheels with the same key are filtered together in one stacked pass (each its own passes)."""
+        return self.rate_hz, self.length, self.zone, self.pad
 
 
 def _rail_columns(geometry: _RailGeometry, layout: Layout, rail: str, sensor_ids: tuple[str, ...],
@@ -353,16 +356,19 @@ def prepare_wheels(layout: Layout, windows: list[WheelWindow], unusable: dict[st
         by_shape.setdefault(plan.shape_key, []).append(i)
     prepared: list[PreparedWheel | None] = [None] * len(plans)
     for members in by_shape.values():
-        for i, wheel in zip(members, _prepare_stack(layout, [plans[i] for i in members], params)):
-            prepared[i] = wheel
+        per_stack = max(_STACKED_SAMPLES // (plans[members[0]].length * plans[members[0]].columns.size or 1), 1)
+        for first in range(0, len(members), per_stack):
+            chunk = members[first:first + per_stack]
+            for i, wheel in zip(chunk, _prepare_stack(layout, [plans[i] for i in chunk], params)):
+                prepared[i] = wheel
     return prepared
 
 
 def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> list[PreparedWheel]:
     """Prepare wheels of one segment shape: their gratings' segments side by side, shape (length, sum n_g)."""
-    rate, length, passes, zone, pad = plans[0].shape_key
+    rate, length, zone, pad = plans[0].shape_key
     bounds = np.cumsum([0] + [len(p.columns) for p in plans])
-    raw = np.empty((length, bounds[-1]))
+    raw = np.empty((length, bounds[-1]), order="F")  # each column contiguous: the FFT runs along it
     start = np.empty(bounds[-1], dtype=int)
     for p, a, b in zip(plans, bounds[:-1], bounds[1:]):
         if b > a:
@@ -382,7 +388,8 @@ def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> li
         flat_line = keep & ~((judged_count - lost_count > 1) & (swing > 1e-6))  # stuck or dead: no wheel seen
     # Columns left out are filtered too (each column alone), their values never read.
     filled = _fill_lost(raw)
-    smooth = repeated_savgol_periodic(filled, passes, axis=0)[judged_rows]
+    column_passes = np.repeat([p.passes for p in plans], np.diff(bounds))
+    smooth = repeated_savgol_periodic(filled, column_passes, axis=0)[judged_rows]
     any_lost = bool(lost_count.any())
     lost, start = lost[judged_rows], start + pad
     residual = (np.where(lost, np.nan, filled[judged_rows]) if any_lost else raw[judged_rows]) - smooth
@@ -409,7 +416,7 @@ def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> li
             wheels.append(PreparedWheel((header.axle_index, header.side), header.rail, ids, x_all[kept],
                                         p.direction, p.x_mid_m, p.t0_s, p.frame_count, start[kept], rate,
                                         p.speed0_mps, header.t_center_s, empty, empty, np.nan, np.zeros(0),
-                                        passes, excluded))
+                                        p.passes, excluded))
             continue
         search = int(np.ceil(CROSSING_SEARCH_M * rate / p.speed0_mps))
         if search not in peak_offsets:
@@ -454,7 +461,7 @@ def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> li
             segment_start=start[kept], rate_hz=rate, speed_mps=float(speed[lo]),
             t_mid_s=float(wheel_intercept + wheel_slope * p.x_mid_m), u_m=u[:, lo:hi],
             residual_ue=residual[:, lo:hi], static_load_kN=_median(finite_loads) if finite_loads.size else np.nan,
-            crossing_loads_kN=loads, passes=passes, excluded=excluded)
+            crossing_loads_kN=loads, passes=p.passes, excluded=excluded)
         lo = hi
     return wheels
 

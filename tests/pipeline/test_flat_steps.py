@@ -28,6 +28,19 @@ def test_composed_savgol_equals_iterated_wrap_passes():
     np.testing.assert_allclose(repeated_savgol_periodic(x, 200), expected, atol=1e-10, rtol=0)
 
 
+def test_passes_per_column_filter_each_column_as_alone():
+    # prepare_wheels filters wheels of different speeds (passes) in one stack.
+    x = np.random.default_rng(3).normal(size=(576, 4)).cumsum(axis=0)
+    passes = np.array([339460, 12, 339460, 500])
+    together = repeated_savgol_periodic(np.asfortranarray(x), passes)
+    for j, m in enumerate(passes.tolist()):
+        assert np.array_equal(together[:, j], repeated_savgol_periodic(x[:, j], m))
+    with pytest.raises(ValueError, match="one count per column"):
+        repeated_savgol_periodic(x, passes[:3])
+    with pytest.raises(ValueError, match="passes must be >= 1"):
+        repeated_savgol_periodic(x, np.array([1, 0, 2, 3]))
+
+
 def test_circular_filter_of_a_segment_is_exact_away_from_its_ends():
     # The detector filters segments circularly and uses only rows further than the
     # impulse response from the ends: there it matches the plain iterated passes.
