@@ -136,11 +136,8 @@ class SiteContext:
         return self.layout.site
 
 
-def recording_path(data_dir: Path, site: str, passage_id: str) -> Path:
-    return _recording_path(data_dir, site, keys.passage_key(passage_id))
-
-
-def _recording_path(data_dir: Path, site: str, pkey: str) -> Path:
+def recording_path(data_dir: Path, site: str, pkey: str) -> Path:
+    """Where the finished recording of passage key ``pkey`` belongs: one folder per UTC day."""
     return data_dir / "recordings" / site / pkey[:8] / f"{site}_{pkey}.mcap"
 
 
@@ -261,7 +258,7 @@ class DetectService:
 
     def _final_path_of_spool(self, name: str) -> Path:
         site, pkey = name[: -len(".mcap")].rsplit("_", 1)
-        return _recording_path(self.data_dir, site, pkey)
+        return recording_path(self.data_dir, site, pkey)
 
     # -- state -------------------------------------------------------------------------------
     @staticmethod
@@ -564,7 +561,7 @@ class DetectService:
 
     def _place(self, ctx: SiteContext, p: TrackedPassage) -> Path:
         """Finish the spool file and move it where the passage's recording belongs."""
-        final = _recording_path(self.data_dir, ctx.site, p.pkey)
+        final = recording_path(self.data_dir, ctx.site, p.pkey)
         final.parent.mkdir(parents=True, exist_ok=True)
         p.recorder.finish().replace(final)
         return final
