@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.flat.stacking import ELEMENTWISE_SAMPLES, cache_sized_chunks
 from pipeline.flat.state import IDEAL_DECIMALS, FlatSiteState, LearnedIdeal, ideal_grid
 from pipeline.flat.wheel import PreparedWheel
 
@@ -42,15 +43,22 @@ def _sample_columns(values: np.ndarray, rows: np.ndarray, columns: np.ndarray | 
     """
     n, m_all = values.shape
     base = np.floor(rows)
-    clipped = np.minimum(np.maximum(base, 0), n - 2)
-    inside = clipped == base
-    i0 = clipped.astype(int)
-    frac = rows - i0
+    clipped = np.maximum(base, 0)
+    np.minimum(clipped, n - 2, out=clipped)
+    outside_rows = clipped != base
+    frac = np.subtract(rows, clipped, out=base)  # clipped holds whole numbers: rows - int(clipped)
     # Flat indices into the raveled values: one 1-D take is cheaper than 2-D fancy indexing.
-    at = i0 * m_all + (np.arange(rows.shape[1]) if columns is None else columns)[None, :]
+    at = clipped.astype(np.intp)
+    at *= m_all
+    at += np.arange(rows.shape[1]) if columns is None else columns
     flat = np.ascontiguousarray(values).ravel()
-    out = flat.take(at) * (1.0 - frac) + flat.take(at + m_all) * frac
-    return np.where(inside, out, outside)
+    out = flat.take(at)
+    out *= 1.0 - frac
+    after = flat[m_all:].take(at)  # the next row's value
+    after *= frac
+    out += after
+    out[outside_rows] = outside
+    return out
 
 
 def _nan_median_first_axis(stack: np.ndarray) -> np.ndarray:
@@ -114,25 +122,31 @@ def normalised_strains(wheels: list[PreparedWheel], ideal: dict[str, tuple[np.nd
     # By curve length: the (n_grid, n_curves) table of the curves and each grating's column in it.
     tables = {n: (np.column_stack([ideal[g][1] for g in column_of]), column_of)
               for n, column_of in columns_by_length.items()}
-    results = []
-    for wheel in wheels:
-        y = wheel.residual_ue.copy()
+    results = [wheel.residual_ue.copy() for wheel in wheels]
+    # Wheels whose rows and template share a shape are corrected in one pass over all their
+    # columns: each column gets the numbers it gets alone.
+    groups: dict[tuple, list[tuple[int, list[int], np.ndarray]]] = {}
+    for k, wheel in enumerate(wheels):
         with_ideal = [j for j, g in enumerate(wheel.grating_ids) if g in ideal]
         if with_ideal and np.isfinite(wheel.static_load_kN):
-            grid = ideal[wheel.grating_ids[with_ideal[0]]][0]
-            curves, column_of = tables[ideal[wheel.grating_ids[with_ideal[0]]][1].size]
-            columns = np.array([column_of[wheel.grating_ids[j]] for j in with_ideal])
-            every = len(with_ideal) == len(wheel.grating_ids)
-            rows = ((wheel.u_m if every else wheel.u_m[:, with_ideal]) - grid[0]) / (grid[1] - grid[0])
+            grid, curve = ideal[wheel.grating_ids[with_ideal[0]]]
+            columns = np.array([tables[curve.size][1][wheel.grating_ids[j]] for j in with_ideal])
+            key = (wheel.u_m.shape[0], curve.size, float(grid[0]), float(grid[1] - grid[0]))
+            groups.setdefault(key, []).append((k, with_ideal, columns))
+    for (n_seg, size, grid_start, grid_step), group in groups.items():
+        for members in cache_sized_chunks(group, [n_seg * len(w) for _, w, _ in group], ELEMENTWISE_SAMPLES):
+            u = np.hstack([wheels[k].u_m[:, with_ideal] for k, with_ideal, _ in members])
+            widths = [len(with_ideal) for _, with_ideal, _ in members]
             # Zero where the ideal is unknown (outside its grid, or not seen there yet).
-            template = np.nan_to_num(_sample_columns(curves, rows, columns, outside=0.0), copy=False)
-            correction = wheel.static_load_kN * template
-            if every:
-                y -= correction
-            else:
-                y[:, with_ideal] -= correction
+            columns = np.concatenate([c for _, _, c in members])
+            template = np.nan_to_num(_sample_columns(tables[size][0], (u - grid_start) / grid_step, columns,
+                                                     outside=0.0), copy=False)
+            correction = np.repeat([wheels[k].static_load_kN for k, _, _ in members], widths) * template
+            for (k, with_ideal, _), lo, hi in zip(members, np.cumsum([0] + widths[:-1]).tolist(),
+                                                  np.cumsum(widths).tolist()):
+                results[k][:, with_ideal] -= correction[:, lo:hi]
+    for wheel, y in zip(wheels, results):
         y[np.abs(wheel.u_m) > own_zone_m] = np.nan
-        results.append(y)
     return results
 
 

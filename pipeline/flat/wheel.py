@@ -26,14 +26,12 @@ from schemas.layout import Layout
 from schemas.messages import WheelWindow
 
 from pipeline.flat.params import FlatParams
+from pipeline.flat.stacking import cache_sized_chunks
 from pipeline.flat.smoothing import impulse_response_half_length, passes_for_wavelength, repeated_savgol_periodic
 
 FOOT_GROUP = "foot"
 CROSSING_SEARCH_M = 0.08
 """How far (m) the fitted crossing may lie from the one the window header predicts."""
-_STACKED_SAMPLES = 400_000
-"""Segment samples :func:`prepare_wheels` filters in one stack: larger stacks leave the cache
-(64 wheels at 10 km/h in one stack, 31 MB an array, measured 25 % slower)."""
 MAX_SPEED_MISMATCH = 0.1
 """Largest relative difference between fitted and header speed; beyond it the peaks are
 not the wheel's crossings (a neighbouring wheel, a stuck grating) and the header is used."""
@@ -356,9 +354,7 @@ def prepare_wheels(layout: Layout, windows: list[WheelWindow], unusable: dict[st
         by_shape.setdefault(plan.shape_key, []).append(i)
     prepared: list[PreparedWheel | None] = [None] * len(plans)
     for members in by_shape.values():
-        per_stack = max(_STACKED_SAMPLES // (plans[members[0]].length * plans[members[0]].columns.size or 1), 1)
-        for first in range(0, len(members), per_stack):
-            chunk = members[first:first + per_stack]
+        for chunk in cache_sized_chunks(members, [plans[i].length * plans[i].columns.size for i in members]):
             for i, wheel in zip(chunk, _prepare_stack(layout, [plans[i] for i in chunk], params)):
                 prepared[i] = wheel
     return prepared
