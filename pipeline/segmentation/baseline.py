@@ -44,32 +44,24 @@ def block_stats(values: np.ndarray, block_len: int) -> BlockStats:
         Wavelengths, nm, shape (K * block_len, m).
     block_len : int
     """
-    # reductions over a contiguous copy run faster than over a strided view
-    blocks = np.ascontiguousarray(values).reshape(-1, block_len, values.shape[1])
-    mean = blocks.sum(axis=1)
-    lost = np.zeros(mean.shape, dtype=np.int64)
-    holed = np.isnan(mean)  # only these cells need their NaN counted
-    if holed.any():
-        cells = blocks.transpose(0, 2, 1)[holed]  # (h, block_len)
+    n_blocks, m = values.shape[0] // block_len, values.shape[1]
+    # copied with the position in the block first: every reduction then runs over long
+    # contiguous rows of K * m cells instead of short rows per block
+    blocks = np.empty((block_len, n_blocks, m))
+    blocks[...] = values.reshape(n_blocks, block_len, m).transpose(1, 0, 2)
+    mean = blocks.sum(axis=0).ravel()
+    holed = np.flatnonzero(np.isnan(mean))  # only these cells need their NaN counted
+    mean /= block_len
+    lost = np.zeros(n_blocks * m, dtype=np.int64)
+    if holed.size:
+        cells = blocks.reshape(block_len, -1).T[holed]  # (h, block_len)
         lost_mask = np.isnan(cells)
         lost[holed] = lost_mask.sum(axis=1)
-        mean[holed] = np.where(lost_mask, 0.0, cells).sum(axis=1)
-    valid = block_len - lost
-    mean = np.where(valid > 0, mean / np.maximum(valid, 1), np.nan)
-    return BlockStats(mean, _folded(np.fmax, blocks), _folded(np.fmin, blocks), lost)
-
-
-def _folded(ufunc: np.ufunc, blocks: np.ndarray) -> np.ndarray:
-    """``ufunc.reduce(blocks, axis=1)`` for an idempotent ``ufunc`` (fmax, fmin).
-
-    Folds the two (overlapping) halves of each block onto each other: every call runs
-    over whole rows of half-blocks instead of one short row per sample, twice as fast
-    for blocks of a few samples.  Shape (K, L, m) -> (K, m).
-    """
-    while blocks.shape[1] > 1:
-        half = -(-blocks.shape[1] // 2)
-        blocks = ufunc(blocks[:, :half], blocks[:, blocks.shape[1] - half:])
-    return blocks[:, 0]
+        valid = block_len - lost[holed]
+        mean[holed] = np.where(valid > 0, np.where(lost_mask, 0.0, cells).sum(axis=1) / np.maximum(valid, 1),
+                               np.nan)
+    return BlockStats(mean.reshape(n_blocks, m), np.fmax.reduce(blocks, axis=0),
+                      np.fmin.reduce(blocks, axis=0), lost.reshape(n_blocks, m))
 
 
 @dataclass(frozen=True)
