@@ -164,15 +164,6 @@ def _segments(values: np.ndarray, columns: np.ndarray, centres: np.ndarray, befo
     return values.ravel(order="K").take(rows * row_step + columns[None, :] * column_step), start
 
 
-def _line(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
-    """Least-squares slope and intercept of y against x (closed form; >= 2 distinct x)."""
-    # Means as sum / n: np.mean's value without its per-call overhead.
-    x_mean, y_mean = np.add.reduce(x) / x.size, np.add.reduce(y) / y.size
-    dx = x - x_mean
-    slope = float(np.dot(dx, y - y_mean) / np.dot(dx, dx))
-    return slope, float(y_mean - slope * x_mean)
-
-
 def _peak_offsets(smooth: np.ndarray, centre_row: int, half_width: int) -> np.ndarray:
     """Row offset (samples, parabola-refined) of each column's maximum near ``centre_row``; NaN if at the edge."""
     lo, hi = centre_row - half_width, centre_row + half_width + 1
@@ -391,7 +382,8 @@ def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> li
     residual = (np.where(lost, np.nan, filled[judged_rows]) if any_lost else raw[judged_rows]) - smooth
     x_all = np.concatenate([p.x_g for p in plans])
 
-    fitted = []  # (slot, plan, stack columns, ids, excluded, slope s/m, intercept s) of wheels with gratings
+    fitted = []  # (slot, plan, stack columns, ids, excluded) of wheels with gratings
+    t_peaks = []  # their crossing times (s) at each column, NaN where no peak was found
     wheels: list[PreparedWheel | None] = []
     peak_offsets: dict[int, np.ndarray] = {}  # by search half-width: wheels of one shape share one or two
     for p, a, b in zip(plans, bounds[:-1], bounds[1:]):
@@ -418,20 +410,21 @@ def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> li
         if search not in peak_offsets:
             peak_offsets[search] = _peak_offsets(smooth, zone, search)
         # Crossing line t = a + b x from the peaks of the low-passed strain.
-        t_peaks = (start[kept] + zone + peak_offsets[search][kept]) / rate + p.t0_s
-        slope, intercept = _crossing_line(p, x_all[kept], t_peaks, len(ids))
-        fitted.append((len(wheels), p, kept, ids, excluded, slope, intercept))
+        t_peaks.append((start[kept] + zone + peak_offsets[search][kept]) / rate + p.t0_s)
+        fitted.append((len(wheels), p, kept, ids, excluded))
         wheels.append(None)
     if not fitted:
         return wheels
 
-    # Every fitted wheel's columns at once: u and the crossing loads.
+    # Every fitted wheel's columns at once: crossing lines, u and the crossing loads.
     columns = np.concatenate([f[2] for f in fitted])
     widths = [f[2].size for f in fitted]
     per_column = lambda values: np.repeat(np.array(values, dtype=float), widths)  # noqa: E731
-    slope, intercept = per_column([f[5] for f in fitted]), per_column([f[6] for f in fitted])
-    speed = 1.0 / np.abs(slope)
     x_g = x_all[columns]
+    owner = np.repeat(np.arange(len(fitted)), widths)
+    wheel_slopes, wheel_intercepts = _crossing_lines([f[1] for f in fitted], x_g, np.concatenate(t_peaks), owner)
+    slope, intercept = wheel_slopes[owner], wheel_intercepts[owner]
+    speed = 1.0 / np.abs(slope)
     t_cross = intercept + slope * x_g
     t_rows = per_column([f[1].t0_s for f in fitted]) + (start[columns][None, :]
                                                         + np.arange(residual.shape[0])[:, None]) / rate
@@ -445,53 +438,88 @@ def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> li
                            / at_crossing.sum(axis=0))  # NaN where no sample near the crossing
     crossing_loads = crossing_strain / influence_peak(sleeper_offsets(x_g, layout.sleepers_x_m), params)
     residual = residual[:, columns]
+    static_loads = _group_medians(crossing_loads, owner, np.isfinite(crossing_loads), len(fitted)).tolist()
+    t_mids = (wheel_intercepts + wheel_slopes * np.array([f[1].x_mid_m for f in fitted])).tolist()
     done = iter(np.cumsum([0] + widths))
     lo = next(done)
-    for (slot, p, kept, ids, excluded, wheel_slope, wheel_intercept), hi in zip(fitted, done):
+    for (slot, p, kept, ids, excluded), static_load, t_mid, hi in zip(fitted, static_loads, t_mids, done):
         header = p.window.header
         loads = crossing_loads[lo:hi]
-        finite_loads = loads[np.isfinite(loads)]
         wheels[slot] = PreparedWheel(
             key=(header.axle_index, header.side), rail=header.rail, grating_ids=ids, grating_x_m=x_g[lo:hi],
             direction=p.direction, x_mid_m=p.x_mid_m, t0_s=p.t0_s, window_samples=p.frame_count,
             segment_start=start[kept], rate_hz=rate, speed_mps=float(speed[lo]),
-            t_mid_s=float(wheel_intercept + wheel_slope * p.x_mid_m), u_m=u[:, lo:hi],
-            residual_ue=residual[:, lo:hi], static_load_kN=_median(finite_loads) if finite_loads.size else np.nan,
+            t_mid_s=t_mid, u_m=u[:, lo:hi], residual_ue=residual[:, lo:hi], static_load_kN=static_load,
             crossing_loads_kN=loads, passes=p.passes, excluded=excluded)
         lo = hi
     return wheels
 
 
-def _median(values: np.ndarray) -> float:
-    """Median of a short finite 1-D array by one sort (np.median's value, without its overhead)."""
-    ordered = np.sort(values)
-    half = ordered.size // 2
-    return float(ordered[half] if ordered.size % 2 else (ordered[half - 1] + ordered[half]) / 2.0)
+def _group_medians(values: np.ndarray, group: np.ndarray, use: np.ndarray, n_groups: int) -> np.ndarray:
+    """Median of ``values[use]`` per group, NaN for a group with none; shape (n_groups,).
 
-
-def _crossing_line(plan: _Plan, x_g: np.ndarray, t_peaks: np.ndarray, usable: int) -> tuple[float, float]:
-    """Slope (s/m) and intercept (s) of the crossing line t = a + b x fitted to the peak times.
-
-    The header's timing when the peaks are not the wheel's crossings (fewer than 3, wrong
-    direction, speed off by more than MAX_SPEED_MISMATCH).
+    ``group`` (ints in [0, n_groups)) is the group of each value; one sort for all groups.
     """
-    header = plan.window.header
-    speed0, direction = plan.speed0_mps, plan.direction
+    chosen, members = values[use], group[use]
+    order = np.lexsort((chosen, members))
+    ordered = chosen[order]
+    count = np.bincount(members, minlength=n_groups)
+    first = np.cumsum(count) - count
+    low, high = first + np.maximum(count - 1, 0) // 2, first + count // 2
+    with np.errstate(invalid="ignore"):
+        return np.where(count > 0, (ordered.take(low, mode="clip") + ordered.take(high, mode="clip")) / 2.0,
+                        np.nan)
+
+
+def _lines(x: np.ndarray, t: np.ndarray, group: np.ndarray, use: np.ndarray, n_groups: int
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Least-squares slope and intercept of t against x over ``use``, per group; and how many were used.
+
+    Closed form with centred sums; NaN slope for a group with fewer than 2 distinct x.
+    """
+    used = np.bincount(group, weights=use, minlength=n_groups)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        x_mean = np.bincount(group, weights=np.where(use, x, 0.0), minlength=n_groups) / used
+        t_mean = np.bincount(group, weights=np.where(use, t, 0.0), minlength=n_groups) / used
+        dx = np.where(use, x - x_mean[group], 0.0)
+        slope = (np.bincount(group, weights=np.where(use, dx * (t - t_mean[group]), 0.0), minlength=n_groups)
+                 / np.bincount(group, weights=dx * dx, minlength=n_groups))
+    return slope, t_mean - slope * x_mean, used
+
+
+def _crossing_lines(plans: list[_Plan], x_g: np.ndarray, t_peaks: np.ndarray, wheel: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Slope (s/m) and intercept (s) of each wheel's crossing line t = a + b x fitted to its peak times.
+
+    ``x_g``, ``t_peaks`` and ``wheel`` (index into ``plans``) have one entry per grating of
+    the wheels; a wheel whose peaks are not its crossings (fewer than 3, wrong direction,
+    speed off by more than MAX_SPEED_MISMATCH) gets its window header's timing.  Peaks
+    farther from the line than 5 median misfits (at least 2 samples) are dropped and the
+    line refitted.
+    """
+    n = len(plans)
     found = np.isfinite(t_peaks)
-    n_found = int(found.sum())
-    slope = np.nan
-    if n_found >= 3:
-        slope, intercept = _line(x_g[found], t_peaks[found])
-        misfit = np.abs(t_peaks - (intercept + slope * x_g))
-        good = found & (misfit <= max(5.0 * _median(misfit[found]), 2.0 / plan.rate_hz))
-        n_good = int(good.sum())
-        if 3 <= n_good < n_found:  # with every peak good the refit would repeat the fit
-            slope, intercept = _line(x_g[good], t_peaks[good])
-    consistent = (n_found >= 3 and slope * direction > 0
-                  and abs(abs(slope) * speed0 - 1.0) <= MAX_SPEED_MISMATCH)
-    if not consistent:
-        if usable >= 3:  # with fewer the wheel is not judged anyway, and says so
+    slope, intercept, n_found = _lines(x_g, t_peaks, wheel, found, n)
+    with np.errstate(invalid="ignore"):
+        misfit = np.abs(t_peaks - (intercept[wheel] + slope[wheel] * x_g))
+        allowed = np.maximum(5.0 * _group_medians(misfit, wheel, found, n),
+                             2.0 / np.array([p.rate_hz for p in plans]))
+        good = found & (misfit <= allowed[wheel])
+    refit_slope, refit_intercept, n_good = _lines(x_g, t_peaks, wheel, good, n)
+    refit = (n_good >= 3) & (n_good < n_found)  # with every peak good the refit would repeat the fit
+    slope, intercept = np.where(refit, refit_slope, slope), np.where(refit, refit_intercept, intercept)
+    speed0 = np.array([p.speed0_mps for p in plans])
+    direction = np.array([p.direction for p in plans])
+    with np.errstate(invalid="ignore"):
+        consistent = (n_found >= 3) & (slope * direction > 0) & (np.abs(np.abs(slope) * speed0 - 1.0)
+                                                                 <= MAX_SPEED_MISMATCH)
+    usable = np.bincount(wheel, minlength=n)
+    for i in np.flatnonzero(~consistent).tolist():
+        plan = plans[i]
+        header = plan.window.header
+        if usable[i] >= 3:  # with fewer the wheel is not judged anyway, and says so
             warnings.warn(f"axle {header.axle_index} {header.side}: no consistent crossing peaks; "
                           "using the window header's timing", stacklevel=4)
-        slope, intercept = direction / speed0, header.t_center_s - direction * plan.x_mid_m / speed0
+        slope[i] = plan.direction / plan.speed0_mps
+        intercept[i] = header.t_center_s - plan.direction * plan.x_mid_m / plan.speed0_mps
     return slope, intercept
