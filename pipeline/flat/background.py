@@ -49,10 +49,11 @@ def periodic_background_ue(centred_ue: np.ndarray, offsets: np.ndarray, min_grat
     observed = np.bincount(when[finite], minlength=length) >= min_gratings
     if not observed.any():
         return float("nan")
-    magnitude = np.where(finite, np.abs(centred_ue), -np.inf)
     largest = np.full(length, -np.inf)
-    # Each row is one contiguous stretch of the common axis: a running maximum row by row
-    # is 5x faster than a NaN-padded (n_gratings, length) array and nanmax.
-    for row, start in zip(magnitude, offsets.tolist()):
-        np.maximum(largest[start:start + n_samples], row, out=largest[start:start + n_samples])
-    return float(np.median(largest[observed]))
+    # One unbuffered scatter-maximum of every observed sample onto its time (a NaN-padded
+    # (n_gratings, length) array and nanmax was 5x slower than a loop over rows, this is faster still).
+    np.maximum.at(largest, when[finite], np.abs(centred_ue[finite]))
+    # np.median's value by one sort, without its ~50 us of per-call overhead.
+    ordered = np.sort(largest[observed])
+    half = ordered.size // 2
+    return float(ordered[half] if ordered.size % 2 else (ordered[half - 1] + ordered[half]) / 2.0)

@@ -260,19 +260,23 @@ def _checked_hits(wheel: PreparedWheel, used: list[str], columns: list[int], hit
     background = None  # computed for the first hit that needs it: most wheels have none
     impact_half = max(int(round(0.5 * params.hit_merge_m / wheel.speed_mps * wheel.rate_hz)), 1)
     summaries, peaks, rejected = [], [], {}
+    samples = np.arange(centred.shape[1])
     for i, hit in enumerate(hits):
-        per_grating, rms = {}, {}
-        for g in hit.gratings:
-            lo = max(hit.start - offsets[g], 0)
-            hi = max(hit.stop - offsets[g], 0)
-            span = np.abs(centred[g, lo:hi])
-            if np.isfinite(span).any():
-                per_grating[used[g]] = float(np.fmax.reduce(span))  # the largest finite one
-            at = hit.sample - offsets[g]
-            impact = np.abs(centred[g, max(at - impact_half, lo, 0):max(min(at + impact_half + 1, hi), 0)])
-            impact = impact[np.isfinite(impact)]
-            if impact.size:
-                rms[g] = float(np.sqrt(impact @ impact / impact.size))
+        # The hit's gratings at once: each row's anomaly span and impact window as masks.
+        gratings = np.array(hit.gratings, dtype=int)
+        magnitude = np.abs(centred[gratings])
+        lo = np.maximum(hit.start - offsets[gratings], 0)[:, None]
+        hi = np.maximum(hit.stop - offsets[gratings], 0)[:, None]
+        at = hit.sample - offsets[gratings][:, None]
+        in_span = (samples >= lo) & (samples < hi)
+        largest = np.fmax.reduce(np.where(in_span, magnitude, np.nan), axis=1)  # NaN: nothing finite
+        in_impact = ((samples >= np.maximum(at - impact_half, lo)) & (samples < np.minimum(at + impact_half + 1, hi))
+                     & np.isfinite(magnitude))
+        counts = in_impact.sum(axis=1)
+        with np.errstate(invalid="ignore"):
+            impact_rms = np.sqrt(np.square(np.where(in_impact, magnitude, 0.0)).sum(axis=1) / counts)
+        per_grating = {used[g]: v for g, v in zip(hit.gratings, largest.tolist()) if v == v}
+        rms = {g: v for g, v, n in zip(hit.gratings, impact_rms.tolist(), counts.tolist()) if n}
         t_hit = wheel.time_s(origin + hit.sample)
         summaries.append(HitSummary(wheel=wheel.key, t_s=t_hit, t_start_s=wheel.time_s(origin + hit.start),
                                     t_stop_s=wheel.time_s(origin + hit.stop - 1),
