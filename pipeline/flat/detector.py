@@ -238,45 +238,87 @@ def _judge_stack(chunk: list[tuple], wheels: list[PreparedWheel], ys: list[np.nd
             base = int(bases[m])
             hits[members[m]].append(Hit(sample=hit.sample - base, start=hit.start - base, stop=hit.stop - base,
                                         gratings=tuple(g - int(row_bases[m]) for g in hit.gratings)))
+    # Every (hit, grating) pair of the chunk measured in one pass.
+    pair_rows, pair_offsets, pair_hits, pair_halves = [], [], [], []
+    for k, (i, _, _, _) in enumerate(chunk):
+        local = starts[k] - origins[k]
+        half = _impact_half_samples(wheels[i], params)
+        for hit in hits[k]:
+            gratings = np.array(hit.gratings, dtype=int)
+            pair_rows.append(first[k] + gratings)
+            pair_offsets.append(local[gratings])
+            pair_hits.append(np.broadcast_to([[hit.start, hit.stop, hit.sample, half]], (gratings.size, 4)))
+    if pair_rows:
+        largest, impact_rms = _hit_grating_peaks(centred, np.concatenate(pair_rows), np.concatenate(pair_offsets),
+                                                 np.concatenate(pair_hits))
+        largest, impact_rms = largest.tolist(), impact_rms.tolist()
     results = []
+    at = 0  # first pair of the wheel's first hit
     for k, (i, used, columns, _) in enumerate(chunk):
         r0, r1 = first[k], first[k + 1]
-        results.append(_checked_hits(wheels[i], used, columns, hits[k], centred[r0:r1, :n_seg[k]],
+        measured = []
+        for hit in hits[k]:
+            measured.append((largest[at:at + len(hit.gratings)], impact_rms[at:at + len(hit.gratings)]))
+            at += len(hit.gratings)
+        results.append(_checked_hits(wheels[i], used, columns, hits[k], measured, centred[r0:r1, :n_seg[k]],
                                      starts[k] - origins[k], origins[k], half_widths[r0:r1],
                                      dict(zip(used, zip(lower[r0:r1].tolist(), upper[r0:r1].tolist()))),
                                      params))
     return results
 
 
+def _impact_half_samples(wheel: PreparedWheel, params: FlatParams) -> int:
+    """Half-width (samples) of a hit's impact: half of hit_merge_m of rolling."""
+    return max(int(round(0.5 * params.hit_merge_m / wheel.speed_mps * wheel.rate_hz)), 1)
+
+
+def _hit_grating_peaks(centred: np.ndarray, rows: np.ndarray, offsets: np.ndarray, hits: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Largest |strain| over each (hit, grating) pair's anomaly and the RMS over its impact.
+
+    Parameters
+    ----------
+    centred : ndarray, shape (n_rows, n_samples)
+        Strain minus the predictive location (microstrain); NaN where not observed.
+    rows, offsets : ndarray of int, shape (n_pairs,)
+        Each pair's row of ``centred`` and that row's start on the hit's time axis.
+    hits : ndarray of int, shape (n_pairs, 4)
+        The pair's hit on that axis: start, stop, excitation sample, impact half-width.
+
+    Returns
+    -------
+    largest, impact_rms : ndarray, shape (n_pairs,)
+        Microstrain; NaN where the span (impact) holds no finite sample.
+    """
+    samples = np.arange(centred.shape[1])
+    magnitude = np.abs(centred[rows])
+    start, stop, at = (hits[:, c:c + 1] - offsets[:, None] for c in range(3))  # on the row's own samples
+    half = hits[:, 3:4]
+    lo, hi = np.maximum(start, 0), np.maximum(stop, 0)
+    largest = np.fmax.reduce(np.where((samples >= lo) & (samples < hi), magnitude, np.nan), axis=1)
+    in_impact = ((samples >= np.maximum(at - half, lo)) & (samples < np.minimum(at + half + 1, hi))
+                 & np.isfinite(magnitude))
+    counts = in_impact.sum(axis=1)
+    with np.errstate(invalid="ignore"):
+        return largest, np.sqrt(np.square(np.where(in_impact, magnitude, 0.0)).sum(axis=1) / counts)
+
+
 def _checked_hits(wheel: PreparedWheel, used: list[str], columns: list[int], hits: list[Hit],
-                  centred: np.ndarray, offsets: np.ndarray, origin: int, half_widths: np.ndarray,
-                  limits: dict[str, tuple[float, float]], params: FlatParams) -> Judged:
+                  measured: list[tuple[list[float], list[float]]], centred: np.ndarray, offsets: np.ndarray,
+                  origin: int, half_widths: np.ndarray, limits: dict[str, tuple[float, float]],
+                  params: FlatParams) -> Judged:
     """One wheel's confirmed hits with their peaks and the per-wheel plausibility checks.
 
-    ``centred`` is the used gratings' strain minus the predictive location, shape
-    (n_used, n_seg); ``offsets`` their segments' start on the hits' time axis, whose
-    sample 0 is window sample ``origin``.
+    ``measured`` holds per hit its gratings' largest |strain| and impact RMS
+    (:func:`_hit_grating_peaks`, NaN where none).  ``centred`` is the used gratings' strain
+    minus the predictive location, shape (n_used, n_seg); ``offsets`` their segments' start
+    on the hits' time axis, whose sample 0 is window sample ``origin``.
     """
     background = None  # computed for the first hit that needs it: most wheels have none
-    impact_half = max(int(round(0.5 * params.hit_merge_m / wheel.speed_mps * wheel.rate_hz)), 1)
     summaries, peaks, rejected = [], [], {}
-    samples = np.arange(centred.shape[1])
-    for i, hit in enumerate(hits):
-        # The hit's gratings at once: each row's anomaly span and impact window as masks.
-        gratings = np.array(hit.gratings, dtype=int)
-        magnitude = np.abs(centred[gratings])
-        lo = np.maximum(hit.start - offsets[gratings], 0)[:, None]
-        hi = np.maximum(hit.stop - offsets[gratings], 0)[:, None]
-        at = hit.sample - offsets[gratings][:, None]
-        in_span = (samples >= lo) & (samples < hi)
-        largest = np.fmax.reduce(np.where(in_span, magnitude, np.nan), axis=1)  # NaN: nothing finite
-        in_impact = ((samples >= np.maximum(at - impact_half, lo)) & (samples < np.minimum(at + impact_half + 1, hi))
-                     & np.isfinite(magnitude))
-        counts = in_impact.sum(axis=1)
-        with np.errstate(invalid="ignore"):
-            impact_rms = np.sqrt(np.square(np.where(in_impact, magnitude, 0.0)).sum(axis=1) / counts)
-        per_grating = {used[g]: v for g, v in zip(hit.gratings, largest.tolist()) if v == v}
-        rms = {g: v for g, v, n in zip(hit.gratings, impact_rms.tolist(), counts.tolist()) if n}
+    for i, (hit, (largest, impact_rms)) in enumerate(zip(hits, measured)):
+        per_grating = {used[g]: v for g, v in zip(hit.gratings, largest) if v == v}
+        rms = {g: v for g, v in zip(hit.gratings, impact_rms) if v == v}
         t_hit = wheel.time_s(origin + hit.sample)
         summaries.append(HitSummary(wheel=wheel.key, t_s=t_hit, t_start_s=wheel.time_s(origin + hit.start),
                                     t_stop_s=wheel.time_s(origin + hit.stop - 1),
