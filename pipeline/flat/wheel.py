@@ -32,6 +32,8 @@ from pipeline.flat.smoothing import impulse_response_half_length, passes_for_wav
 FOOT_GROUP = "foot"
 CROSSING_SEARCH_M = 0.08
 """How far (m) the fitted crossing may lie from the one the window header predicts."""
+CROSSING_LOAD_M = 0.01
+"""The crossing load is the mean raw strain while the wheel is within this distance (m) of the grating."""
 MAX_SPEED_MISMATCH = 0.1
 """Largest relative difference between fitted and header speed; beyond it the peaks are
 not the wheel's crossings (a neighbouring wheel, a stuck grating) and the header is used."""
@@ -426,15 +428,23 @@ def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> li
     slope, intercept = wheel_slopes[owner], wheel_intercepts[owner]
     speed = 1.0 / np.abs(slope)
     t_cross = intercept + slope * x_g
-    t_rows = per_column([f[1].t0_s for f in fitted]) + (start[columns][None, :]
-                                                        + np.arange(residual.shape[0])[:, None]) / rate
-    u = speed * (t_rows - t_cross)
-    # Crossing load: raw strain within +-1 cm of the crossing, over the influence peak.
-    at_crossing = np.abs(u) <= 0.01
+    # u = speed (t0 + window row / rate - t_cross), in place: arrays of the whole stack.
+    t_rows = np.divide(start[columns][None, :] + np.arange(residual.shape[0])[:, None], rate)
+    t_rows += per_column([f[1].t0_s for f in fitted])
+    first_row_s = t_rows[0].copy()
+    u = np.subtract(t_rows, t_cross, out=t_rows)
+    u *= speed
+    # Crossing load: raw strain within +-1 cm of the crossing, over the influence peak.  u
+    # grows with the row, so only a band of rows around the crossings can be that near.
+    crossing_row = (t_cross - first_row_s) * rate
+    reach_rows = CROSSING_LOAD_M / speed * rate
+    first_row = max(int(np.floor(np.min(crossing_row - reach_rows))) - 2, 0)
+    band = slice(first_row, max(min(int(np.ceil(np.max(crossing_row + reach_rows))) + 3, u.shape[0]), first_row))
+    at_crossing = np.abs(u[band]) <= CROSSING_LOAD_M
     if any_lost:
-        at_crossing &= ~lost[:, columns]
+        at_crossing &= ~lost[band][:, columns]
     with np.errstate(invalid="ignore"):
-        crossing_strain = (np.where(at_crossing, raw[judged_rows][:, columns], 0.0).sum(axis=0)
+        crossing_strain = (np.where(at_crossing, raw[judged_rows][band][:, columns], 0.0).sum(axis=0)
                            / at_crossing.sum(axis=0))  # NaN where no sample near the crossing
     crossing_loads = crossing_strain / influence_peak(sleeper_offsets(x_g, layout.sleepers_x_m), params)
     residual = residual[:, columns]
