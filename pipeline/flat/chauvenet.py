@@ -63,10 +63,11 @@ def anomaly_mask(samples: np.ndarray, lower, upper, neighbourhood: int) -> np.nd
         return beyond
     # Dilation by a flat window: sample i is marked when any of i - r .. i + r exceeds;
     # a running count does it in O(n) without scipy.ndimage's per-call set-up.
-    n = y.shape[-1]
-    count = np.concatenate([np.zeros(y.shape[:-1] + (1,), dtype=np.int64),
-                            np.cumsum(beyond, axis=-1, dtype=np.int64)], axis=-1)
-    index = np.arange(n)
-    hi = np.minimum(index + neighbourhood + 1, n)
-    lo = np.maximum(index - neighbourhood, 0)
-    return count[..., hi] > count[..., lo]
+    # count[j + r] = exceedances before sample j, held at the ends r = neighbourhood samples
+    # beyond them; sample i is marked when count[i + 2r + 1] > count[i]: two slices, no gather.
+    n, r = y.shape[-1], neighbourhood
+    count = np.empty(y.shape[:-1] + (n + 1 + 2 * r,), dtype=np.int64)
+    count[..., :r + 1] = 0
+    np.cumsum(beyond, axis=-1, out=count[..., r + 1:r + 1 + n])
+    count[..., r + 1 + n:] = count[..., r + n:r + n + 1]
+    return count[..., 2 * r + 1:] > count[..., :n]

@@ -239,7 +239,7 @@ def _judge_stack(chunk: list[tuple], wheels: list[PreparedWheel], ys: list[np.nd
             hits[members[m]].append(Hit(sample=hit.sample - base, start=hit.start - base, stop=hit.stop - base,
                                         gratings=tuple(g - int(row_bases[m]) for g in hit.gratings)))
     # Every (hit, grating) pair of the chunk measured in one pass.
-    pair_rows, pair_offsets, pair_hits, pair_halves = [], [], [], []
+    pair_rows, pair_offsets, pair_hits = [], [], []
     for k, (i, _, _, _) in enumerate(chunk):
         local = starts[k] - origins[k]
         half = _impact_half_samples(wheels[i], params)
