@@ -23,10 +23,17 @@ _GRID_POINTS = 128
 
 
 def _student_t_pdf(x: np.ndarray, df: np.ndarray, loc: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    z = (x - loc) / scale
     log_norm = (scipy.special.gammaln((df + 1) / 2) - scipy.special.gammaln(df / 2)
                 - 0.5 * np.log(df * np.pi) - np.log(scale))
-    return np.exp(log_norm - (df + 1) / 2 * np.log1p(z * z / df))
+    # exp(log_norm - (df + 1) / 2 log1p(z^2 / df)), z = (x - loc) / scale, in one buffer.
+    pdf = np.subtract(x, loc)
+    pdf /= scale
+    pdf *= pdf
+    pdf /= df
+    np.log1p(pdf, out=pdf)
+    pdf *= (df + 1) / 2
+    np.subtract(log_norm, pdf, out=pdf)
+    return np.exp(pdf, out=pdf)
 
 
 def grouped_dataset_pdfs(groups: list[list[np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
@@ -52,14 +59,15 @@ def grouped_dataset_pdfs(groups: list[list[np.ndarray]]) -> tuple[np.ndarray, np
         PDF values (1/microstrain), datasets in group order, each on its group's grid.
     """
     datasets = [y for group in groups for y in group]
-    counts = np.array([np.size(y) for y in datasets])
+    counts = np.array([np.asarray(y).size for y in datasets])
     if np.any(counts < 3):
         raise ValueError(f"dataset {int(np.argmax(counts < 3))} has fewer than 3 samples")
     samples = np.concatenate(datasets, axis=None, dtype=float)  # each flattened, one after another
     offsets = np.concatenate([[0], np.cumsum(counts)[:-1]])
     sizes = counts.astype(float)
     loc = np.add.reduceat(samples, offsets) / sizes
-    squares = np.add.reduceat((samples - np.repeat(loc, counts)) ** 2, offsets)
+    deviations = samples - np.repeat(loc, counts)
+    squares = np.add.reduceat(np.square(deviations, out=deviations), offsets)
     spread = np.sqrt(squares / (sizes - 1.0))
     df = sizes - 1.0
     scale = np.maximum(spread, 1e-12) * np.sqrt(1.0 + 1.0 / sizes)
