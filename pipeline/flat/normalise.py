@@ -122,7 +122,7 @@ def normalised_strains(wheels: list[PreparedWheel], ideal: dict[str, tuple[np.nd
     # By curve length: the (n_grid, n_curves) table of the curves and each grating's column in it.
     tables = {n: (np.column_stack([ideal[g][1] for g in column_of]), column_of)
               for n, column_of in columns_by_length.items()}
-    results = [wheel.residual_ue.copy() for wheel in wheels]
+    results: list[np.ndarray | None] = [None] * len(wheels)
     # Wheels whose rows and template share a shape are corrected in one pass over all their
     # columns: each column gets the numbers it gets alone.
     groups: dict[tuple, list[tuple[int, list[int], np.ndarray]]] = {}
@@ -135,16 +135,24 @@ def normalised_strains(wheels: list[PreparedWheel], ideal: dict[str, tuple[np.nd
             groups.setdefault(key, []).append((k, with_ideal, columns))
     for (n_seg, size, grid_start, grid_step), group in groups.items():
         for members in cache_sized_chunks(group, [n_seg * len(w) for _, w, _ in group], ELEMENTWISE_SAMPLES):
-            u = np.hstack([wheels[k].u_m[:, with_ideal] for k, with_ideal, _ in members])
+            every = [len(with_ideal) == len(wheels[k].grating_ids) for k, with_ideal, _ in members]
+            rows = np.hstack([wheels[k].u_m if all_ideal else wheels[k].u_m[:, with_ideal]
+                              for (k, with_ideal, _), all_ideal in zip(members, every)])
+            rows -= grid_start
+            rows /= grid_step
             widths = [len(with_ideal) for _, with_ideal, _ in members]
-            # Zero where the ideal is unknown (outside its grid, or not seen there yet).
-            columns = np.concatenate([c for _, _, c in members])
-            template = np.nan_to_num(_sample_columns(tables[size][0], (u - grid_start) / grid_step, columns,
-                                                     outside=0.0), copy=False)
-            correction = np.repeat([wheels[k].static_load_kN for k, _, _ in members], widths) * template
-            for (k, with_ideal, _), lo, hi in zip(members, np.cumsum([0] + widths[:-1]).tolist(),
-                                                  np.cumsum(widths).tolist()):
-                results[k][:, with_ideal] -= correction[:, lo:hi]
+            correction = _sample_columns(tables[size][0], rows, np.concatenate([c for _, _, c in members]),
+                                         outside=0.0)
+            np.nan_to_num(correction, copy=False)  # zero where the ideal is unknown (not seen there yet)
+            correction *= np.repeat([wheels[k].static_load_kN for k, _, _ in members], widths)
+            for (k, with_ideal, _), all_ideal, lo, hi in zip(members, every, np.cumsum([0] + widths[:-1]).tolist(),
+                                                             np.cumsum(widths).tolist()):
+                if all_ideal:
+                    results[k] = wheels[k].residual_ue - correction[:, lo:hi]
+                else:
+                    results[k] = wheels[k].residual_ue.copy()
+                    results[k][:, with_ideal] -= correction[:, lo:hi]
+    results = [wheel.residual_ue.copy() if y is None else y for wheel, y in zip(wheels, results)]
     for wheel, y in zip(wheels, results):
         y[np.abs(wheel.u_m) > own_zone_m] = np.nan
     return results
