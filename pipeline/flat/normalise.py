@@ -99,10 +99,14 @@ def fuse_ideal_responses(wheels: list[PreparedWheel], own_zone_m: float,
     stack = np.full((len(loaded), grid.size, len(ids)), np.nan)
     for k, w in enumerate(loaded):
         # u is linear in the segment row: u[i, j] = u[0, j] + i * du.
-        du = w.speed_mps / w.rate_hz
-        rows = (grid[:, None] - w.u_m[0][None, :]) / du
-        stack[k][:, [column_of[g] for g in w.grating_ids]] = _sample_columns(
-            w.residual_ue / w.static_load_kN, rows)
+        rows = np.subtract.outer(grid, w.u_m[0])
+        rows /= w.speed_mps / w.rate_hz
+        first = column_of[w.grating_ids[0]]
+        if ids[first:first + len(w.grating_ids)] == list(w.grating_ids):
+            columns = slice(first, first + len(w.grating_ids))  # a view: no scatter
+        else:
+            columns = [column_of[g] for g in w.grating_ids]
+        stack[k][:, columns] = _sample_columns(w.residual_ue / w.static_load_kN, rows)
     seen_by = np.isfinite(stack).any(axis=1).sum(axis=0)
     median = _nan_median_first_axis(stack)
     return {g: (grid, median[:, i]) for g, i in column_of.items() if seen_by[i] >= min_wheels}
