@@ -121,7 +121,9 @@ def repeated_savgol_periodic(signal: np.ndarray, passes, axis: int = 0) -> np.nd
         shape = [1] * x.ndim
         shape[axis] = n // 2 + 1
         gain = _cascade_gain(n, _checked_passes(passes)).reshape(shape)
-    return scipy.fft.irfft(scipy.fft.rfft(x, axis=axis) * gain, n=n, axis=axis)
+    spectrum = scipy.fft.rfft(x, axis=axis)
+    spectrum *= gain
+    return scipy.fft.irfft(spectrum, n=n, axis=axis, overwrite_x=True)
 
 
 def _checked_passes(passes: int) -> int:

@@ -152,18 +152,21 @@ def _segments(values: np.ndarray, columns: np.ndarray, centres: np.ndarray, befo
     """
     n = values.shape[0]
     start = centres - before
+    inside = start.min() >= 0 and start.max() + length <= n
+    contiguous = values.flags.c_contiguous or values.flags.f_contiguous
+    if inside and contiguous:
+        # Flat indices into the window's memory (C or Fortran order, no copy): one 1-D take is
+        # cheaper than 2-D fancy indexing.
+        row_step, column_step = (s // values.itemsize for s in values.strides)
+        at = (start * row_step + columns * column_step)[None, :] + (np.arange(length) * row_step)[:, None]
+        return values.ravel(order="K").take(at), start
     rows = start[None, :] + np.arange(length)[:, None]
-    if start.min() < 0 or start.max() + length > n:
+    if not inside:
         # Even reflection keeps the quasi-static curve smooth where a segment leaves the window.
         period = 2 * n
         rows = np.mod(rows, period)
         rows = np.where(rows < n, rows, period - 1 - rows)
-    if not (values.flags.c_contiguous or values.flags.f_contiguous):
-        return values[rows, columns[None, :]], start
-    # Flat indices into the window's memory (C or Fortran order, no copy): one 1-D take is
-    # cheaper than 2-D fancy indexing.
-    row_step, column_step = (s // values.itemsize for s in values.strides)
-    return values.ravel(order="K").take(rows * row_step + columns[None, :] * column_step), start
+    return values[rows, columns[None, :]], start
 
 
 def _peak_offsets(smooth: np.ndarray, centre_row: int, half_width: int) -> np.ndarray:
