@@ -150,8 +150,9 @@ def judge_wheels(wheels: list[PreparedWheel], ys: list[np.ndarray], posteriors: 
     The used gratings of all wheels are the rows of one NaN-padded array (a padded sample
     is never anomalous and dilates nothing into the wheel's own samples), limits come from
     one predictive pass, and hits are confirmed in one call on a time axis where the
-    wheels lie apart by more than the merge gap, so no hit can join two wheels.  Each
-    wheel gets the same result as alone.
+    wheels lie apart by more than the merge gap, so no hit can join two wheels; every
+    (hit, grating) pair is measured in one masked pass.  Each wheel gets the same result
+    as alone (only the impact RMS that places a hit, not kept, is summed over a padded row).
 
     Parameters
     ----------

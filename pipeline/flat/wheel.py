@@ -327,9 +327,10 @@ def prepare_wheels(layout: Layout, windows: list[WheelWindow], unusable: dict[st
     """:func:`prepare_wheel` of several wheels, in one stacked pass per segment shape.
 
     Every step is column by column (a grating's segment never mixes with another's), so
-    wheels whose segments have the same length, filter and zone are stacked side by side
-    and filtered, searched and fitted together: the same numbers as one wheel at a time,
-    without the per-call cost 21 gratings at a time.
+    wheels whose segments have the same length and zone are stacked side by side, in
+    cache-sized chunks (:mod:`pipeline.flat.stacking`), and filtered (each column with its
+    wheel's passes), searched and fitted together (crossing lines by per-wheel sums): the
+    same numbers as one wheel at a time, without the per-call cost 21 gratings at a time.
 
     Parameters
     ----------
