@@ -591,6 +591,12 @@ class Segmenter:
         blind = {d: mostly_lost[:, e.columns].all(axis=1) for d, e in p.entry.items()}
         blind_l = (blind[1] | blind[-1]).tolist()
         step_l = (((block_start + bl) % self._progress_len == 0) & (block_start + bl > p.trigger_index)).tolist()
+        # progress steps in plain floats, from facts that change only with the axles and
+        # the lost-data bounds (see _step_facts)
+        facts = None
+        n_steps = 0
+        max_speed, factor, accel, health_len = (self._max_speed, self._speed_factor, prm.max_accel_mps2,
+                                                self._health_len)
         for k in range(n_blocks):
             a, b = cut_l[k], cut_l[k + 1]
             if b > a:
@@ -611,8 +617,20 @@ class Segmenter:
                     p.last_active = t_now
             if blind_l[k]:
                 self._blind(p, block_start_l[k], [d for d in (1, -1) if blind[d][k]])
+                facts = None
             if step_l[k]:
-                self._add_step(p, block_start_l[k] + bl, t_now, rel_now)
+                if facts is None or facts[0] != len(p.axles):
+                    facts = self._step_facts(p)
+                n_axles, v_last, t_last, distance, blind_bound = facts
+                speed = max_speed if v_last is None else min(max_speed, factor * v_last
+                                                             + accel * max(rel_now - t_last, 0.0))
+                unseen = rel_now + least_travel_s(distance, speed, accel, max_speed)
+                index = block_start_l[k] + bl
+                self._progress.append(ProgressStep(p.key, index, t_now, n_axles,
+                                                   min(unseen, p.tracker.earliest_middle_s(), blind_bound),
+                                                   index % health_len == 0))
+                n_steps += 1
+                p.last_step_t = t_now
             if after_trigger_l[k]:
                 if p.quiet_s >= prm.quiet_min_s and p.quiet_s >= self._quiet_needed(p, rel_now):
                     closed_at = block_start_l[k] + bl
@@ -625,6 +643,7 @@ class Segmenter:
                     break
             if stop_at is not None:
                 break
+        p.open_steps += n_steps
         counted = (t_first >= p.t_start) & (np.arange(n_blocks) <= k)
         p.foot_lost += stats.lost[counted].sum(axis=0)
         p.foot_samples += int(counted.sum()) * n_detect
@@ -653,28 +672,24 @@ class Segmenter:
             p.blind_bound[d] = min(p.blind_bound[d],
                                    rel + (p.entry[d].distance_m - self._slack_m) / self._max_speed)
 
-    def _add_step(self, p: _Passage, index: int, t_s: float, rel_s: float) -> None:
-        """Fix the foot-side facts of the progress step at foot sample ``index``.
+    def _step_facts(self, p: _Passage) -> tuple[int, float | None, float, float, float]:
+        """What a progress step's bound takes from the axles found so far (see :mod:`.progress`).
 
-        ``t_s`` is its time, ``rel_s`` the same in seconds since the trigger (see
-        :mod:`.progress`).  Plain floats: this runs every 20 ms of stream time."""
+        Returns the axles completed, the last one's speed (m/s; None before the first axle:
+        then any speed up to the top one) and middle time (s since the trigger), the least
+        distance an unseen axle still has to the middle (m) and the lost-data bound (s since
+        the trigger), both for the train's direction (before the first axle: either)."""
         prm = self.params
         if p.axles:
             direction = 1 if p.axles[0].velocity_mps > 0 else -1
             last = p.axles[-1]
-            speed = min(self._max_speed, self._speed_factor * abs(last.velocity_mps)
-                        + prm.max_accel_mps2 * max(rel_s - last.t_mid_s, 0.0))
+            v_last, t_last = abs(last.velocity_mps), last.t_mid_s
             entry, blind = p.entry[direction].distance_m, p.blind_bound[direction]
-        else:  # either direction can come, at any speed
-            speed = self._max_speed
+        else:
+            v_last, t_last = None, 0.0
             entry = min(p.entry[1].distance_m, p.entry[-1].distance_m)
             blind = min(p.blind_bound[1], p.blind_bound[-1])
-        unseen = rel_s + least_travel_s(entry - prm.pulse_lag_m - self._slack_m, speed,
-                                        prm.max_accel_mps2, self._max_speed)
-        bound = min(unseen, p.tracker.earliest_middle_s(), blind)
-        self._progress.append(ProgressStep(p.key, index, t_s, len(p.axles), bound, index % self._health_len == 0))
-        p.open_steps += 1
-        p.last_step_t = t_s
+        return len(p.axles), v_last, t_last, entry - prm.pulse_lag_m - self._slack_m, blind
 
     def _progress_events(self, p: _Passage, steps: list[ProgressStep]) -> list[tuple[float, PassageProgress]]:
         """The progress events (and their times) of consecutive steps of passage ``p`` whose
