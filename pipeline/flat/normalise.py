@@ -210,24 +210,29 @@ def blended_ideals(state: FlatSiteState, passage_ideal: dict[str, tuple[np.ndarr
     else:
         stored = {}
         grid = ideal_grid(own_zone_m, state.ideal_step_m)
+    # The gratings this passage adds to, blended all at once (one row each).
+    chosen = []  # (grating id, u, curve, where seen, passage weight)
     for gid, (u, curve) in sorted(passage_ideal.items()):
         seen = np.isfinite(curve)
         weight = weights.get(gid, 0.0)
-        if seen.sum() < 2 or not weight > 0:
-            continue
-        new = np.interp(grid, u[seen], curve[seen], left=np.nan, right=np.nan)
-        old = stored.get(gid)
-        if old is None:
-            blended, total = new, weight
-        else:
-            previous = np.array(old.ue_per_kN, dtype=float)
-            kept = min(old.weight, memory_wheels)
-            share = weight / (kept + weight)
-            blended = np.where(np.isnan(previous), new,
-                               np.where(np.isnan(new), previous, previous + share * (new - previous)))
-            total = kept + weight
+        if seen.sum() >= 2 and weight > 0:
+            chosen.append((gid, u, curve, seen, weight))
+    if not chosen:
+        return float(grid[-1]), stored
+    new = np.array([np.interp(grid, u[seen], curve[seen], left=np.nan, right=np.nan)
+                    for _, u, curve, seen, _ in chosen])
+    old = [stored.get(gid) for gid, *_ in chosen]
+    # A grating never learned before is all NaN (None) and takes the passage's curve.
+    previous = np.array([o.ue_per_kN if o is not None else [None] * grid.size for o in old], dtype=float)
+    weight = np.array([w for *_, w in chosen])
+    kept = np.array([min(o.weight, memory_wheels) if o is not None else 0.0 for o in old])
+    share = (weight / (kept + weight))[:, None]
+    blended = np.where(np.isnan(previous), new,
+                       np.where(np.isnan(new), previous, previous + share * (new - previous)))
+    rounded = np.round(blended, IDEAL_DECIMALS)
+    values = rounded.astype(object)
+    values[np.isnan(rounded)] = None
+    for (gid, *_), total, curve in zip(chosen, (kept + weight).tolist(), values.tolist()):
         # Values made here are valid by construction: skip pydantic's per-element validation.
-        values = np.round(blended, IDEAL_DECIMALS).tolist()
-        stored[gid] = LearnedIdeal.model_construct(weight=float(total),
-                                                   ue_per_kN=[v if v == v else None for v in values])
+        stored[gid] = LearnedIdeal.model_construct(weight=total, ue_per_kN=curve)
     return float(grid[-1]), stored
