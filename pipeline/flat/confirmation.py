@@ -119,6 +119,8 @@ def group_by_revolution(rolled_m: np.ndarray, circumference_m: float | tuple[flo
         Hit indices of each defect, defects ordered by their first hit, indices ascending.
     """
     rolled = np.asarray(rolled_m, dtype=float)
+    if rolled.size == 0:  # most wheels: nothing kept
+        return []
     shortest, longest = np.broadcast_to(np.asarray(circumference_m, dtype=float), (2,))
     n = rolled.size
     defect_of = list(range(n))
