@@ -138,7 +138,7 @@ class FlatPassage:
         self._decided: dict[WheelKey, Judged] = {}
         self._results: dict[WheelKey, FlatWheelResult] = {}
         self._at_finish: set[int] = set()  # axles judged with the passage's estimates
-        self._timings: dict[int, tuple[int, tuple[float, float]]] = {}  # axle: (windows seen, its timing)
+        self._timings: dict[int, tuple[float, float]] = {}  # axle: its timing from the windows seen
         self._next_axle = 1
         self._finished = False
 
@@ -153,6 +153,7 @@ class FlatPassage:
         if key in self._windows:
             raise ValueError(f"two windows for axle {key[0]} {key[1]}")
         self._windows[key] = window
+        self._timings.pop(key[0], None)  # the axle's timing takes this window's header into account
         return self._release()
 
     def add_progress(self, progress: PassageProgress) -> dict[WheelKey, FlatWheelResult]:
@@ -241,13 +242,12 @@ class FlatPassage:
 
     def _timing(self, axle: int) -> tuple[float, float]:
         """(t_mid s, speed m/s) of an axle from its window headers; the slower wheel's speed."""
-        keys = self._keys_of(axle)
-        cached = self._timings.get(axle)
-        if cached is None or cached[0] != len(keys):  # recomputed when the other wheel's window arrives
-            headers = [self._windows[k].header for k in keys]
+        timing = self._timings.get(axle)
+        if timing is None:  # dropped by add_window when the other wheel's window arrives
+            headers = [self._windows[k].header for k in self._keys_of(axle)]
             speed_mps = max(min(h.speed_kmh for h in headers), self.params.min_speed_kmh) / 3.6
-            cached = self._timings[axle] = (len(keys), (min(h.t_center_s for h in headers), speed_mps))
-        return cached[1]
+            timing = self._timings[axle] = (min(h.t_center_s for h in headers), speed_mps)
+        return timing
 
     def _release(self) -> dict[WheelKey, FlatWheelResult]:
         """Decide axles in index order; while one waits for its context, later axles that need
