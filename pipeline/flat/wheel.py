@@ -389,18 +389,22 @@ def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> li
     x_all = np.concatenate([p.x_g for p in plans])
 
     fitted = []  # (slot, plan, stack columns, ids, excluded) of wheels with gratings
-    t_peaks = []  # their crossing times (s) at each column, NaN where no peak was found
+    searches = []  # their crossing-search half-widths (samples)
     wheels: list[PreparedWheel | None] = []
-    peak_offsets: dict[int, np.ndarray] = {}  # by search half-width: wheels of one shape share one or two
-    for p, a, b in zip(plans, bounds[:-1], bounds[1:]):
+    usable = keep & ~flat_line
+    usable_columns = np.flatnonzero(usable)  # each wheel's kept columns are a slice of these
+    first_usable = np.searchsorted(usable_columns, bounds).tolist()
+    usable_flags, lost_fractions = usable.tolist(), lost_fraction.tolist()
+    for k, (p, a, b) in enumerate(zip(plans, bounds[:-1].tolist(), bounds[1:].tolist())):
         header = p.window.header
         excluded = dict(p.excluded)
-        for j in np.flatnonzero(~keep[a:b] | flat_line[a:b]):
-            excluded[p.sensor_ids[p.columns[j]]] = (
-                f"lost {lost_fraction[a + j]:.0%} of samples near the wheel" if not keep[a + j]
-                else "no strain response (stuck or dead)")
-        kept = a + np.flatnonzero(keep[a:b] & ~flat_line[a:b])
-        ids = tuple(p.sensor_ids[p.columns[j - a]] for j in kept)
+        for j in range(a, b):
+            if not usable_flags[j]:
+                excluded[p.sensor_ids[p.columns[j - a]]] = (
+                    f"lost {lost_fractions[j]:.0%} of samples near the wheel" if not keep[j]
+                    else "no strain response (stuck or dead)")
+        kept = usable_columns[first_usable[k]:first_usable[k + 1]]
+        ids = tuple(p.sensor_ids[p.columns[j - a]] for j in kept.tolist())
         if header.speed_kmh < params.min_speed_kmh:
             excluded.update({g: f"wheel speed {header.speed_kmh:.1f} km/h is below "
                                 f"{params.min_speed_kmh} km/h" for g in ids})
@@ -412,11 +416,7 @@ def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> li
                                         p.speed0_mps, header.t_center_s, empty, empty, np.nan, np.zeros(0),
                                         p.passes, excluded))
             continue
-        search = int(np.ceil(CROSSING_SEARCH_M * rate / p.speed0_mps))
-        if search not in peak_offsets:
-            peak_offsets[search] = _peak_offsets(smooth, zone, search)
-        # Crossing line t = a + b x from the peaks of the low-passed strain.
-        t_peaks.append((start[kept] + zone + peak_offsets[search][kept]) / rate + p.t0_s)
+        searches.append(int(np.ceil(CROSSING_SEARCH_M * rate / p.speed0_mps)))
         fitted.append((len(wheels), p, kept, ids, excluded))
         wheels.append(None)
     if not fitted:
@@ -428,7 +428,15 @@ def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> li
     per_column = lambda values: np.repeat(np.array(values, dtype=float), widths)  # noqa: E731
     x_g = x_all[columns]
     owner = np.repeat(np.arange(len(fitted)), widths)
-    wheel_slopes, wheel_intercepts = _crossing_lines([f[1] for f in fitted], x_g, np.concatenate(t_peaks), owner)
+    # Crossing line t = a + b x from the peaks of the low-passed strain; wheels of one shape
+    # share one or two search half-widths.
+    search = np.repeat(searches, widths)
+    offsets = np.empty(columns.size)
+    for half_width in set(searches):
+        chosen = search == half_width
+        offsets[chosen] = _peak_offsets(smooth, zone, half_width)[columns[chosen]]
+    t_peaks = (start[columns] + zone + offsets) / rate + per_column([f[1].t0_s for f in fitted])
+    wheel_slopes, wheel_intercepts = _crossing_lines([f[1] for f in fitted], x_g, t_peaks, owner)
     slope, intercept = wheel_slopes[owner], wheel_intercepts[owner]
     speed = 1.0 / np.abs(slope)
     t_cross = intercept + slope * x_g
