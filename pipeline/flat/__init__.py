@@ -26,7 +26,8 @@ Modules: :mod:`.smoothing` (H^m high-pass), :mod:`.wheel` (timing, residual, sta
 :mod:`.chauvenet` (limits, masks), :mod:`.confirmation` (hits, revolutions),
 :mod:`.background` (a polygon's periodic anomaly level), :mod:`.opposite` (echoes),
 :mod:`.estimates` (depth, length, force), :mod:`.detector` (the steps),
-:mod:`.passage` (their order, the release rule for early verdicts), :mod:`.state` (what a site learns).
+:mod:`.passage` (their order, the release rule for early verdicts), :mod:`.state` (what a site learns),
+:mod:`.stacking` (how many wheels one stacked pass takes).
 """
 
 from pipeline.flat.detector import FlatWheelResult
