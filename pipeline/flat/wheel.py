@@ -26,8 +26,8 @@ from schemas.layout import Layout
 from schemas.messages import WheelWindow
 
 from pipeline.flat.params import FlatParams
-from pipeline.flat.stacking import cache_sized_chunks
 from pipeline.flat.smoothing import impulse_response_half_length, passes_for_wavelength, repeated_savgol_periodic
+from pipeline.flat.stacking import cache_sized_chunks
 
 FOOT_GROUP = "foot"
 CROSSING_SEARCH_M = 0.08
