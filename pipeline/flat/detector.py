@@ -39,7 +39,7 @@ from schemas.messages import FlatDefect, FlatResult, SensorHealth
 from pipeline.flat.background import periodic_background_ue
 from pipeline.flat.chauvenet import anomaly_mask, chauvenet_half_widths
 from pipeline.flat.confirmation import Hit, confirm_hits, group_by_revolution
-from pipeline.flat.estimates import chord_length_mm, depth_mm, impact_kN
+from pipeline.flat.estimates import chord_length_mm, depth_mm, impact_amplitude_ue, impact_kN
 from pipeline.flat.opposite import HitSummary, echo_source
 from pipeline.flat.params import FlatParams
 from pipeline.flat.posterior import GratingPosterior, predictives
@@ -452,7 +452,9 @@ def wheel_result(j: Judged, diameter_m: float, circumference_m: tuple[float, flo
         strongest = max(members, key=lambda i: j.summaries[i].peak_ue)
         first = min(members, key=lambda i: j.summaries[i].t_s)
         peak = j.summaries[strongest].peak_ue
-        depth = depth_mm(peak, wheel.speed_mps, static, params)
+        amplitude = impact_amplitude_ue(j.peaks_by_grating[strongest], wheel.grating_ids, wheel.grating_x_m,
+                                        wheel.position_m(j.summaries[strongest].t_s), params)
+        depth = depth_mm(amplitude, wheel.speed_mps, static, params)
         s_first = wheel.speed_mps * (j.summaries[first].t_s - wheel.t_mid_s)
         defects.append(FlatDefect(
             t_hit_s=j.summaries[first].t_s,

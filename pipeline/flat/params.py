@@ -176,14 +176,37 @@ class FlatParams(BaseModel):
                     "the grating, against the grating's distance (m) from the nearest sleeper; "
                     "fitted to the simulator's rail model (bench/flat_calibrate.py)")
     depth_coefficients: tuple[float, float, float] = Field(
-        default=(-5.172, 1.037, -0.271),
-        description="log depth model: ln d_mm = c0 + c1 ln A + c2 ln v (+ the load term), A = peak anomaly "
-                    "(microstrain) of the hit, v in m/s; fitted by bench/flat_calibrate.py")
+        default=(-3.0692, -0.0527, -0.1215),
+        description="linear terms (c0, c1, c2) of the log depth model ln d_mm = c0 + c1 ln A* "
+                    "+ q1 (ln A*)^2 + c2 ln v + q2 (ln v)^2 (+ the load term), A* = the hit's "
+                    "anomaly at the impact point (microstrain), v in m/s; fitted by "
+                    "bench/flat_calibrate.py")
+    depth_quadratic_coefficients: tuple[float, float] = Field(
+        default=(0.1294, -0.0367),
+        description="(q1, q2) of the log depth model: curvature in ln A* (contact loss over "
+                    "deep flats saturates the impact) and in ln v (the impact has a maximum "
+                    "over speed); fitted by bench/flat_calibrate.py")
     depth_load_exponent: float = Field(
-        default=-0.255,
+        default=0.3743,
         description="c3 of the log depth model: + c3 ln(P / depth_reference_load_kN), P the "
                     "wheel's static load (kN); a lighter wheel strikes with less force for the "
                     "same flat; fitted by bench/flat_calibrate.py")
+    depth_load_speed_coefficient: float = Field(
+        default=-0.2538,
+        description="c4 of the log depth model: + c4 ln(P / depth_reference_load_kN) ln v: a "
+                    "lighter wheel loses contact over a flat at a lower speed, so the speed term "
+                    "depends on the load; fitted by bench/flat_calibrate.py")
+    depth_decay_per_m: float = Field(
+        default=1.33, gt=0,
+        description="beta (1/m) of the foot strain's decay away from an impact, exp(-beta r)"
+                    "(cos beta r - sin beta r): 0.64 at the 0.15 m pitch, as the simulated rail "
+                    "(tests/sim/test_physics.py); used to carry the gratings' anomalies to the "
+                    "impact point")
+    depth_fit_reach_m: float = Field(
+        default=0.16, gt=0,
+        description="gratings of a hit within this distance (m) of the impact enter the fit of "
+                    "its amplitude at the impact point (one pitch: the two bracketing gratings "
+                    "and the one under it)")
     depth_reference_load_kN: float = Field(
         default=70.0, gt=0, description="reference static wheel load (kN) of the depth model")
     impact_coefficients: tuple[float, float] = Field(
