@@ -8,13 +8,14 @@ parameters, and fits
 
 * ``influence_peak_ue_per_kN``: crossing strain / true static wheel load per grating
   distance from the nearest sleeper;
-* ``depth_coefficients``, ``depth_quadratic_coefficients``, ``depth_load_exponent``,
-  ``depth_load_speed_coefficient``:
-  ln d = c0 + c1 ln A* + q1 (ln A*)^2 + c2 ln v + q2 (ln v)^2 + (c3 + c4 ln v) ln(P / P_ref)
+* ``depth_coefficients``, ``depth_quadratic_coefficients``, ``depth_speed_cubic_coefficient``,
+  ``depth_load_exponent``, ``depth_load_speed_coefficient``:
+  ln d = c0 + c1 ln A* + q1 (ln A*)^2 + c2 ln v + q2 (ln v)^2 + q3 (ln v)^3
+  + (c3 + c4 ln v) ln(P / P_ref)
   (A* = the strongest revolution's anomaly at the impact point,
   :func:`pipeline.flat.estimates.impact_amplitude_ue`; v in m/s; P the estimated static
-  wheel load) by robust least squares on the detected defects of both kinds together (the
-  error per kind and per speed band is printed, and a 4-fold cross-validated figure);
+  wheel load) by robust least squares on the detected defects of both kinds together; the
+  error per kind and per speed band is printed, and a 4-fold cross-validated figure;
 * ``impact_coefficients``: P_max - P_static = k0 + k1 A (kN, A the hit's largest anomaly)
   against the simulator's peak hit force, on fresh flats at <= 50 km/h.
 
@@ -103,18 +104,22 @@ def simulated_features(layout, params: FlatParams) -> tuple[np.ndarray, list[tup
 
 
 def depth_design(amplitude: np.ndarray, speed: np.ndarray, load: np.ndarray, params: FlatParams) -> np.ndarray:
-    """Columns [1, ln A*, (ln A*)^2, ln v, (ln v)^2, ln(P/P_ref), ln(P/P_ref) ln v] of the depth model, shape (n, 7)."""
+    """Columns [1, ln A*, (ln A*)^2, ln v, (ln v)^2, (ln v)^3, ln(P/P_ref), ln(P/P_ref) ln v] of the depth model.
+
+    Shape (n, 8).
+    """
     log_a, log_v = np.log(amplitude), np.log(speed)
     log_load = np.log(load / params.depth_reference_load_kN)
-    return np.column_stack([np.ones_like(log_a), log_a, log_a ** 2, log_v, log_v ** 2, log_load, log_load * log_v])
+    return np.column_stack([np.ones_like(log_a), log_a, log_a ** 2, log_v, log_v ** 2, log_v ** 3,
+                            log_load, log_load * log_v])
 
 
-def robust_fit(design: np.ndarray, depth: np.ndarray) -> np.ndarray:
-    """Coefficients of ln d ~ design, soft L1 at 10 % in ln d.
+def robust_fit(design: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Coefficients of target ~ design, soft L1 at 0.1 (10 % in a log).
 
     A few hits whose peak is dominated by ringing or lost contact would otherwise drag the fit.
     """
-    return scipy.optimize.least_squares(lambda c: design @ c - np.log(depth), np.zeros(design.shape[1]),
+    return scipy.optimize.least_squares(lambda c: design @ c - target, np.zeros(design.shape[1]),
                                         loss="soft_l1", f_scale=0.1).x
 
 
@@ -137,12 +142,13 @@ def main() -> None:
     depth, speed, peak, amplitude, force, static, estimated_static, rounded = f.T
     load = np.where(np.isfinite(estimated_static), estimated_static, params.depth_reference_load_kN)
     design = depth_design(amplitude, speed, load, params)
-    coef = robust_fit(design, depth)
+    coef = robust_fit(design, np.log(depth))
     rel = np.exp(design @ coef) / depth - 1
     print("depth_coefficients =", tuple(round(float(c), 4) for c in coef[[0, 1, 3]]))
     print("depth_quadratic_coefficients =", tuple(round(float(c), 4) for c in coef[[2, 4]]))
-    print("depth_load_exponent =", round(float(coef[5]), 4))
-    print("depth_load_speed_coefficient =", round(float(coef[6]), 4))
+    print("depth_speed_cubic_coefficient =", round(float(coef[5]), 4))
+    print("depth_load_exponent =", round(float(coef[6]), 4))
+    print("depth_load_speed_coefficient =", round(float(coef[7]), 4))
     log_a = np.log(np.geomspace(3.0, 300.0, 50))
     slope = coef[1] + 2 * coef[2] * log_a
     print(f"  d ln d / d ln A* over 3-300 ue: {slope.min():.3f}..{slope.max():.3f}"
@@ -153,7 +159,7 @@ def main() -> None:
     held_out = np.empty_like(rel)
     for k in range(4):
         train = folds != k
-        held_out[~train] = np.exp(design[~train] @ robust_fit(design[train], depth[train])) / depth[~train] - 1
+        held_out[~train] = np.exp(design[~train] @ robust_fit(design[train], np.log(depth[train]))) / depth[~train] - 1
     print(f"  4-fold cross-validated: within 30 % {np.mean(np.abs(held_out) <= 0.3):.0%}")
     for name, sel in (("fresh", rounded == 0), ("rounded", rounded == 1)):
         print(f"  {name}: median signed error {np.median(rel[sel]):+.1%}, within 30 % "

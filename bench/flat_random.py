@@ -11,6 +11,7 @@ defects >= 0.1 mm per flat kind.
 
     .venv/bin/python bench/flat_random.py                  # 16 trains, ~3 min on one core
     .venv/bin/python bench/flat_random.py --trains 40 --seed 2
+    .venv/bin/python bench/flat_random.py --seed 2 --defects   # also each flat's depth estimate
 
 Targets (issue 5): recall >= 99 % at >= 20 km/h; false alarms <= 0.3 % of healthy-wheel
 tests, opposite wheels included; depth within 30 % for defects >= 0.1 mm.
@@ -66,25 +67,51 @@ def random_train_scenario(seed: int, index: int, foot_ids: list[str]) -> tuple[d
     return scenario, dead
 
 
-def depth_errors_by_kind(results, truth) -> list[tuple[str, float, float]]:
-    """(kind, true depth mm, relative error) of every detected flat >= 0.1 mm."""
+def depth_errors_by_kind(results, truth) -> list[tuple[str, float, float, dict]]:
+    """(kind, true depth mm, relative error, what the estimate saw) of every detected flat >= 0.1 mm.
+
+    What it saw: the estimate (mm), the wheel's estimated static load (kN), and of the
+    defect's strongest hit its place (m), largest anomaly (ue) and the revolutions seen.
+    """
     out = []
     for axle in truth.axles:
         for wheel in axle.wheels:
             result = results.get((axle.index, wheel.side))
             for flat in wheel.flats:
                 seen = [h for h in flat.hits if IN_ARRAY_M[0] <= h.x_m <= IN_ARRAY_M[1]]
-                match = [d for d in (result.flat.defects if result else [])
+                match = [(d, group) for d, group in (zip(result.flat.defects, result.evidence["defect_hits"])
+                                                     if result else [])
                          if any(abs(d.t_hit_s - h.t_s) < 0.02 for h in seen)]
-                if match and flat.depth_mm >= 0.1 and match[0].depth_mm is not None:
-                    out.append((flat.kind, flat.depth_mm, match[0].depth_mm / flat.depth_mm - 1.0))
+                if match and flat.depth_mm >= 0.1 and match[0][0].depth_mm is not None:
+                    defect, group = match[0]
+                    hits = result.evidence["hits"]
+                    strongest = hits[max(group, key=lambda i: hits[i]["peak_ue"])]
+                    out.append((flat.kind, flat.depth_mm, defect.depth_mm / flat.depth_mm - 1.0,
+                                {"estimate_mm": defect.depth_mm, "static_kN": result.static_load_kN,
+                                 "x_m": strongest["x_m"], "peak_ue": strongest["peak_ue"],
+                                 "revolutions": len(group)}))
     return out
+
+
+def print_defects(depth_errors, layout) -> None:
+    """One line per detected flat >= 0.1 mm, worst depth error first, with the factors it depends on."""
+    foot_x = np.array([s.x_m for s in layout.sensors if s.group == "foot"])
+    sleepers = np.asarray(layout.sleepers_x_m)
+    print(f"{'speed km/h':>10s} {'consist':>16s} {'kind':>8s} {'true mm':>8s} {'est. mm':>8s} {'error':>7s} "
+          f"{'static kN':>9s} {'to grating m':>12s} {'to sleeper m':>12s} {'peak ue':>8s} {'revs':>4s}")
+    for speed, consist, kind, depth, err, seen in sorted(depth_errors, key=lambda e: -abs(e[4])):
+        static = f"{seen['static_kN']:.0f}" if seen["static_kN"] else "-"
+        print(f"{speed:10.1f} {consist:>16s} {kind:>8s} {depth:8.3f} {seen['estimate_mm']:8.3f} {err:+7.0%} "
+              f"{static:>9s} {np.min(np.abs(foot_x - seen['x_m'])):12.3f} "
+              f"{np.min(np.abs(sleepers - seen['x_m'])):12.3f} {seen['peak_ue']:8.1f} {seen['revolutions']:4d}")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--trains", type=int, default=16)
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--defects", action="store_true",
+                        help="also print every detected flat's depth estimate and the factors it depends on")
     args = parser.parse_args()
     warnings.simplefilter("ignore", UserWarning)
     layout = default_layout()
@@ -94,7 +121,7 @@ def main() -> None:
     keys = ["tests", "defective", "healthy", "healthy opposite", "FP", "FP opposite", "FN",
             "not judged", "flats in array", "flats reported"]
     per_band = {band: dict.fromkeys(keys, 0) for band in SPEED_BANDS_KMH}
-    depth_errors, skipped, alarms = [], [], []
+    depth_errors, seen_defects, skipped, alarms = [], [], [], []
     detect_s = passage_s = 0.0
     for index in range(args.trains):
         scenario, dead = random_train_scenario(args.seed, index, foot_ids)
@@ -114,7 +141,9 @@ def main() -> None:
         band = next(b for b in SPEED_BANDS_KMH if b[0] <= train["speed_kmh"] < b[1])
         before = (per_band[band]["FP"], per_band[band]["FN"])
         score_run(results, truths[0], per_band[band], [])
-        depth_errors += [(band,) + e for e in depth_errors_by_kind(results, truths[0])]
+        defects = depth_errors_by_kind(results, truths[0])
+        depth_errors += [(band,) + e[:3] for e in defects]
+        seen_defects += [(train["speed_kmh"], train["consist"]) + e for e in defects]
         truth_wheels = {(a.index, w.side): w for a in truths[0].axles for w in a.wheels}
         for key, r in results.items():
             if r.flat.detected != bool(truth_wheels[key].flats):
@@ -155,6 +184,8 @@ def main() -> None:
     if passage_s:
         print(f"detection: {detect_s:.1f} s CPU for {passage_s:.0f} s of passages = "
               f"{passage_s / detect_s:.0f}x real time")
+    if args.defects:
+        print_defects(seen_defects, layout)
     for line in alarms:
         print("wrong verdict:", line)
     for line in skipped:

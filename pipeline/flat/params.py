@@ -176,23 +176,32 @@ class FlatParams(BaseModel):
                     "the grating, against the grating's distance (m) from the nearest sleeper; "
                     "fitted to the simulator's rail model (bench/flat_calibrate.py)")
     depth_coefficients: tuple[float, float, float] = Field(
-        default=(-3.0692, -0.0527, -0.1215),
+        default=(-4.1672, 0.0061, 1.423),
         description="linear terms (c0, c1, c2) of the log depth model ln d_mm = c0 + c1 ln A* "
-                    "+ q1 (ln A*)^2 + c2 ln v + q2 (ln v)^2 (+ the load term), A* = the hit's "
+                    "+ q1 (ln A*)^2 + c2 ln v + q2 (ln v)^2 + q3 (ln v)^3 (+ the load terms), A* = the hit's "
                     "anomaly at the impact point (microstrain), v in m/s; fitted by "
                     "bench/flat_calibrate.py")
     depth_quadratic_coefficients: tuple[float, float] = Field(
-        default=(0.1294, -0.0367),
+        default=(0.1236, -0.7835),
         description="(q1, q2) of the log depth model: curvature in ln A* (contact loss over "
-                    "deep flats saturates the impact) and in ln v (the impact has a maximum "
-                    "over speed); fitted by bench/flat_calibrate.py")
+                    "deep flats saturates the impact) and in ln v; fitted by bench/flat_calibrate.py")
+    depth_speed_cubic_coefficient: float = Field(
+        default=0.111,
+        description="q3 of the log depth model: the impact of a flat rises, falls and rises again "
+                    "with speed (contact loss, then the P2 resonance: seed notes), the lowest "
+                    "polynomial in ln v with that shape is a cubic; fitted by bench/flat_calibrate.py")
+    depth_speed_range_kmh: tuple[float, float] = Field(
+        default=(10.0, 120.0),
+        description="speeds (km/h) the depth model was calibrated over; a wheel outside is "
+                    "estimated with the relation at the nearer end (the cubic in ln v must not "
+                    "be extrapolated)")
     depth_load_exponent: float = Field(
-        default=0.3743,
+        default=0.3432,
         description="c3 of the log depth model: + c3 ln(P / depth_reference_load_kN), P the "
                     "wheel's static load (kN); a lighter wheel strikes with less force for the "
                     "same flat; fitted by bench/flat_calibrate.py")
     depth_load_speed_coefficient: float = Field(
-        default=-0.2538,
+        default=-0.2471,
         description="c4 of the log depth model: + c4 ln(P / depth_reference_load_kN) ln v: a "
                     "lighter wheel loses contact over a flat at a lower speed, so the speed term "
                     "depends on the load; fitted by bench/flat_calibrate.py")
@@ -216,6 +225,9 @@ class FlatParams(BaseModel):
 
     @model_validator(mode="after")
     def _influence_table(self) -> FlatParams:
+        slowest, fastest = self.depth_speed_range_kmh
+        if not 0 < slowest < fastest:
+            raise ValueError("depth_speed_range_kmh: need 0 < low < high (km/h)")
         low, high = self.unknown_diameter_range_m
         if not 0.3 < low <= high < 1.5:
             raise ValueError("unknown_diameter_range_m: need 0.3 < low <= high < 1.5 (m)")

@@ -54,13 +54,24 @@ def test_impact_amplitude_rejects_bad_input():
 
 def test_depth_relation_uses_every_term():
     params = FlatParams(depth_coefficients=(0.1, 0.5, -0.2), depth_quadratic_coefficients=(0.01, 0.02),
-                        depth_load_exponent=0.3, depth_load_speed_coefficient=-0.1, depth_reference_load_kN=70.0)
+                        depth_speed_cubic_coefficient=0.003, depth_load_exponent=0.3,
+                        depth_load_speed_coefficient=-0.1, depth_reference_load_kN=70.0)
     la, lv, lp = math.log(20.0), math.log(10.0), math.log(35.0 / 70.0)
-    expected = math.exp(0.1 + 0.5 * la + 0.01 * la ** 2 - 0.2 * lv + 0.02 * lv ** 2 + (0.3 - 0.1 * lv) * lp)
+    speed_terms = -0.2 * lv + 0.02 * lv ** 2 + 0.003 * lv ** 3
+    expected = math.exp(0.1 + 0.5 * la + 0.01 * la ** 2 + speed_terms + (0.3 - 0.1 * lv) * lp)
     assert depth_mm(20.0, 10.0, 35.0, params) == pytest.approx(expected, rel=1e-12)
     # no load estimate: the reference load, so the load terms vanish
     assert depth_mm(20.0, 10.0, None, params) == pytest.approx(
-        math.exp(0.1 + 0.5 * la + 0.01 * la ** 2 - 0.2 * lv + 0.02 * lv ** 2), rel=1e-12)
+        math.exp(0.1 + 0.5 * la + 0.01 * la ** 2 + speed_terms), rel=1e-12)
+
+
+def test_depth_relation_is_held_at_the_calibrated_speeds():
+    params = FlatParams()
+    assert depth_mm(30.0, 5 / 3.6, 70.0, params) == depth_mm(30.0, 10 / 3.6, 70.0, params)
+    assert depth_mm(30.0, 160 / 3.6, 70.0, params) == depth_mm(30.0, 120 / 3.6, 70.0, params)
+    assert depth_mm(30.0, 15 / 3.6, 70.0, params) != depth_mm(30.0, 10 / 3.6, 70.0, params)
+    with pytest.raises(ValueError, match="depth_speed_range_kmh"):
+        FlatParams(depth_speed_range_kmh=(50.0, 20.0))
 
 
 def test_depth_rejects_non_positive_anomaly_or_speed():
