@@ -41,10 +41,10 @@ What each term assumes:
 * The quadratic in ln A* holds only over the calibrated range (A* 3-300 ue):
   ``bench/flat_calibrate.py`` checks that d still rises with A* there.
 
-On the calibration set (363 defects, 4-fold cross-validated) 88 % of depths are within
-30 % (fresh 93 %, rounded 82 %; the previous relation on the largest anomaly with ln A,
-ln v, ln P alone: 80 %); on 643 other single-vehicle defects (other seeds and tread
-positions) fresh 89 % and rounded 78 % (previous 80 % and 78 %).  Flats of 0.1 mm come out
+On the calibration set (363 defects) 88 % of depths are within 30 %, also 4-fold
+cross-validated (fresh 93 %, rounded 82 %; the previous relation, on the largest anomaly
+with ln A, ln v, ln P alone: 80 %); on 643 other single-vehicle defects (other seeds and
+tread positions) fresh 89 % and rounded 78 % (previous 80 % and 78 %).  Flats of 0.1 mm come out
 ~15-25 % deep and 0.35 mm ones ~10 % shallow: the pooled scatter of A* shrinks the fit.
 
 Length assumes the fresh (chord) relation d = R - sqrt(R^2 - L^2/4) ~ L^2/(8R); a rounded
