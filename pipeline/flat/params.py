@@ -176,14 +176,46 @@ class FlatParams(BaseModel):
                     "the grating, against the grating's distance (m) from the nearest sleeper; "
                     "fitted to the simulator's rail model (bench/flat_calibrate.py)")
     depth_coefficients: tuple[float, float, float] = Field(
-        default=(-5.172, 1.037, -0.271),
-        description="log depth model: ln d_mm = c0 + c1 ln A + c2 ln v (+ the load term), A = peak anomaly "
-                    "(microstrain) of the hit, v in m/s; fitted by bench/flat_calibrate.py")
+        default=(-4.1672, 0.0061, 1.423),
+        description="linear terms (c0, c1, c2) of the log depth model ln d_mm = c0 + c1 ln A* "
+                    "+ q1 (ln A*)^2 + c2 ln v + q2 (ln v)^2 + q3 (ln v)^3 (+ the load terms), A* = the hit's "
+                    "anomaly at the impact point (microstrain), v in m/s; fitted by "
+                    "bench/flat_calibrate.py")
+    depth_quadratic_coefficients: tuple[float, float] = Field(
+        default=(0.1236, -0.7835),
+        description="(q1, q2) of the log depth model: curvature in ln A* (contact loss over "
+                    "deep flats saturates the impact) and in ln v; fitted by bench/flat_calibrate.py")
+    depth_speed_cubic_coefficient: float = Field(
+        default=0.111,
+        description="q3 of the log depth model: the impact of a flat rises, falls and rises again "
+                    "with speed (contact loss, then the P2 resonance: seed notes), the lowest "
+                    "polynomial in ln v with that shape is a cubic; fitted by bench/flat_calibrate.py")
+    depth_speed_range_kmh: tuple[float, float] = Field(
+        default=(10.0, 120.0),
+        description="speeds (km/h) the depth model was calibrated over; a wheel outside is "
+                    "estimated with the relation at the nearer end (the cubic in ln v must not "
+                    "be extrapolated)")
     depth_load_exponent: float = Field(
-        default=-0.255,
+        default=0.3432,
         description="c3 of the log depth model: + c3 ln(P / depth_reference_load_kN), P the "
                     "wheel's static load (kN); a lighter wheel strikes with less force for the "
                     "same flat; fitted by bench/flat_calibrate.py")
+    depth_load_speed_coefficient: float = Field(
+        default=-0.2471,
+        description="c4 of the log depth model: + c4 ln(P / depth_reference_load_kN) ln v: a "
+                    "lighter wheel loses contact over a flat at a lower speed, so the speed term "
+                    "depends on the load; fitted by bench/flat_calibrate.py")
+    depth_decay_per_m: float = Field(
+        default=1.33, gt=0,
+        description="beta (1/m) of the foot strain's decay away from an impact, exp(-beta r)"
+                    "(cos beta r - sin beta r): 0.64 at the 0.15 m pitch, as the simulated rail "
+                    "(tests/sim/test_physics.py); used to carry the gratings' anomalies to the "
+                    "impact point")
+    depth_fit_reach_m: float = Field(
+        default=0.16, gt=0,
+        description="gratings of a hit within this distance (m) of the impact enter the fit of "
+                    "its amplitude at the impact point (one pitch: the two bracketing gratings "
+                    "and the one under it)")
     depth_reference_load_kN: float = Field(
         default=70.0, gt=0, description="reference static wheel load (kN) of the depth model")
     impact_coefficients: tuple[float, float] = Field(
@@ -193,6 +225,9 @@ class FlatParams(BaseModel):
 
     @model_validator(mode="after")
     def _influence_table(self) -> FlatParams:
+        slowest, fastest = self.depth_speed_range_kmh
+        if not 0 < slowest < fastest:
+            raise ValueError("depth_speed_range_kmh: need 0 < low < high (km/h)")
         low, high = self.unknown_diameter_range_m
         if not 0.3 < low <= high < 1.5:
             raise ValueError("unknown_diameter_range_m: need 0.3 < low <= high < 1.5 (m)")
