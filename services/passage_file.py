@@ -31,8 +31,11 @@ def quiet_baseline(layout: Layout, batches: list[frames.FrameBatch]) -> dict[str
     strain preview (the detectors use the segmentation's own baseline, not this)."""
     out = {}
     for g in layout.groups:
-        n = max(1, round(g.rate_hz / 100))  # batches of 10 ms in one second
-        first = [b.wavelengths_nm for b in batches if b.group == g.name][:n]
+        first, frames_seen = [], 0
+        for b in batches:
+            if b.group == g.name and frames_seen < g.rate_hz:
+                first.append(b.wavelengths_nm)
+                frames_seen += b.frame_count
         lam0 = np.array([s.lambda0_nm for s in layout.sensors_in(g.name)])
         if first:
             with warnings.catch_warnings():
