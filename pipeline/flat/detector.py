@@ -304,6 +304,48 @@ def _hit_grating_peaks(centred: np.ndarray, rows: np.ndarray, offsets: np.ndarra
         return largest, np.sqrt(np.square(np.where(in_impact, magnitude, 0.0)).sum(axis=1) / counts)
 
 
+def _neighbour_fraction(wheel: PreparedWheel, used: list[str], columns: list[int], strongest: int, hit: Hit,
+                        centred: np.ndarray, offsets: np.ndarray, impact_rms_ue: float, params: FlatParams
+                        ) -> tuple[tuple[str, str], float] | None:
+    """The strongest grating's two adjacent gratings and the larger one's share of its impact RMS.
+
+    Parameters
+    ----------
+    wheel : PreparedWheel
+    used, columns : list
+        The wheel's used gratings and their columns in ``wheel.grating_ids``.
+    strongest : int
+        Index in ``used`` of the hit's strongest grating.
+    hit : Hit
+    centred, offsets : ndarray
+        As in :func:`_checked_hits`, shapes (n_used, n_seg) and (n_used,).
+    impact_rms_ue : float
+        The strongest grating's RMS strain over the hit's impact (microstrain, as
+        :func:`_hit_grating_peaks`).
+    params : FlatParams
+
+    Returns
+    -------
+    ((str, str), float) or None
+        The adjacent gratings' ids and the larger of their impact RMS divided by
+        ``impact_rms_ue``; None unless both gratings one pitch either side are used
+        and observed over the hit (an end grating, a dead or lost neighbour: the nearer
+        side of the impact is unknown, so nothing is judged).
+    """
+    positions = wheel.grating_x_m[columns]  # m, of the used gratings
+    pitch = float(np.diff(np.sort(wheel.grating_x_m)).min())
+    adjacent = np.flatnonzero(np.isclose(np.abs(positions - positions[strongest]), pitch, rtol=0.25))
+    if adjacent.size != 2:
+        return None
+    # The RMS over the impact itself, not the largest sample over the whole anomaly: a
+    # neighbour's largest can come from noise or ringing elsewhere in a long low-speed anomaly.
+    _, impact_rms = _hit_grating_peaks(centred, adjacent, offsets[adjacent], np.broadcast_to(
+        [[hit.start, hit.stop, hit.sample, _impact_half_samples(wheel, params)]], (2, 4)))
+    if not np.isfinite(impact_rms).all():
+        return None
+    return (used[adjacent[0]], used[adjacent[1]]), float(impact_rms.max() / impact_rms_ue)
+
+
 def _checked_hits(wheel: PreparedWheel, used: list[str], columns: list[int], hits: list[Hit],
                   measured: list[tuple[list[float], list[float]]], centred: np.ndarray, offsets: np.ndarray,
                   origin: int, half_widths: np.ndarray, limits: dict[str, tuple[float, float]],
@@ -345,6 +387,13 @@ def _checked_hits(wheel: PreparedWheel, used: list[str], columns: list[int], hit
         elif per_grating[strongest] < params.min_peak_over_limit * half_widths[g]:
             rejected[i] = (f"peak {per_grating[strongest]:.2f} ue is below {params.min_peak_over_limit} "
                            f"x the {strongest} limit")
+        elif (g in rms and (spread := _neighbour_fraction(
+                wheel, used, columns, g, hit, centred, offsets, rms[g], params)) is not None
+              and spread[1] < params.min_neighbour_fraction):
+            rejected[i] = (f"the gratings adjacent to {strongest} ({', '.join(spread[0])}) carry at most "
+                           f"{spread[1]:.2f} of its impact RMS {rms[g]:.2f} ue, below "
+                           f"min_neighbour_fraction {params.min_neighbour_fraction}: one grating disturbed, "
+                           "not an impact on the rail")
         else:
             if background is None:
                 background = periodic_background_ue(centred, offsets, params.min_gratings)

@@ -116,6 +116,11 @@ class FlatParams(BaseModel):
         description="a hit's strongest excursion must exceed this multiple of its grating's "
                     "Chauvenet half-width; noise that just grazes the limits on three gratings "
                     "at once is not an impact")
+    min_neighbour_fraction: float = Field(
+        default=0.23, ge=0, lt=1,
+        description="a hit is one grating disturbed, not an impact, when neither grating adjacent to its "
+                    "strongest has this fraction of its impact RMS; judged only if both are usable "
+                    "(tests/pipeline/test_flat_neighbour_fraction.py: real flats >= 0.47, half of it)")
     min_peak_over_background: float = Field(
         default=3.0, ge=1,
         description="a hit's strongest excursion must exceed this multiple of the wheel's "
