@@ -770,6 +770,17 @@ class Segmenter:
 
     def _add_axle(self, p: _Passage, axle: AxlePass) -> None:
         prm = self.params
+        # Two axles closer than axle_split_m (half the shortest wheelbase) are one axle whose
+        # pulses split: a light wheel with a flat loses contact, its strain dips below the
+        # trigger's off level and rises again, and the later pulses group into an "axle" a
+        # few centimetres behind the first.
+        for k, other in enumerate(p.axles, start=1):
+            apart_m = abs(other.t_mid_s - axle.t_mid_s) * abs(axle.velocity_mps)
+            if apart_m < prm.axle_split_m:
+                self._counters["axles_split_pulses"] += 1
+                p.notes.append(f"pulses {apart_m:.2f} m from axle {k} (closer than axle_split_m "
+                               f"{prm.axle_split_m:g} m) taken as that axle's, not a new axle")
+                return
         if p.axles and np.sign(axle.velocity_mps) != np.sign(p.axles[0].velocity_mps):
             p.notes.append(f"axle {len(p.axles) + 1} moved against the train's direction")
         p.axles.append(axle)

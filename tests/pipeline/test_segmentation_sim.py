@@ -370,3 +370,20 @@ def test_a_train_tripling_its_speed_between_bogies_keeps_every_axle(layout):
     for got, want in zip(records[0].axles[1:], truth.axles[1:]):
         assert got.speed_kmh == pytest.approx(want.speed_kmh, rel=0.01)
     assert records[0].acceleration_mps2 > 1.0
+
+
+def test_a_light_wheel_losing_contact_on_its_flat_is_still_one_axle(layout):
+    """An empty wagon's 25 kN wheel with a 0.33 mm flat leaves the rail after the impact: its
+    strain dips below the pulse trigger's off level and rises again, and the later pulses
+    once made a second "axle" 0.3 m behind (the randomised flat benchmark, seed 1 train 3)."""
+    flats = {"1/left": {"flats": [{"depth_mm": 0.328, "kind": "rounded", "position_deg": 141.8}]},
+             "3/right": {"flats": [{"depth_mm": 0.214, "kind": "rounded", "position_deg": 203.1}]}}
+    empty = {**train("freight4_empty", 41.4, "+x", 1), "wheels": flats}
+    blocks, truths = simulate(scenario([empty], seed=1003))
+    events = feed_blocks(Segmenter(layout), blocks)
+    _, windows, records = split(events)
+    truth = truths[0]
+    assert len(records) == 1 and records[0].axle_count == len(truth.axles) == 4
+    for got, want in zip(records[0].axles, truth.axles):
+        assert abs(got.t_s - want.t_s) < 0.01
+    assert len(windows) == 8
