@@ -329,7 +329,7 @@ class DetectService:
                 p.raw.append(stored)
                 p.last_raw_ns = max(p.last_raw_ns, batch.t0_ns)
                 if p.recorder is not None and p.recorder.raw_pending == 1:  # caught up: record it now
-                    p.recorder.copy_raw(1)
+                    p.recorder.add_latest(batch, stored)
 
     def _refuse_foreign(self, ctx: SiteContext, site: str, layout_id: int | None, what: str) -> bool:
         """Count and log a message of another site (or, when it names one, another layout)."""

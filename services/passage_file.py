@@ -76,6 +76,15 @@ class PassageFile(PassageRecorder):
             else:
                 self._add_preview(batch)
 
+    def add_latest(self, batch: frames.FrameBatch, stored: bytes) -> None:
+        """Record the batch just spooled (``stored``, decoded as ``batch``) when nothing is
+        pending before it: from the caller's copy, without reading it back from the spool."""
+        if self.raw_pending != 1:
+            raise ValueError(f"{self.raw_pending} batches are pending: the latest must wait its turn")
+        self._copy.skip(stored)
+        self.add_raw(batch.group, batch.t0_ns, stored)
+        self._add_preview(batch)
+
     def _add_preview(self, batch: frames.FrameBatch) -> None:
         sensors = self._layout.sensors_in(batch.group)
         self.add_strain_preview(batch, [s.id for s in sensors], self._baseline_nm[batch.group],

@@ -186,5 +186,10 @@ class SpoolReader:
         self.taken += n
         return out
 
+    def skip(self, payload: bytes) -> None:
+        """Pass over the next pending payload, which the caller already holds as ``payload``."""
+        self._file.seek(_SPOOL_LENGTH.size + len(payload), 1)
+        self.taken += 1
+
     def close(self) -> None:
         self._file.close()

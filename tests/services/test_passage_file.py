@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from schemas import frames
 from schemas import recording as rec
@@ -37,19 +38,27 @@ def test_margin_and_live_batches_are_all_recorded_in_order_with_their_preview(tm
     f = PassageFile(tmp_path / "p.mcap", {}, LAYOUT, spool)
     f.copy_raw(16)  # one slice between two messages
     assert f.raw_pending == 284
+    with pytest.raises(ValueError, match="pending"):  # a live batch never jumps the margin
+        f.add_latest(frames.decode(_batch(0)), _batch(0))
     for i in range(300, 320):  # live batches keep arriving while the margin is copied
         spool.append(_batch(i))
     f.copy_raw(16)
     assert f.raw_pending == 288
+    f.copy_raw()
+    for i in range(320, 330):  # caught up: each live batch recorded from the worker's copy
+        stored = _batch(i)
+        spool.append(stored)
+        f.add_latest(frames.decode(stored), stored)
+        assert f.raw_pending == 0
     path = f.finish()
     raw = [b for m in read_messages(path, topics=[rec.raw_topic("foot")]) for b in frames.decode_all(m.data)]
     first = [b.first_sample_index for b in raw]
-    assert first[0] == 0 and sum(b.frame_count for b in raw) == 320 * 50
+    assert first[0] == 0 and sum(b.frame_count for b in raw) == 330 * 50
     assert first == sorted(first), "raw in spool order"
     preview = [json.loads(m.data) for m in read_messages(path, topics=[rec.preview_topic("foot")])]
-    assert len(preview) == 320 * (50 // round(5000 / rec.PREVIEW_MAX_RATE_HZ))  # every batch, margin included
+    assert len(preview) == 330 * (50 // round(5000 / rec.PREVIEW_MAX_RATE_HZ))  # every batch, margin included
     # Zero: the median over the file's first second (batches 0-99, 0-99 ue): 49.5 ue.
-    assert preview[0]["SF01"] == -49.5 and preview[-1]["SF01"] == 319 - 49.5
+    assert preview[0]["SF01"] == -49.5 and preview[-1]["SF01"] == 329 - 49.5
     assert not f.part_path.exists()
 
 
