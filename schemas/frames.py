@@ -176,17 +176,17 @@ def join_contiguous(payloads: list[bytes]) -> list[bytes]:
     does not parse) starts a new run and is kept as it came.
     """
     out: list[bytes] = []
-    run_head: tuple | None = None  # fields of the run's first batch
-    run_values: list[bytes] = []
-    run_frames = 0
+    run: list[tuple[FrameBatch, bytes]] = []  # the run being joined: (batch, payload)
+    frames_in_run = 0
 
     def close_run() -> None:
-        if run_head is None:
-            return
-        magic, version, header_size, first, t0_ns, rate, _n, n_sensors, layout_id, site_len, group_len, names = run_head
-        head = _FIXED.pack(magic, version, header_size, first, t0_ns, rate, run_frames, n_sensors, layout_id,
-                           site_len, group_len)
-        out.append(head + names + b"".join(run_values))
+        if len(run) == 1:
+            out.append(run[0][1])
+        elif run:
+            head = bytearray(run[0][1][:len(run[0][1]) - run[0][0].wavelengths_nm.nbytes])
+            struct.pack_into("<I", head, 32, frames_in_run)  # frame_count, at offset 32
+            out.append(bytes(head) + b"".join(p[len(p) - b.wavelengths_nm.nbytes:] for b, p in run))
+        run.clear()
 
     for payload in payloads:
         try:
@@ -195,23 +195,22 @@ def join_contiguous(payloads: list[bytes]) -> list[bytes]:
             batch, end = None, -1
         if batch is None or end != len(payload):
             close_run()
-            run_head, run_values, run_frames = None, [], 0
             out.append(payload)
             continue
-        fields = _FIXED.unpack_from(payload, 0)
-        header_size = fields[2]
-        names = payload[_FIXED.size:header_size]
-        if run_head is not None:
-            same = (fields[0], fields[5], fields[7], fields[8], names) == \
-                (run_head[0], run_head[5], run_head[7], run_head[8], run_head[11])
-            continues = (fields[3] == run_head[3] + run_frames and
-                         fields[4] == run_head[4] + round(run_frames * 1e9 / run_head[5]))
-            if same and continues and run_frames + fields[6] <= MAX_FRAMES:
-                run_values.append(payload[header_size:])
-                run_frames += fields[6]
-                continue
-            close_run()
-        run_head, run_values, run_frames = (*fields, names), [payload[header_size:]], fields[6]
+        if run:
+            first, first_payload = run[0]
+            continues = (payload[:4] == first_payload[:4]
+                         and (batch.site, batch.group, batch.layout_id, batch.rate_hz, batch.sensor_count)
+                         == (first.site, first.group, first.layout_id, first.rate_hz, first.sensor_count)
+                         and batch.first_sample_index == first.first_sample_index + frames_in_run
+                         and batch.t0_ns == first.t0_ns + round(frames_in_run * 1e9 / first.rate_hz)
+                         and frames_in_run + batch.frame_count <= MAX_FRAMES)
+            if not continues:
+                close_run()
+        if not run:
+            frames_in_run = 0
+        run.append((batch, payload))
+        frames_in_run += batch.frame_count
     close_run()
     return out
 
