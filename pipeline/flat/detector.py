@@ -253,16 +253,21 @@ def _judge_stack(chunk: list[tuple], wheels: list[PreparedWheel], ys: list[np.nd
         largest, impact_rms = _hit_grating_peaks(centred, np.concatenate(pair_rows), np.concatenate(pair_offsets),
                                                  np.concatenate(pair_hits))
         largest, impact_rms = largest.tolist(), impact_rms.tolist()
-    results = []
+    measured: list[list[tuple[list[float], list[float]]]] = []  # per wheel, per hit
     at = 0  # first pair of the wheel's first hit
+    for k in range(len(chunk)):
+        measured.append([])
+        for hit in hits[k]:
+            measured[k].append((largest[at:at + len(hit.gratings)], impact_rms[at:at + len(hit.gratings)]))
+            at += len(hit.gratings)
+    spreads = _neighbour_fractions(chunk, wheels, hits, measured, centred, [s - o for s, o in zip(starts, origins)],
+                                   first, n_seg, params)
+    results = []
     for k, (i, used, columns, _) in enumerate(chunk):
         r0, r1 = first[k], first[k + 1]
-        measured = []
-        for hit in hits[k]:
-            measured.append((largest[at:at + len(hit.gratings)], impact_rms[at:at + len(hit.gratings)]))
-            at += len(hit.gratings)
-        results.append(_checked_hits(wheels[i], used, columns, hits[k], measured, centred[r0:r1, :n_seg[k]],
-                                     starts[k] - origins[k], origins[k], half_widths[r0:r1],
+        results.append(_checked_hits(wheels[i], used, columns, hits[k], measured[k], spreads[k],
+                                     centred[r0:r1, :n_seg[k]], starts[k] - origins[k], origins[k],
+                                     half_widths[r0:r1],
                                      dict(zip(used, zip(lower[r0:r1].tolist(), upper[r0:r1].tolist()))),
                                      params))
     return results
@@ -304,62 +309,94 @@ def _hit_grating_peaks(centred: np.ndarray, rows: np.ndarray, offsets: np.ndarra
         return largest, np.sqrt(np.square(np.where(in_impact, magnitude, 0.0)).sum(axis=1) / counts)
 
 
-def _neighbour_fraction(wheel: PreparedWheel, used: list[str], columns: list[int], strongest: int, hit: Hit,
-                        centred: np.ndarray, offsets: np.ndarray, impact_rms_ue: float, params: FlatParams
-                        ) -> tuple[tuple[str, str], float] | None:
-    """The strongest grating's two adjacent gratings and the larger one's share of its impact RMS.
+def _strongest(gratings: tuple[int, ...], largest: list[float]) -> int | None:
+    """Index in ``gratings`` of the grating with the largest finite peak (the first of equals), or None."""
+    finite = [(v, -n) for n, v in enumerate(largest) if v == v]
+    return -max(finite)[1] if finite else None
+
+
+def _neighbour_fractions(chunk: list[tuple], wheels: list[PreparedWheel], hits: list[list[Hit]],
+                         measured: list[list[tuple[list[float], list[float]]]], centred: np.ndarray,
+                         offsets: list[np.ndarray], first: list[int], n_seg: list[int], params: FlatParams
+                         ) -> list[list[tuple[tuple[str, str], float] | None]]:
+    """Per wheel and hit: the strongest grating's two adjacent gratings and the larger one's share of its impact RMS.
+
+    The share is the larger of the two adjacent gratings' RMS over the hit's impact divided
+    by the strongest grating's (the RMS over the impact itself, not the largest sample over
+    the whole anomaly: a neighbour's largest can come from noise or ringing elsewhere in a
+    long low-speed anomaly).  None unless both gratings one pitch either side are used and
+    observed over the hit (an end grating, a dead or lost neighbour: the nearer side of the
+    impact is unknown, so nothing is judged), or when the strongest grating has no impact RMS.
+    Every pair of the chunk is measured in one pass per segment length (each row over the
+    wheel's own samples, as alone).
 
     Parameters
     ----------
-    wheel : PreparedWheel
-    used, columns : list
-        The wheel's used gratings and their columns in ``wheel.grating_ids``.
-    strongest : int
-        Index in ``used`` of the hit's strongest grating.
-    hit : Hit
-    centred, offsets : ndarray
-        As in :func:`_checked_hits`, shapes (n_used, n_seg) and (n_used,).
-    impact_rms_ue : float
-        The strongest grating's RMS strain over the hit's impact (microstrain, as
-        :func:`_hit_grating_peaks`).
+    chunk, wheels, hits : as in :func:`_judge_stack`
+    measured : list of list of (list of float, list of float)
+        Per wheel and hit, its gratings' largest |strain| and impact RMS (NaN where none).
+    centred : ndarray, shape (n_rows, n_samples)
+        The chunk's used gratings' strain minus the predictive location, one row per (wheel, grating).
+    offsets : list of ndarray of int
+        Per wheel, its used gratings' segment starts on its hits' time axis.
+    first : list of int
+        Per wheel, its first row of ``centred`` (and the end).
+    n_seg : list of int
+        Per wheel, its samples per row.
     params : FlatParams
-
-    Returns
-    -------
-    ((str, str), float) or None
-        The adjacent gratings' ids and the larger of their impact RMS divided by
-        ``impact_rms_ue``; None unless both gratings one pitch either side are used
-        and observed over the hit (an end grating, a dead or lost neighbour: the nearer
-        side of the impact is unknown, so nothing is judged).
     """
-    positions = wheel.grating_x_m[columns]  # m, of the used gratings
-    pitch = float(np.diff(np.sort(wheel.grating_x_m)).min())
-    adjacent = np.flatnonzero(np.isclose(np.abs(positions - positions[strongest]), pitch, rtol=0.25))
-    if adjacent.size != 2:
-        return None
-    # The RMS over the impact itself, not the largest sample over the whole anomaly: a
-    # neighbour's largest can come from noise or ringing elsewhere in a long low-speed anomaly.
-    _, impact_rms = _hit_grating_peaks(centred, adjacent, offsets[adjacent], np.broadcast_to(
-        [[hit.start, hit.stop, hit.sample, _impact_half_samples(wheel, params)]], (2, 4)))
-    if not np.isfinite(impact_rms).all():
-        return None
-    return (used[adjacent[0]], used[adjacent[1]]), float(impact_rms.max() / impact_rms_ue)
+    spreads: list[list] = [[None] * len(h) for h in hits]
+    pending: dict[int, list[tuple[int, int, list[int], float]]] = {}  # by n_seg: (wheel, hit, adjacent, rms)
+    pairs: dict[int, tuple[list, list, list]] = {}  # by n_seg: rows, their starts, their hit spans
+    for k, (i, _, columns, _) in enumerate(chunk):
+        if not hits[k]:
+            continue
+        wheel = wheels[i]
+        positions = wheel.grating_x_m[columns]  # m, of the used gratings
+        pitch = float(np.diff(np.sort(wheel.grating_x_m)).min())
+        # np.isclose(|x_a - x_b|, pitch, rtol=0.25) of every pair, without its per-call cost.
+        adjacency = (np.abs(np.abs(positions[None, :] - positions[:, None]) - pitch)
+                     <= 1e-8 + 0.25 * pitch).tolist()
+        half = _impact_half_samples(wheel, params)
+        starts = offsets[k].tolist()
+        for h, (hit, (largest, impact_rms)) in enumerate(zip(hits[k], measured[k])):
+            n = _strongest(hit.gratings, largest)
+            if n is None or impact_rms[n] != impact_rms[n]:
+                continue
+            adjacent = [j for j, near in enumerate(adjacency[hit.gratings[n]]) if near]
+            if len(adjacent) != 2:
+                continue
+            pending.setdefault(n_seg[k], []).append((k, h, adjacent, impact_rms[n]))
+            rows, row_starts, spans = pairs.setdefault(n_seg[k], ([], [], []))
+            rows += [first[k] + j for j in adjacent]
+            row_starts += [starts[j] for j in adjacent]
+            spans += [[hit.start, hit.stop, hit.sample, half]] * 2
+    for length, (rows, row_starts, spans) in pairs.items():
+        _, neighbour_rms = _hit_grating_peaks(centred[:, :length], np.array(rows), np.array(row_starts),
+                                              np.array(spans))
+        for (k, h, adjacent, strongest_rms), pair in zip(pending[length], neighbour_rms.reshape(-1, 2).tolist()):
+            if math.isfinite(pair[0]) and math.isfinite(pair[1]):
+                used = chunk[k][1]
+                spreads[k][h] = (used[adjacent[0]], used[adjacent[1]]), max(pair) / strongest_rms
+    return spreads
 
 
 def _checked_hits(wheel: PreparedWheel, used: list[str], columns: list[int], hits: list[Hit],
-                  measured: list[tuple[list[float], list[float]]], centred: np.ndarray, offsets: np.ndarray,
+                  measured: list[tuple[list[float], list[float]]],
+                  spreads: list[tuple[tuple[str, str], float] | None], centred: np.ndarray, offsets: np.ndarray,
                   origin: int, half_widths: np.ndarray, limits: dict[str, tuple[float, float]],
                   params: FlatParams) -> Judged:
     """One wheel's confirmed hits with their peaks and the per-wheel plausibility checks.
 
     ``measured`` holds per hit its gratings' largest |strain| and impact RMS
-    (:func:`_hit_grating_peaks`, NaN where none).  ``centred`` is the used gratings' strain
+    (:func:`_hit_grating_peaks`, NaN where none), ``spreads`` per hit its strongest grating's
+    neighbours' share of its impact RMS (:func:`_neighbour_fractions`).  ``centred`` is the used gratings' strain
     minus the predictive location, shape (n_used, n_seg); ``offsets`` their segments' start
     on the hits' time axis, whose sample 0 is window sample ``origin``.
     """
     background = None  # computed for the first hit that needs it: most wheels have none
     summaries, peaks, rejected = [], [], {}
-    for i, (hit, (largest, impact_rms)) in enumerate(zip(hits, measured)):
+    for i, (hit, (largest, impact_rms), spread) in enumerate(zip(hits, measured, spreads)):
         per_grating = {used[g]: v for g, v in zip(hit.gratings, largest) if v == v}
         rms = {g: v for g, v in zip(hit.gratings, impact_rms) if v == v}
         t_hit = wheel.time_s(origin + hit.sample)
@@ -387,9 +424,7 @@ def _checked_hits(wheel: PreparedWheel, used: list[str], columns: list[int], hit
         elif per_grating[strongest] < params.min_peak_over_limit * half_widths[g]:
             rejected[i] = (f"peak {per_grating[strongest]:.2f} ue is below {params.min_peak_over_limit} "
                            f"x the {strongest} limit")
-        elif (g in rms and (spread := _neighbour_fraction(
-                wheel, used, columns, g, hit, centred, offsets, rms[g], params)) is not None
-              and spread[1] < params.min_neighbour_fraction):
+        elif spread is not None and spread[1] < params.min_neighbour_fraction:
             rejected[i] = (f"the gratings adjacent to {strongest} ({', '.join(spread[0])}) carry at most "
                            f"{spread[1]:.2f} of its impact RMS {rms[g]:.2f} ue, below "
                            f"min_neighbour_fraction {params.min_neighbour_fraction}: one grating disturbed, "
