@@ -22,7 +22,7 @@ wheel can be decided early and stay decided.
 
 Per-wheel and per-grating steps run on every wheel (grating) at hand in stacked passes
 (:func:`~pipeline.flat.wheel.prepare_wheels`, :func:`~pipeline.flat.normalise.normalised_strains`,
-:func:`judge_wheels`, :func:`~pipeline.flat.proximity.outlier_masks`): each wheel gets the
+:func:`judge_wheels`, :func:`~pipeline.flat.proximity.dataset_outliers`): each wheel gets the
 same numbers, bit for bit, as alone; the batch only saves the per-call cost.
 """
 
@@ -43,7 +43,7 @@ from pipeline.flat.estimates import chord_length_mm, depth_mm, impact_amplitude_
 from pipeline.flat.opposite import HitSummary, echo_source
 from pipeline.flat.params import FlatParams
 from pipeline.flat.posterior import GratingPosterior, predictives
-from pipeline.flat.proximity import outlier_masks
+from pipeline.flat.proximity import dataset_outliers
 from pipeline.flat.state import FlatSiteState
 from pipeline.flat.wheel import PreparedWheel
 
@@ -106,34 +106,69 @@ def unusable_gratings(layout: Layout, sensor_health: list[SensorHealth]) -> dict
     return unusable
 
 
+@dataclass(frozen=True)
+class GratingDatasets:
+    """Finite normalised samples of every (grating, wheel) dataset, grating by grating, in one array.
+
+    Attributes
+    ----------
+    grating_ids : list of str
+        Gratings with at least one dataset, sorted, length n_gr.
+    sets_per_grating : ndarray of int, shape (n_gr,)
+    counts : ndarray of int, shape (n_sets,)
+        Samples of each dataset: grating by grating, each grating's wheels in sorted order.
+    samples : ndarray, shape (counts.sum(),)
+        The datasets' samples (microstrain) one after another, each in time order.
+    """
+
+    grating_ids: list[str]
+    sets_per_grating: np.ndarray
+    counts: np.ndarray
+    samples: np.ndarray
+
+
 def datasets_by_grating(normalised: dict[WheelKey, np.ndarray],
-                         wheels: dict[WheelKey, PreparedWheel]) -> dict[str, list[np.ndarray]]:
-    """Finite normalised samples of every (grating, wheel), wheels in sorted order."""
-    datasets: dict[str, list[np.ndarray]] = {}
+                        wheels: dict[WheelKey, PreparedWheel]) -> GratingDatasets:
+    """Finite normalised samples of every (grating, wheel) with at least 3 of them, wheels in sorted order."""
+    pieces, counts, ids = [], [], []
     for key in sorted(wheels):
         y = normalised[key].T  # (n_g, n_seg): each grating's samples in time order
         finite = np.isfinite(y)
-        counts = finite.sum(axis=1)
-        samples = y[finite]
-        ends = np.cumsum(counts).tolist()
-        for gid, end, count in zip(wheels[key].grating_ids, ends, counts.tolist()):
-            if count >= _MIN_DATASET_SAMPLES:
-                datasets.setdefault(gid, []).append(samples[end - count:end])
-    return datasets
+        pieces.append(y[finite])
+        counts.append(finite.sum(axis=1))
+        ids += wheels[key].grating_ids
+    counts = np.concatenate(counts) if counts else np.zeros(0, dtype=int)
+    kept = np.flatnonzero(counts >= _MIN_DATASET_SAMPLES)
+    grating_ids = sorted({ids[i] for i in kept.tolist()})
+    rank_of = {g: r for r, g in enumerate(grating_ids)}
+    ranks = np.array([rank_of[ids[i]] for i in kept.tolist()], dtype=int)
+    order = np.argsort(ranks, kind="stable")  # grating by grating, wheels still in sorted order
+    chosen = kept[order]
+    kept_counts = counts[chosen]
+    # Gather each chosen dataset's run of samples from the wheel-by-wheel concatenation.
+    runs = np.repeat((np.cumsum(counts) - counts)[chosen] - (np.cumsum(kept_counts) - kept_counts), kept_counts)
+    samples = np.concatenate(pieces)[runs + np.arange(runs.size)] if pieces else np.zeros(0)
+    return GratingDatasets(grating_ids, np.bincount(ranks, minlength=len(grating_ids)), kept_counts, samples)
 
 
-def update_posteriors(datasets: dict[str, list[np.ndarray]], state: FlatSiteState,
-                       params: FlatParams) -> tuple[dict[str, GratingPosterior], dict[str, int]]:
+def update_posteriors(datasets: GratingDatasets, state: FlatSiteState,
+                      params: FlatParams) -> tuple[dict[str, GratingPosterior], dict[str, int]]:
+    """Each grating's posterior after the passage's inlier datasets, and its outlier count."""
     posteriors = dict(state.posteriors)
     outliers = {}
-    ids = sorted(datasets)
-    for gid, is_outlier in zip(ids, outlier_masks([datasets[g] for g in ids], params.outlier_proximity_fraction)):
-        sets = datasets[gid]
+    is_outlier = dataset_outliers(datasets.samples, datasets.counts, datasets.sets_per_grating,
+                                  params.outlier_proximity_fraction)
+    inlier_sample = np.repeat(~is_outlier, datasets.counts)
+    set_ends = np.cumsum(datasets.sets_per_grating).tolist()
+    sample_ends = np.cumsum(datasets.counts)[np.array(set_ends, dtype=int) - 1].tolist() if set_ends else []
+    set_start = sample_start = 0
+    for gid, set_end, sample_end in zip(datasets.grating_ids, set_ends, sample_ends):
         prior = posteriors.get(gid, GratingPosterior()).tempered(params.prior_max_samples)
         # One batch update with all inliers equals updating wheel by wheel (conjugacy).
-        inliers = [y for y, out in zip(sets, is_outlier) if not out]
-        posteriors[gid] = prior.updated(np.concatenate(inliers)) if inliers else prior
-        outliers[gid] = int(is_outlier.sum())
+        inliers = datasets.samples[sample_start:sample_end][inlier_sample[sample_start:sample_end]]
+        posteriors[gid] = prior.updated(inliers) if inliers.size else prior
+        outliers[gid] = int(is_outlier[set_start:set_end].sum())
+        set_start, sample_start = set_end, sample_end
     return posteriors, outliers
 
 

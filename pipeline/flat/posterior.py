@@ -60,7 +60,8 @@ class GratingPosterior(BaseModel):
         ybar = float(np.mean(y))
         squares = float(np.sum((y - ybar) ** 2))
         k_new = self.k + n
-        return GratingPosterior(
+        # Valid by construction (n > 0, squares >= 0): skip pydantic's validation, ~20 us a call.
+        return GratingPosterior.model_construct(
             mu=(self.k * self.mu + n * ybar) / k_new,
             k=k_new,
             alpha=self.alpha + n / 2.0,
@@ -78,7 +79,7 @@ class GratingPosterior(BaseModel):
         if self.k <= max_samples:
             return self
         weight = max_samples / self.k
-        return GratingPosterior(
+        return GratingPosterior.model_construct(
             mu=self.mu,
             k=self.k * weight,
             alpha=NON_INFORMATIVE_ALPHA + (self.alpha - NON_INFORMATIVE_ALPHA) * weight,

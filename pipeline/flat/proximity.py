@@ -36,7 +36,7 @@ def _student_t_pdf(x: np.ndarray, df: np.ndarray, loc: np.ndarray, scale: np.nda
     return np.exp(pdf, out=pdf)
 
 
-def grouped_dataset_pdfs(groups: list[list[np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+def dataset_pdfs(samples: np.ndarray, counts: np.ndarray, group_sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Posterior predictive PDF of every dataset, on one grid per group of datasets.
 
     From the non-informative prior, the predictive of dataset i (n samples, mean ybar,
@@ -47,22 +47,23 @@ def grouped_dataset_pdfs(groups: list[list[np.ndarray]]) -> tuple[np.ndarray, np
 
     Parameters
     ----------
-    groups : list of list of ndarray, each shape (n_i,), n_i >= 3
-        Per group (grating), its datasets: finite normalised strain samples (microstrain).
-        Every group holds at least one dataset.
+    samples : ndarray, shape (counts.sum(),)
+        Every dataset's finite normalised strain samples (microstrain), dataset after
+        dataset, groups (gratings) in order.
+    counts : ndarray of int, shape (n_sets,)
+        Samples of each dataset (>= 3).
+    group_sizes : ndarray of int, shape (n_groups,)
+        Datasets of each group (>= 1), summing to n_sets.
 
     Returns
     -------
     grids : ndarray, shape (n_groups, 128)
         Strain values (microstrain) of each group's grid.
-    pdfs : ndarray, shape (total datasets, 128)
-        PDF values (1/microstrain), datasets in group order, each on its group's grid.
+    pdfs : ndarray, shape (n_sets, 128)
+        PDF values (1/microstrain), datasets in order, each on its group's grid.
     """
-    datasets = [y for group in groups for y in group]
-    counts = np.array([np.asarray(y).size for y in datasets])
     if np.any(counts < 3):
         raise ValueError(f"dataset {int(np.argmax(counts < 3))} has fewer than 3 samples")
-    samples = np.concatenate(datasets, axis=None, dtype=float)  # each flattened, one after another
     offsets = np.concatenate([[0], np.cumsum(counts)[:-1]])
     sizes = counts.astype(float)
     loc = np.add.reduceat(samples, offsets) / sizes
@@ -73,11 +74,10 @@ def grouped_dataset_pdfs(groups: list[list[np.ndarray]]) -> tuple[np.ndarray, np
     scale = np.maximum(spread, 1e-12) * np.sqrt(1.0 + 1.0 / sizes)
     # Cover every PDF of the group to its 0.1 % tails.
     reach = scale * scipy.special.stdtrit(df, 0.999)
-    group_sizes = [len(group) for group in groups]
     first = np.concatenate([[0], np.cumsum(group_sizes)[:-1]]).astype(int)
     grids = np.linspace(np.minimum.reduceat(loc - reach, first), np.maximum.reduceat(loc + reach, first),
                         _GRID_POINTS, axis=-1)
-    owner = np.repeat(np.arange(len(groups)), group_sizes)
+    owner = np.repeat(np.arange(len(group_sizes)), group_sizes)
     pdfs = _student_t_pdf(grids[owner], df[:, None], loc[:, None], scale[:, None])
     return grids, pdfs
 
@@ -123,27 +123,48 @@ def outlier_mask(datasets: list[np.ndarray], min_fraction_of_median: float) -> n
 
 
 def outlier_masks(groups: list[list[np.ndarray]], min_fraction_of_median: float) -> list[np.ndarray]:
-    """:func:`outlier_mask` of every group (grating) at once: groups with as many datasets are stacked.
+    """:func:`outlier_mask` of every group (grating) at once (:func:`dataset_outliers`).
 
     Returns
     -------
     list of ndarray of bool, one per group, shape (len(group),)
     """
-    masks = [np.zeros(len(group), dtype=bool) for group in groups]
-    judged = [i for i, group in enumerate(groups) if len(group) >= 3]
-    if not judged:
-        return masks
-    _, pdfs = grouped_dataset_pdfs([groups[i] for i in judged])
-    first = np.concatenate([[0], np.cumsum([len(groups[i]) for i in judged])]).astype(int)
+    sizes = [len(group) for group in groups]
+    datasets = [y for group in groups for y in group]
+    if not datasets:
+        return [np.zeros(n, dtype=bool) for n in sizes]
+    counts = np.array([np.asarray(y).size for y in datasets])
+    outliers = dataset_outliers(np.concatenate(datasets, axis=None, dtype=float), counts, np.array(sizes),
+                                min_fraction_of_median)
+    return np.split(outliers, np.cumsum(sizes)[:-1])
+
+
+def dataset_outliers(samples: np.ndarray, counts: np.ndarray, group_sizes: np.ndarray,
+                     min_fraction_of_median: float) -> np.ndarray:
+    """:func:`outlier_mask` of every group of datasets laid out as for :func:`dataset_pdfs`.
+
+    Groups with as many datasets are stacked into one similarity pass.
+
+    Returns
+    -------
+    ndarray of bool, shape (n_sets,)
+        True for outliers; never in a group of fewer than 3 datasets.
+    """
+    group_sizes = np.asarray(group_sizes, dtype=int)
+    outliers = np.zeros(counts.size, dtype=bool)
+    if not np.any(group_sizes >= 3):
+        return outliers
+    # Each group's grid and PDFs depend on its own datasets only: the small groups come along unused.
+    _, pdfs = dataset_pdfs(samples, counts, group_sizes[group_sizes > 0])
+    first = (np.cumsum(group_sizes) - group_sizes).tolist()
     by_size: dict[int, list[int]] = {}
-    for k, i in enumerate(judged):
-        by_size.setdefault(len(groups[i]), []).append(k)
-    for n, members in by_size.items():
-        rows = (first[members][:, None] + np.arange(n)[None, :]).ravel()
-        similarity = similarity_matrix(pdfs[rows].reshape(len(members), n, -1))
+    for g, n in enumerate(group_sizes.tolist()):
+        if n >= 3:
+            by_size.setdefault(n, []).append(first[g])
+    for n, starts in by_size.items():
+        rows = (np.array(starts)[:, None] + np.arange(n)[None, :]).ravel()
+        similarity = similarity_matrix(pdfs[rows].reshape(len(starts), n, -1))
         medoid = np.argmax(similarity.sum(axis=-2), axis=-1)
-        to_medoid = similarity[np.arange(len(members)), medoid]
-        outliers = to_medoid < min_fraction_of_median * np.median(to_medoid, axis=-1, keepdims=True)
-        for k, mask in zip(members, outliers):
-            masks[judged[k]] = mask
-    return masks
+        to_medoid = similarity[np.arange(len(starts)), medoid]
+        outliers[rows] = (to_medoid < min_fraction_of_median * np.median(to_medoid, axis=-1, keepdims=True)).ravel()
+    return outliers
