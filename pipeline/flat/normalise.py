@@ -97,16 +97,29 @@ def fuse_ideal_responses(wheels: list[PreparedWheel], own_zone_m: float,
     ids = sorted({g for w in loaded for g in w.grating_ids})
     column_of = {g: i for i, g in enumerate(ids)}
     stack = np.full((len(loaded), grid.size, len(ids)), np.nan)
+    # Wheels with as many segment rows are interpolated together, in cache-sized chunks.
+    by_rows: dict[int, list[int]] = {}
     for k, w in enumerate(loaded):
-        # u is linear in the segment row: u[i, j] = u[0, j] + i * du.
-        rows = np.subtract.outer(grid, w.u_m[0])
-        rows /= w.speed_mps / w.rate_hz
-        first = column_of[w.grating_ids[0]]
-        if ids[first:first + len(w.grating_ids)] == list(w.grating_ids):
-            columns = slice(first, first + len(w.grating_ids))  # a view: no scatter
-        else:
-            columns = [column_of[g] for g in w.grating_ids]
-        stack[k][:, columns] = _sample_columns(w.residual_ue / w.static_load_kN, rows)
+        by_rows.setdefault(w.u_m.shape[0], []).append(k)
+    for same_rows in by_rows.values():
+        for members in cache_sized_chunks(same_rows, [grid.size * len(loaded[k].grating_ids) for k in same_rows],
+                                          ELEMENTWISE_SAMPLES):
+            values = [loaded[k].residual_ue / loaded[k].static_load_kN for k in members]
+            # u is linear in the segment row: u[i, j] = u[0, j] + i * du.
+            rows = [np.subtract.outer(grid, loaded[k].u_m[0]) / (loaded[k].speed_mps / loaded[k].rate_hz)
+                    for k in members]
+            sampled = _sample_columns(*(np.hstack(v) if len(v) > 1 else v[0] for v in (values, rows)))
+            lo = 0
+            for k in members:
+                w = loaded[k]
+                hi = lo + len(w.grating_ids)
+                first = column_of[w.grating_ids[0]]
+                if ids[first:first + len(w.grating_ids)] == list(w.grating_ids):
+                    columns = slice(first, first + len(w.grating_ids))  # a view: no scatter
+                else:
+                    columns = [column_of[g] for g in w.grating_ids]
+                stack[k][:, columns] = sampled[:, lo:hi]
+                lo = hi
     seen_by = np.isfinite(stack).any(axis=1).sum(axis=0)
     median = _nan_median_first_axis(stack)
     return {g: (grid, median[:, i]) for g, i in column_of.items() if seen_by[i] >= min_wheels}
