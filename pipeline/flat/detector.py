@@ -130,24 +130,27 @@ class GratingDatasets:
 def datasets_by_grating(normalised: dict[WheelKey, np.ndarray],
                         wheels: dict[WheelKey, PreparedWheel]) -> GratingDatasets:
     """Finite normalised samples of every (grating, wheel) with at least 3 of them, wheels in sorted order."""
-    pieces, counts, ids = [], [], []
+    pieces, counts, ids, wheel_of = [], [], [], []
     for key in sorted(wheels):
-        y = normalised[key].T  # (n_g, n_seg): each grating's samples in time order
+        y = normalised[key]  # (n_seg, n_g)
         finite = np.isfinite(y)
-        pieces.append(y[finite])
-        counts.append(finite.sum(axis=1))
+        pieces.append(y.T[finite.T])  # each grating's samples in time order, one grating after another
+        counts.append(np.count_nonzero(finite, axis=0))
         ids += wheels[key].grating_ids
+        wheel_of += [len(pieces) - 1] * len(wheels[key].grating_ids)
     counts = np.concatenate(counts) if counts else np.zeros(0, dtype=int)
     kept = np.flatnonzero(counts >= _MIN_DATASET_SAMPLES)
     grating_ids = sorted({ids[i] for i in kept.tolist()})
     rank_of = {g: r for r, g in enumerate(grating_ids)}
     ranks = np.array([rank_of[ids[i]] for i in kept.tolist()], dtype=int)
-    order = np.argsort(ranks, kind="stable")  # grating by grating, wheels still in sorted order
-    chosen = kept[order]
-    kept_counts = counts[chosen]
-    # Gather each chosen dataset's run of samples from the wheel-by-wheel concatenation.
-    runs = np.repeat((np.cumsum(counts) - counts)[chosen] - (np.cumsum(kept_counts) - kept_counts), kept_counts)
-    samples = np.concatenate(pieces)[runs + np.arange(runs.size)] if pieces else np.zeros(0)
+    chosen = kept[np.argsort(ranks, kind="stable")].tolist()  # grating by grating, wheels still in sorted order
+    # Each chosen dataset is a slice of its wheel's finite samples (gratings one after another).
+    piece_start = np.cumsum([0] + [p.size for p in pieces])[:-1]
+    within_end = (np.cumsum(counts) - piece_start[wheel_of]).tolist() if wheel_of else []
+    count_list = counts.tolist()
+    samples = np.concatenate([pieces[wheel_of[i]][within_end[i] - count_list[i]:within_end[i]] for i in chosen]
+                             or [np.zeros(0)])
+    kept_counts = counts[chosen] if chosen else np.zeros(0, dtype=int)
     return GratingDatasets(grating_ids, np.bincount(ranks, minlength=len(grating_ids)), kept_counts, samples)
 
 
