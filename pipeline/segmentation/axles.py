@@ -56,7 +56,7 @@ def fit_line(x_m: np.ndarray, t_s: np.ndarray, x_mid_m: float) -> tuple[float, f
     inliers : np.ndarray
         bool, shape (n,); points within 5 robust sigmas (at least 3 cm) of the line.
     """
-    inliers = np.ones(x_m.size, dtype=bool)
+    inliers = None  # every point, until some are rejected
     t_in, x_in = t_s, x_m
     for _ in range(3):
         # sum / size is what ndarray.mean computes, without its Python-level overhead
@@ -64,19 +64,19 @@ def fit_line(x_m: np.ndarray, t_s: np.ndarray, x_mid_m: float) -> tuple[float, f
         dt = t_in - t_bar
         sxx = dt @ dt
         v = (dt @ (x_in - x_bar)) / sxx if sxx > 0 else 0.0
-        residual = np.abs(x_m - (x_bar + v * (t_s - t_bar)))
+        residual = np.abs(x_m - (x_bar + v * (dt if inliers is None else t_s - t_bar)))
         if residual.max() <= 0.03:
             break  # every point on the line: nothing to reject
-        r_in = residual[inliers]
+        r_in = residual if inliers is None else residual[inliers]
         mad = _median(np.abs(r_in - _median(r_in)))
         keep = residual <= max(5 * 1.4826 * mad, 0.03)
-        if keep.sum() < 2 or np.array_equal(keep, inliers):
+        if keep.sum() < 2 or (keep.all() if inliers is None else np.array_equal(keep, inliers)):
             break
         inliers = keep
         t_in, x_in = t_s[inliers], x_m[inliers]
     t_mid = t_bar + (x_mid_m - x_bar) / v if v != 0 else t_bar
-    t_mid, v = _with_curvature(x_m[inliers], t_s[inliers], x_mid_m, float(t_mid), float(v))
-    return t_mid, v, inliers
+    t_mid, v = _with_curvature(x_in, t_in, x_mid_m, float(t_mid), float(v))
+    return t_mid, v, np.ones(x_m.size, dtype=bool) if inliers is None else inliers
 
 
 def _median(values: np.ndarray) -> float:
@@ -99,12 +99,13 @@ def _with_curvature(x_m: np.ndarray, t_s: np.ndarray, x_mid_m: float, t_mid: flo
     tau = t_s - t_mid
     tau_min, tau_max = float(tau.min()), float(tau.max())
     scale = max(abs(tau_min), abs(tau_max), 1e-9)  # normal equations in a well-scaled variable
-    u = tau / scale
-    u2 = u * u
-    y = x_m - x_mid_m
-    s1, s2, s3, s4 = float(u.sum()), float(u2.sum()), float(u2 @ u), float(u2 @ u2)
-    b0, b1, b2 = float(y.sum()), float(u @ y), float(u2 @ y)
-    n = float(u.size)
+    # rows 1, u, u^2 and y: one product gives every sum of the normal equations
+    basis = np.empty((4, x_m.size))
+    basis[0] = 1.0
+    np.divide(tau, scale, out=basis[1])
+    np.multiply(basis[1], basis[1], out=basis[2])
+    np.subtract(x_m, x_mid_m, out=basis[3])
+    (n, s1, s2, b0), (_, _, s3, b1), (_, _, s4, b2) = (basis[:3] @ basis.T).tolist()
     # Cramer's rule on the 3x3 normal equations [[n, s1, s2], [s1, s2, s3], [s2, s3, s4]]
     det = n * (s2 * s4 - s3 * s3) - s1 * (s1 * s4 - s3 * s2) + s2 * (s1 * s3 - s2 * s2)
     if abs(det) < 1e-12 * max(1.0, n * s2 * s4):
@@ -340,7 +341,7 @@ class AxleTracker:
         if self._distinct(members) < self.min_gratings:
             return None
         t_mid, v, inliers = fit_line(self._x[members], self._t[members], self.x_mid)
-        if self._distinct(members[inliers]) < self.min_gratings or abs(v) < 1e-6:
+        if abs(v) < 1e-6 or (not inliers.all() and self._distinct(members[inliers]) < self.min_gratings):
             return None
         return t_mid, v, inliers
 

@@ -6,7 +6,9 @@ import numpy as np
 
 from pipeline.segmentation.stream import ring_slots
 
-_STATUS_NAMES = np.array(["ok", "stuck", "dead", "excluded"], dtype="<U8")
+# grating status codes: STATUS_NAMES[code]; OK is 0 so that a nonzero code is a problem
+STATUS_NAMES = ("ok", "stuck", "dead", "excluded")
+OK, STUCK, DEAD, EXCLUDED = range(4)
 
 
 def grating_status(lost_fraction: np.ndarray, max_ptp_nm: np.ndarray, faulty: np.ndarray,
@@ -28,12 +30,12 @@ def grating_status(lost_fraction: np.ndarray, max_ptp_nm: np.ndarray, faulty: np
     Returns
     -------
     np.ndarray
-        str (``<U8``), shape (m,): ``"ok"``, ``"dead"``, ``"stuck"`` or ``"excluded"``.
+        int8 status codes, shape (m,): ``OK``, ``STUCK``, ``DEAD`` or ``EXCLUDED`` (names in
+        ``STATUS_NAMES``).
     """
     dead = lost_fraction >= dead_lost_fraction
     stuck = max_ptp_nm <= stuck_nm
-    # status codes first: one string gather instead of a string write per status
-    return _STATUS_NAMES[np.where(faulty, 3, np.where(dead, 2, np.where(stuck, 1, 0)))]
+    return np.where(faulty, EXCLUDED, np.where(dead, DEAD, np.where(stuck, STUCK, OK))).astype(np.int8)
 
 
 class HealthSoFar:

@@ -6,7 +6,7 @@ import numpy as np
 
 from pipeline.segmentation.axles import AxlePass
 from pipeline.segmentation.grouping import axle_positions_m, group_axles
-from pipeline.segmentation.health import grating_status
+from pipeline.segmentation.health import OK, STATUS_NAMES, grating_status
 from pipeline.segmentation.windows import GroupPart
 from schemas.messages import (AxleRecord, GroupWindowHeader, PassageRecord, SensorHealth, WheelWindow,
                               WindowHeader)
@@ -68,8 +68,8 @@ def axle_records(axles: list[AxlePass], t_mid_s: list[float], bogie_tolerance: f
 def grating_health(lost_fraction: np.ndarray, max_ptp_nm: np.ndarray, faulty: np.ndarray,
                    status_at_start: np.ndarray | None, dead_lost_fraction: float,
                    stuck_nm: float) -> tuple[np.ndarray, np.ndarray]:
-    """Status (str) and lost fraction (in [0, 1]) of one group's gratings over (part of) a
-    passage, arrays of shape (m,).
+    """Status code (see :mod:`.health`) and lost fraction (in [0, 1]) of one group's
+    gratings over (part of) a passage, arrays of shape (m,).
 
     A grating found dead or stuck before the passage (and so left out of it) keeps that
     status; one that delivered nothing at all during the passage is dead.
@@ -77,7 +77,7 @@ def grating_health(lost_fraction: np.ndarray, max_ptp_nm: np.ndarray, faulty: np
     lost = np.minimum(np.maximum(np.where(np.isnan(lost_fraction), 1.0, lost_fraction), 0.0), 1.0)
     status = grating_status(lost, max_ptp_nm, faulty, dead_lost_fraction, stuck_nm)
     if status_at_start is not None:
-        status = np.where((status_at_start != "ok") & (status == "ok"), status_at_start, status)
+        status = np.where((status_at_start != OK) & (status == OK), status_at_start, status)
     return status, lost
 
 
@@ -88,10 +88,11 @@ def sensor_health(ids: list[str], lost_fraction: np.ndarray, max_ptp_nm: np.ndar
     note for every dead or stuck one."""
     status, lost = grating_health(lost_fraction, max_ptp_nm, faulty, status_at_start, dead_lost_fraction,
                                   stuck_nm)
-    health = [SensorHealth(sensor_id=sid, status=str(status[i]), lost_fraction=float(lost[i]))
+    names = [STATUS_NAMES[code] for code in status.tolist()]
+    health = [SensorHealth(sensor_id=sid, status=names[i], lost_fraction=float(lost[i]))
               for i, sid in enumerate(ids)]
-    notes = [f"grating {sid} {status[i]}, excluded" for i, sid in enumerate(ids)
-             if status[i] in ("dead", "stuck")]
+    notes = [f"grating {sid} {names[i]}, excluded" for i, sid in enumerate(ids)
+             if names[i] in ("dead", "stuck")]
     return health, notes
 
 

@@ -42,7 +42,7 @@ import numpy as np
 from pipeline.segmentation.axles import AxlePass, AxleTracker
 from pipeline.segmentation.baseline import (BlockHistory, BlockStats, ReferenceLine, block_stats,
                                             refit_reference)
-from pipeline.segmentation.health import HealthSoFar, grating_status
+from pipeline.segmentation.health import OK, STATUS_NAMES, HealthSoFar, grating_status
 from pipeline.segmentation.params import SegmentationParams, parse_train
 from pipeline.segmentation.progress import EntryGratings, ProgressStep, entry_gratings, least_travel_s
 from pipeline.segmentation.pulses import PulseFinder, PulseSpan, pulse_centroids
@@ -119,7 +119,7 @@ class _Passage:
     tracker: AxleTracker
     foot_reference: ReferenceLine
     foot_enabled: np.ndarray
-    start_status: dict[str, np.ndarray] = field(default_factory=dict)
+    start_status: dict[str, np.ndarray] = field(default_factory=dict)  # status codes (see .health)
     references: dict[str, ReferenceLine] = field(default_factory=dict)
     # (group, rail) -> the columns (and their ids) of that rail's windows
     window_columns: dict[tuple[str, str], tuple[np.ndarray, list[str]]] = field(default_factory=dict)
@@ -461,7 +461,7 @@ class Segmenter:
         p = _Passage(key=self._n_passages, pid=pid, t_start=t_start, t_trigger=t_trigger,
                      trigger_index=trigger_index, exclude=exclude, tracker=tracker,
                      foot_reference=reference,
-                     foot_enabled=self._foot_usable & (status == "ok"),
+                     foot_enabled=self._foot_usable & (status == OK),
                      start_status={foot.name: status},
                      foot_lost=np.zeros(len(foot.ids), dtype=np.int64),
                      foot_ptp=np.full(len(foot.ids), -np.inf),
@@ -744,8 +744,8 @@ class Segmenter:
             status, lost = grating_health(tally.lost_fraction(g.history.block_len), tally.max_ptp(), g.faulty,
                                           self._group_state(p, g)[1], prm.dead_lost_fraction,
                                           prm.stuck_pm * 1e-3)
-            bad += [SensorHealth(sensor_id=g.ids[i], status=str(status[i]), lost_fraction=float(lost[i]))
-                    for i in np.flatnonzero(status != "ok")]
+            bad += [SensorHealth(sensor_id=g.ids[i], status=STATUS_NAMES[status[i]], lost_fraction=float(lost[i]))
+                    for i in np.flatnonzero(status).tolist()]
         return bad
 
     def _quiet_needed(self, p: _Passage, t_now: float) -> float:
@@ -952,7 +952,7 @@ class Segmenter:
             return GroupPart(0, plan.t_lo_s, [], np.empty((0, 0)))
         reference, status = self._group_state(p, g)
         if (g.name, plan.rail) not in p.window_columns:  # the status is fixed for the passage
-            columns = np.flatnonzero((g.rails == plan.rail) & (status == "ok"))
+            columns = np.flatnonzero((g.rails == plan.rail) & (status == OK))
             p.window_columns[g.name, plan.rail] = columns, [g.ids[c] for c in columns]
         columns, ids = p.window_columns[g.name, plan.rail]
         if g is self._foot:
