@@ -28,8 +28,21 @@ def chauvenet_half_widths(df: np.ndarray, scale: np.ndarray, sample_count: np.nd
     count = np.asarray(sample_count)
     if np.any(count < 1):
         raise ValueError(f"sample counts must be >= 1, got {count.min()}")
-    # stdtrit is the Student-t quantile; the t is symmetric, so one quantile gives both limits.
-    return np.asarray(scale) * scipy.special.stdtrit(df, 1.0 - 0.25 / count)
+    # The Student-t is symmetric: one quantile gives both limits.
+    return np.asarray(scale) * student_t_quantiles(df, 1.0 - 0.25 / count)
+
+
+def student_t_quantiles(df: np.ndarray, probability: np.ndarray) -> np.ndarray:
+    """Student-t quantiles ``scipy.special.stdtrit(df, probability)``, broadcast, once per distinct pair.
+
+    stdtrit iterates per element (~1 us each); a passage's wheels share few degrees of
+    freedom and sample counts, so the distinct pairs are a small fraction of the elements.
+    """
+    df, probability = np.broadcast_arrays(np.asarray(df, dtype=float), np.asarray(probability, dtype=float))
+    if df.size == 0:
+        return np.empty(df.shape)
+    pairs, inverse = np.unique(np.stack([df.ravel(), probability.ravel()]), axis=1, return_inverse=True)
+    return scipy.special.stdtrit(pairs[0], pairs[1])[inverse.ravel()].reshape(df.shape)
 
 
 def chauvenet_limits(posterior: GratingPosterior, sample_count: int) -> tuple[float, float]:

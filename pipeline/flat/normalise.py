@@ -200,9 +200,9 @@ def passage_ideal_weight(wheels: list[PreparedWheel], reference_load_kN: float) 
     return float(loads.size * (np.median(loads) / reference_load_kN) ** 2)
 
 
-def blended_ideals(state: FlatSiteState, passage_ideal: dict[str, tuple[np.ndarray, np.ndarray]],
-                   weights: dict[str, float], own_zone_m: float, memory_wheels: float
-                   ) -> tuple[float, dict[str, LearnedIdeal]]:
+def blended_ideals(state: FlatSiteState, site_ideal: dict[str, tuple[np.ndarray, np.ndarray]],
+                   passage_ideal: dict[str, tuple[np.ndarray, np.ndarray]], weights: dict[str, float],
+                   own_zone_m: float, memory_wheels: float) -> tuple[float, dict[str, LearnedIdeal]]:
     """The site's ideal responses after one more passage.
 
     Each grating's passage median (:func:`fuse_ideal_responses`, already robust to the
@@ -210,6 +210,8 @@ def blended_ideals(state: FlatSiteState, passage_ideal: dict[str, tuple[np.ndarr
     stored curve as a weighted running mean, the passage weighing ``weights[g]``
     (:func:`passage_ideal_weight`) against the stored weight capped at ``memory_wheels``:
     one odd passage moves the curve by at most its share, slow changes are still followed.
+    ``site_ideal`` is :func:`site_ideal_responses` of ``state`` and ``own_zone_m`` (the stored
+    curves as arrays, converted once per passage).
 
     Returns
     -------
@@ -236,7 +238,8 @@ def blended_ideals(state: FlatSiteState, passage_ideal: dict[str, tuple[np.ndarr
                     for _, u, curve, seen, _ in chosen])
     old = [stored.get(gid) for gid, *_ in chosen]
     # A grating never learned before is all NaN (None) and takes the passage's curve.
-    previous = np.array([o.ue_per_kN if o is not None else [None] * grid.size for o in old], dtype=float)
+    unseen = np.full(grid.size, np.nan)
+    previous = np.array([site_ideal[gid][1] if o is not None else unseen for (gid, *_), o in zip(chosen, old)])
     weight = np.array([w for *_, w in chosen])
     kept = np.array([min(o.weight, memory_wheels) if o is not None else 0.0 for o in old])
     share = (weight / (kept + weight))[:, None]

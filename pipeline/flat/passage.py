@@ -219,8 +219,8 @@ class FlatPassage:
         for key in late:
             self._results[key] = self._result(judged[key], outliers, "passage: ideal fused over this "
                                               "passage's wheels, posterior updated with its inliers")
-        half_length_m, ideals = blended_ideals(self.state, passage_ideal, ideal_weights, params.own_zone_m,
-                                               params.ideal_memory_wheels)
+        half_length_m, ideals = blended_ideals(self.state, self._site_ideal, passage_ideal, ideal_weights,
+                                               params.own_zone_m, params.ideal_memory_wheels)
         new_state = FlatSiteState(site=self.state.site, layout_id=self.state.layout_id,
                                   passages=self.state.passages + 1, posteriors=dict(sorted(posteriors.items())),
                                   ideal_half_length_m=half_length_m, ideal_step_m=self.state.ideal_step_m,

@@ -19,6 +19,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.special
 
+from pipeline.flat.chauvenet import student_t_quantiles
+
 _GRID_POINTS = 128
 
 
@@ -73,7 +75,7 @@ def dataset_pdfs(samples: np.ndarray, counts: np.ndarray, group_sizes: np.ndarra
     df = sizes - 1.0
     scale = np.maximum(spread, 1e-12) * np.sqrt(1.0 + 1.0 / sizes)
     # Cover every PDF of the group to its 0.1 % tails.
-    reach = scale * scipy.special.stdtrit(df, 0.999)
+    reach = scale * student_t_quantiles(df, 0.999)
     first = np.concatenate([[0], np.cumsum(group_sizes)[:-1]]).astype(int)
     grids = np.linspace(np.minimum.reduceat(loc - reach, first), np.maximum.reduceat(loc + reach, first),
                         _GRID_POINTS, axis=-1)

@@ -4,10 +4,11 @@ import numpy as np
 import pytest
 import scipy.ndimage
 import scipy.signal
+import scipy.special
 import scipy.stats
 
 from pipeline.flat.background import periodic_background_ue
-from pipeline.flat.chauvenet import anomaly_mask, chauvenet_limits
+from pipeline.flat.chauvenet import anomaly_mask, chauvenet_limits, student_t_quantiles
 from pipeline.flat.confirmation import confirm_hits, group_by_revolution
 from pipeline.flat.posterior import GratingPosterior
 from pipeline.flat.proximity import outlier_mask, similarity_matrix
@@ -293,3 +294,13 @@ def test_periodic_background_is_the_median_largest_anomaly_where_enough_gratings
 def test_periodic_background_refuses_offsets_that_do_not_match_the_rows():
     with pytest.raises(ValueError, match="offsets"):
         periodic_background_ue(np.zeros((3, 10)), np.array([0, 1]), 3)
+
+
+def test_student_t_quantiles_of_repeated_pairs_equal_scipy_elementwise():
+    df = np.array([[3.0, 40.0, 3.0], [40.0, 3.0, 1e5]])
+    probability = np.array([[0.999, 0.999, 0.9], [0.999, 0.999, 0.75]])
+    expected = np.array([[scipy.special.stdtrit(d, p) for d, p in zip(row_d, row_p)]
+                         for row_d, row_p in zip(df, probability)])
+    assert np.array_equal(student_t_quantiles(df, probability), expected)
+    assert np.array_equal(student_t_quantiles(df, 0.999), scipy.special.stdtrit(df, 0.999))
+    assert student_t_quantiles(np.zeros(0), 0.5).shape == (0,)
