@@ -41,8 +41,9 @@ def student_t_quantiles(df: np.ndarray, probability: np.ndarray) -> np.ndarray:
     df, probability = np.broadcast_arrays(np.asarray(df, dtype=float), np.asarray(probability, dtype=float))
     if df.size == 0:
         return np.empty(df.shape)
-    pairs, inverse = np.unique(np.stack([df.ravel(), probability.ravel()]), axis=1, return_inverse=True)
-    return scipy.special.stdtrit(pairs[0], pairs[1])[inverse.ravel()].reshape(df.shape)
+    # A pair as one complex number (both parts exact): a 1-D unique, much cheaper than unique rows.
+    pairs, inverse = np.unique(df.ravel() + 1j * probability.ravel(), return_inverse=True)
+    return scipy.special.stdtrit(pairs.real, pairs.imag)[inverse].reshape(df.shape)
 
 
 def chauvenet_limits(posterior: GratingPosterior, sample_count: int) -> tuple[float, float]:
