@@ -143,35 +143,47 @@ def normalised_strains(wheels: list[PreparedWheel], ideal: dict[str, tuple[np.nd
     # Wheels whose rows and template share a shape are corrected in one pass over all their
     # columns: each column gets the numbers it gets alone.
     groups: dict[tuple, list[tuple[int, list[int], np.ndarray]]] = {}
+    columns_of: dict[tuple[str, ...], tuple[list[int], np.ndarray]] = {}  # most wheels of a rail share their gratings
     for k, wheel in enumerate(wheels):
-        with_ideal = [j for j, g in enumerate(wheel.grating_ids) if g in ideal]
+        if wheel.grating_ids not in columns_of:
+            with_ideal = [j for j, g in enumerate(wheel.grating_ids) if g in ideal]
+            columns_of[wheel.grating_ids] = with_ideal, np.array(
+                [tables[ideal[wheel.grating_ids[j]][1].size][1][wheel.grating_ids[j]] for j in with_ideal], dtype=int)
+        with_ideal, columns = columns_of[wheel.grating_ids]
         if with_ideal and np.isfinite(wheel.static_load_kN):
             grid, curve = ideal[wheel.grating_ids[with_ideal[0]]]
-            columns = np.array([tables[curve.size][1][wheel.grating_ids[j]] for j in with_ideal])
             key = (wheel.u_m.shape[0], curve.size, float(grid[0]), float(grid[1] - grid[0]))
             groups.setdefault(key, []).append((k, with_ideal, columns))
     for (n_seg, size, grid_start, grid_step), group in groups.items():
         for members in cache_sized_chunks(group, [n_seg * len(w) for _, w, _ in group], ELEMENTWISE_SAMPLES):
             every = [len(with_ideal) == len(wheels[k].grating_ids) for k, with_ideal, _ in members]
-            rows = np.hstack([wheels[k].u_m if all_ideal else wheels[k].u_m[:, with_ideal]
-                              for (k, with_ideal, _), all_ideal in zip(members, every)])
+            stacked = lambda name: np.hstack([getattr(wheels[k], name) if all_ideal  # noqa: E731
+                                              else getattr(wheels[k], name)[:, with_ideal]
+                                              for (k, with_ideal, _), all_ideal in zip(members, every)])
+            rows = stacked("u_m")
+            outside = np.abs(rows) > own_zone_m
             rows -= grid_start
             rows /= grid_step
             widths = [len(with_ideal) for _, with_ideal, _ in members]
             correction = _sample_columns(tables[size][0], rows, np.concatenate([c for _, _, c in members]),
                                          outside=0.0)
-            np.nan_to_num(correction, copy=False)  # zero where the ideal is unknown (not seen there yet)
+            np.copyto(correction, 0.0, where=np.isnan(correction))  # zero where the ideal is unknown (not seen yet)
             correction *= np.repeat([wheels[k].static_load_kN for k, _, _ in members], widths)
+            # Wheels with an ideal at every grating: their normalised strain is a view of one array.
+            normalised = np.subtract(stacked("residual_ue"), correction, out=correction)
+            normalised[outside] = np.nan
             for (k, with_ideal, _), all_ideal, lo, hi in zip(members, every, np.cumsum([0] + widths[:-1]).tolist(),
                                                              np.cumsum(widths).tolist()):
                 if all_ideal:
-                    results[k] = wheels[k].residual_ue - correction[:, lo:hi]
+                    results[k] = normalised[:, lo:hi]
                 else:
                     results[k] = wheels[k].residual_ue.copy()
-                    results[k][:, with_ideal] -= correction[:, lo:hi]
-    results = [wheel.residual_ue.copy() if y is None else y for wheel, y in zip(wheels, results)]
-    for wheel, y in zip(wheels, results):
-        y[np.abs(wheel.u_m) > own_zone_m] = np.nan
+                    results[k][:, with_ideal] = normalised[:, lo:hi]
+                    results[k][np.abs(wheels[k].u_m) > own_zone_m] = np.nan
+    for k, wheel in enumerate(wheels):
+        if results[k] is None:
+            results[k] = wheel.residual_ue.copy()
+            results[k][np.abs(wheel.u_m) > own_zone_m] = np.nan
     return results
 
 
