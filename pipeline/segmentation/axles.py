@@ -9,6 +9,13 @@ braking train is not cut into pieces.  An axle is complete once its own line say
 is ``finalize_m`` past the far end of the array.  Only the earliest pulse of each
 grating in a group is taken for the axle, so two axles lumped together by a wrong speed
 come apart again.
+
+A light wheel with a flat loses contact after the impact: its strain dips below the
+pulse trigger's off level and rises again, so some gratings see its pulse in two.  A
+pulse that starts within ``dip_m`` of travel after the latest axle's own pulse on that
+grating ended, and lies within ``split_m`` of that axle's line, is taken as that axle's
+split pulse and never groups into an axle of its own (dips measured 0.01-0.05 m; the
+next axle's pulse starts about a metre or more later).
 """
 
 from __future__ import annotations
@@ -158,6 +165,9 @@ class AxleTracker:
         Distinct gratings an axle needs.
     split_m : float
         Gap (in metres at the train's speed) between two axles' projected pulses.
+    dip_m : float
+        Longest dip (metres of travel) between an axle's pulse on a grating and a split
+        pulse of the same wheel there.
     finalize_m : float
         Distance past the far end after which an axle is complete.
     min_speed_mps : float
@@ -169,7 +179,7 @@ class AxleTracker:
         str, shape (m,): the rail of every column a pulse can come from.
     """
 
-    def __init__(self, x_min_m: float, x_max_m: float, min_gratings: int, split_m: float,
+    def __init__(self, x_min_m: float, x_max_m: float, min_gratings: int, split_m: float, dip_m: float,
                  finalize_m: float, min_speed_mps: float, max_speed_mps: float, slack_m: float,
                  column_rails: np.ndarray):
         self.column_rails = np.asarray(column_rails)
@@ -177,6 +187,7 @@ class AxleTracker:
         self.half_span = 0.5 * (x_max_m - x_min_m)
         self.min_gratings = min_gratings
         self.split_m = split_m
+        self.dip_m = dip_m
         self.finalize_m = finalize_m
         self.min_speed = min_speed_mps
         self.max_speed = max_speed_mps
@@ -184,46 +195,87 @@ class AxleTracker:
         self.direction: int | None = None  # +1/-1 once the first axle is complete
         self.velocity_hint: float | None = None
         self.dropped_clusters = 0
+        self.axles_done = 0
+        # axle number (1 = first completed) -> (split pulses taken as its own, farthest m)
+        self.split_pulses: dict[int, tuple[int, float]] = {}
+        # the latest axle: t_mid_s, velocity and when its pulse ended on each column (NaN: none)
+        self._last_axle: tuple[float, float, np.ndarray] | None = None
         self._x = np.empty(0)
         self._t = np.empty(0)
         self._col = np.empty(0, dtype=np.int64)
+        self._span = np.empty((0, 2))  # start and end time of each pulse, s
         # the pulses of the latest run of blocks (see offer), the first _released of them
         # found so far and the first _merged of those in the pool
-        self._offered = (np.empty(0), np.empty(0), np.empty(0, dtype=np.int64))
+        self._offered = (np.empty(0), np.empty(0), np.empty(0, dtype=np.int64), np.empty((0, 2)))
         self._released = self._merged = 0
-        self._offered_bound: tuple[int | None, list[float]] | None = None  # (direction, per pulse)
+        self._offered_bound: tuple[int, list[float]] | None = None  # (axles done, per pulse)
         # pulses dropped as too few for an axle since the last axle: they may be the next
         # axle's first ones (a train standing on the array), so they still bound it
         self._dropped_x = np.empty(0)
         self._dropped_t = np.empty(0)
         self._bound: float | None = np.inf  # earliest_middle_s; None: to be recomputed
 
-    def offer(self, x_m: np.ndarray, t_s: np.ndarray, column: np.ndarray) -> None:
-        """The pulses of a run of blocks, in the order they were found (arrays of shape (p,)).
+    def offer(self, x_m: np.ndarray, t_s: np.ndarray, column: np.ndarray, span_s: np.ndarray) -> None:
+        """The pulses of a run of blocks, in the order they were found: grating position,
+        time and column (shape (p,)), start and end time (shape (p, 2)), s.
 
         :meth:`release` lets them in, a growing prefix at a time; those never released by
         the next ``offer`` are forgotten (the run was looked at again).
         """
         self._merge_released()
-        self._offered = (x_m, t_s, column)
+        self._offered = (x_m, t_s, column, span_s)
         self._released = self._merged = 0
         self._offered_bound = None
 
     def release(self, n: int) -> None:
         """The first ``n`` offered pulses are found; they join the pool at the next update."""
         if self._bound is not None and n > self._released:
-            if self._offered_bound is None or self._offered_bound[0] != self.direction:
-                x, t, _ = self._offered
-                self._offered_bound = (self.direction, self._middle_bounds(x, t).tolist())
+            if self._offered_bound is None or self._offered_bound[0] != self.axles_done:
+                x, t, column, span = self._offered
+                bounds = self._middle_bounds(x, t)
+                if self._last_axle is not None:  # split pulses of the latest axle bound nothing
+                    bounds[self._split_of_last(x, t, column, span)] = np.inf
+                self._offered_bound = (self.axles_done, bounds.tolist())
             self._bound = min(self._bound, min(self._offered_bound[1][self._released:n]))
         self._released = n
 
     def _merge_released(self) -> None:
         if self._released > self._merged:
             fresh = slice(self._merged, self._released)
-            self._x, self._t, self._col = (np.concatenate([pool, offered[fresh]]) for pool, offered
-                                           in zip((self._x, self._t, self._col), self._offered))
+            self._x, self._t, self._col, self._span = (
+                np.concatenate([pool, offered[fresh]]) for pool, offered
+                in zip((self._x, self._t, self._col, self._span), self._offered))
             self._merged = self._released
+            self._absorb_split_pulses()
+
+    def _apart_m(self, x_m: np.ndarray, t_s: np.ndarray) -> np.ndarray:
+        """Distance of pulses (shape (p,)) from the latest axle's line, in metres of travel."""
+        t_mid, v, _ = self._last_axle
+        return np.abs(t_s - (x_m - self.x_mid) / v - t_mid) * abs(v)
+
+    def _split_of_last(self, x_m: np.ndarray, t_s: np.ndarray, column: np.ndarray,
+                       span_s: np.ndarray) -> np.ndarray:
+        """Which pulses (arrays as in :meth:`offer`) are split pulses of the latest axle,
+        bool, shape (p,)."""
+        _, v, own_end = self._last_axle
+        dip = (span_s[:, 0] - own_end[column]) * abs(v)  # NaN where the axle had no pulse
+        return (dip >= 0) & (dip < self.dip_m) & (self._apart_m(x_m, t_s) < self.split_m)
+
+    def _absorb_split_pulses(self) -> None:
+        """Take the pooled split pulses of the latest axle as its own (a pulse split in
+        three parts: the third one's dip follows the second)."""
+        if self._last_axle is None:
+            return
+        while self._t.size:
+            split = np.flatnonzero(self._split_of_last(self._x, self._t, self._col, self._span))
+            if not split.size:
+                return
+            count, farthest = self.split_pulses.get(self.axles_done, (0, 0.0))
+            apart = float(self._apart_m(self._x[split], self._t[split]).max())
+            self.split_pulses[self.axles_done] = (count + split.size, max(farthest, apart))
+            own_end = self._last_axle[2]
+            own_end[self._col[split]] = np.fmax(own_end[self._col[split]], self._span[split, 1])
+            self._drop(split)
 
     @property
     def pending(self) -> int:
@@ -315,7 +367,12 @@ class AxleTracker:
             if self.direction is None:
                 self.direction = 1 if v > 0 else -1
             self._dropped_x, self._dropped_t = np.empty(0), np.empty(0)
+            own_end = np.full(self.column_rails.size, np.nan)
+            own_end[self._col[members]] = self._span[members, 1]
             self._drop(members)
+            self.axles_done += 1
+            self._last_axle = (t_mid, v, own_end)
+            self._absorb_split_pulses()
         return out, None
 
     def _leading(self, members: np.ndarray) -> np.ndarray:
@@ -358,4 +415,4 @@ class AxleTracker:
         self._bound = None
         keep = np.ones(self._t.size, dtype=bool)
         keep[members] = False
-        self._x, self._t, self._col = self._x[keep], self._t[keep], self._col[keep]
+        self._x, self._t, self._col, self._span = self._x[keep], self._t[keep], self._col[keep], self._span[keep]

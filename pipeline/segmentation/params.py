@@ -82,6 +82,11 @@ class SegmentationParams(BaseModel):
     axle_split_m: float = Field(default=0.9, gt=0,
                                 description="pulses further apart than this (at the train's speed) "
                                             "belong to different axles; half the shortest wheelbase")
+    pulse_dip_m: float = Field(default=0.25, gt=0,
+                               description="a pulse starting within this much travel after an axle's "
+                                           "own pulse on the same grating ended (and within axle_split_m "
+                                           "of its line) is that wheel's pulse split by a loss of contact "
+                                           "(measured 0.01-0.05 m), not a new axle (>= ~1 m later)")
     finalize_m: float = Field(default=1.0, gt=0,
                               description="an axle is complete when it is this far past the array")
     min_speed_kmh: float = Field(default=1.0, gt=0, description="slower speed estimates are clipped")

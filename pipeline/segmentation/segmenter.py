@@ -60,7 +60,8 @@ _GROUP_COUNTERS = ("batches", "samples", "late_batches", "duplicate_batches", "d
                    "restarts", "nan_samples")
 _AXLE_LOOK_M = 2.5  # an open passage's foot data is looked at at least every this much travel
 _COUNTERS = ("malformed_batches", "passages", "passages_capped", "passages_without_axles",
-             "axles", "windows", "windows_clipped", "windows_forced", "dropped_pulse_clusters")
+             "axles", "axles_split_pulses", "windows", "windows_clipped", "windows_forced",
+             "dropped_pulse_clusters")
 
 
 class _Group:
@@ -450,7 +451,7 @@ class Segmenter:
         exclude = list(self._closed_intervals)
         status = self._start_status(foot, t_start)
         tracker = AxleTracker(self._x_span[0], self._x_span[1], prm.min_axle_gratings,
-                              prm.axle_split_m, prm.finalize_m, prm.min_speed_kmh / 3.6,
+                              prm.axle_split_m, prm.pulse_dip_m, prm.finalize_m, prm.min_speed_kmh / 3.6,
                               self._max_speed, self._slack_m, foot.rails)
         reference = foot.history.reference(t_start, prm.baseline_fit_s, exclude)
         idle = self._epoch_ref[1]
@@ -566,11 +567,13 @@ class Segmenter:
             # the tracker works in seconds since the trigger, counted in samples, so speeds
             # do not depend on which batch set the clock
             pulse_time = (centroid - p.trigger_index) / foot.rate
+            pulse_span = (np.stack([spans.start, spans.end], axis=1) - p.trigger_index) / foot.rate
             pulse_block = (spans.end - start) // bl
         else:
             pulse_time = pulse_block = np.empty(0)
+            pulse_span = np.empty((0, 2))
         cut = np.searchsorted(pulse_block, np.arange(n_blocks + 1), side="left")
-        p.tracker.offer(foot.x[spans.column], pulse_time, spans.column)
+        p.tracker.offer(foot.x[spans.column], pulse_time, spans.column, pulse_span)
         active = self._rank_largest((stats.maximum - ref_a) * self._foot_scale, p.foot_enabled)
         all_lost = (stats.lost == n_detect)[:, self._foot_usable].all(axis=1)
         block_s = foot.block_s
@@ -770,17 +773,6 @@ class Segmenter:
 
     def _add_axle(self, p: _Passage, axle: AxlePass) -> None:
         prm = self.params
-        # Two axles closer than axle_split_m (half the shortest wheelbase) are one axle whose
-        # pulses split: a light wheel with a flat loses contact, its strain dips below the
-        # trigger's off level and rises again, and the later pulses group into an "axle" a
-        # few centimetres behind the first.
-        for k, other in enumerate(p.axles, start=1):
-            apart_m = abs(other.t_mid_s - axle.t_mid_s) * abs(axle.velocity_mps)
-            if apart_m < prm.axle_split_m:
-                self._counters["axles_split_pulses"] += 1
-                p.notes.append(f"pulses {apart_m:.2f} m from axle {k} (closer than axle_split_m "
-                               f"{prm.axle_split_m:g} m) taken as that axle's, not a new axle")
-                return
         if p.axles and np.sign(axle.velocity_mps) != np.sign(p.axles[0].velocity_mps):
             p.notes.append(f"axle {len(p.axles) + 1} moved against the train's direction")
         p.axles.append(axle)
@@ -906,6 +898,11 @@ class Segmenter:
         for axle in axles:
             self._add_axle(p, axle)
         self._counters["dropped_pulse_clusters"] += p.tracker.dropped_clusters
+        self._counters["axles_split_pulses"] += len(p.tracker.split_pulses)
+        for k, (count, farthest) in sorted(p.tracker.split_pulses.items()):
+            p.notes.append(f"axle {k}: {count} pulses up to {farthest:.2f} m from it (closer than "
+                           f"axle_split_m {self.params.axle_split_m:g} m) taken as its own split pulses, "
+                           f"not a new axle")
         if reason:
             p.notes.append(reason)
         if not p.axles:

@@ -313,15 +313,61 @@ def test_activity_is_the_trigger_rank_largest_strain_so_two_bad_gratings_never_t
 
 
 def test_axle_tracker_bounds_only_the_pulses_released_to_it():
-    tracker = AxleTracker(0.0, 3.0, 6, 0.9, 1.0, 0.3, 110.0, 0.1, np.array(["north", "south"]))
+    tracker = AxleTracker(0.0, 3.0, 6, 0.9, 0.25, 1.0, 0.3, 110.0, 0.1, np.array(["north", "south"]))
     x, t = np.array([0.0, 3.0, 1.0]), np.array([2.0, 2.1, -10.0])
-    tracker.offer(x, t, np.array([0, 1, 0]))
+    tracker.offer(x, t, np.array([0, 1, 0]), np.stack([t - 0.01, t + 0.01], axis=1))
     assert tracker.earliest_middle_s() == np.inf and tracker.pending == 0
     tracker.release(2)
     # before the first axle every pulse counts as past the middle, at the slowest speed
     past = t - (np.abs(x - 1.5) + 0.1) / 0.3
     assert tracker.earliest_middle_s() == pytest.approx(past[:2].min()) and tracker.pending == 2
-    tracker.offer(np.array([0.0]), np.array([1.0]), np.array([1]))  # the unreleased third is gone
+    tracker.offer(np.array([0.0]), np.array([1.0]), np.array([1]), np.array([[0.99, 1.01]]))  # the third is gone
     tracker.release(1)
     assert tracker.pending == 3
     assert tracker.earliest_middle_s() == pytest.approx(1.0 - 1.6 / 0.3)
+
+
+def _wheel_pulses(t_mid_s: float, speed_mps: float, x_m: np.ndarray, half_m: float = 0.3):
+    """Pulses of one wheel on every grating at ``x_m``: (x, centroid, span) as the tracker takes them."""
+    t = t_mid_s + (x_m - 1.5) / speed_mps
+    return x_m, t, np.stack([t - half_m / speed_mps, t + half_m / speed_mps], axis=1)
+
+
+def test_axle_tracker_takes_a_wheels_split_pulses_as_its_own():
+    """A light wheel losing contact on its flat: on seven gratings its pulse dips below the
+    off level for 2 cm and rises again, 0.2 m behind; those later pulses once grouped into a
+    phantom axle (7 gratings, enough for one).  The next axle, 2.5 m behind, is its own."""
+    x = np.linspace(0.0, 3.0, 21)
+    columns = np.arange(21)
+    tracker = AxleTracker(0.0, 3.0, 6, 0.9, 0.25, 1.0, 0.3, 110.0, 0.1, np.array(["north"] * 21))
+    v = 10.0
+    _, t, span = _wheel_pulses(1.0, v, x)
+    split = np.arange(8, 15)
+    span[split, 1] = t[split] + 0.005  # the first part ends 5 cm past the wheel ...
+    dip_end = span[split, 1] + 0.02 / v  # ... the strain is back above off 2 cm later
+    late_t = t[split] + 0.2 / v
+    order = np.argsort(np.concatenate([span[:, 1], late_t + 0.01]))
+    all_x = np.concatenate([x, x[split]])[order]
+    all_t = np.concatenate([t, late_t])[order]
+    all_col = np.concatenate([columns, columns[split]])[order]
+    all_span = np.concatenate([span, np.stack([dip_end, late_t + 0.01], axis=1)])[order]
+    tracker.offer(all_x, all_t, all_col, all_span)
+    tracker.release(all_t.size)
+    axles, next_check = tracker.update(10.0)
+    assert len(axles) == 1 and axles[0].t_mid_s == pytest.approx(1.0, abs=1e-6) and next_check is None
+    assert tracker.pending == 0 and tracker.earliest_middle_s() == np.inf
+    count, farthest = tracker.split_pulses[1]
+    assert count == split.size and farthest == pytest.approx(0.2, abs=0.01)
+
+    # a split pulse ending after the axle was complete bounds no axle still to come
+    tracker.offer(x[-1:], t[-1:] + 0.2 / v, columns[-1:], np.array([[span[-1, 1] + 0.02 / v, t[-1] + 0.3 / v]]))
+    tracker.release(1)
+    assert tracker.earliest_middle_s() == np.inf
+
+    # the next axle, one wheelbase behind, starts a metre after the first wheel's pulses end
+    nx, nt, nspan = _wheel_pulses(1.25, v, x)
+    tracker.offer(nx, nt, columns, nspan)
+    tracker.release(nt.size)
+    axles, _ = tracker.update(np.inf, final=True)
+    assert [a.t_mid_s for a in axles] == pytest.approx([1.25])
+    assert tracker.split_pulses[1][0] == split.size + 1 and tracker.dropped_clusters == 0
