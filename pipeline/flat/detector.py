@@ -208,7 +208,7 @@ def judge_wheels(wheels: list[PreparedWheel], ys: list[np.ndarray], posteriors: 
     informative = {g for g, p in posteriors.items() if p.is_informative}
     batch = []  # (index, used grating ids, their columns, their finite sample counts)
     for i, (wheel, y) in enumerate(zip(wheels, ys)):
-        counts = np.isfinite(y).sum(axis=0)
+        counts = np.count_nonzero(np.isfinite(y), axis=0)
         columns = [j for j, (gid, count) in enumerate(zip(wheel.grating_ids, counts.tolist()))
                    if count >= _MIN_DATASET_SAMPLES and gid in informative]
         used = [wheel.grating_ids[j] for j in columns]
@@ -249,13 +249,13 @@ def _judge_stack(chunk: list[tuple], wheels: list[PreparedWheel], ys: list[np.nd
     masks = np.empty(series.shape, dtype=bool)
     centred = series - loc[:, None]
     standardised = centred / scales[:, None]
-    starts, origins, rows_of, groups = [], [], [], {}
-    for k, ((i, _, columns, _), r0, r1) in enumerate(zip(chunk, first[:-1], first[1:])):
+    offsets, origins, groups = [], [], {}
+    for k, (i, _, columns, _) in enumerate(chunk):
         wheel = wheels[i]
-        starts.append(wheel.segment_start[columns])
+        starts = wheel.segment_start[columns]
         # Gratings' segments start at different window samples: confirm on one time axis.
-        origins.append(int(starts[-1].min()))
-        rows_of.append(np.arange(r0, r1))
+        origins.append(int(starts.min()))
+        offsets.append(starts - origins[-1])
         neighbourhood = int(round(params.anomaly_neighbourhood_s * wheel.rate_hz))
         merge_gap = int(round(max(params.hit_merge_min_s, params.hit_merge_m / wheel.speed_mps)
                               * wheel.rate_hz))
@@ -263,10 +263,11 @@ def _judge_stack(chunk: list[tuple], wheels: list[PreparedWheel], ys: list[np.nd
     hits: list[list[Hit]] = [[] for _ in chunk]
     for (neighbourhood, merge_gap), members in groups.items():
         # Usually one group: every row, no copies.
-        rows = np.concatenate([rows_of[k] for k in members]) if len(groups) > 1 else slice(None)
+        rows = (np.concatenate([np.arange(first[k], first[k + 1]) for k in members]) if len(groups) > 1
+                else slice(None))
         masks[rows] = anomaly_mask(series[rows], lower[rows, None], upper[rows, None], neighbourhood)
         # Each wheel's time axis placed after the previous one's end plus more than the merge gap.
-        local = [starts[k] - origins[k] for k in members]
+        local = [offsets[k] for k in members]
         extents = [int(offsets.max()) + series.shape[1] + merge_gap + 1 for offsets in local]
         bases = np.concatenate([[0], np.cumsum(extents)[:-1]]).astype(int)
         row_bases = np.concatenate([[0], np.cumsum([sizes[k] for k in members])[:-1]]).astype(int)
@@ -280,16 +281,17 @@ def _judge_stack(chunk: list[tuple], wheels: list[PreparedWheel], ys: list[np.nd
     # Every (hit, grating) pair of the chunk measured in one pass.
     pair_rows, pair_offsets, pair_hits = [], [], []
     for k, (i, _, _, _) in enumerate(chunk):
-        local = starts[k] - origins[k]
+        if not hits[k]:
+            continue
+        local = offsets[k].tolist()
         half = _impact_half_samples(wheels[i], params)
         for hit in hits[k]:
-            gratings = np.array(hit.gratings, dtype=int)
-            pair_rows.append(first[k] + gratings)
-            pair_offsets.append(local[gratings])
-            pair_hits.append(np.broadcast_to([[hit.start, hit.stop, hit.sample, half]], (gratings.size, 4)))
+            pair_rows += [first[k] + g for g in hit.gratings]
+            pair_offsets += [local[g] for g in hit.gratings]
+            pair_hits += [[hit.start, hit.stop, hit.sample, half]] * len(hit.gratings)
     if pair_rows:
-        largest, impact_rms = _hit_grating_peaks(centred, np.concatenate(pair_rows), np.concatenate(pair_offsets),
-                                                 np.concatenate(pair_hits))
+        largest, impact_rms = _hit_grating_peaks(centred, np.array(pair_rows), np.array(pair_offsets),
+                                                 np.array(pair_hits))
         largest, impact_rms = largest.tolist(), impact_rms.tolist()
     measured: list[list[tuple[list[float], list[float]]]] = []  # per wheel, per hit
     at = 0  # first pair of the wheel's first hit
@@ -298,16 +300,14 @@ def _judge_stack(chunk: list[tuple], wheels: list[PreparedWheel], ys: list[np.nd
         for hit in hits[k]:
             measured[k].append((largest[at:at + len(hit.gratings)], impact_rms[at:at + len(hit.gratings)]))
             at += len(hit.gratings)
-    spreads = _neighbour_fractions(chunk, wheels, hits, measured, centred, [s - o for s, o in zip(starts, origins)],
-                                   first, n_seg, params)
+    spreads = _neighbour_fractions(chunk, wheels, hits, measured, centred, offsets, first, n_seg, params)
     results = []
+    lowers, uppers = lower.tolist(), upper.tolist()
     for k, (i, used, columns, _) in enumerate(chunk):
         r0, r1 = first[k], first[k + 1]
         results.append(_checked_hits(wheels[i], used, columns, hits[k], measured[k], spreads[k],
-                                     centred[r0:r1, :n_seg[k]], starts[k] - origins[k], origins[k],
-                                     half_widths[r0:r1],
-                                     dict(zip(used, zip(lower[r0:r1].tolist(), upper[r0:r1].tolist()))),
-                                     params))
+                                     centred[r0:r1, :n_seg[k]], offsets[k], origins[k], half_widths[r0:r1],
+                                     dict(zip(used, zip(lowers[r0:r1], uppers[r0:r1]))), params))
     return results
 
 
