@@ -123,7 +123,8 @@ def repeated_savgol_periodic(signal: np.ndarray, passes, axis: int = 0) -> np.nd
         gain = _cascade_gain(n, _checked_passes(passes)).reshape(shape)
     spectrum = scipy.fft.rfft(x, axis=axis)
     spectrum *= gain
-    return scipy.fft.irfft(spectrum, n=n, axis=axis, overwrite_x=True)
+    # Not overwrite_x: in place it measured twice as slow on a (240, 1344) stack.
+    return scipy.fft.irfft(spectrum, n=n, axis=axis)
 
 
 def _checked_passes(passes: int) -> int:
