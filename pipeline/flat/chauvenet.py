@@ -75,13 +75,15 @@ def anomaly_mask(samples: np.ndarray, lower, upper, neighbourhood: int) -> np.nd
         beyond = (y < lower) | (y > upper)
     if neighbourhood <= 0 or not beyond.any():
         return beyond
-    # Dilation by a flat window: sample i is marked when any of i - r .. i + r exceeds;
-    # a running count does it in O(n) without scipy.ndimage's per-call set-up.
-    # count[j + r] = exceedances before sample j, held at the ends r = neighbourhood samples
-    # beyond them; sample i is marked when count[i + 2r + 1] > count[i]: two slices, no gather.
-    n, r = y.shape[-1], neighbourhood
-    count = np.empty(y.shape[:-1] + (n + 1 + 2 * r,), dtype=np.int64)
-    count[..., :r + 1] = 0
-    np.cumsum(beyond, axis=-1, out=count[..., r + 1:r + 1 + n])
-    count[..., r + 1 + n:] = count[..., r + n:r + n + 1]
-    return count[..., 2 * r + 1:] > count[..., :n]
+    # Dilation by a flat window: sample i is marked when any of i - r .. i + r exceeds.  By
+    # doubling: a mask covering radius c ORed with itself shifted by s <= c + 1 both ways
+    # covers c + s, so radius r takes ~log2(r) rounds of byte-wide ORs (r = 5: three).
+    marked = beyond
+    covered = 0
+    while covered < neighbourhood:
+        step = min(covered + 1, neighbourhood - covered)
+        wider = marked.copy()
+        wider[..., step:] |= marked[..., :-step]
+        wider[..., :-step] |= marked[..., step:]
+        marked, covered = wider, covered + step
+    return marked
