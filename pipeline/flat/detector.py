@@ -216,35 +216,43 @@ def judge_wheels(wheels: list[PreparedWheel], ys: list[np.ndarray], posteriors: 
             judged[i] = Judged(wheel, used, [], [], [], {})
         else:
             batch.append((i, used, columns, counts[columns]))
+    if not batch:
+        return judged
+    # Each grating's predictive once, then limits for every (wheel, grating) row of the batch at once.
+    ids = sorted({g for _, used, _, _ in batch for g in used})
+    row_of = {g: r for r, g in enumerate(ids)}
+    df, loc, scales = (values[[row_of[g] for _, used, _, _ in batch for g in used]]
+                       for values in predictives([posteriors[g] for g in ids]))
+    half_widths = chauvenet_half_widths(df, scales, np.concatenate([counts for _, _, _, counts in batch]))
     chunk: list[tuple] = []
-    rows = longest = 0  # of the chunk being filled
+    rows = longest = first_row = 0  # of the chunk being filled
     for item in batch + [None]:
         if chunk and (item is None or (rows + len(item[1])) * max(longest, ys[item[0]].shape[0])
                       > _STACKED_SAMPLES):
-            for i, result in zip([c[0] for c in chunk], _judge_stack(chunk, wheels, ys, posteriors, params)):
+            limits = slice(first_row, first_row + rows)
+            for i, result in zip([c[0] for c in chunk], _judge_stack(chunk, wheels, ys, loc[limits], scales[limits],
+                                                                     half_widths[limits], params)):
                 judged[i] = result
-            chunk, rows, longest = [], 0, 0
+            chunk, first_row, rows, longest = [], first_row + rows, 0, 0
         if item is not None:
             chunk.append(item)
             rows, longest = rows + len(item[1]), max(longest, ys[item[0]].shape[0])
     return judged
 
 
-def _judge_stack(chunk: list[tuple], wheels: list[PreparedWheel], ys: list[np.ndarray],
-                 posteriors: dict[str, GratingPosterior], params: FlatParams) -> list[Judged]:
-    """Judge the wheels of one chunk of :func:`judge_wheels` (see there)."""
+def _judge_stack(chunk: list[tuple], wheels: list[PreparedWheel], ys: list[np.ndarray], loc: np.ndarray,
+                 scales: np.ndarray, half_widths: np.ndarray, params: FlatParams) -> list[Judged]:
+    """Judge the wheels of one chunk of :func:`judge_wheels` (see there).
+
+    ``loc``, ``scales`` and ``half_widths`` (microstrain, shape (n_rows,)) are the predictive
+    location and scale and the Chauvenet half-width of each (wheel, grating) row of the chunk.
+    """
     sizes = [len(used) for _, used, _, _ in chunk]
     first = np.concatenate([[0], np.cumsum(sizes)]).tolist()
     n_seg = [ys[i].shape[0] for i, _, _, _ in chunk]
     series = np.full((first[-1], max(n_seg)), np.nan)  # (all used gratings, samples)
     for (i, _, columns, _), r0, r1, n in zip(chunk, first[:-1], first[1:], n_seg):
-        series[r0:r1, :n] = ys[i].T[columns]
-    # Each grating's predictive once, then one row per (wheel, grating).
-    ids = sorted({g for _, used, _, _ in chunk for g in used})
-    row_of = {g: r for r, g in enumerate(ids)}
-    predictive_rows = [row_of[g] for _, used, _, _ in chunk for g in used]
-    df, loc, scales = (values[predictive_rows] for values in predictives([posteriors[g] for g in ids]))
-    half_widths = chauvenet_half_widths(df, scales, np.concatenate([counts for _, _, _, counts in chunk]))
+        series[r0:r1, :n] = ys[i].T if len(columns) == ys[i].shape[1] else ys[i].T[columns]  # all: no gather
     lower, upper = loc - half_widths, loc + half_widths
     masks = np.empty(series.shape, dtype=bool)
     centred = series - loc[:, None]
