@@ -198,8 +198,9 @@ class AxleTracker:
         self.axles_done = 0
         # axle number (1 = first completed) -> (split pulses taken as its own, farthest m)
         self.split_pulses: dict[int, tuple[int, float]] = {}
-        # the latest axle: t_mid_s, velocity and when its pulse ended on each column (NaN: none)
-        self._last_axle: tuple[float, float, np.ndarray] | None = None
+        # the latest axle: t_mid_s, velocity, when its pulse ended on each column (NaN: none)
+        # and the longest dip before a split pulse, s
+        self._last_axle: tuple[float, float, np.ndarray, float] | None = None
         self._x = np.empty(0)
         self._t = np.empty(0)
         self._col = np.empty(0, dtype=np.int64)
@@ -208,7 +209,8 @@ class AxleTracker:
         # found so far and the first _merged of those in the pool
         self._offered = (np.empty(0), np.empty(0), np.empty(0, dtype=np.int64), np.empty((0, 2)))
         self._released = self._merged = 0
-        self._offered_bound: tuple[int, list[float]] | None = None  # (axles done, per pulse)
+        self._offered_bound: tuple[int | None, list[float]] | None = None  # (direction, per pulse)
+        self._offered_split: tuple[int, set[int]] | None = None  # (axles done, split pulses of the latest)
         # pulses dropped as too few for an axle since the last axle: they may be the next
         # axle's first ones (a train standing on the array), so they still bound it
         self._dropped_x = np.empty(0)
@@ -225,41 +227,54 @@ class AxleTracker:
         self._merge_released()
         self._offered = (x_m, t_s, column, span_s)
         self._released = self._merged = 0
-        self._offered_bound = None
+        self._offered_bound = self._offered_split = None
 
     def release(self, n: int) -> None:
         """The first ``n`` offered pulses are found; they join the pool at the next update."""
         if self._bound is not None and n > self._released:
-            if self._offered_bound is None or self._offered_bound[0] != self.axles_done:
-                x, t, column, span = self._offered
-                bounds = self._middle_bounds(x, t)
-                if self._last_axle is not None:  # split pulses of the latest axle bound nothing
-                    bounds[self._split_of_last(x, t, column, span)] = np.inf
-                self._offered_bound = (self.axles_done, bounds.tolist())
-            self._bound = min(self._bound, min(self._offered_bound[1][self._released:n]))
+            if self._offered_bound is None or self._offered_bound[0] != self.direction:
+                x, t, _, _ = self._offered
+                self._offered_bound = (self.direction, self._middle_bounds(x, t).tolist())
+            fresh = self._offered_bound[1][self._released:n]
+            if self._last_axle is not None:  # split pulses of the latest axle bound nothing
+                split = self._offered_split_of_last()
+                if split:
+                    fresh = [b for i, b in enumerate(fresh, start=self._released) if i not in split]
+            self._bound = min(self._bound, min(fresh, default=np.inf))
         self._released = n
 
     def _merge_released(self) -> None:
         if self._released > self._merged:
             fresh = slice(self._merged, self._released)
+            split = self._last_axle is not None and any(
+                fresh.start <= i < fresh.stop for i in self._offered_split_of_last())
             self._x, self._t, self._col, self._span = (
                 np.concatenate([pool, offered[fresh]]) for pool, offered
                 in zip((self._x, self._t, self._col, self._span), self._offered))
             self._merged = self._released
-            self._absorb_split_pulses()
+            if split:
+                self._absorb_split_pulses()
+
+    def _offered_split_of_last(self) -> set[int]:
+        """Offered pulses that are split pulses of the latest axle (the pool's were taken
+        when it completed and as they were merged)."""
+        if self._offered_split is None or self._offered_split[0] != self.axles_done:
+            self._offered_split = (self.axles_done, set(self._split_of_last(*self._offered).tolist()))
+        return self._offered_split[1]
 
     def _apart_m(self, x_m: np.ndarray, t_s: np.ndarray) -> np.ndarray:
         """Distance of pulses (shape (p,)) from the latest axle's line, in metres of travel."""
-        t_mid, v, _ = self._last_axle
+        t_mid, v, _, _ = self._last_axle
         return np.abs(t_s - (x_m - self.x_mid) / v - t_mid) * abs(v)
 
     def _split_of_last(self, x_m: np.ndarray, t_s: np.ndarray, column: np.ndarray,
                        span_s: np.ndarray) -> np.ndarray:
-        """Which pulses (arrays as in :meth:`offer`) are split pulses of the latest axle,
-        bool, shape (p,)."""
-        _, v, own_end = self._last_axle
-        dip = (span_s[:, 0] - own_end[column]) * abs(v)  # NaN where the axle had no pulse
-        return (dip >= 0) & (dip < self.dip_m) & (self._apart_m(x_m, t_s) < self.split_m)
+        """Indices of the pulses (arrays as in :meth:`offer`) that are split pulses of the
+        latest axle."""
+        _, _, own_end, dip_s = self._last_axle
+        dip = span_s[:, 0] - own_end[column]  # NaN where the axle had no pulse
+        split = np.flatnonzero((dip >= 0) & (dip < dip_s))
+        return split[self._apart_m(x_m[split], t_s[split]) < self.split_m] if split.size else split
 
     def _absorb_split_pulses(self) -> None:
         """Take the pooled split pulses of the latest axle as its own (a pulse split in
@@ -267,7 +282,7 @@ class AxleTracker:
         if self._last_axle is None:
             return
         while self._t.size:
-            split = np.flatnonzero(self._split_of_last(self._x, self._t, self._col, self._span))
+            split = self._split_of_last(self._x, self._t, self._col, self._span)
             if not split.size:
                 return
             count, farthest = self.split_pulses.get(self.axles_done, (0, 0.0))
@@ -275,6 +290,7 @@ class AxleTracker:
             self.split_pulses[self.axles_done] = (count + split.size, max(farthest, apart))
             own_end = self._last_axle[2]
             own_end[self._col[split]] = np.fmax(own_end[self._col[split]], self._span[split, 1])
+            self._offered_split = None  # a later dip may now follow the taken pulse
             self._drop(split)
 
     @property
@@ -371,7 +387,7 @@ class AxleTracker:
             own_end[self._col[members]] = self._span[members, 1]
             self._drop(members)
             self.axles_done += 1
-            self._last_axle = (t_mid, v, own_end)
+            self._last_axle = (t_mid, v, own_end, self.dip_m / abs(v))
             self._absorb_split_pulses()
         return out, None
 
