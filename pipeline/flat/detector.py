@@ -135,7 +135,7 @@ def datasets_by_grating(normalised: dict[WheelKey, np.ndarray],
         y = normalised[key]  # (n_seg, n_g)
         finite = np.isfinite(y)
         pieces.append(y.T[finite.T])  # each grating's samples in time order, one grating after another
-        counts.append(np.count_nonzero(finite, axis=0))
+        counts.append(finite.sum(axis=0))
         ids += wheels[key].grating_ids
         wheel_of += [len(pieces) - 1] * len(wheels[key].grating_ids)
     counts = np.concatenate(counts) if counts else np.zeros(0, dtype=int)
@@ -208,7 +208,7 @@ def judge_wheels(wheels: list[PreparedWheel], ys: list[np.ndarray], posteriors: 
     informative = {g for g, p in posteriors.items() if p.is_informative}
     batch = []  # (index, used grating ids, their columns, their finite sample counts)
     for i, (wheel, y) in enumerate(zip(wheels, ys)):
-        counts = np.count_nonzero(np.isfinite(y), axis=0)
+        counts = np.isfinite(y).sum(axis=0)
         columns = [j for j, (gid, count) in enumerate(zip(wheel.grating_ids, counts.tolist()))
                    if count >= _MIN_DATASET_SAMPLES and gid in informative]
         used = [wheel.grating_ids[j] for j in columns]
