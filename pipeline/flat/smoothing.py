@@ -116,15 +116,16 @@ def repeated_savgol_periodic(signal: np.ndarray, passes, axis: int = 0) -> np.nd
                              f"column; got signal shape {x.shape}, axis {axis}, passes shape {np.shape(passes)}")
         distinct, column_of = np.unique(passes, return_inverse=True)
         gains = [_cascade_gain(n, _checked_passes(m)) for m in distinct.tolist()]
-        gain = np.stack(gains, axis=1)[:, column_of] if gains else np.empty((n // 2 + 1, 0))
+        gain = np.stack(gains)[column_of] if gains else np.empty((0, n // 2 + 1))  # (columns, frequencies)
     else:
-        shape = [1] * x.ndim
-        shape[axis] = n // 2 + 1
-        gain = _cascade_gain(n, _checked_passes(passes)).reshape(shape)
-    spectrum = scipy.fft.rfft(x, axis=axis)
+        gain = _cascade_gain(n, _checked_passes(passes))
+    # Transformed along the last axis of a view with the time axis last: for a Fortran-ordered
+    # stack (each column contiguous) the spectrum is then contiguous per column too, and the
+    # inverse FFT reads it without strides (1.5x faster on a 10 km/h stack); the same numbers.
+    spectrum = scipy.fft.rfft(np.moveaxis(x, axis, -1), axis=-1)
     spectrum *= gain
-    # Not overwrite_x: in place it measured twice as slow on a (240, 1344) stack.
-    return scipy.fft.irfft(spectrum, n=n, axis=axis)
+    # Not overwrite_x: in place it measured up to twice as slow on a wheel stack.
+    return np.moveaxis(scipy.fft.irfft(spectrum, n=n, axis=-1), -1, axis)
 
 
 def _checked_passes(passes: int) -> int:
