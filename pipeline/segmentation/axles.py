@@ -325,13 +325,29 @@ class AxleTracker:
     def _clip(self, v: float) -> float:
         return math.copysign(max(abs(v), self.min_speed), v)
 
-    def _first_cluster(self, velocity: float) -> np.ndarray:
+    def _first_cluster(self, velocity: float) -> tuple[np.ndarray, float, float]:
+        """The pooled pulses of the first axle projected with ``velocity`` (indices), the
+        widest gap between them and the gap to the next pulse (inf: none), s."""
         tau = self._t - (self._x - self.x_mid) / velocity
         order = np.argsort(tau, kind="stable")
         ordered = tau[order]
-        apart = ordered[1:] - ordered[:-1] > self.split_m / abs(velocity)
+        gaps = ordered[1:] - ordered[:-1]
+        apart = gaps > self.split_m / abs(velocity)
         first_break = int(apart.argmax()) if apart.size else 0
-        return order[: first_break + 1] if apart.size and apart[first_break] else order
+        if apart.size and apart[first_break]:
+            return order[: first_break + 1], float(gaps[:first_break].max(initial=0.0)), float(gaps[first_break])
+        return order, float(gaps.max(initial=0.0)), np.inf
+
+    def _same_cluster(self, velocity: float, other: float, widest_s: float, after_s: float) -> bool:
+        """Is the first cluster at speed ``other`` surely the one found at ``velocity``?
+
+        Projecting with another speed moves every pulse's middle time by at most
+        ``half_span * |1/velocity - 1/other|``: the cluster holds while its widest gap stays
+        within the split and the gap after it beyond it (1 ns spared for rounding).
+        """
+        shift = self.half_span * abs(1 / velocity - 1 / other) + 1e-9
+        split = self.split_m / abs(other)
+        return widest_s + 2 * shift <= split < after_s - 2 * shift
 
     def update(self, t_now_s: float, final: bool = False) -> tuple[list[AxlePass], float | None]:
         """Complete every axle that has left the array by ``t_now_s`` (all when ``final``).
@@ -354,11 +370,11 @@ class AxleTracker:
                         self.dropped_clusters += 1
                         self._drop(np.arange(self._t.size))
                     return out, None
-            cluster = self._first_cluster(self._clip(hint))
+            cluster, widest, after = self._first_cluster(self._clip(hint))
             members = self._leading(cluster)
             fit = self._fit(members)
-            if fit is not None:
-                own_cluster = self._first_cluster(self._clip(fit[1]))
+            if fit is not None and not self._same_cluster(self._clip(hint), self._clip(fit[1]), widest, after):
+                own_cluster, _, _ = self._first_cluster(self._clip(fit[1]))
                 # the earliest pulse per grating depends only on which pulses the cluster holds
                 # (a grating's pulses never share a time)
                 if own_cluster.size != cluster.size or (np.sort(own_cluster) != np.sort(cluster)).any():
