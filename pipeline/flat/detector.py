@@ -257,13 +257,17 @@ def _judge_stack(chunk: list[tuple], wheels: list[PreparedWheel], ys: list[np.nd
     masks = np.empty(series.shape, dtype=bool)
     centred = series - loc[:, None]
     standardised = centred / scales[:, None]
-    offsets, origins, groups = [], [], {}
-    for k, (i, _, columns, _) in enumerate(chunk):
+    # Gratings' segments start at different window samples: each wheel's hits are confirmed on
+    # one time axis whose sample 0 is its earliest segment start.
+    starts = np.concatenate([wheels[i].segment_start[columns] for i, _, columns, _ in chunk])
+    earliest = np.minimum.reduceat(starts, first[:-1])
+    all_offsets = starts - np.repeat(earliest, sizes)
+    latest = np.maximum.reduceat(all_offsets, first[:-1]).tolist()
+    origins = earliest.tolist()
+    offsets = [all_offsets[r0:r1] for r0, r1 in zip(first[:-1], first[1:])]
+    groups = {}
+    for k, (i, _, _, _) in enumerate(chunk):
         wheel = wheels[i]
-        starts = wheel.segment_start[columns]
-        # Gratings' segments start at different window samples: confirm on one time axis.
-        origins.append(int(starts.min()))
-        offsets.append(starts - origins[-1])
         neighbourhood = int(round(params.anomaly_neighbourhood_s * wheel.rate_hz))
         merge_gap = int(round(max(params.hit_merge_min_s, params.hit_merge_m / wheel.speed_mps)
                               * wheel.rate_hz))
@@ -276,7 +280,7 @@ def _judge_stack(chunk: list[tuple], wheels: list[PreparedWheel], ys: list[np.nd
         masks[rows] = anomaly_mask(series[rows], lower[rows, None], upper[rows, None], neighbourhood)
         # Each wheel's time axis placed after the previous one's end plus more than the merge gap.
         local = [offsets[k] for k in members]
-        extents = [int(offsets.max()) + series.shape[1] + merge_gap + 1 for offsets in local]
+        extents = [latest[k] + series.shape[1] + merge_gap + 1 for k in members]
         bases = np.concatenate([[0], np.cumsum(extents)[:-1]]).astype(int)
         row_bases = np.concatenate([[0], np.cumsum([sizes[k] for k in members])[:-1]]).astype(int)
         found = confirm_hits(masks[rows], standardised[rows], np.concatenate(
@@ -394,15 +398,19 @@ def _neighbour_fractions(chunk: list[tuple], wheels: list[PreparedWheel], hits: 
     spreads: list[list] = [[None] * len(h) for h in hits]
     pending: dict[int, list[tuple[int, int, list[int], float]]] = {}  # by n_seg: (wheel, hit, adjacent, rms)
     pairs: dict[int, tuple[list, list, list]] = {}  # by n_seg: rows, their starts, their hit spans
+    adjacencies: dict[tuple, list[list[bool]]] = {}  # by (grating ids, used columns)
     for k, (i, _, columns, _) in enumerate(chunk):
         if not hits[k]:
             continue
         wheel = wheels[i]
-        positions = wheel.grating_x_m[columns]  # m, of the used gratings
-        pitch = float(np.diff(np.sort(wheel.grating_x_m)).min())
-        # np.isclose(|x_a - x_b|, pitch, rtol=0.25) of every pair, without its per-call cost.
-        adjacency = (np.abs(np.abs(positions[None, :] - positions[:, None]) - pitch)
-                     <= 1e-8 + 0.25 * pitch).tolist()
+        layout_key = (wheel.grating_ids, tuple(columns))  # wheels of a rail mostly share their gratings
+        if layout_key not in adjacencies:
+            positions = wheel.grating_x_m[columns]  # m, of the used gratings
+            pitch = float(np.diff(np.sort(wheel.grating_x_m)).min())
+            # np.isclose(|x_a - x_b|, pitch, rtol=0.25) of every pair, without its per-call cost.
+            adjacencies[layout_key] = (np.abs(np.abs(positions[None, :] - positions[:, None]) - pitch)
+                                       <= 1e-8 + 0.25 * pitch).tolist()
+        adjacency = adjacencies[layout_key]
         half = _impact_half_samples(wheel, params)
         starts = offsets[k].tolist()
         for h, (hit, (largest, impact_rms)) in enumerate(zip(hits[k], measured[k])):
