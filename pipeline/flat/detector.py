@@ -132,10 +132,10 @@ def datasets_by_grating(normalised: dict[WheelKey, np.ndarray],
     """Finite normalised samples of every (grating, wheel) with at least 3 of them, wheels in sorted order."""
     pieces, counts, ids, wheel_of = [], [], [], []
     for key in sorted(wheels):
-        y = normalised[key]  # (n_seg, n_g)
+        y = normalised[key].T.copy()  # (n_g, n_seg), contiguous: a boolean index of it is fast
         finite = np.isfinite(y)
-        pieces.append(y.T[finite.T])  # each grating's samples in time order, one grating after another
-        counts.append(finite.sum(axis=0))
+        pieces.append(y[finite])  # each grating's samples in time order, one grating after another
+        counts.append(finite.sum(axis=1))
         ids += wheels[key].grating_ids
         wheel_of += [len(pieces) - 1] * len(wheels[key].grating_ids)
     counts = np.concatenate(counts) if counts else np.zeros(0, dtype=int)
