@@ -258,9 +258,11 @@ def blended_ideals(state: FlatSiteState, site_ideal: dict[str, tuple[np.ndarray,
     blended = np.where(np.isnan(previous), new,
                        np.where(np.isnan(new), previous, previous + share * (new - previous)))
     rounded = np.round(blended, IDEAL_DECIMALS)
-    values = rounded.astype(object)
-    values[np.isnan(rounded)] = None
-    for (gid, *_), total, curve in zip(chosen, (kept + weight).tolist(), values.tolist()):
+    curves = rounded.tolist()
+    for row, unseen in zip(curves, np.isnan(rounded).any(axis=1).tolist()):
+        if unseen:  # never seen there yet: None in the stored curve
+            row[:] = [None if v != v else v for v in row]
+    for (gid, *_), total, curve in zip(chosen, (kept + weight).tolist(), curves):
         # Values made here are valid by construction: skip pydantic's per-element validation.
         stored[gid] = LearnedIdeal.model_construct(weight=total, ue_per_kN=curve)
     return float(grid[-1]), stored
