@@ -586,6 +586,8 @@ def mark_ringing(judged: dict[WheelKey, Judged], circumferences: dict[WheelKey, 
     defects = []  # (peak ue, source wheel, hit index of its strongest hit, strike spans (s, s))
     for key, j in judged.items():
         kept = [i for i in range(len(j.hits)) if i not in j.rejected]
+        if not kept:  # most wheels
+            continue
         shortest, longest = circumferences[key]
         most = ringing_turns(shortest, half_array_m, params)
         rolled = np.array([_rolled_m(j, i) for i in kept])
