@@ -43,8 +43,7 @@ def _sample_columns(values: np.ndarray, rows: np.ndarray, columns: np.ndarray | 
     """
     n, m_all = values.shape
     base = np.floor(rows)
-    clipped = np.maximum(base, 0)
-    np.minimum(clipped, n - 2, out=clipped)
+    clipped = np.clip(base, 0, n - 2)
     outside_rows = clipped != base
     frac = np.subtract(rows, clipped, out=base)  # clipped holds whole numbers: rows - int(clipped)
     # Flat indices into the raveled values: one 1-D take is cheaper than 2-D fancy indexing.
@@ -52,10 +51,10 @@ def _sample_columns(values: np.ndarray, rows: np.ndarray, columns: np.ndarray | 
     at *= m_all
     at += np.arange(rows.shape[1]) if columns is None else columns
     flat = np.ascontiguousarray(values).ravel()
-    out = flat.take(at)
-    out *= 1.0 - frac
     after = flat[m_all:].take(at)  # the next row's value
     after *= frac
+    out = flat.take(at)
+    out *= np.subtract(1.0, frac, out=frac)
     out += after
     out[outside_rows] = outside
     return out
