@@ -258,9 +258,8 @@ def blended_ideals(state: FlatSiteState, site_ideal: dict[str, tuple[np.ndarray,
                        np.where(np.isnan(new), previous, previous + share * (new - previous)))
     rounded = np.round(blended, IDEAL_DECIMALS)
     curves = rounded.tolist()
-    for row, unseen in zip(curves, np.isnan(rounded).any(axis=1).tolist()):
-        if unseen:  # never seen there yet: None in the stored curve
-            row[:] = [None if v != v else v for v in row]
+    for row, point in zip(*np.nonzero(np.isnan(rounded))):  # never seen there yet (the grid's ends): None
+        curves[row][point] = None
     for (gid, *_), total, curve in zip(chosen, (kept + weight).tolist(), curves):
         # Values made here are valid by construction: skip pydantic's per-element validation.
         stored[gid] = LearnedIdeal.model_construct(weight=total, ue_per_kN=curve)
