@@ -398,13 +398,14 @@ def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> li
     for k, (p, a, b) in enumerate(zip(plans, bounds[:-1].tolist(), bounds[1:].tolist())):
         header = p.window.header
         excluded = dict(p.excluded)
+        window_columns = p.columns.tolist()
         for j in range(a, b):
             if not usable_flags[j]:
-                excluded[p.sensor_ids[p.columns[j - a]]] = (
+                excluded[p.sensor_ids[window_columns[j - a]]] = (
                     f"lost {lost_fractions[j]:.0%} of samples near the wheel" if not keep[j]
                     else "no strain response (stuck or dead)")
         kept = usable_columns[first_usable[k]:first_usable[k + 1]]
-        ids = tuple(p.sensor_ids[p.columns[j - a]] for j in kept.tolist())
+        ids = tuple(p.sensor_ids[window_columns[j - a]] for j in kept.tolist())
         if header.speed_kmh < params.min_speed_kmh:
             excluded.update({g: f"wheel speed {header.speed_kmh:.1f} km/h is below "
                                 f"{params.min_speed_kmh} km/h" for g in ids})
