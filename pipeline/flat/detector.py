@@ -259,7 +259,8 @@ def _judge_stack(chunk: list[tuple], wheels: list[PreparedWheel], ys: list[np.nd
     standardised = centred / scales[:, None]
     # Gratings' segments start at different window samples: each wheel's hits are confirmed on
     # one time axis whose sample 0 is its earliest segment start.
-    starts = np.concatenate([wheels[i].segment_start[columns] for i, _, columns, _ in chunk])
+    starts = np.concatenate([wheels[i].segment_start if len(columns) == wheels[i].segment_start.size
+                             else wheels[i].segment_start[columns] for i, _, columns, _ in chunk])
     earliest = np.minimum.reduceat(starts, first[:-1])
     all_offsets = starts - np.repeat(earliest, sizes)
     latest = np.maximum.reduceat(all_offsets, first[:-1]).tolist()
