@@ -65,14 +65,22 @@ class HealthSoFar:
             self.next_push = max(0, history.pushed - history.capacity)
         slots = ring_slots(self.next_push, history.pushed - self.next_push, history.capacity)
         t_mid = history.t_mid[slots]
-        before = np.flatnonzero(t_mid < t_s)
-        if before.size:
-            self.next_push += int(before[-1]) + 1
-        counted = (t_mid >= self.t_upto_s) & (t_mid < t_s)
+        if (t_mid[1:] >= t_mid[:-1]).all():
+            # block times only increase (no clock jump among them): the blocks counted
+            # are one slice, read without masks and copies
+            lo, hi = np.searchsorted(t_mid, (self.t_upto_s, t_s)).tolist()
+            self.next_push += hi
+            counted = slice(lo, max(lo, hi))
+        else:
+            before = np.flatnonzero(t_mid < t_s)
+            if before.size:
+                self.next_push += int(before[-1]) + 1
+            counted = np.flatnonzero((t_mid >= self.t_upto_s) & (t_mid < t_s))
         self.t_upto_s = max(self.t_upto_s, t_s)
-        self.blocks += int(np.count_nonzero(counted))
-        self.lost += history.lost[slots][counted].sum(axis=0)
-        self.ptp = np.fmax(self.ptp, np.fmax.reduce(history.ptp[slots][counted], axis=0, initial=-np.inf))
+        lost, ptp = history.lost[slots][counted], history.ptp[slots][counted]
+        self.blocks += len(lost)
+        self.lost += lost.sum(axis=0)
+        self.ptp = np.fmax(self.ptp, np.fmax.reduce(ptp, axis=0, initial=-np.inf))
 
     def lost_fraction(self, block_len: int) -> np.ndarray:
         """Share of samples lost per grating, shape (m,); NaN before any block."""

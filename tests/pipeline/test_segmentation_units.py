@@ -9,8 +9,9 @@ import pytest
 
 from pipeline.segmentation import SegmentationParams, Segmenter, parse_train
 from pipeline.segmentation.axles import AxleTracker, fit_line
-from pipeline.segmentation.baseline import ReferenceLine, refit_reference
+from pipeline.segmentation.baseline import BlockHistory, BlockStats, ReferenceLine, refit_reference
 from pipeline.segmentation.grouping import axle_positions_m, group_axles
+from pipeline.segmentation.health import HealthSoFar
 from pipeline.segmentation.progress import entry_gratings, least_travel_s
 from pipeline.segmentation.pulses import PulseFinder, pulse_centroids
 from pipeline.segmentation.stream import GroupStream
@@ -121,6 +122,30 @@ def drain(s: GroupStream, final: bool = False) -> list[tuple[int, np.ndarray]]:
     while (run := s.next_ready_run(final)) is not None:
         out.append((run.start_index, run.values))
     return out
+
+
+@pytest.mark.parametrize("per_push", [1, 7, 25])
+def test_health_tally_counts_each_block_from_the_passage_start_once(per_push):
+    # 60 blocks pushed into a ring of 50 (the slots wrap), checked after every push up to
+    # the newest block's time: each block from the passage start on counts once, however
+    # the checks fall
+    rng = np.random.default_rng(3)
+    n_blocks, m = 60, 3
+    t_mid = 0.01 * np.arange(n_blocks)
+    lost = rng.integers(0, 5, (n_blocks, m))
+    ptp = rng.random((n_blocks, m))
+    history = BlockHistory(m, capacity=50, block_len=10)
+    tally = HealthSoFar(m, t_from_s=0.105)
+    for lo in range(0, n_blocks, per_push):
+        hi = min(lo + per_push, n_blocks)
+        history.push(t_mid[lo:hi], np.arange(lo, hi) * 10.0,
+                     BlockStats(np.zeros((hi - lo, m)), ptp[lo:hi], np.zeros((hi - lo, m)), lost[lo:hi]))
+        tally.extend(history, t_mid[hi - 1] + 0.001)
+    counted = slice(11, n_blocks)
+    assert tally.blocks == n_blocks - 11
+    assert np.array_equal(tally.lost, lost[counted].sum(axis=0))
+    assert np.array_equal(tally.max_ptp(), ptp[counted].max(axis=0))
+    assert np.allclose(tally.lost_fraction(10), lost[counted].mean(axis=0) / 10)
 
 
 def test_stream_blocks_are_aligned_on_absolute_index_whatever_the_batches():
