@@ -29,6 +29,7 @@ same numbers, bit for bit, as alone; the batch only saves the per-call cost.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -39,7 +40,8 @@ from schemas.messages import FlatDefect, FlatResult, SensorHealth
 from pipeline.flat.background import periodic_background_ue
 from pipeline.flat.chauvenet import anomaly_mask, chauvenet_half_widths
 from pipeline.flat.confirmation import Hit, confirm_hits, group_by_revolution
-from pipeline.flat.estimates import chord_length_mm, depth_mm, impact_amplitude_ue, impact_kN
+from pipeline.flat.estimates import (chord_length_mm, depth_mm, hit_impact_frequency_hz, impact_amplitude_ue, impact_kN,
+                                     sleeper_cosine_at)
 from pipeline.flat.opposite import HitSummary, echo_source
 from pipeline.flat.params import FlatParams
 from pipeline.flat.posterior import GratingPosterior, predictives
@@ -531,10 +533,13 @@ def mark_ringing(judged: dict[WheelKey, Judged], circumferences: dict[WheelKey, 
 
 
 def wheel_result(j: Judged, diameter_m: float, circumference_m: tuple[float, float],
-                 outliers: dict[str, int], basis: str, params: FlatParams) -> FlatWheelResult:
+                 outliers: dict[str, int], basis: str, params: FlatParams,
+                 sleepers_x_m: Sequence[float] | None = None) -> FlatWheelResult:
     """Defects, size estimates and evidence of one judged wheel.
 
-    ``basis`` says in words what the limits and ideal response came from (evidence).
+    ``basis`` says in words what the limits and ideal response came from (evidence);
+    ``sleepers_x_m`` (the layout's, m) lets the depth estimate use the impact's place in
+    its sleeper bay.
     """
     wheel = j.wheel
     static = wheel.static_load_kN if np.isfinite(wheel.static_load_kN) else None
@@ -550,7 +555,11 @@ def wheel_result(j: Judged, diameter_m: float, circumference_m: tuple[float, flo
         peak = j.summaries[strongest].peak_ue
         amplitude = impact_amplitude_ue(j.peaks_by_grating[strongest], wheel.grating_ids, wheel.grating_x_m,
                                         wheel.position_m(j.summaries[strongest].t_s), params)
-        depth = depth_mm(amplitude, wheel.speed_mps, static, params)
+        depth = depth_mm(amplitude, wheel.speed_mps, static, params,
+                         impact_hz=hit_impact_frequency_hz(wheel, j.summaries[strongest].t_s,
+                                                           j.peaks_by_grating[strongest], params),
+                         sleeper_cosine=sleeper_cosine_at(wheel.position_m(j.summaries[strongest].t_s), sleepers_x_m)
+                         if sleepers_x_m else None)
         s_first = wheel.speed_mps * (j.summaries[first].t_s - wheel.t_mid_s)
         defects.append(FlatDefect(
             t_hit_s=j.summaries[first].t_s,

@@ -6,7 +6,10 @@ rail), in the two-step spirit of seed 001 (flat size <-> impact force per speed)
 
     ln d = c0 + c1 ln A* + q1 (ln A*)^2 + c2 ln v + q2 (ln v)^2 + q3 (ln v)^3
            + (c3 + c4 ln v) ln(P / P_ref)
-                        (d in mm, A* in microstrain, v in m/s, P static wheel load)
+           + (f0 + f1 ln v + f2 (ln v)^2) ln(f / f_ref)
+           + s cos(2 pi x_s / p)
+                        (d in mm, A* in microstrain, v in m/s, P static wheel load,
+                         f impact pulse frequency, x_s impact to nearest sleeper, p pitch)
     P_max - P_static = k0 + k1 A         (kN)
 
 What each term assumes:
@@ -21,7 +24,8 @@ What each term assumes:
   is used (the geometric mean over the revolutions seen did no better on the calibration set).
 * c1 and q1: the anomaly grows more slowly than the depth once the wheel loses contact
   over a deep flat (seed 001's Hertz impact: the force saturates), so ln d is convex in
-  ln A* rather than a power law (q1 > 0 on the calibration set).
+  ln A* rather than a power law (q1 > 0).  The fit holds d ln d / d ln A* >= 0.3 at 3 ue:
+  free, the curvature the 10-180 ue anomalies call for turns the relation over below ~12 ue.
 * c2, q2, q3: at a given depth the impact first strengthens with speed, then the wheel
   loses contact and it weakens, then it rises again towards the P2 resonance (the
   rise-fall-rise of seed-papers.md section C), not a power law; a cubic in ln v is the
@@ -31,21 +35,36 @@ What each term assumes:
   and it loses contact at a lower speed (the wheel follows the flat while the drop's
   acceleration, ~v^2/R, is below the load's over the unsprung mass), so the speed
   dependence changes with the load; P is the wheel's estimated static load, P_ref 70 kN.
-* The fit pools fresh and rounded flats, so the depth is their compromise
-  (bench/flat_calibrate.py prints the error per kind).  The hit's spread along the rail
-  (mean anomaly 0.22-0.53 m away over A*) does tell them apart below 50 km/h (median 0.5
-  fresh, 0.3 rounded; the sharp impact rings along the rail), but it overlaps above, and as
-  a further term it gained under one point within 30 %: not used.  The sleeper position
-  under the impact matters too (~3 points within 30 % on the calibration set) but is not
-  known where the estimate is made.
+* f0, f1, f2 (sharpness): a fresh flat's chord ends in an edge the wheel drops off, a
+  rounded flat of the same depth is a smooth dip sqrt(2) longer, so the rounded one loads
+  the rail in a longer, smoother pulse and, at the same depth, leaves a different anomaly
+  (the previous relation, pooling both kinds, read rounded flats +13 % below 20 km/h,
+  -15 % at 35-50 km/h and +16 % above 100 km/h, fresh ones the other way round).  f is the
+  RMS frequency of the high-passed strain on the hit's strongest grating over +-0.15 m of
+  rolling (:func:`hit_impact_frequency_hz`); it tells the kinds apart at every speed (area
+  under the ROC curve 0.92-0.96 per speed band on the calibration grid; the hit's spread
+  along the rail, tried before, overlaps above 50 km/h), and as a continuous term it carries the
+  kind's effect without a decision.  Its weight depends on speed (the pulse's length in
+  time is ~ L / v) as a quadratic in ln v; f_ref = 1 kHz.  Empty wagons (22-25 kN) are
+  told apart less well (0.85-0.92): their fresh flats still read ~-20 %, rounded ~+10 %.
+* s (sleeper bay): the same flat reads weaker within 0.15 m of a sleeper, where the rail is
+  held down, and stronger in the middle of the bay (the previous relation: -9 % fresh, -3 %
+  rounded near a sleeper, +5 % and +10 % mid-span, median); cos(2 pi x_s / p) is +1
+  over a sleeper, -1 mid-span, and 0 (its mean over a bay) when the sleepers are not
+  known, so the relation stays unbiased without them.
+* Factors that showed no structure in the residual (within +-4 % per bin and kind): the
+  impact's distance to the nearest grating, the revolution-to-revolution spread of A*, the
+  tread position, the vehicle beyond its load.
 * The quadratic in ln A* holds only over the calibrated range (A* 3-300 ue):
   ``bench/flat_calibrate.py`` checks that d still rises with A* there.
 
-On the calibration set (363 defects) 88 % of depths are within 30 %, also 4-fold
-cross-validated (fresh 93 %, rounded 82 %; the previous relation, on the largest anomaly
-with ln A, ln v, ln P alone: 80 %); on 643 other single-vehicle defects (other seeds and
-tread positions) fresh 89 % and rounded 78 % (previous 80 % and 78 %).  Flats of 0.1 mm come out
-~15-25 % deep and 0.35 mm ones ~10 % shallow: the pooled scatter of A* shrinks the fit.
+Calibration set 1861 defects (a grid of 4 vehicles x 10 speeds 10-120 km/h x 2 kinds x 6
+depths 0.1-0.35 mm, and 400 random vehicles, kinds, speeds and depths 0.1-0.4 mm), hold-out
+1080 more (other seeds): 4-fold cross-validated within 30 % 92 % (previous relation refitted
+on the same set 87 %); hold-out fresh 95 %, rounded 86 % (previous 90 %, 82 %), the same
+with the sleepers unknown.  Flats of 0.1-0.15 mm still come out deep (fresh +9 %, rounded
++22 % median; 87 % and 68 % within 30 %): their anomaly is near the noise, and the pooled
+scatter shrinks the fit towards the middle depths.
 
 Length assumes the fresh (chord) relation d = R - sqrt(R^2 - L^2/4) ~ L^2/(8R); a rounded
 flat of the same depth is sqrt(2) longer (d = L^2 / (16 R)).  The impact-force model (on the
@@ -55,9 +74,12 @@ hit's largest anomaly A on any grating) was fitted on fresh flats on EMU cars at
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from pipeline.flat.params import FlatParams
+from pipeline.flat.wheel import PreparedWheel, sleeper_offsets
 
 
 def bending_decay(distance_m: np.ndarray, decay_per_m: float) -> np.ndarray:
@@ -103,7 +125,63 @@ def impact_amplitude_ue(peaks_ue: dict[str, float], grating_ids: tuple[str, ...]
     return float(decay @ peaks[near] / (decay @ decay))
 
 
-def depth_mm(peak_ue: float, speed_mps: float, static_load_kN: float | None, params: FlatParams) -> float:
+def pulse_frequency_hz(strain_ue: np.ndarray, rate_hz: float) -> float | None:
+    """RMS frequency (Hz) of a strain pulse from its differences: how sharp the impact is.
+
+    f = (rate / pi) arcsin(sqrt(mean(diff(x)^2) / mean(x^2)) / 2): a sampled sinusoid of
+    frequency f has mean(diff^2) / mean(x^2) = 4 sin^2(pi f / rate) (over whole periods), so
+    a pulse gets the frequency its energy sits at on average.  NaN samples are left out of
+    both means.
+
+    Parameters
+    ----------
+    strain_ue : ndarray, shape (n,)
+        The pulse (high-passed strain, microstrain), NaN where lost.
+    rate_hz : float
+        Sample rate, Hz.
+
+    Returns
+    -------
+    float or None
+        None when the pulse has fewer than 3 finite samples or no energy.
+    """
+    x = np.asarray(strain_ue, dtype=float)
+    if np.isfinite(x).sum() < 3:
+        return None
+    energy = np.nanmean(x * x)
+    differences = np.diff(x)
+    if not (energy > 0 and np.isfinite(differences).any()):
+        return None
+    ratio = np.nanmean(differences * differences) / energy
+    return float(rate_hz / np.pi * np.arcsin(min(np.sqrt(ratio) / 2.0, 1.0)))
+
+
+def hit_impact_frequency_hz(wheel: PreparedWheel, t_s: float, peaks_ue: dict[str, float],
+                            params: FlatParams) -> float | None:
+    """:func:`pulse_frequency_hz` of a hit on its strongest grating.
+
+    The high-passed strain (``wheel.residual_ue``) of the grating with the largest of
+    ``peaks_ue`` (the hit's largest anomaly per grating id, microstrain) over
+    +-``params.impact_frequency_reach_m`` of rolling around the excitation time ``t_s`` (s).
+    """
+    column = wheel.grating_ids.index(max(peaks_ue, key=peaks_ue.get))
+    at = int(round((t_s - wheel.t0_s) * wheel.rate_hz)) - int(wheel.segment_start[column])
+    half = max(int(round(params.impact_frequency_reach_m / wheel.speed_mps * wheel.rate_hz)), 2)
+    return pulse_frequency_hz(wheel.residual_ue[max(at - half, 0):max(at + half + 1, 0), column], wheel.rate_hz)
+
+
+def sleeper_cosine_at(x_m: float, sleepers_x_m: Sequence[float]) -> float:
+    """cos(2 pi s / p) of a rail position: +1 over a sleeper, -1 mid-span.
+
+    s is the distance (m) to the nearest sleeper, p the sleepers' median spacing (m).
+    """
+    pitch = float(np.median(np.diff(np.asarray(sleepers_x_m, dtype=float))))
+    offset = float(sleeper_offsets(np.array([x_m]), list(sleepers_x_m))[0])
+    return float(np.cos(2.0 * np.pi * offset / pitch))
+
+
+def depth_mm(peak_ue: float, speed_mps: float, static_load_kN: float | None, params: FlatParams, *,
+             impact_hz: float | None = None, sleeper_cosine: float | None = None) -> float:
     """Flat depth (mm) from the hit's anomaly at the impact point, the wheel speed and its static load.
 
     Parameters
@@ -115,18 +193,32 @@ def depth_mm(peak_ue: float, speed_mps: float, static_load_kN: float | None, par
     static_load_kN : float or None
         Quasi-static wheel load, kN; None takes the reference load (no load correction).
     params : FlatParams
+    impact_hz : float or None
+        RMS frequency of the impact pulse (:func:`hit_impact_frequency_hz`), Hz; None takes
+        ``params.depth_reference_impact_hz`` (no sharpness correction).
+    sleeper_cosine : float or None
+        cos(2 pi s / p) of the impact point (:func:`sleeper_cosine_at`), in [-1, 1]; None
+        (sleepers unknown) takes 0, the mean over a sleeper bay.
     """
     if not (peak_ue > 0 and speed_mps > 0):
         raise ValueError(f"depth_mm: need a positive anomaly and speed, got {peak_ue} ue, {speed_mps} m/s")
+    if impact_hz is not None and not impact_hz > 0:
+        raise ValueError(f"depth_mm: impact_hz must be positive, got {impact_hz}")
+    if sleeper_cosine is not None and not -1.0 <= sleeper_cosine <= 1.0:
+        raise ValueError(f"depth_mm: sleeper_cosine must be in [-1, 1], got {sleeper_cosine}")
     c0, c1, c2 = params.depth_coefficients
     q1, q2 = params.depth_quadratic_coefficients
     q3 = params.depth_speed_cubic_coefficient
+    f0, f1, f2 = params.depth_frequency_coefficients
     slowest, fastest = params.depth_speed_range_kmh
     log_a, log_v = np.log(peak_ue), np.log(np.clip(speed_mps, slowest / 3.6, fastest / 3.6))
     load = static_load_kN if static_load_kN else params.depth_reference_load_kN
     log_load = np.log(load / params.depth_reference_load_kN)
+    log_f = np.log(impact_hz / params.depth_reference_impact_hz) if impact_hz is not None else 0.0
     return float(np.exp(c0 + c1 * log_a + q1 * log_a ** 2 + c2 * log_v + q2 * log_v ** 2 + q3 * log_v ** 3
-                        + (params.depth_load_exponent + params.depth_load_speed_coefficient * log_v) * log_load))
+                        + (params.depth_load_exponent + params.depth_load_speed_coefficient * log_v) * log_load
+                        + (f0 + f1 * log_v + f2 * log_v ** 2) * log_f
+                        + params.depth_sleeper_coefficient * (sleeper_cosine or 0.0)))
 
 
 def chord_length_mm(depth: float, diameter_m: float) -> float:
