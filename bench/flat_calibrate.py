@@ -9,11 +9,14 @@ simulator, the segmentation and ``detect_flats`` with the current parameters, an
   distance from the nearest sleeper;
 * the depth model of :mod:`pipeline.flat.estimates` (``depth_coefficients``,
   ``depth_quadratic_coefficients``, ``depth_speed_cubic_coefficient``, ``depth_load_exponent``,
-  ``depth_load_speed_coefficient``, ``depth_frequency_coefficients``, ``depth_sleeper_coefficient``):
+  ``depth_load_speed_coefficient``, ``depth_frequency_coefficients``,
+  ``depth_slope_frequency_coefficients``, ``depth_sleeper_coefficient``):
   ln d = c0 + c1 ln A* + q1 (ln A*)^2 + c2 ln v + q2 (ln v)^2 + q3 (ln v)^3
-  + (c3 + c4 ln v) ln(P / P_ref) + (f0 + f1 ln v + f2 (ln v)^2) ln(f / f_ref) + s cos(2 pi x_s / p)
-  (A* = the strongest revolution's anomaly at the impact point, f its impact pulse's RMS
-  frequency, x_s its distance from the nearest sleeper; v in m/s; P the estimated static
+  + (c3 + c4 ln v) ln(P / P_ref) + (f0 + f1 ln v + f2 (ln v)^2) ln(f / f_ref)
+  + (g0 + g1 ln v) ln(g / f_ref) + s cos(2 pi x_s / p)
+  (A* = the strongest revolution's anomaly at the impact point, f and g the RMS
+  frequencies of its impact pulse and of the pulse's slope, x_s its distance from the
+  nearest sleeper; v in m/s; P the estimated static
   wheel load) by robust least squares on the detected defects of both kinds together;
 * ``impact_coefficients``: P_max - P_static = k0 + k1 A (kN, A the hit's largest anomaly)
   against the simulator's peak hit force, on fresh flats at <= 50 km/h.
@@ -24,7 +27,7 @@ vehicles of random kind, speed 10-120 km/h and depth 0.1-0.4 mm (seeds 5000 + ru
 generator 21).  Hold-out: ``--holdout-runs`` more (seeds 7000 + run, generator 22).  All
 disjoint from the benchmarks (bench/flat_random.py seeds 1-3, bench/flat_blind_test.py).
 
-Printed: the residual of the previous relation (without the sharpness and sleeper terms)
+Printed: the residual of the previous relation (without the sharpness, edge and sleeper terms)
 and of the new one against candidate factors on the calibration set, the values to paste
 into ``pipeline/flat/params.py``, the fit errors, a 4-fold cross-validated figure and the
 hold-out figure per kind.
@@ -50,7 +53,7 @@ from harness import simulate_and_segment  # noqa: E402
 
 from pipeline.flat import FlatParams, detect_flats  # noqa: E402
 from pipeline.flat.detector import unusable_gratings  # noqa: E402
-from pipeline.flat.estimates import hit_impact_frequency_hz, impact_amplitude_ue, sleeper_cosine_at  # noqa: E402
+from pipeline.flat.estimates import hit_impact_frequencies_hz, impact_amplitude_ue, sleeper_cosine_at  # noqa: E402
 from pipeline.flat.wheel import influence_peak, prepare_wheels, sleeper_offsets  # noqa: E402
 from schemas.layout import default_layout  # noqa: E402
 
@@ -60,11 +63,12 @@ SPEEDS_KMH = (10, 15, 20, 25, 35, 50, 65, 85, 105, 120)
 VEHICLES = ("emu8", "metro6", "freight4_empty", "freight4_loaded")
 FLAT_WHEELS = ("1/left", "2/right", "3/right", "4/left")
 COLUMNS = ["depth_mm", "speed_mps", "peak_ue", "amplitude_ue", "peak_force_kN", "static_kN",
-           "estimated_static_kN", "rounded", "impact_hz", "sleeper_cosine", "to_sleeper_m", "to_grating_m",
+           "estimated_static_kN", "rounded", "impact_hz", "slope_hz", "sleeper_cosine", "to_sleeper_m", "to_grating_m",
            "revolution_spread", "vehicle", "tread_deg", "holdout"]
 MODEL_TERMS = ("1", "ln A*", "(ln A*)^2", "ln v", "(ln v)^2", "(ln v)^3", "ln P/P_ref", "ln P/P_ref ln v",
-               "ln f/f_ref", "ln f/f_ref ln v", "ln f/f_ref (ln v)^2", "cos 2 pi x_s/p")
-PREVIOUS_TERMS = 8  # the relation before the sharpness and sleeper terms
+               "ln f/f_ref", "ln f/f_ref ln v", "ln f/f_ref (ln v)^2", "ln g/f_ref", "ln g/f_ref ln v",
+               "cos 2 pi x_s/p")
+PREVIOUS_TERMS = 8  # the relation before the sharpness and sleeper terms (the last column)
 SLOPE_FLOOR, SLOPE_FLOOR_UE = 0.3, 3.0  # d ln d / d ln A* held >= 0.3 at A* = 3 ue (robust_fit)
 
 
@@ -131,13 +135,13 @@ def simulated_features(layout, params: FlatParams, jobs, rng: np.random.Generato
                 amplitudes = [impact_amplitude_ue(hits[i]["peak_ue_by_grating"], foot_ids, foot_x, hits[i]["x_m"],
                                                   params) for i in group]
                 x = strongest["x_m"]
-                frequency = hit_impact_frequency_hz(prepared[key], strongest["t_s"], strongest["peak_ue_by_grating"],
-                                                    params)
+                pulse_hz, slope_hz = hit_impact_frequencies_hz(prepared[key], strongest["t_s"],
+                                                               strongest["peak_ue_by_grating"], params)
                 features.append((flat.depth_mm, speed / 3.6, strongest["peak_ue"],
                                  impact_amplitude_ue(strongest["peak_ue_by_grating"], foot_ids, foot_x, x, params),
                                  truth_hit.peak_force_kN, true_wheel.static_load_kN,
                                  result.static_load_kN or np.nan, flat.kind == "rounded",
-                                 frequency if frequency else np.nan, sleeper_cosine_at(x, layout.sleepers_x_m),
+                                 pulse_hz or np.nan, slope_hz or np.nan, sleeper_cosine_at(x, layout.sleepers_x_m),
                                  float(sleeper_offsets(np.array([x]), layout.sleepers_x_m)[0]),
                                  float(np.min(np.abs(foot_x - x))), max(amplitudes) / min(amplitudes),
                                  VEHICLES.index(consist), defect.tread_position_deg, holdout))
@@ -146,17 +150,17 @@ def simulated_features(layout, params: FlatParams, jobs, rng: np.random.Generato
 
 
 def depth_design(f: dict[str, np.ndarray], params: FlatParams) -> np.ndarray:
-    """Columns ``MODEL_TERMS`` of the depth model, shape (n, 12), from the feature columns ``f``."""
+    """Columns ``MODEL_TERMS`` of the depth model, shape (n, 14), from the feature columns ``f``."""
     log_a = np.log(f["amplitude_ue"])
     slowest, fastest = params.depth_speed_range_kmh
     log_v = np.log(np.clip(f["speed_mps"], slowest / 3.6, fastest / 3.6))
     load = np.where(np.isfinite(f["estimated_static_kN"]), f["estimated_static_kN"], params.depth_reference_load_kN)
     log_load = np.log(load / params.depth_reference_load_kN)
-    log_f = np.log(np.where(np.isfinite(f["impact_hz"]), f["impact_hz"], params.depth_reference_impact_hz)
-                   / params.depth_reference_impact_hz)
+    log_f, log_g = (np.log(np.where(np.isfinite(hz), hz, params.depth_reference_impact_hz)
+                           / params.depth_reference_impact_hz) for hz in (f["impact_hz"], f["slope_hz"]))
     return np.column_stack([np.ones_like(log_a), log_a, log_a ** 2, log_v, log_v ** 2, log_v ** 3,
                             log_load, log_load * log_v, log_f, log_f * log_v, log_f * log_v ** 2,
-                            f["sleeper_cosine"]])
+                            log_g, log_g * log_v, f["sleeper_cosine"]])
 
 
 def robust_fit(design: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -245,7 +249,8 @@ def report_depth(f: dict[str, np.ndarray], params: FlatParams) -> None:
     print("depth_load_exponent =", round(float(coef[6]), 4))
     print("depth_load_speed_coefficient =", round(float(coef[7]), 4))
     print("depth_frequency_coefficients =", tuple(round(float(c), 4) for c in coef[8:11]))
-    print("depth_sleeper_coefficient =", round(float(coef[11]), 4))
+    print("depth_slope_frequency_coefficients =", tuple(round(float(c), 4) for c in coef[11:13]))
+    print("depth_sleeper_coefficient =", round(float(coef[13]), 4))
     log_a = np.log(np.geomspace(3.0, 300.0, 50))
     slope = coef[1] + 2 * coef[2] * log_a
     print(f"  d ln d / d ln A* over 3-300 ue: {slope.min():.3f}..{slope.max():.3f}"

@@ -40,7 +40,7 @@ from schemas.messages import FlatDefect, FlatResult, SensorHealth
 from pipeline.flat.background import periodic_background_ue
 from pipeline.flat.chauvenet import anomaly_mask, chauvenet_half_widths
 from pipeline.flat.confirmation import Hit, confirm_hits, group_by_revolution
-from pipeline.flat.estimates import (chord_length_mm, depth_mm, hit_impact_frequency_hz, impact_amplitude_ue, impact_kN,
+from pipeline.flat.estimates import (chord_length_mm, depth_mm, hit_impact_frequencies_hz, impact_amplitude_ue, impact_kN,
                                      sleeper_cosine_at)
 from pipeline.flat.opposite import HitSummary, echo_source
 from pipeline.flat.params import FlatParams
@@ -555,9 +555,9 @@ def wheel_result(j: Judged, diameter_m: float, circumference_m: tuple[float, flo
         peak = j.summaries[strongest].peak_ue
         amplitude = impact_amplitude_ue(j.peaks_by_grating[strongest], wheel.grating_ids, wheel.grating_x_m,
                                         wheel.position_m(j.summaries[strongest].t_s), params)
-        depth = depth_mm(amplitude, wheel.speed_mps, static, params,
-                         impact_hz=hit_impact_frequency_hz(wheel, j.summaries[strongest].t_s,
-                                                           j.peaks_by_grating[strongest], params),
+        impact_hz, slope_hz = hit_impact_frequencies_hz(wheel, j.summaries[strongest].t_s,
+                                                        j.peaks_by_grating[strongest], params)
+        depth = depth_mm(amplitude, wheel.speed_mps, static, params, impact_hz=impact_hz, slope_hz=slope_hz,
                          sleeper_cosine=sleeper_cosine_at(wheel.position_m(j.summaries[strongest].t_s), sleepers_x_m)
                          if sleepers_x_m else None)
         s_first = wheel.speed_mps * (j.summaries[first].t_s - wheel.t_mid_s)

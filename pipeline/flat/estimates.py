@@ -6,10 +6,11 @@ rail), in the two-step spirit of seed 001 (flat size <-> impact force per speed)
 
     ln d = c0 + c1 ln A* + q1 (ln A*)^2 + c2 ln v + q2 (ln v)^2 + q3 (ln v)^3
            + (c3 + c4 ln v) ln(P / P_ref)
-           + (f0 + f1 ln v + f2 (ln v)^2) ln(f / f_ref)
+           + (f0 + f1 ln v + f2 (ln v)^2) ln(f / f_ref) + (g0 + g1 ln v) ln(g / f_ref)
            + s cos(2 pi x_s / p)
                         (d in mm, A* in microstrain, v in m/s, P static wheel load,
-                         f impact pulse frequency, x_s impact to nearest sleeper, p pitch)
+                         f, g RMS frequencies of the impact pulse and of its slope,
+                         x_s impact to nearest sleeper, p sleeper pitch)
     P_max - P_static = k0 + k1 A         (kN)
 
 What each term assumes:
@@ -41,12 +42,15 @@ What each term assumes:
   (the previous relation, pooling both kinds, read rounded flats +13 % below 20 km/h,
   -15 % at 35-50 km/h and +16 % above 100 km/h, fresh ones the other way round).  f is the
   RMS frequency of the high-passed strain on the hit's strongest grating over +-0.15 m of
-  rolling (:func:`hit_impact_frequency_hz`); it tells the kinds apart at every speed (area
+  rolling (:func:`hit_impact_frequencies_hz`); it tells the kinds apart at every speed (area
   under the ROC curve 0.92-0.96 per speed band on the calibration grid; the hit's spread
   along the rail, tried before, overlaps above 50 km/h), and as a continuous term it carries the
   kind's effect without a decision.  Its weight depends on speed (the pulse's length in
-  time is ~ L / v) as a quadratic in ln v; f_ref = 1 kHz.  Empty wagons (22-25 kN) are
-  told apart less well (0.85-0.92): their fresh flats still read ~-20 %, rounded ~+10 %.
+  time is ~ L / v) as a quadratic in ln v; f_ref = 1 kHz.
+* g0, g1 (edge): g, the RMS frequency of the pulse's first difference, equals f for a pure
+  tone and exceeds it the more of the energy sits above f: the fresh flat's edge on top of
+  the dip.  With f it tells the kinds apart better on light wheels that leave the rail over
+  the flat (empty wagons, area under the ROC curve by speed band: f 0.85-0.92, g 0.77-0.99).
 * s (sleeper bay): the same flat reads weaker within 0.15 m of a sleeper, where the rail is
   held down, and stronger in the middle of the bay (the previous relation: -9 % fresh, -3 %
   rounded near a sleeper, +5 % and +10 % mid-span, median); cos(2 pi x_s / p) is +1
@@ -60,11 +64,13 @@ What each term assumes:
 
 Calibration set 1861 defects (a grid of 4 vehicles x 10 speeds 10-120 km/h x 2 kinds x 6
 depths 0.1-0.35 mm, and 400 random vehicles, kinds, speeds and depths 0.1-0.4 mm), hold-out
-1080 more (other seeds): 4-fold cross-validated within 30 % 92 % (previous relation refitted
-on the same set 87 %); hold-out fresh 95 %, rounded 86 % (previous 90 %, 82 %), the same
-with the sleepers unknown.  Flats of 0.1-0.15 mm still come out deep (fresh +9 %, rounded
-+22 % median; 87 % and 68 % within 30 %): their anomaly is near the noise, and the pooled
-scatter shrinks the fit towards the middle depths.
+1080 more (other seeds): 4-fold cross-validated within 30 % 92 % (the previous relation
+refitted on the same set 87 %); hold-out fresh 95 %, rounded 89 % (previous 90 %, 82 %;
+without the sleepers 95 %, 88 %).  What is left (calibration set, median signed error): the
+kind is not resolved above 100 km/h (fresh -13 %, rounded +17 %: the impact pulse is ~1 ms,
+five samples at 5 kHz), nor on empty wagons (fresh -22 %, rounded +15 %); flats of
+0.1-0.15 mm come out deep (fresh +6 %, rounded +20 %), their anomaly near the noise and the
+pooled scatter shrinking the fit towards the middle depths.
 
 Length assumes the fresh (chord) relation d = R - sqrt(R^2 - L^2/4) ~ L^2/(8R); a rounded
 flat of the same depth is sqrt(2) longer (d = L^2 / (16 R)).  The impact-force model (on the
@@ -156,18 +162,22 @@ def pulse_frequency_hz(strain_ue: np.ndarray, rate_hz: float) -> float | None:
     return float(rate_hz / np.pi * np.arcsin(min(np.sqrt(ratio) / 2.0, 1.0)))
 
 
-def hit_impact_frequency_hz(wheel: PreparedWheel, t_s: float, peaks_ue: dict[str, float],
-                            params: FlatParams) -> float | None:
-    """:func:`pulse_frequency_hz` of a hit on its strongest grating.
+def hit_impact_frequencies_hz(wheel: PreparedWheel, t_s: float, peaks_ue: dict[str, float],
+                              params: FlatParams) -> tuple[float | None, float | None]:
+    """RMS frequencies (Hz) of a hit's pulse and of its slope, on its strongest grating.
 
-    The high-passed strain (``wheel.residual_ue``) of the grating with the largest of
-    ``peaks_ue`` (the hit's largest anomaly per grating id, microstrain) over
-    +-``params.impact_frequency_reach_m`` of rolling around the excitation time ``t_s`` (s).
+    The pulse is the high-passed strain (``wheel.residual_ue``) of the grating with the
+    largest of ``peaks_ue`` (the hit's largest anomaly per grating id, microstrain) over
+    +-``params.impact_frequency_reach_m`` of rolling around the excitation time ``t_s`` (s);
+    its slope is its first difference.  Both are :func:`pulse_frequency_hz`: for a pure tone
+    they are equal, and the slope's is the higher the more of the pulse's energy sits above
+    its mean frequency (a sharp edge in a smooth pulse).
     """
     column = wheel.grating_ids.index(max(peaks_ue, key=peaks_ue.get))
     at = int(round((t_s - wheel.t0_s) * wheel.rate_hz)) - int(wheel.segment_start[column])
     half = max(int(round(params.impact_frequency_reach_m / wheel.speed_mps * wheel.rate_hz)), 2)
-    return pulse_frequency_hz(wheel.residual_ue[max(at - half, 0):max(at + half + 1, 0), column], wheel.rate_hz)
+    pulse = wheel.residual_ue[max(at - half, 0):max(at + half + 1, 0), column]
+    return pulse_frequency_hz(pulse, wheel.rate_hz), pulse_frequency_hz(np.diff(pulse), wheel.rate_hz)
 
 
 def sleeper_cosine_at(x_m: float, sleepers_x_m: Sequence[float]) -> float:
@@ -181,7 +191,8 @@ def sleeper_cosine_at(x_m: float, sleepers_x_m: Sequence[float]) -> float:
 
 
 def depth_mm(peak_ue: float, speed_mps: float, static_load_kN: float | None, params: FlatParams, *,
-             impact_hz: float | None = None, sleeper_cosine: float | None = None) -> float:
+             impact_hz: float | None = None, slope_hz: float | None = None,
+             sleeper_cosine: float | None = None) -> float:
     """Flat depth (mm) from the hit's anomaly at the impact point, the wheel speed and its static load.
 
     Parameters
@@ -193,31 +204,34 @@ def depth_mm(peak_ue: float, speed_mps: float, static_load_kN: float | None, par
     static_load_kN : float or None
         Quasi-static wheel load, kN; None takes the reference load (no load correction).
     params : FlatParams
-    impact_hz : float or None
-        RMS frequency of the impact pulse (:func:`hit_impact_frequency_hz`), Hz; None takes
-        ``params.depth_reference_impact_hz`` (no sharpness correction).
+    impact_hz, slope_hz : float or None
+        RMS frequencies of the impact pulse and of its slope (:func:`hit_impact_frequencies_hz`),
+        Hz; None takes ``params.depth_reference_impact_hz`` (no sharpness correction).
     sleeper_cosine : float or None
         cos(2 pi s / p) of the impact point (:func:`sleeper_cosine_at`), in [-1, 1]; None
         (sleepers unknown) takes 0, the mean over a sleeper bay.
     """
     if not (peak_ue > 0 and speed_mps > 0):
         raise ValueError(f"depth_mm: need a positive anomaly and speed, got {peak_ue} ue, {speed_mps} m/s")
-    if impact_hz is not None and not impact_hz > 0:
-        raise ValueError(f"depth_mm: impact_hz must be positive, got {impact_hz}")
+    for name, value in (("impact_hz", impact_hz), ("slope_hz", slope_hz)):
+        if value is not None and not value > 0:
+            raise ValueError(f"depth_mm: {name} must be positive, got {value}")
     if sleeper_cosine is not None and not -1.0 <= sleeper_cosine <= 1.0:
         raise ValueError(f"depth_mm: sleeper_cosine must be in [-1, 1], got {sleeper_cosine}")
     c0, c1, c2 = params.depth_coefficients
     q1, q2 = params.depth_quadratic_coefficients
     q3 = params.depth_speed_cubic_coefficient
     f0, f1, f2 = params.depth_frequency_coefficients
+    g0, g1 = params.depth_slope_frequency_coefficients
     slowest, fastest = params.depth_speed_range_kmh
     log_a, log_v = np.log(peak_ue), np.log(np.clip(speed_mps, slowest / 3.6, fastest / 3.6))
     load = static_load_kN if static_load_kN else params.depth_reference_load_kN
     log_load = np.log(load / params.depth_reference_load_kN)
-    log_f = np.log(impact_hz / params.depth_reference_impact_hz) if impact_hz is not None else 0.0
+    log_f, log_g = (np.log(hz / params.depth_reference_impact_hz) if hz is not None else 0.0
+                    for hz in (impact_hz, slope_hz))
     return float(np.exp(c0 + c1 * log_a + q1 * log_a ** 2 + c2 * log_v + q2 * log_v ** 2 + q3 * log_v ** 3
                         + (params.depth_load_exponent + params.depth_load_speed_coefficient * log_v) * log_load
-                        + (f0 + f1 * log_v + f2 * log_v ** 2) * log_f
+                        + (f0 + f1 * log_v + f2 * log_v ** 2) * log_f + (g0 + g1 * log_v) * log_g
                         + params.depth_sleeper_coefficient * (sleeper_cosine or 0.0)))
 
 

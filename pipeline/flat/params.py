@@ -181,17 +181,17 @@ class FlatParams(BaseModel):
                     "the grating, against the grating's distance (m) from the nearest sleeper; "
                     "fitted to the simulator's rail model (bench/flat_calibrate.py)")
     depth_coefficients: tuple[float, float, float] = Field(
-        default=(6.3237, 0.0114, -10.9383),
+        default=(6.703, 0.0149, -11.6329),
         description="linear terms (c0, c1, c2) of the log depth model ln d_mm = c0 + c1 ln A* "
                     "+ q1 (ln A*)^2 + c2 ln v + q2 (ln v)^2 + q3 (ln v)^3 (+ the load terms), A* = the hit's "
                     "anomaly at the impact point (microstrain), v in m/s; fitted by "
                     "bench/flat_calibrate.py")
     depth_quadratic_coefficients: tuple[float, float] = Field(
-        default=(0.1313, 3.7327),
+        default=(0.1298, 4.0202),
         description="(q1, q2) of the log depth model: curvature in ln A* (contact loss over "
                     "deep flats saturates the impact) and in ln v; fitted by bench/flat_calibrate.py")
     depth_speed_cubic_coefficient: float = Field(
-        default=-0.4183,
+        default=-0.459,
         description="q3 of the log depth model: the impact of a flat rises, falls and rises again "
                     "with speed (contact loss, then the P2 resonance: seed notes), the lowest "
                     "polynomial in ln v with that shape is a cubic; fitted by bench/flat_calibrate.py")
@@ -201,32 +201,38 @@ class FlatParams(BaseModel):
                     "estimated with the relation at the nearer end (the cubic in ln v must not "
                     "be extrapolated)")
     depth_load_exponent: float = Field(
-        default=0.3672,
+        default=0.2855,
         description="c3 of the log depth model: + c3 ln(P / depth_reference_load_kN), P the "
                     "wheel's static load (kN); a lighter wheel strikes with less force for the "
                     "same flat; fitted by bench/flat_calibrate.py")
     depth_load_speed_coefficient: float = Field(
-        default=-0.2572,
+        default=-0.2152,
         description="c4 of the log depth model: + c4 ln(P / depth_reference_load_kN) ln v: a "
                     "lighter wheel loses contact over a flat at a lower speed, so the speed term "
                     "depends on the load; fitted by bench/flat_calibrate.py")
     depth_frequency_coefficients: tuple[float, float, float] = Field(
-        default=(3.3081, -2.9447, 0.5974),
+        default=(3.0398, -2.4713, 0.3708),
         description="(f0, f1, f2) of the log depth model's sharpness term + (f0 + f1 ln v + f2 (ln v)^2) "
                     "ln(f / depth_reference_impact_hz), f the RMS frequency of the impact pulse on the "
-                    "hit's strongest grating (pipeline.flat.estimates.hit_impact_frequency_hz): a "
+                    "hit's strongest grating (pipeline.flat.estimates.hit_impact_frequencies_hz): a "
                     "rounded flat strikes more smoothly than a fresh one of the same depth; fitted by "
                     "bench/flat_calibrate.py")
+    depth_slope_frequency_coefficients: tuple[float, float] = Field(
+        default=(-0.9287, 0.6561),
+        description="(g0, g1) of the log depth model's edge term + (g0 + g1 ln v) ln(g / "
+                    "depth_reference_impact_hz), g the RMS frequency of the impact pulse's slope (its "
+                    "first difference): above the pulse's own frequency when a sharp edge rides on it; "
+                    "fitted by bench/flat_calibrate.py")
     depth_reference_impact_hz: float = Field(
         default=1000.0, gt=0,
-        description="impact pulse frequency (Hz) at which the sharpness term vanishes; taken when a "
-                    "hit's frequency cannot be measured")
+        description="impact pulse (and slope) frequency (Hz) at which the sharpness terms vanish; "
+                    "taken when a hit's frequency cannot be measured")
     impact_frequency_reach_m: float = Field(
         default=0.15, gt=0,
         description="half-width (m of rolling) of the strain around a hit's excitation time whose RMS "
                     "frequency measures the impact's sharpness (one grating pitch)")
     depth_sleeper_coefficient: float = Field(
-        default=0.1026,
+        default=0.0956,
         description="s of the log depth model's support term + s cos(2 pi x_s / p), x_s the impact's "
                     "distance from the nearest sleeper, p the sleeper pitch (+1 over a sleeper, -1 "
                     "mid-span, 0 when the sleepers are not known); fitted by bench/flat_calibrate.py")

@@ -8,7 +8,7 @@ import pytest
 
 from pipeline.flat import FlatParams, detect_flats
 from pipeline.flat.detector import unusable_gratings
-from pipeline.flat.estimates import depth_mm, hit_impact_frequency_hz, pulse_frequency_hz, sleeper_cosine_at
+from pipeline.flat.estimates import depth_mm, hit_impact_frequencies_hz, pulse_frequency_hz, sleeper_cosine_at
 from pipeline.flat.wheel import prepare_wheels
 from pipeline.segmentation import Segmenter
 from schemas.messages import PassageRecord, WheelWindow
@@ -25,6 +25,15 @@ def test_pulse_frequency_of_sampled_sinusoids():
     # alternating signs: the Nyquist frequency
     assert pulse_frequency_hz(3.0 * (-1.0) ** n, RATE_HZ) == pytest.approx(RATE_HZ / 2, rel=1e-12)
     assert pulse_frequency_hz(np.sin(2 * np.pi * 300.0 * n / RATE_HZ), RATE_HZ) == pytest.approx(300.0, rel=0.01)
+
+
+def test_a_sharp_edged_pulse_has_a_higher_slope_frequency():
+    box = np.array([0.0, 0, 1, 1, 1, 1, 0, 0])
+    # mean square 4/8, differences 0 1 0 0 0 -1 0: mean square 2/7
+    assert pulse_frequency_hz(box, RATE_HZ) == pytest.approx(RATE_HZ / math.pi * math.asin(math.sqrt(4 / 7) / 2))
+    # the slope's differences 1 -1 0 0 -1 1: mean square 4/6 over the slope's 2/7
+    assert pulse_frequency_hz(np.diff(box), RATE_HZ) == pytest.approx(
+        RATE_HZ / math.pi * math.asin(math.sqrt(7 / 3) / 2))
 
 
 def test_pulse_frequency_leaves_out_lost_samples_and_refuses_empty_pulses():
@@ -46,8 +55,11 @@ def test_hit_frequency_is_measured_on_the_strongest_grating_around_the_hit():
                             segment_start=np.array([0, 100, 0]), speed_mps=10.0, residual_ue=residual)
     params = FlatParams(impact_frequency_reach_m=0.02)  # +-10 samples at 10 m/s and 5 kHz
     t_s = 2.0 + 600 / RATE_HZ  # window sample 600 = sample 500 of NF02's segment
-    assert hit_impact_frequency_hz(wheel, t_s, {"NF01": 5.0, "NF02": 9.0}, params) == pytest.approx(RATE_HZ / 4)
-    assert hit_impact_frequency_hz(wheel, t_s, {"NF01": 9.0, "NF02": 5.0}, params) == pytest.approx(RATE_HZ / 2)
+    # a pure tone: the slope has the pulse's frequency
+    assert hit_impact_frequencies_hz(wheel, t_s, {"NF01": 5.0, "NF02": 9.0}, params) == (
+        pytest.approx(RATE_HZ / 4), pytest.approx(RATE_HZ / 4))
+    assert hit_impact_frequencies_hz(wheel, t_s, {"NF01": 9.0, "NF02": 5.0}, params) == (
+        pytest.approx(RATE_HZ / 2), pytest.approx(RATE_HZ / 2))
 
 
 def test_sleeper_cosine_is_one_over_a_sleeper_and_minus_one_mid_span():
@@ -59,20 +71,24 @@ def test_sleeper_cosine_is_one_over_a_sleeper_and_minus_one_mid_span():
 
 
 def test_depth_sharpness_and_sleeper_terms():
-    params = FlatParams(depth_frequency_coefficients=(-0.5, 0.2, 0.03), depth_reference_impact_hz=800.0,
-                        depth_sleeper_coefficient=-0.07)
-    lv, lf = math.log(10.0), math.log(400.0 / 800.0)
+    params = FlatParams(depth_frequency_coefficients=(-0.5, 0.2, 0.03), depth_slope_frequency_coefficients=(0.4, -0.1),
+                        depth_reference_impact_hz=800.0, depth_sleeper_coefficient=-0.07)
+    lv, lf, lg = math.log(10.0), math.log(400.0 / 800.0), math.log(1600.0 / 800.0)
     plain = depth_mm(20.0, 10.0, 70.0, params)
     assert depth_mm(20.0, 10.0, 70.0, params, impact_hz=400.0) == pytest.approx(
         plain * math.exp((-0.5 + 0.2 * lv + 0.03 * lv ** 2) * lf), rel=1e-12)
+    assert depth_mm(20.0, 10.0, 70.0, params, impact_hz=400.0, slope_hz=1600.0) == pytest.approx(
+        plain * math.exp((-0.5 + 0.2 * lv + 0.03 * lv ** 2) * lf + (0.4 - 0.1 * lv) * lg), rel=1e-12)
     assert depth_mm(20.0, 10.0, 70.0, params, sleeper_cosine=-1.0) == pytest.approx(plain * math.exp(0.07), rel=1e-12)
     # unknown frequency: the reference frequency; unknown sleepers: the bay mean, 0
-    assert depth_mm(20.0, 10.0, 70.0, params, impact_hz=800.0, sleeper_cosine=0.0) == plain
+    assert depth_mm(20.0, 10.0, 70.0, params, impact_hz=800.0, slope_hz=800.0, sleeper_cosine=0.0) == plain
 
 
 def test_depth_rejects_bad_sharpness_or_sleeper_input():
     with pytest.raises(ValueError, match="impact_hz"):
         depth_mm(20.0, 10.0, 70.0, FlatParams(), impact_hz=0.0)
+    with pytest.raises(ValueError, match="slope_hz"):
+        depth_mm(20.0, 10.0, 70.0, FlatParams(), slope_hz=float("nan"))
     with pytest.raises(ValueError, match="sleeper_cosine"):
         depth_mm(20.0, 10.0, 70.0, FlatParams(), sleeper_cosine=1.5)
 
@@ -95,5 +111,6 @@ def test_a_rounded_flat_strikes_more_smoothly_than_a_fresh_one(layout):
     for key in ((1, "left"), (2, "right")):
         hits = results[key].evidence["hits"]
         strongest = max((hits[i] for i in results[key].evidence["defect_hits"][0]), key=lambda h: h["peak_ue"])
-        frequency[key] = hit_impact_frequency_hz(wheels[key], strongest["t_s"], strongest["peak_ue_by_grating"], params)
+        frequency[key], _ = hit_impact_frequencies_hz(wheels[key], strongest["t_s"], strongest["peak_ue_by_grating"],
+                                                      params)
     assert frequency[(1, "left")] > 1.3 * frequency[(2, "right")]
