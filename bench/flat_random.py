@@ -34,6 +34,9 @@ from harness import simulate_and_segment  # noqa: E402
 
 from interrogator_sim.consists import CONSISTS  # noqa: E402
 from pipeline.flat import FlatParams, detect_flats  # noqa: E402
+from pipeline.flat.detector import unusable_gratings  # noqa: E402
+from pipeline.flat.estimates import hit_impact_frequencies_hz  # noqa: E402
+from pipeline.flat.wheel import prepare_wheels  # noqa: E402
 from schemas.layout import default_layout  # noqa: E402
 
 CONSIST_NAMES = ("metro6", "freight4_empty", "freight4_loaded", "emu8")
@@ -67,11 +70,13 @@ def random_train_scenario(seed: int, index: int, foot_ids: list[str]) -> tuple[d
     return scenario, dead
 
 
-def depth_errors_by_kind(results, truth) -> list[tuple[str, float, float, dict]]:
+def depth_errors_by_kind(results, truth, wheels=None, params=None) -> list[tuple[str, float, float, dict]]:
     """(kind, true depth mm, relative error, what the estimate saw) of every detected flat >= 0.1 mm.
 
     What it saw: the estimate (mm), the wheel's estimated static load (kN), and of the
-    defect's strongest hit its place (m), largest anomaly (ue) and the revolutions seen.
+    defect's strongest hit its place (m), largest anomaly (ue), the revolutions seen and,
+    given the passage's prepared ``wheels`` (by key) and the ``params`` they were judged
+    with, the RMS frequencies (Hz) of its impact pulse and of the pulse's slope.
     """
     out = []
     for axle in truth.axles:
@@ -86,10 +91,14 @@ def depth_errors_by_kind(results, truth) -> list[tuple[str, float, float, dict]]
                     defect, group = match[0]
                     hits = result.evidence["hits"]
                     strongest = hits[max(group, key=lambda i: hits[i]["peak_ue"])]
+                    frequencies = (hit_impact_frequencies_hz(wheels[(axle.index, wheel.side)], strongest["t_s"],
+                                                             strongest["peak_ue_by_grating"], params)
+                                   if wheels else (None, None))
                     out.append((flat.kind, flat.depth_mm, defect.depth_mm / flat.depth_mm - 1.0,
                                 {"estimate_mm": defect.depth_mm, "static_kN": result.static_load_kN,
                                  "x_m": strongest["x_m"], "peak_ue": strongest["peak_ue"],
-                                 "revolutions": len(group)}))
+                                 "revolutions": len(group), "impact_hz": frequencies[0],
+                                 "slope_hz": frequencies[1]}))
     return out
 
 
@@ -98,12 +107,14 @@ def print_defects(depth_errors, layout) -> None:
     foot_x = np.array([s.x_m for s in layout.sensors if s.group == "foot"])
     sleepers = np.asarray(layout.sleepers_x_m)
     print(f"{'speed km/h':>10s} {'consist':>16s} {'kind':>8s} {'true mm':>8s} {'est. mm':>8s} {'error':>7s} "
-          f"{'static kN':>9s} {'to grating m':>12s} {'to sleeper m':>12s} {'peak ue':>8s} {'revs':>4s}")
+          f"{'static kN':>9s} {'to grating m':>12s} {'to sleeper m':>12s} {'peak ue':>8s} {'revs':>4s} "
+          f"{'pulse Hz':>8s} {'slope Hz':>8s}")
     for speed, consist, kind, depth, err, seen in sorted(depth_errors, key=lambda e: -abs(e[4])):
         static = f"{seen['static_kN']:.0f}" if seen["static_kN"] else "-"
         print(f"{speed:10.1f} {consist:>16s} {kind:>8s} {depth:8.3f} {seen['estimate_mm']:8.3f} {err:+7.0%} "
               f"{static:>9s} {np.min(np.abs(foot_x - seen['x_m'])):12.3f} "
-              f"{np.min(np.abs(sleepers - seen['x_m'])):12.3f} {seen['peak_ue']:8.1f} {seen['revolutions']:4d}")
+              f"{np.min(np.abs(sleepers - seen['x_m'])):12.3f} {seen['peak_ue']:8.1f} {seen['revolutions']:4d} "
+              + " ".join(f"{seen[k]:8.0f}" if seen[k] else f"{'-':>8s}" for k in ("impact_hz", "slope_hz")))
 
 
 def main() -> None:
@@ -141,7 +152,10 @@ def main() -> None:
         band = next(b for b in SPEED_BANDS_KMH if b[0] <= train["speed_kmh"] < b[1])
         before = (per_band[band]["FP"], per_band[band]["FN"])
         score_run(results, truths[0], per_band[band], [])
-        defects = depth_errors_by_kind(results, truths[0])
+        # The impact frequencies the depth estimate saw, from the wheels prepared again (printing only).
+        prepared = ({w.key: w for w in prepare_wheels(layout, windows, unusable_gratings(layout, passage.sensor_health),
+                                                      params)} if args.defects else None)
+        defects = depth_errors_by_kind(results, truths[0], prepared, params)
         depth_errors += [(band,) + e[:3] for e in defects]
         seen_defects += [(train["speed_kmh"], train["consist"]) + e for e in defects]
         truth_wheels = {(a.index, w.side): w for a in truths[0].axles for w in a.wheels}
