@@ -5,6 +5,11 @@ from __future__ import annotations
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
+# depth model terms added after the first calibrations (off in configurations without them)
+LATER_DEPTH_TERMS = frozenset({"depth_frequency_coefficients", "depth_slope_frequency_coefficients",
+                               "depth_sleeper_coefficient"})
+
+
 class FlatParams(BaseModel):
     """Every tunable of :func:`pipeline.flat.detect_flats`; JSON-serialisable.
 
@@ -253,6 +258,18 @@ class FlatParams(BaseModel):
         default=(-0.188, 0.905),
         description="impact force increment model: P_max - P_static = k0 + k1 A (kN, A in "
                     "microstrain); fitted by bench/flat_calibrate.py")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _depth_relation_of_its_time(cls, data):
+        """A configuration that names the depth coefficients but none of the sharpness and
+        support terms was fitted (and recorded, before those terms existed) without them:
+        those terms stay off for it, so a replay of an older recording estimates the depth
+        it was given, instead of mixing its coefficients with the new terms' defaults."""
+        if isinstance(data, dict) and "depth_coefficients" in data and not LATER_DEPTH_TERMS & data.keys():
+            data = {**data, "depth_frequency_coefficients": (0.0, 0.0, 0.0),
+                    "depth_slope_frequency_coefficients": (0.0, 0.0), "depth_sleeper_coefficient": 0.0}
+        return data
 
     @model_validator(mode="after")
     def _influence_table(self) -> FlatParams:

@@ -385,7 +385,7 @@ class FlatPassage:
     def _result(self, judged: Judged, outliers: dict[str, int], basis: str) -> FlatWheelResult:
         diameter = self._windows[judged.wheel.key].header.wheel_diameter_m or self.params.nominal_wheel_diameter_m
         return wheel_result(judged, diameter, self._circumference_m(judged.wheel.key), outliers, basis,
-                            self.params)
+                            self.params, sleepers_x_m=self.layout.sleepers_x_m)
 
 
 def detect_flats(layout: Layout, passage: PassageRecord, windows: list[WheelWindow],

@@ -6,6 +6,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from pipeline.detect import DetectorConfig
 from pipeline.flat import FlatParams, detect_flats
 from pipeline.flat.detector import unusable_gratings
 from pipeline.flat.estimates import depth_mm, hit_impact_frequencies_hz, pulse_frequency_hz, sleeper_cosine_at
@@ -114,3 +115,20 @@ def test_a_rounded_flat_strikes_more_smoothly_than_a_fresh_one(layout):
         frequency[key], _ = hit_impact_frequencies_hz(wheels[key], strongest["t_s"], strongest["peak_ue_by_grating"],
                                                       params)
     assert frequency[(1, "left")] > 1.3 * frequency[(2, "right")]
+
+
+def test_a_configuration_recorded_before_the_sharpness_terms_keeps_its_depth_relation():
+    recorded = FlatParams().model_dump(mode="json")
+    for name in ("depth_frequency_coefficients", "depth_slope_frequency_coefficients", "depth_sleeper_coefficient"):
+        del recorded[name]
+    recorded.update(depth_coefficients=[-4.1672, 0.0061, 1.423], depth_quadratic_coefficients=[0.1236, -0.7835],
+                    depth_speed_cubic_coefficient=0.111, depth_load_exponent=0.3432,
+                    depth_load_speed_coefficient=-0.2471)  # the relation of session 3
+    old = DetectorConfig.model_validate({"flat": recorded}).flat
+    ln_a, ln_v, ln_p = math.log(20.0), math.log(10.0), math.log(35.0 / 70.0)
+    by_hand = math.exp(-4.1672 + 0.0061 * ln_a + 0.1236 * ln_a ** 2 + 1.423 * ln_v - 0.7835 * ln_v ** 2
+                       + 0.111 * ln_v ** 3 + (0.3432 - 0.2471 * ln_v) * ln_p)
+    assert depth_mm(20.0, 10.0, 35.0, old, impact_hz=400.0, slope_hz=1600.0, sleeper_cosine=-1.0) == pytest.approx(
+        by_hand, rel=1e-12)
+    # a configuration recorded now round-trips with every term
+    assert FlatParams.model_validate(FlatParams().model_dump(mode="json")) == FlatParams()
