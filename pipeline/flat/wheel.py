@@ -357,6 +357,16 @@ def prepare_wheels(layout: Layout, windows: list[WheelWindow], unusable: dict[st
     return prepared
 
 
+def _unjudged(plan: _Plan, grating_x_m: np.ndarray, segment_start: np.ndarray, rows: int,
+              excluded: dict[str, str]) -> PreparedWheel:
+    """A wheel with no usable grating (each excluded with its reason): the detector's insufficient data."""
+    header = plan.window.header
+    empty = np.zeros((rows, 0))
+    return PreparedWheel((header.axle_index, header.side), header.rail, (), grating_x_m, plan.direction,
+                         plan.x_mid_m, plan.t0_s, plan.frame_count, segment_start, plan.rate_hz, plan.speed0_mps,
+                         header.t_center_s, empty, empty, np.nan, np.zeros(0), plan.passes, excluded)
+
+
 def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> list[PreparedWheel]:
     """Prepare wheels of one segment shape: their gratings' segments side by side, shape (length, sum n_g)."""
     rate, length, zone, pad = plans[0].shape_key
@@ -411,11 +421,7 @@ def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> li
                                 f"{params.min_speed_kmh} km/h" for g in ids})
             ids = ()
         if not ids:
-            empty = np.zeros((2 * zone + 1, 0))
-            wheels.append(PreparedWheel((header.axle_index, header.side), header.rail, ids, x_all[kept],
-                                        p.direction, p.x_mid_m, p.t0_s, p.frame_count, start[kept], rate,
-                                        p.speed0_mps, header.t_center_s, empty, empty, np.nan, np.zeros(0),
-                                        p.passes, excluded))
+            wheels.append(_unjudged(p, x_all[kept], start[kept], 2 * zone + 1, excluded))
             continue
         searches.append(int(np.ceil(CROSSING_SEARCH_M * rate / p.speed0_mps)))
         fitted.append((len(wheels), p, kept, ids, excluded))
@@ -437,7 +443,24 @@ def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> li
         chosen = search == half_width
         offsets[chosen] = _peak_offsets(smooth, zone, half_width)[columns[chosen]]
     t_peaks = (start[columns] + zone + offsets) / rate + per_column([f[1].t0_s for f in fitted])
-    wheel_slopes, wheel_intercepts = _crossing_lines([f[1] for f in fitted], x_g, t_peaks, owner)
+    wheel_slopes, wheel_intercepts, failures = _crossing_lines([f[1] for f in fitted], x_g, t_peaks, owner)
+    if failures:
+        # Without its crossings the wheel's position along the array is unknown: judging it on
+        # the header's timing would compare strain against the wrong part of the round-wheel
+        # response (a header off by 5 % in speed put every crossing outside the search).
+        for k, reason in failures.items():
+            slot, p, kept, ids, excluded = fitted[k]
+            wheels[slot] = _unjudged(p, x_all[kept], start[kept], 2 * zone + 1,
+                                     {**excluded, **{g: reason for g in ids}})
+        judged = np.array([k not in failures for k in range(len(fitted))])
+        fitted = [f for f, keep_wheel in zip(fitted, judged) if keep_wheel]
+        if not fitted:
+            return wheels
+        wheel_slopes, wheel_intercepts = wheel_slopes[judged], wheel_intercepts[judged]
+        chosen_columns = np.repeat(judged, widths)
+        columns, x_g = columns[chosen_columns], x_g[chosen_columns]
+        widths = [f[2].size for f in fitted]
+        owner = np.repeat(np.arange(len(fitted)), widths)
     slope, intercept = wheel_slopes[owner], wheel_intercepts[owner]
     speed = 1.0 / np.abs(slope)
     t_cross = intercept + slope * x_g
@@ -484,6 +507,8 @@ def _group_medians(values: np.ndarray, group: np.ndarray, use: np.ndarray, n_gro
     ``group`` (ints in [0, n_groups)) is the group of each value; one sort for all groups.
     """
     chosen, members = values[use], group[use]
+    if not chosen.size:  # take() cannot clip into an empty array
+        return np.full(n_groups, np.nan)
     order = np.lexsort((chosen, members))
     ordered = chosen[order]
     count = np.bincount(members, minlength=n_groups)
@@ -511,14 +536,15 @@ def _lines(x: np.ndarray, t: np.ndarray, group: np.ndarray, use: np.ndarray, n_g
 
 
 def _crossing_lines(plans: list[_Plan], x_g: np.ndarray, t_peaks: np.ndarray, wheel: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray]:
+                    ) -> tuple[np.ndarray, np.ndarray, dict[int, str]]:
     """Slope (s/m) and intercept (s) of each wheel's crossing line t = a + b x fitted to its peak times.
 
     ``x_g``, ``t_peaks`` and ``wheel`` (index into ``plans``) have one entry per grating of
-    the wheels; a wheel whose peaks are not its crossings (fewer than 3, wrong direction,
-    speed off by more than MAX_SPEED_MISMATCH) gets its window header's timing.  Peaks
-    farther from the line than 5 median misfits (at least 2 samples) are dropped and the
-    line refitted.
+    the wheels.  Peaks farther from the line than 5 median misfits (at least 2 samples) are
+    dropped and the line refitted.  A wheel whose peaks are not its crossings (fewer than 3
+    found, wrong direction, speed off the header's by more than MAX_SPEED_MISMATCH) has no
+    line: it is returned in the third value, index into ``plans`` to the reason, its slope
+    and intercept NaN; one with fewer than 3 gratings (never judged) gets the header's timing.
     """
     n = len(plans)
     found = np.isfinite(t_peaks)
@@ -534,15 +560,27 @@ def _crossing_lines(plans: list[_Plan], x_g: np.ndarray, t_peaks: np.ndarray, wh
     speed0 = np.array([p.speed0_mps for p in plans])
     direction = np.array([p.direction for p in plans])
     with np.errstate(invalid="ignore"):
-        consistent = (n_found >= 3) & (slope * direction > 0) & (np.abs(np.abs(slope) * speed0 - 1.0)
-                                                                 <= MAX_SPEED_MISMATCH)
-    usable = np.bincount(wheel, minlength=n)
+        fitted_speed = 1.0 / np.abs(slope)
+        consistent = ((n_found >= 3) & (slope * direction > 0)
+                      & (np.abs(fitted_speed / speed0 - 1.0) <= MAX_SPEED_MISMATCH))
+    failures = {}
+    columns_of = np.bincount(wheel, minlength=n)
     for i in np.flatnonzero(~consistent).tolist():
         plan = plans[i]
         header = plan.window.header
-        if usable[i] >= 3:  # with fewer the wheel is not judged anyway, and says so
-            warnings.warn(f"axle {header.axle_index} {header.side}: no consistent crossing peaks; "
-                          "using the window header's timing", stacklevel=4)
-        slope[i] = plan.direction / plan.speed0_mps
-        intercept[i] = header.t_center_s - plan.direction * plan.x_mid_m / plan.speed0_mps
-    return slope, intercept
+        if columns_of[i] < 3:
+            # Not judged anyway (too few gratings, and the verdict says so): the header's
+            # timing fills in the numbers.
+            slope[i] = plan.direction / plan.speed0_mps
+            intercept[i] = header.t_center_s - plan.direction * plan.x_mid_m / plan.speed0_mps
+        elif n_found[i] < 3:
+            failures[i] = (f"crossing peak found on {int(n_found[i])} gratings, need 3: the window header's "
+                           f"timing (t_center {header.t_center_s:.3f} s, {header.speed_kmh:.1f} km/h) "
+                           f"does not put this wheel within {CROSSING_SEARCH_M} m of them")
+        else:
+            failures[i] = (f"crossing peaks give {3.6 * direction[i] * np.sign(slope[i]) * fitted_speed[i]:.1f} "
+                           f"km/h along travel, the window header {header.speed_kmh:.1f} km/h: not this "
+                           "wheel's crossings")
+    failed = list(failures)
+    slope[failed], intercept[failed] = np.nan, np.nan
+    return slope, intercept, failures
