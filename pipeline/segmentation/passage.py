@@ -16,6 +16,7 @@ from pipeline.segmentation.groups import SamplingGroup
 from pipeline.segmentation.health import HealthSoFar
 from pipeline.segmentation.params import SegmentationParams
 from pipeline.segmentation.progress import EntryGratings
+from pipeline.segmentation.windows import ColumnConversion
 from schemas.messages import SensorHealth
 
 
@@ -36,6 +37,8 @@ class Passage:
     references: dict[str, ReferenceLine] = field(default_factory=dict)
     # (group, rail) -> the columns (and their ids) of that rail's windows
     window_columns: dict[tuple[str, str], tuple[np.ndarray, list[str]]] = field(default_factory=dict)
+    # (group, rail) -> the conversion of those columns against the latest reference used
+    conversions: dict[tuple[str, str], ColumnConversion] = field(default_factory=dict)
     next_check: float | None = None
     axles: list[AxlePass] = field(default_factory=list)  # times: seconds since the trigger
     axle_times: list[float] = field(default_factory=list)  # when each axle passed the middle

@@ -18,7 +18,7 @@ from pipeline.segmentation.progress import ProgressStep
 from pipeline.segmentation.progress_events import ProgressEmitter
 from pipeline.segmentation.records import axle_records, direction_of, passage_record, sensor_health, wheel_window
 from pipeline.segmentation.refits import Refitter
-from pipeline.segmentation.windows import GroupPart, WindowPlan, sample_range, strain_of
+from pipeline.segmentation.windows import GroupPart, WindowPlan, column_conversion, sample_range, strain_of
 from schemas.layout import Layout
 from schemas.messages import PassageProgress, PassageRecord, PassageStarted, WheelWindow
 
@@ -138,19 +138,20 @@ class Publisher:
         if not s.started:
             return GroupPart(0, plan.t_lo_s, [], np.empty((0, 0)))
         reference, status = p.group_state(g, self.foot, self.params)
-        if (g.name, plan.rail) not in p.window_columns:  # the status is fixed for the passage
+        key = g.name, plan.rail
+        if key not in p.window_columns:  # the status is fixed for the passage
             columns = np.flatnonzero((g.rails == plan.rail) & (status == OK))
-            p.window_columns[g.name, plan.rail] = columns, [g.ids[c] for c in columns]
-        columns, ids = p.window_columns[g.name, plan.rail]
+            p.window_columns[key] = columns, [g.ids[c] for c in columns]
+        columns, ids = p.window_columns[key]
         if g is self.foot:
             reference = plan.foot_reference
             lo, hi = plan.foot_range
         else:
             reference = self.refits.group_reference(p, g, plan.refits)
             lo, hi = sample_range(plan.t_lo_s, plan.t_hi_s, s.index_of)
-        values = s.read(lo, hi + 1, columns)
-        return GroupPart(lo, s.time_of(lo), list(ids),
-                         strain_of(values, np.arange(lo, hi + 1), reference, columns, g.k))
+        if key not in p.conversions or p.conversions[key].reference is not reference:  # refitted
+            p.conversions[key] = column_conversion(reference, columns, g.k)
+        return GroupPart(lo, s.time_of(lo), list(ids), strain_of(s.read(lo, hi + 1, columns), lo, p.conversions[key]))
 
     def _window(self, plan: WindowPlan) -> WheelWindow:
         p = self.passages[plan.passage_key]

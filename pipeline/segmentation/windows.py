@@ -86,22 +86,47 @@ def sample_range(t_lo_s: float, t_hi_s: float, index_of) -> tuple[int, int]:
     return lo, max(hi, lo)
 
 
-def strain_of(wavelengths_nm: np.ndarray, index: np.ndarray, reference: ReferenceLine,
-              columns: np.ndarray, k_pm_per_ue: np.ndarray) -> np.ndarray:
-    """Microstrain ``(lambda - lambda_ref) * 1000 / k`` of ``columns`` of a group.
+@dataclass(frozen=True)
+class ColumnConversion:
+    """The per-column constants of ``(lambda - lambda_ref) * 1000 / k`` for some columns of
+    a group against one reference line, gathered once for all of a passage's windows.
+
+    Attributes
+    ----------
+    reference : ReferenceLine
+        The line they were taken from (all m columns).
+    index_ref, slope_nm_per_sample, level_nm : np.ndarray
+        Shape (c, 1): the line's constants of the columns, one per row.
+    ue_per_nm : np.ndarray
+        Shape (c,): ``1000 / k``.
+    """
+
+    reference: ReferenceLine
+    index_ref: np.ndarray
+    slope_nm_per_sample: np.ndarray
+    level_nm: np.ndarray
+    ue_per_nm: np.ndarray
+
+
+def column_conversion(reference: ReferenceLine, columns: np.ndarray, k_pm_per_ue: np.ndarray) -> ColumnConversion:
+    """The constants converting ``columns`` (int, shape (c,)) of a group with gauge factors
+    ``k_pm_per_ue`` (shape (m,)) against ``reference``."""
+    return ColumnConversion(reference, reference.index_ref[columns][:, None],
+                            reference.slope_nm_per_sample[columns][:, None], reference.level_nm[columns][:, None],
+                            1000.0 / k_pm_per_ue[columns])
+
+
+def strain_of(wavelengths_nm: np.ndarray, first_index: int, conversion: ColumnConversion) -> np.ndarray:
+    """Microstrain ``(lambda - lambda_ref) * 1000 / k`` of consecutive samples of some columns.
 
     Parameters
     ----------
     wavelengths_nm : np.ndarray
-        Shape (n, c): the readings of ``columns``; turned into the strain in place.
-    index : np.ndarray
-        Sample indices of the rows, shape (n,).
-    reference : ReferenceLine
-        Unloaded reading of all m columns of the group.
-    columns : np.ndarray
-        int, shape (c,).
-    k_pm_per_ue : np.ndarray
-        Shape (m,).
+        Shape (n, c): the readings of samples ``first_index ..`` of the conversion's
+        columns; turned into the strain in place.
+    first_index : int
+        Sample index of the first row.
+    conversion : ColumnConversion
 
     Returns
     -------
@@ -110,9 +135,10 @@ def strain_of(wavelengths_nm: np.ndarray, index: np.ndarray, reference: Referenc
     """
     # lambda_ref = level + slope * (index - index_ref), built one column per row so each
     # per-column constant is broadcast along a long row (a row of the window is short)
-    reference_nm = index.astype(np.float64)[None, :] - reference.index_ref[columns][:, None]
-    reference_nm *= reference.slope_nm_per_sample[columns][:, None]
-    reference_nm += reference.level_nm[columns][:, None]
+    index = np.arange(first_index, first_index + len(wavelengths_nm), dtype=np.float64)
+    reference_nm = index[None, :] - conversion.index_ref
+    reference_nm *= conversion.slope_nm_per_sample
+    reference_nm += conversion.level_nm
     np.subtract(wavelengths_nm, reference_nm.T, out=wavelengths_nm)
-    wavelengths_nm *= 1000.0 / k_pm_per_ue[columns]
+    wavelengths_nm *= conversion.ue_per_nm
     return wavelengths_nm
