@@ -583,7 +583,9 @@ def mark_ringing(judged: dict[WheelKey, Judged], circumferences: dict[WheelKey, 
     the gratings under wheels within ``params.ringing_reach_m`` (:func:`wheel_spacing_m`),
     over as many revolutions as :func:`ringing_turns` allows.  Without a known diameter the
     strike can be anywhere in the span the possible circumferences allow (0.17 s wide two
-    revolutions out at 20 km/h), so the whole span is taken.
+    revolutions out at 20 km/h), so the whole span is taken.  A strike reaches the other
+    rail only through its axle-mate (a fraction of the force, ``cross_ringing_ratio``), so a
+    hit there is the strike's ringing only when weaker than that fraction of the defect's.
     """
     # Strongest defects first: a hit that is itself ringing strikes nothing.
     defects = []  # (peak ue, source wheel, hit index of its strongest hit, strike spans (s, s))
@@ -614,8 +616,10 @@ def mark_ringing(judged: dict[WheelKey, Judged], circumferences: dict[WheelKey, 
             if wheel_spacing_m(timing, key, source) > params.ringing_reach_m:
                 continue
             j = judged[key]
+            same_rail = j.wheel.rail == judged[source].wheel.rail
+            strongest_ringing_ue = (params.ringing_ratio if same_rail else params.cross_ringing_ratio) * peak
             for i, hit in enumerate(j.summaries):
-                if i in j.rejected or hit.peak_ue > params.ringing_ratio * peak:
+                if i in j.rejected or hit.peak_ue > strongest_ringing_ue:
                     continue
                 for earliest, latest in spans:
                     if hit.t_start_s <= latest and earliest <= hit.t_stop_s:

@@ -146,10 +146,11 @@ class FlatParams(BaseModel):
                     "of its own wheel")
     cross_ringing_ratio: float = Field(
         default=0.3, gt=0, le=1,
-        description="a hit coinciding with a hit of another axle on the other rail is that "
-                    "impact's echo only when weaker than this fraction of it: the impact reaches "
-                    "this rail through its axle-mate (~30 % of the force) ringing along the rail "
-                    "(<= ~80 %), so a hit stronger than that is this wheel's own")
+        description="a hit coinciding with a hit of another axle on the other rail, or with "
+                    "another axle's defect on the other rail striking outside the array, is that "
+                    "impact's echo or ringing only when weaker than this fraction of it: the impact "
+                    "reaches this rail through its axle-mate (~30 % of the force) ringing along the "
+                    "rail (<= ~80 %), so a hit stronger than that is this wheel's own")
     echo_reach_m: float = Field(
         default=2.6, gt=0,
         description="farthest distance (m) along the rail between two wheels for a hit of one to "

@@ -3,22 +3,17 @@
 import pytest
 
 from pipeline.flat import FlatParams, detect_flats
-from pipeline.segmentation import Segmenter
-from schemas.messages import PassageRecord, WheelWindow
+from schemas.messages import WheelWindow
 
-from tests.pipeline.conftest import feed_blocks, scenario, simulate
+from tests.pipeline.test_flat_wrong_verdicts import _one_passage
 
 SPEED_KMH = 40.0
 
 
 @pytest.fixture(scope="module")
 def passage_and_windows(layout):
-    data = scenario([{"consist": "emu8", "vehicles": 1, "speed_kmh": SPEED_KMH, "gap_before_s": 0.5}],
-                    seed=5, faults={})
-    blocks, _ = simulate(data)
-    events = feed_blocks(Segmenter(layout), blocks)
-    passage, = [e for e in events if isinstance(e, PassageRecord)]
-    return passage, [e for e in events if isinstance(e, WheelWindow)]
+    return _one_passage(layout, {"consist": "emu8", "vehicles": 1, "speed_kmh": SPEED_KMH, "gap_before_s": 0.5},
+                        seed=5)
 
 
 def test_a_wheel_whose_header_puts_every_crossing_outside_the_search_is_insufficient_data(layout,
