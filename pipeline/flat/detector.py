@@ -639,6 +639,8 @@ def wheel_result(j: Judged, diameter_m: float, circumference_m: tuple[float, flo
     """
     wheel = j.wheel
     static = wheel.static_load_kN if np.isfinite(wheel.static_load_kN) else None
+    # The depth relation was fitted to the load as the gratings see it (neighbours' share in).
+    seen = wheel.seen_load_kN if np.isfinite(wheel.seen_load_kN) else None
     circumference = np.pi * diameter_m
     kept = [i for i in range(len(j.hits)) if i not in j.rejected]
     rolled = np.array([wheel.speed_mps * (j.summaries[i].t_s - wheel.t_mid_s) for i in kept])
@@ -653,7 +655,7 @@ def wheel_result(j: Judged, diameter_m: float, circumference_m: tuple[float, flo
                                         wheel.position_m(j.summaries[strongest].t_s), params)
         impact_hz, slope_hz = hit_impact_frequencies_hz(wheel, j.summaries[strongest].t_s,
                                                         j.peaks_by_grating[strongest], params)
-        depth = depth_mm(amplitude, wheel.speed_mps, static, params, impact_hz=impact_hz, slope_hz=slope_hz,
+        depth = depth_mm(amplitude, wheel.speed_mps, seen, params, impact_hz=impact_hz, slope_hz=slope_hz,
                          sleeper_cosine=sleeper_cosine_at(wheel.position_m(j.summaries[strongest].t_s), sleepers_x_m)
                          if sleepers_x_m else None)
         s_first = wheel.speed_mps * (j.summaries[first].t_s - wheel.t_mid_s)

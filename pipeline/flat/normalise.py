@@ -4,7 +4,8 @@ After the high-pass, a round wheel still leaves a residual at every grating: the
 the influence line under the wheel and the bay's support pattern.  It is the same shape
 along u (wheel distance past the grating) for every wheel, scaled by the wheel's load, and
 the cut-off fixed along the rail keeps it the same at every speed.  Per grating, the median
-over the rail's wheels of residual / static load against u is that ideal response (a flat
+over the rail's wheels of residual / seen load (the crossing load with its neighbours' share
+in: :attr:`~pipeline.flat.wheel.PreparedWheel.seen_load_kN`) against u is that ideal response (a flat
 hits one wheel at one u and does not move the median); subtracting it, scaled by each
 wheel's own load, leaves the normalised strain of thesis Eq. 5.1.
 
@@ -87,7 +88,7 @@ def fuse_ideal_responses(wheels: list[PreparedWheel], own_zone_m: float,
     dict of grating id to (grid_m, ideal_ue_per_kN)
         Each of shape (n_grid,); u grid in metres, residual in microstrain per kN.
     """
-    loaded = [w for w in wheels if np.isfinite(w.static_load_kN) and w.static_load_kN > 0
+    loaded = [w for w in wheels if np.isfinite(w.seen_load_kN) and w.seen_load_kN > 0
               and w.grating_ids]
     if not loaded:
         return {}
@@ -103,7 +104,7 @@ def fuse_ideal_responses(wheels: list[PreparedWheel], own_zone_m: float,
     for same_rows in by_rows.values():
         for members in cache_sized_chunks(same_rows, [grid.size * len(loaded[k].grating_ids) for k in same_rows],
                                           ELEMENTWISE_SAMPLES):
-            values = [loaded[k].residual_ue / loaded[k].static_load_kN for k in members]
+            values = [loaded[k].residual_ue / loaded[k].seen_load_kN for k in members]
             # u is linear in the segment row: u[i, j] = u[0, j] + i * du.
             rows = [np.subtract.outer(grid, loaded[k].u_m[0]) / (loaded[k].speed_mps / loaded[k].rate_hz)
                     for k in members]
@@ -149,7 +150,7 @@ def normalised_strains(wheels: list[PreparedWheel], ideal: dict[str, tuple[np.nd
             columns_of[wheel.grating_ids] = with_ideal, np.array(
                 [tables[ideal[wheel.grating_ids[j]][1].size][1][wheel.grating_ids[j]] for j in with_ideal], dtype=int)
         with_ideal, columns = columns_of[wheel.grating_ids]
-        if with_ideal and np.isfinite(wheel.static_load_kN):
+        if with_ideal and np.isfinite(wheel.seen_load_kN):
             grid, curve = ideal[wheel.grating_ids[with_ideal[0]]]
             key = (wheel.u_m.shape[0], curve.size, float(grid[0]), float(grid[1] - grid[0]))
             groups.setdefault(key, []).append((k, with_ideal, columns))
@@ -167,7 +168,7 @@ def normalised_strains(wheels: list[PreparedWheel], ideal: dict[str, tuple[np.nd
             correction = _sample_columns(tables[size][0], rows, np.concatenate([c for _, _, c in members]),
                                          outside=0.0)
             np.copyto(correction, 0.0, where=np.isnan(correction))  # zero where the ideal is unknown (not seen yet)
-            correction *= np.repeat([wheels[k].static_load_kN for k, _, _ in members], widths)
+            correction *= np.repeat([wheels[k].seen_load_kN for k, _, _ in members], widths)
             # Wheels with an ideal at every grating: their normalised strain is a view of one array.
             normalised = np.subtract(stacked("residual_ue"), correction, out=correction)
             normalised[outside] = np.nan
@@ -204,8 +205,8 @@ def passage_ideal_weight(wheels: list[PreparedWheel], reference_load_kN: float) 
     The ideal is a residual per kN: each wheel's share of it has noise proportional to
     1 / load, so a median over n wheels of median load P counts as n (P / P_ref)^2 wheels.
     """
-    loads = np.array([w.static_load_kN for w in wheels if w.grating_ids and np.isfinite(w.static_load_kN)
-                      and w.static_load_kN > 0])
+    loads = np.array([w.seen_load_kN for w in wheels if w.grating_ids and np.isfinite(w.seen_load_kN)
+                      and w.seen_load_kN > 0])
     if loads.size == 0:
         return 0.0
     return float(loads.size * (np.median(loads) / reference_load_kN) ** 2)

@@ -182,10 +182,22 @@ class FlatParams(BaseModel):
         description="a grating that lost more than this fraction of its samples near the wheel "
                     "is not used for that wheel")
     influence_peak_ue_per_kN: list[tuple[float, float]] = Field(
-        default=[(0.0, 1.721), (0.15, 1.995), (0.30, 2.095)],
-        description="foot strain (microstrain) per kN of wheel load with the wheel right over "
-                    "the grating, against the grating's distance (m) from the nearest sleeper; "
-                    "fitted to the simulator's rail model (bench/flat_calibrate.py)")
+        default=[(0.0, 1.749), (0.15, 2.035), (0.30, 2.139)],
+        description="foot strain (microstrain) per kN of a lone wheel load within 1 cm of the "
+                    "grating (the crossing load's mean), against the grating's distance (m) from "
+                    "the nearest sleeper; the simulator's rail model (interrogator_sim.influence). "
+                    "The table once fitted to crossings (1.721, 1.995, 2.095) held an EMU's bogie "
+                    "mate 2.5 m away (-1.9 %) and read freight wheels (1.83 m) 9 % light")
+    neighbour_influence_ratio: list[tuple[float, float]] = Field(
+        default=[(0.5, 0.0519), (0.75, -0.1406), (1.0, -0.2125), (1.25, -0.2118), (1.5, -0.1754),
+                 (1.75, -0.1271), (2.0, -0.0813), (2.25, -0.0446), (2.5, -0.0186), (2.75, -0.0025),
+                 (3.0, 0.006)],
+        description="foot strain at a grating from a wheel load at this distance (m) along the rail, "
+                    "over that of the same load at the grating (influence_peak_ue_per_kN), mean "
+                    "over the array's gratings of the simulator's rail model: the rail's hogging "
+                    "moment beyond ~0.6 m makes a bogie mate 1.83 m away take 11 % off a wheel's "
+                    "crossing strain.  Zero beyond the last distance (|ratio| < 1 % past 2.7 m); "
+                    "empty: no neighbour taken off (a configuration recorded before it)")
     depth_coefficients: tuple[float, float, float] = Field(
         default=(6.703, 0.0149, -11.6329),
         description="linear terms (c0, c1, c2) of the log depth model ln d_mm = c0 + c1 ln A* "
@@ -254,7 +266,12 @@ class FlatParams(BaseModel):
                     "its amplitude at the impact point (one pitch: the two bracketing gratings "
                     "and the one under it)")
     depth_reference_load_kN: float = Field(
-        default=70.0, gt=0, description="reference static wheel load (kN) of the depth model")
+        default=68.68, gt=0,
+        description="reference wheel load (kN) of the depth model, on the scale of the load the "
+                    "gratings see (PreparedWheel.seen_load_kN, neighbours' share in); 70 kN when "
+                    "fitted with the influence table of before (1.721, 1.995, 2.095 ue/kN), "
+                    "x 0.981 (that table over this one, the array's mix of sleeper offsets) so "
+                    "the depth relation sees the load it was fitted to")
     impact_coefficients: tuple[float, float] = Field(
         default=(-0.188, 0.905),
         description="impact force increment model: P_max - P_static = k0 + k1 A (kN, A in "
@@ -270,6 +287,10 @@ class FlatParams(BaseModel):
         if isinstance(data, dict) and "depth_coefficients" in data and not LATER_DEPTH_TERMS & data.keys():
             data = {**data, "depth_frequency_coefficients": (0.0, 0.0, 0.0),
                     "depth_slope_frequency_coefficients": (0.0, 0.0), "depth_sleeper_coefficient": 0.0}
+        # Likewise an influence table recorded before the neighbour correction held the bogie
+        # mate's share in it: its static loads are those it gave.
+        if isinstance(data, dict) and "influence_peak_ue_per_kN" in data and "neighbour_influence_ratio" not in data:
+            data = {**data, "neighbour_influence_ratio": []}
         return data
 
     @model_validator(mode="after")
@@ -285,4 +306,9 @@ class FlatParams(BaseModel):
             raise ValueError("influence_peak_ue_per_kN: offsets must be strictly increasing")
         if any(v <= 0 for _, v in self.influence_peak_ue_per_kN):
             raise ValueError("influence_peak_ue_per_kN: strain per kN must be > 0")
+        distances = [d for d, _ in self.neighbour_influence_ratio]
+        if distances[:1] and distances[0] <= 0 or any(b <= a for a, b in zip(distances, distances[1:])):
+            raise ValueError("neighbour_influence_ratio: distances must be > 0 and strictly increasing")
+        if any(not -1 < r < 1 for _, r in self.neighbour_influence_ratio):
+            raise ValueError("neighbour_influence_ratio: ratios must lie in (-1, 1)")
         return self

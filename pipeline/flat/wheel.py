@@ -34,6 +34,13 @@ CROSSING_SEARCH_M = 0.08
 """How far (m) the fitted crossing may lie from the one the window header predicts."""
 CROSSING_LOAD_M = 0.01
 """The crossing load is the mean raw strain while the wheel is within this distance (m) of the grating."""
+NEIGHBOUR_STEP_M = 0.02
+"""Spacing (m) of the wheel distances at which the rail's load profile is read for neighbours
+(1 cm off a neighbour's peak changes the 11 % a bogie mate takes off by 0.2 %)."""
+NEIGHBOUR_MIN_FRACTION = 0.1
+"""A neighbour's peak in the load profile must reach, and rise above the profile nearer the
+wheel by, this fraction of the wheel's own crossing load (an empty wagon's 25 kN next to a loaded one's 120 kN is 0.19 of it;
+without a neighbour the profile stays below 0.01 of it where neighbours can be)."""
 MAX_SPEED_MISMATCH = 0.1
 """Largest relative difference between fitted and header speed; beyond it the peaks are
 not the wheel's crossings (a neighbouring wheel, a stuck grating) and the header is used."""
@@ -72,9 +79,15 @@ class PreparedWheel:
     residual_ue : ndarray, shape (n_seg, n_g)
         Strain minus its repeated-S-G smooth (microstrain); NaN where the peak was lost.
     static_load_kN : float
-        Median over gratings of the crossing strain divided by the influence peak.
+        The wheel's load, kN: the median over gratings of the crossing strain divided by the
+        influence peak, less what the neighbouring wheels on the rail add to it.
+    seen_load_kN : float
+        That median with the neighbours' share left in, kN: the scale of the wheel's residual
+        near the crossing (the round-wheel response is per kN of it) and the load the depth
+        relation was fitted to.
     crossing_loads_kN : ndarray, shape (n_g,)
-        Load seen by each grating at its crossing (raw strain / influence peak), kN.
+        The wheel's load by each grating at its crossing (raw strain / influence peak, less
+        the neighbours' share), kN.
     passes : int
         Savitzky-Golay passes m used for the high-pass.
     excluded : dict of str to str
@@ -96,6 +109,7 @@ class PreparedWheel:
     u_m: np.ndarray
     residual_ue: np.ndarray
     static_load_kN: float
+    seen_load_kN: float
     crossing_loads_kN: np.ndarray
     passes: int
     excluded: dict[str, str]
@@ -364,7 +378,7 @@ def _unjudged(plan: _Plan, grating_x_m: np.ndarray, segment_start: np.ndarray, r
     empty = np.zeros((rows, 0))
     return PreparedWheel((header.axle_index, header.side), header.rail, (), grating_x_m, plan.direction,
                          plan.x_mid_m, plan.t0_s, plan.frame_count, segment_start, plan.rate_hz, plan.speed0_mps,
-                         header.t_center_s, empty, empty, np.nan, np.zeros(0), plan.passes, excluded)
+                         header.t_center_s, empty, empty, np.nan, np.nan, np.zeros(0), plan.passes, excluded)
 
 
 def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> list[PreparedWheel]:
@@ -482,13 +496,23 @@ def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> li
     with np.errstate(invalid="ignore"):
         crossing_strain = (np.where(at_crossing, raw[judged_rows][band][:, columns], 0.0).sum(axis=0)
                            / at_crossing.sum(axis=0))  # NaN where no sample near the crossing
-    crossing_loads = crossing_strain / influence_peak(sleeper_offsets(x_g, layout.sleepers_x_m), params)
+    peak_ue_per_kN = influence_peak(sleeper_offsets(x_g, layout.sleepers_x_m), params)
+    crossing_loads = crossing_strain / peak_ue_per_kN
     residual = residual[:, columns]
-    static_loads = _group_medians(crossing_loads, owner, np.isfinite(crossing_loads), len(fitted)).tolist()
+    seen_loads = _group_medians(crossing_loads, owner, np.isfinite(crossing_loads), len(fitted))
+    static_loads = seen_loads
+    if params.neighbour_influence_ratio:
+        # The rail carries the neighbours' loads too: take off what they add at each crossing.
+        window_columns = np.concatenate([p.columns for p in plans])[columns]
+        neighbour_kN = neighbour_loads_kN([f[1] for f in fitted], window_columns, t_cross, 1.0 / np.abs(wheel_slopes),
+                                          peak_ue_per_kN, widths, seen_loads, params)
+        crossing_loads = crossing_loads - neighbour_kN[owner]
+        static_loads = seen_loads - neighbour_kN
     t_mids = (wheel_intercepts + wheel_slopes * np.array([f[1].x_mid_m for f in fitted])).tolist()
     done = iter(np.cumsum([0] + widths))
     lo = next(done)
-    for (slot, p, kept, ids, excluded), static_load, t_mid, hi in zip(fitted, static_loads, t_mids, done):
+    for (slot, p, kept, ids, excluded), static_load, seen_load, t_mid, hi in zip(
+            fitted, static_loads.tolist(), seen_loads.tolist(), t_mids, done):
         header = p.window.header
         loads = crossing_loads[lo:hi]
         wheels[slot] = PreparedWheel(
@@ -496,9 +520,79 @@ def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> li
             direction=p.direction, x_mid_m=p.x_mid_m, t0_s=p.t0_s, window_samples=p.frame_count,
             segment_start=start[kept], rate_hz=rate, speed_mps=float(speed[lo]),
             t_mid_s=t_mid, u_m=u[:, lo:hi], residual_ue=residual[:, lo:hi], static_load_kN=static_load,
-            crossing_loads_kN=loads, passes=p.passes, excluded=excluded)
+            seen_load_kN=seen_load, crossing_loads_kN=loads, passes=p.passes, excluded=excluded)
         lo = hi
     return wheels
+
+
+def neighbour_loads_kN(plans: list[_Plan], window_columns: np.ndarray, t_cross_s: np.ndarray, speed_mps: np.ndarray,
+                       peak_ue_per_kN: np.ndarray, widths: list[int], own_kN: np.ndarray, params: FlatParams
+                       ) -> np.ndarray:
+    """Load (kN) the other wheels on the rail add to each wheel's crossing loads.
+
+    A wheel's load profile f(u) is the median over its gratings of their raw strain, over
+    their influence peak, when the wheel is u (m) past them: f(0) is the crossing load, a
+    neighbour d away peaks at f(+-d) = P_d + ratio(d) f(0), P_d its load, and adds
+    ratio(d) P_d to f(0) (``params.neighbour_influence_ratio``).  Wheels on a rail are at
+    least 1.8 m apart and the ratio is read to 3 m at most, so each side holds one
+    neighbour at most: the profile's largest value on that side, when it is not at either
+    end of the distances read, reaches NEIGHBOUR_MIN_FRACTION of f(0) and rises that much
+    above the profile nearer the wheel.
+
+    Parameters
+    ----------
+    plans : list of _Plan, length n_w
+        The wheels' windows.
+    window_columns, t_cross_s, peak_ue_per_kN : ndarray, shape (sum of widths,)
+        Per grating of the wheels, wheel after wheel: its column in the wheel's window, the
+        wheel's crossing time (s), its influence peak (:func:`influence_peak`).
+    speed_mps : ndarray, shape (n_w,)
+    widths : list of int, length n_w
+        Gratings per wheel.
+    own_kN : ndarray, shape (n_w,)
+        Each wheel's crossing load f(0), the median over its gratings (kN; NaN: unknown).
+    params : FlatParams
+
+    Returns
+    -------
+    ndarray, shape (n_w,)
+        Sum of ratio(d) x neighbour load over each wheel's neighbours found, kN (0 with none).
+    """
+    table = np.array(params.neighbour_influence_ratio, dtype=float)
+    side_m = np.arange(round(table[0, 0] / NEIGHBOUR_STEP_M), round(table[-1, 0] / NEIGHBOUR_STEP_M) + 1
+                       ) * NEIGHBOUR_STEP_M
+    u_m = np.concatenate([-side_m, side_m])  # the wheel's two sides, each nearest first
+    loads = np.full((len(plans), u_m.size, max(widths)), np.nan)
+    lo = 0
+    for k, (plan, width) in enumerate(zip(plans, widths)):
+        hi = lo + width
+        rows = np.rint((t_cross_s[None, lo:hi] + u_m[:, None] / speed_mps[k] - plan.t0_s) * plan.rate_hz).astype(int)
+        inside = (rows >= 0) & (rows < plan.frame_count)
+        seen = plan.strain[np.where(inside, rows, 0), window_columns[None, lo:hi]]
+        loads[k, :, :width] = np.where(inside, seen, np.nan) / peak_ue_per_kN[None, lo:hi]
+        lo = hi
+    # Median over the gratings seen by one sort (NaN sorts last; nanmedian is 10x slower here).
+    count = np.isfinite(loads).sum(axis=2)
+    ordered = np.sort(loads, axis=2)
+    middle = (np.take_along_axis(ordered, (np.maximum(count - 1, 0) // 2)[..., None], axis=2)
+              + np.take_along_axis(ordered, (count // 2)[..., None], axis=2))[..., 0] / 2.0
+    # A median of fewer than 3 gratings is one grating's noise: unseen, below any neighbour.
+    profile = np.where(count >= 3, middle, -np.inf).reshape(len(plans), 2, side_m.size)
+    at = np.argmax(profile, axis=2)
+    height = np.take_along_axis(profile, at[..., None], axis=2)[..., 0]
+    nearer_low = np.take_along_axis(np.minimum.accumulate(profile, axis=2), np.maximum(at - 1, 0)[..., None],
+                                    axis=2)[..., 0]
+    beside = [np.take_along_axis(profile, np.clip(at + step, 0, side_m.size - 1)[..., None], axis=2)[..., 0]
+              for step in (-1, 1)]
+    threshold = NEIGHBOUR_MIN_FRACTION * own_kN[:, None]
+    with np.errstate(invalid="ignore"):
+        # Not at an end of the distances read, nor next to an unseen one: there the window's
+        # edge (or the nearest distance read) cuts a flank, which is no neighbour's peak.
+        found = ((at > 0) & (at < side_m.size - 1) & np.isfinite(beside[0]) & np.isfinite(beside[1])
+                 & (height >= threshold) & (height - nearer_low >= threshold))
+    ratio = np.interp(side_m[at], table[:, 0], table[:, 1])
+    # The wheel adds ratio(d) of its own load to its neighbour's peak in turn.
+    return np.where(found, ratio * (height - ratio * own_kN[:, None]), 0.0).sum(axis=1)
 
 
 def _group_medians(values: np.ndarray, group: np.ndarray, use: np.ndarray, n_groups: int) -> np.ndarray:

@@ -123,7 +123,7 @@ def test_a_configuration_recorded_before_the_sharpness_terms_keeps_its_depth_rel
         del recorded[name]
     recorded.update(depth_coefficients=[-4.1672, 0.0061, 1.423], depth_quadratic_coefficients=[0.1236, -0.7835],
                     depth_speed_cubic_coefficient=0.111, depth_load_exponent=0.3432,
-                    depth_load_speed_coefficient=-0.2471)  # the relation of session 3
+                    depth_load_speed_coefficient=-0.2471, depth_reference_load_kN=70.0)  # the relation of session 3
     old = DetectorConfig.model_validate({"flat": recorded}).flat
     ln_a, ln_v, ln_p = math.log(20.0), math.log(10.0), math.log(35.0 / 70.0)
     by_hand = math.exp(-4.1672 + 0.0061 * ln_a + 0.1236 * ln_a ** 2 + 1.423 * ln_v - 0.7835 * ln_v ** 2
