@@ -677,6 +677,7 @@ def wheel_result(j: Judged, diameter_m: float, circumference_m: tuple[float, flo
         "gratings_excluded": dict(sorted(wheel.excluded.items())),
         "limits_ue": {g: list(v) for g, v in j.limits.items()},
         "periodic_background_ue": j.background_ue if math.isfinite(j.background_ue) else None,
+        "seen_load_kN": seen,  # what the depth relation takes (bench/flat_calibrate.py refits it)
         "crossing_loads_kN": {g: v for g, v in zip(wheel.grating_ids, wheel.crossing_loads_kN.tolist())
                               if math.isfinite(v)},
         "hits": [{"t_s": j.summaries[i].t_s,
