@@ -37,6 +37,10 @@ CROSSING_LOAD_M = 0.01
 NEIGHBOUR_STEP_M = 0.02
 """Spacing (m) of the wheel distances at which the rail's load profile is read for neighbours
 (1 cm off a neighbour's peak changes the 11 % a bogie mate takes off by 0.2 %)."""
+NEIGHBOUR_NEAREST_M = 1.2
+"""Nearest distance (m) at which the load profile is read for a neighbour: wheels on a rail are
+at least 1.8 m apart (freight bogies 1.83 m), and from the rail's hogging dip at ~1.1 m the
+profile only rises towards a neighbour."""
 NEIGHBOUR_MIN_FRACTION = 0.1
 """A neighbour's peak in the load profile must reach, and rise above the profile nearer the
 wheel by, this fraction of the wheel's own crossing load (an empty wagon's 25 kN next to a loaded one's 120 kN is 0.19 of it;
@@ -559,8 +563,8 @@ def neighbour_loads_kN(plans: list[_Plan], window_columns: np.ndarray, t_cross_s
         Sum of ratio(d) x neighbour load over each wheel's neighbours found, kN (0 with none).
     """
     table = np.array(params.neighbour_influence_ratio, dtype=float)
-    side_m = np.arange(round(table[0, 0] / NEIGHBOUR_STEP_M), round(table[-1, 0] / NEIGHBOUR_STEP_M) + 1
-                       ) * NEIGHBOUR_STEP_M
+    side_m = np.arange(round(max(table[0, 0], NEIGHBOUR_NEAREST_M) / NEIGHBOUR_STEP_M),
+                       round(table[-1, 0] / NEIGHBOUR_STEP_M) + 1) * NEIGHBOUR_STEP_M
     u_m = np.concatenate([-side_m, side_m])  # the wheel's two sides, each nearest first
     loads = np.full((len(plans), u_m.size, max(widths)), np.nan)
     lo = 0
