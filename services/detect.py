@@ -17,13 +17,14 @@ import struct
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import zenoh
 
-from pipeline.detect import DetectorConfig, EarlyVerdicts, PassageDetector, SiteState
+from pipeline.detect import DetectorConfig, EarlyVerdicts, PassageDetector, SiteState, detect_passage
 from schemas import frames, keys
 from schemas import recording as rec
 from schemas.layout import Layout
@@ -98,6 +99,7 @@ class TrackedPassage:
     windows: list[WheelWindow] = field(default_factory=list)
     progress: list[PassageProgress] = field(default_factory=list)
     detector: PassageDetector | None = None  # only while this worker owns the passage
+    early_fault: str | None = None  # the detector failed on the way: no more early verdicts
     record: PassageRecord | None = None
     recorder: PassageFile | None = None  # only while this worker owns the passage
     last_raw_ns: int = 0
@@ -415,8 +417,7 @@ class DetectService:
         p.windows.append(window)
         if p.recorder is not None:
             p.recorder.add_model(rec.TOPIC_WINDOW, int(h.t_center_s * 1e9), h)
-        if p.detector is not None:
-            self._early(ctx, p, p.detector.add_window(window))
+        self._detect_early(ctx, p, lambda: p.detector.add_window(window))
 
     def _on_progress(self, ctx: SiteContext, progress: PassageProgress) -> None:
         if self._refuse_foreign(ctx, progress.site, progress.layout_id, "progress"):
@@ -425,8 +426,23 @@ class DetectService:
         if p is None or p.record is not None:
             return  # progress of a passage not open here is only ever stale
         p.progress.append(progress)
-        if p.detector is not None:
-            self._early(ctx, p, p.detector.add_progress(progress))
+        self._detect_early(ctx, p, lambda: p.detector.add_progress(progress))
+
+    def _detect_early(self, ctx: SiteContext, p: TrackedPassage, step: Callable[[], EarlyVerdicts]) -> None:
+        """One early step of the passage's detector; a fault in it (a detector bug) costs this
+        passage its early verdicts, not the worker: the passage is judged again from its
+        windows at its end (:meth:`_finish`)."""
+        if p.detector is None or p.early_fault is not None:
+            return
+        try:
+            early = step()
+        except Exception as err:  # noqa: BLE001 - any detector fault; the traceback is logged
+            p.early_fault = f"{type(err).__name__}: {err}"
+            ctx.counters.add("early_detection_failed")
+            logger.exception("passage %s: early detection failed; its verdicts wait for the passage end",
+                             p.started.passage_id)
+            return
+        self._early(ctx, p, early)
 
     def _early(self, ctx: SiteContext, p: TrackedPassage, early: EarlyVerdicts) -> None:
         """Publish and record the verdicts that are decided while the train is on the array."""
@@ -539,9 +555,9 @@ class DetectService:
         p.recorder.add_model(rec.TOPIC_PASSAGE_START, int(p.started.t_start_s * 1e9), p.started)
         for w in p.windows:
             p.recorder.add_model(rec.TOPIC_WINDOW, int(w.header.t_center_s * 1e9), w.header)
-            self._early(ctx, p, p.detector.add_window(w))
+            self._detect_early(ctx, p, lambda w=w: p.detector.add_window(w))
         for progress in p.progress:
-            self._early(ctx, p, p.detector.add_progress(progress))
+            self._detect_early(ctx, p, lambda progress=progress: p.detector.add_progress(progress))
         # The spooled margin follows a few batches per message (:meth:`_copy_pending_raw`).
 
     def _copy_pending_raw(self) -> bool:
@@ -570,12 +586,16 @@ class DetectService:
         passage = p.record
         t0 = time.perf_counter()
         try:
-            result = p.detector.finish(passage)
-        except (ValueError, IndexError) as err:
+            # after an early fault the detector's state is half-updated: judge the windows
+            # afresh, exactly as `trackside replay` does
+            result = (p.detector.finish(passage) if p.early_fault is None else
+                      detect_passage(ctx.layout, passage, p.windows, p.config, ctx.site_state, SOFTWARE_VERSION,
+                                     p.train))
+        except Exception as err:  # noqa: BLE001 - a detector fault must not cost the recording or the worker
             ctx.counters.add("detection_failed")
-            logger.error("passage %s: detectors failed (%s); raw data and windows kept", passage.passage_id, err)
+            logger.exception("passage %s: detectors failed (%s); raw data and windows kept", passage.passage_id, err)
             p.recorder.add_model(rec.TOPIC_PASSAGE, int(passage.t_end_s * 1e9), passage)
-            self._finish_incomplete(ctx, p, f"detectors failed: {err}")
+            self._finish_incomplete(ctx, p, f"detectors failed: {type(err).__name__}: {err}")
             return
         ctx.site_state = result.site_state
         ctx.counters.add("verdicts", len(result.verdicts))
