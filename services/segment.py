@@ -25,6 +25,7 @@ class SegmentService:
     def __init__(self, layout: Layout, connect: list[str], train: dict | None = None):
         self.layout = layout
         self.layout_id = layout.layout_id()
+        self.train = train
         self.segmenter = Segmenter(layout, train=train)
         self.counters = Counters()
         self.throttled = ThrottledLog(logger)
@@ -54,6 +55,12 @@ class SegmentService:
         except ValueError as err:
             self.counters.add("refused_batches")
             self.throttled.warn("segmenter refused batch", str(err))
+            return
+        except Exception:  # noqa: BLE001 - a segmenter bug must not stop the site's segmentation
+            self.counters.add("segmenter_faults")
+            logger.exception("segmenter failed on a %s batch: segmentation starts afresh (a passage open now "
+                             "is not ended here; the detector keeps its raw data)", batch.group)
+            self.segmenter = Segmenter(self.layout, train=self.train)
             return
         self.publish(events)
 

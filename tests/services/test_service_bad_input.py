@@ -70,6 +70,25 @@ def test_segmentation_counts_hostile_frames_and_keeps_running(hub):
     assert not thread.is_alive()
 
 
+def test_a_segmenter_fault_restarts_segmentation_instead_of_stopping_it(hub, monkeypatch):
+    layout = default_layout()
+    service = SegmentService(layout, [hub])
+    faulty = service.segmenter
+    batch = frames.encode(frames.FrameBatch(layout.site, "foot", 0, 0, 5000.0, layout.layout_id(),
+                                            np.full((50, 42), 1550.0)))
+
+    def bug(*args):
+        raise IndexError("index 3 is out of bounds for axis 0 with size 3")
+    monkeypatch.setattr(faulty, "feed", bug)
+    service.handle(batch)
+    assert service.counters.snapshot()["segmenter_faults"] == 1
+    assert service.segmenter is not faulty
+    service.handle(batch)  # the next batch goes to the new segmenter
+    assert service.counters.snapshot()["segmenter_faults"] == 1
+    assert service.counters.snapshot()["frames_foot"] == 100
+    service.close()
+
+
 def test_detector_counts_hostile_windows_and_passages_and_keeps_running(hub, tmp_path):
     layout = default_layout()
     service = DetectService(layout, [hub], tmp_path)
