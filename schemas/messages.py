@@ -53,6 +53,8 @@ class PassageStarted(_Model):
     site: str
     layout_id: int
     t_start_s: float = Field(description="start of the passage including the pre-trigger margin")
+    train: dict | None = Field(default=None, description="the trackside.train/1 facts the segmenter used "
+                                                         "(None: vehicles inferred from axle spacing)")
 
 
 class AxleRecord(_Model):
@@ -83,6 +85,10 @@ class PassageRecord(_Model):
     train_id: str | None = None
     degraded: list[str] = Field(default_factory=list, description="what went wrong, in words")
     sensor_health: list[SensorHealth] = Field(default_factory=list)
+    clock: dict[str, tuple[int, float]] | None = Field(
+        default=None, description="each sampling group's sample clock at the passage start: the (sample index, "
+                                  "time s) it counts from, so a replay of the recording keeps the live "
+                                  "segmenter's time base bit for bit")
 
 
 class PassageProgress(_Model):

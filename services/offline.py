@@ -28,9 +28,19 @@ class AnalysisResult:
 
 
 def run_pipeline(layout: Layout, blocks, config: DetectorConfig, software_version: str,
-                 train: dict | None = None, site_state: SiteState | None = None) -> AnalysisResult:
-    """Segment a block stream and detect every passage, exactly as the live services do."""
-    seg = Segmenter(layout, train=train)
+                 train: dict | None = None, site_state: SiteState | None = None,
+                 live_clock: dict[str, tuple[int, float]] | None = None,
+                 live_segmenter_train: dict | None = None) -> AnalysisResult:
+    """Segment a block stream and detect every passage, exactly as the live services do.
+
+    A replay gives the live segmenter's clock (``PassageRecord.clock``) and the train facts
+    it had (``PassageStarted.train``): the segmenter then runs on them, and ``train`` (the
+    worker's, from the train describer) goes to the detectors only.
+    """
+    if live_clock is not None:
+        seg = Segmenter(layout, train=live_segmenter_train, clock=live_clock)
+    else:  # offline input, or a recording made before the live clock was recorded
+        seg = Segmenter(layout, train=train)
     windows: dict[str, list[WheelWindow]] = {}
     passages: list[PassageRecord] = []
     verdicts: list[WheelVerdict] = []

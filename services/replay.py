@@ -13,7 +13,7 @@ from pipeline.detect import DetectorConfig, SiteState
 from schemas import frames
 from schemas import recording as rec
 from schemas.layout import LayoutError, parse_layout
-from schemas.messages import WheelVerdict
+from schemas.messages import PassageRecord, PassageStarted, WheelVerdict
 from services.offline import run_pipeline
 from services.recorder import RecordingError, read_messages, read_metadata, recorded_topics
 from services.runtime import SOFTWARE_VERSION
@@ -122,8 +122,15 @@ def replay_file(path: Path, config_path: Path | None = None, start_s: float | No
     for m in read_messages(path, topics=[rec.TOPIC_VERDICT]):
         v = WheelVerdict.model_validate_json(m.data)
         recorded[(v.axle_index, v.side)] = v
+    starts = [PassageStarted.model_validate_json(m.data) for m in read_messages(path, topics=[rec.TOPIC_PASSAGE_START])]
+    records = [PassageRecord.model_validate_json(m.data) for m in read_messages(path, topics=[rec.TOPIC_PASSAGE])]
+    live_clock = records[0].clock if records else None
+    if live_clock is None:
+        notes.append("no live segmenter clock in the file (older recording?): times may differ from the live "
+                     "run in the last digits")
     result = run_pipeline(layout, _raw_blocks(path, [g.name for g in layout.groups], start_ns, end_ns),
-                          config, SOFTWARE_VERSION, train=train, site_state=site_state)
+                          config, SOFTWARE_VERSION, train=train, site_state=site_state, live_clock=live_clock,
+                          live_segmenter_train=starts[0].train if starts else None)
     replayed = {(v.axle_index, v.side): v for v in result.verdicts}
     diff = ReplayDiff(Path(path), recorded, replayed, notes=notes)
     for key in sorted(set(recorded) | set(replayed)):

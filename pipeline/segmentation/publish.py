@@ -195,5 +195,7 @@ class Publisher:
                                     self.train.axles_per_vehicle if self.train else None)
         fields = dict(passage_id=p.pid, site=self.layout.site, layout_id=self.layout_id,
                       t_start_s=p.t_start, t_end_s=p.t_end, direction=direction_of(p.axles),
-                      train_id=self.train.train_id if self.train else None)
+                      train_id=self.train.train_id if self.train else None,
+                      clock={g.name: g.stream.anchor_at(g.stream.index_of(p.t_start))
+                             for g in self.groups.values() if g.stream.started})
         return passage_record(fields, axles, accel, health, notes)

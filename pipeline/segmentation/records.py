@@ -100,7 +100,7 @@ def passage_record(fields: dict, axles: list[AxleRecord], acceleration_mps2: flo
                    health: list[SensorHealth], notes: list[str]) -> PassageRecord:
     """Assemble the ``trackside.passage/1`` record.
 
-    ``fields``: passage_id, site, layout_id, t_start_s, t_end_s, direction, train_id.
+    ``fields``: passage_id, site, layout_id, t_start_s, t_end_s, direction, train_id, clock.
     """
     return PassageRecord(**fields, axle_count=len(axles), axles=axles,
                          acceleration_mps2=acceleration_mps2, degraded=notes, sensor_health=health)

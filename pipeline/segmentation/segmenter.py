@@ -74,6 +74,10 @@ class Segmenter:
     train : dict, optional
         A ``trackside.train/1`` dict (``train_id``, ``wheel_diameter_m``,
         ``axles_per_vehicle``); used for every passage of this segmenter.
+    clock : dict, optional
+        Group name to the (sample index, time s) a live segmenter's clock counted from
+        (``PassageRecord.clock`` of a recording): a replay starts its clocks there instead
+        of at its first batch, so its times, and every verdict on them, are the live ones.
 
     Notes
     -----
@@ -92,14 +96,18 @@ class Segmenter:
     """
 
     def __init__(self, layout: Layout, params: SegmentationParams | None = None,
-                 train: dict | None = None):
+                 train: dict | None = None, clock: dict[str, tuple[int, float]] | None = None):
         self.layout = layout
         self.params = params if params is not None else SegmentationParams()
         self.train = parse_train(train)
+        self._train_facts = train
         self._counters: Counter = Counter()
         self._layout_id = layout.layout_id()
         self._groups = {g.name: SamplingGroup(layout, g.name, self.params, self._counters)
                         for g in layout.groups}
+        for name, anchor in (clock or {}).items():
+            if name in self._groups:
+                self._groups[name].stream.seed_anchor = anchor
         feet = [g for g in self._groups.values() if g.is_foot.any()]
         if len(feet) != 1:
             raise ValueError(f"layout {layout.site!r}: the foot gratings must form exactly one "
@@ -330,7 +338,8 @@ class Segmenter:
         self._passage = self._out.passages[p.key] = p
         self._pulses.reset()
         return [self._out.event(t_trigger, PassageStarted(passage_id=pid, site=self.layout.site,
-                                                      layout_id=self._layout_id, t_start_s=t_start))]
+                                                      layout_id=self._layout_id, t_start_s=t_start,
+                                                      train=self._train_facts))]
 
     def _passage_replay_start(self) -> int:
         """First block of the pre-trigger margin, which the pulse finder replays."""

@@ -79,6 +79,8 @@ class GroupStream:
         self._ring = np.full((self.ring_len, n_sensors), np.nan)
         self._filled = np.zeros(self.ring_len, dtype=bool)
         self._anchors: list[tuple[int, float]] = []  # (sample index, time) where the clock was set
+        # a recorded clock to start from (replay), used when the first batch agrees with it
+        self.seed_anchor: tuple[int, float] | None = None
         self.first_time_s = -np.inf  # time of the stream's first sample
         self.next_block: int | None = None  # start index of the next block to process
         self.received_end: int | None = None  # one past the newest sample received
@@ -198,9 +200,17 @@ class GroupStream:
         self.next_block = None
         self.received_end = None
 
+    def anchor_at(self, index: float) -> tuple[int, float]:
+        """The (sample index, time s) the clock counts from at ``index``."""
+        return next(((int(i), t) for i, t in reversed(self._anchors) if i <= index),
+                    (int(self._anchors[0][0]), self._anchors[0][1]))
+
     def _start(self, first: int, t0_s: float) -> None:
         self.first_time_s = float(t0_s)
         self._anchors = [(first, float(t0_s))]
+        seed, self.seed_anchor = self.seed_anchor, None
+        if seed is not None and abs(seed[1] + (first - seed[0]) / self.rate_hz - t0_s) <= self.clock_tol_s:
+            self._anchors = [(int(seed[0]), float(seed[1]))]  # the recorded live clock
         self.next_block = first - first % self.block_len
         self.received_end = first  # the block's samples before ``first`` stay empty
 

@@ -387,3 +387,25 @@ def test_a_light_wheel_losing_contact_on_its_flat_is_still_one_axle(layout):
     for got, want in zip(records[0].axles, truth.axles):
         assert abs(got.t_s - want.t_s) < 0.01
     assert len(windows) == 8
+
+
+def test_a_replay_from_the_recorded_margin_keeps_the_live_clock_bit_for_bit(layout):
+    """A recording starts long after the live segmenter's first batch; with the clock the
+    live passage record names, re-segmenting it gives the live windows, every bit."""
+    trains = [train("emu8", 80, "+x", 1), {**train("metro6", 60, "-x", 1), "gap_before_s": 16.0}]
+    blocks, _ = simulate(scenario(trains, seed=5, quiet_before_s=3.0))
+    live = feed_blocks(Segmenter(layout), blocks)
+    _, live_windows, live_records = split(live)
+    second = live_records[1]
+    recorded = [b for b in blocks if b.t0_s >= second.t_start_s - 11.5]  # the file's margin
+    assert recorded[0].t0_s > live_records[0].t_end_s, "the recording holds the second train only"
+
+    def second_train(clock):
+        _, windows, records = split(feed_blocks(Segmenter(layout, clock=clock), recorded))
+        return [w.encode() for w in windows], records[-1]
+
+    replayed_windows, replayed_record = second_train(second.clock)
+    assert replayed_windows == [w.encode() for w in live_windows if w.header.passage_id == second.passage_id]
+    assert replayed_record == second
+    unseeded_windows, _ = second_train(None)
+    assert unseeded_windows != replayed_windows, "without the live clock the times differ in the last bits"
