@@ -174,8 +174,13 @@ class BlockHistory:
         self._count = 0
 
     def rows_in(self, lo_s: float, hi_s: float, exclude: list[tuple[float, float]]) -> np.ndarray:
-        """Slots of the blocks with mid time in ``[lo_s, hi_s)`` outside ``exclude``."""
-        return np.flatnonzero(self.in_interval(lo_s, hi_s, exclude))
+        """Slots of the blocks with mid time in ``[lo_s, hi_s)`` outside ``exclude``, oldest first.
+
+        In sample order, not slot order: where the ring has wrapped depends on when the stream
+        began, and sums over the blocks must not (a replay starts the ring elsewhere).
+        """
+        rows = np.flatnonzero(self.in_interval(lo_s, hi_s, exclude))
+        return rows[np.argsort(self.index_mid[rows], kind="stable")]
 
     def in_interval(self, lo_s: float, hi_s: float, exclude: list[tuple[float, float]]) -> np.ndarray:
         """bool, shape (capacity,): does the slot hold a block with mid time in

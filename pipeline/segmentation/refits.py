@@ -96,6 +96,7 @@ class Refitter:
             block_pos, half_block = h.t_mid, 0.5 * g.block_s
         fit_from = float(position(anchor_s - prm.baseline_fit_s))
         rows = np.flatnonzero(~np.isnan(h.t_mid) & (block_pos >= fit_from))
+        rows = rows[np.argsort(h.index_mid[rows], kind="stable")]  # sample order: sums independent of the ring's wrap
         at_lo, at_hi = block_pos[rows] - half_block, block_pos[rows] + half_block
         before = h.in_interval(p.t_start - prm.baseline_fit_s, p.t_start, p.exclude)[rows]
         quiet = np.repeat(before[:, None], len(g.ids), axis=1)

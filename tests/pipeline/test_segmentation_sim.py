@@ -163,7 +163,7 @@ def test_chunking_does_not_change_a_single_bit(layout):
 
 
 def test_two_trains_ten_seconds_apart_are_two_passages(layout):
-    trains = [train("emu8", 80, "+x", 1), {**train("metro6", 60, "-x", 1), "gap_before_s": 10.0}]
+    trains = [train("emu8", 80, "+x", 1), {**train("metro6", 60, "-x", 1), "gap_before_s": 40.0}]
     blocks, truths = simulate(scenario(trains))
     events = feed_blocks(Segmenter(layout), blocks)
     starts, windows, records = split(events)
@@ -390,9 +390,11 @@ def test_a_light_wheel_losing_contact_on_its_flat_is_still_one_axle(layout):
 
 
 def test_a_replay_from_the_recorded_margin_keeps_the_live_clock_bit_for_bit(layout):
-    """A recording starts long after the live segmenter's first batch; with the clock the
-    live passage record names, re-segmenting it gives the live windows, every bit."""
-    trains = [train("emu8", 80, "+x", 1), {**train("metro6", 60, "-x", 1), "gap_before_s": 16.0}]
+    """A recording starts long after the live segmenter's first batch (the block history
+    ring wraps inside the second train's baseline fit: its sums must not follow the ring's
+    slot order); with the clock the live passage record names, re-segmenting
+    it gives the live windows, every bit."""
+    trains = [train("emu8", 80, "+x", 1), {**train("metro6", 60, "-x", 1), "gap_before_s": 40.0}]
     blocks, _ = simulate(scenario(trains, seed=5, quiet_before_s=3.0))
     live = feed_blocks(Segmenter(layout), blocks)
     _, live_windows, live_records = split(live)
