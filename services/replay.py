@@ -118,12 +118,16 @@ def replay_file(path: Path, config_path: Path | None = None, start_s: float | No
         notes.append("no learned site state in the file (older recording?): replayed from scratch")
     start_ns = int(start_s * 1e9) if start_s is not None else None
     end_ns = int(end_s * 1e9) if end_s is not None else None
-    recorded = {}
-    for m in read_messages(path, topics=[rec.TOPIC_VERDICT]):
-        v = WheelVerdict.model_validate_json(m.data)
-        recorded[(v.axle_index, v.side)] = v
-    starts = [PassageStarted.model_validate_json(m.data) for m in read_messages(path, topics=[rec.TOPIC_PASSAGE_START])]
-    records = [PassageRecord.model_validate_json(m.data) for m in read_messages(path, topics=[rec.TOPIC_PASSAGE])]
+    recorded, starts, records = {}, [], []
+    # one pass over the file's index for the verdicts and the live segmenter's start and record
+    for m in read_messages(path, topics=[rec.TOPIC_VERDICT, rec.TOPIC_PASSAGE_START, rec.TOPIC_PASSAGE]):
+        if m.topic == rec.TOPIC_VERDICT:
+            v = WheelVerdict.model_validate_json(m.data)
+            recorded[(v.axle_index, v.side)] = v
+        elif m.topic == rec.TOPIC_PASSAGE_START:
+            starts.append(PassageStarted.model_validate_json(m.data))
+        else:
+            records.append(PassageRecord.model_validate_json(m.data))
     live_clock = records[0].clock if records else None
     if live_clock is None:
         notes.append("no live segmenter clock in the file (older recording?): times may differ from the live "
