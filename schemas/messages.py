@@ -84,6 +84,9 @@ class PassageRecord(_Model):
     acceleration_mps2: float = 0.0
     train_id: str | None = None
     degraded: list[str] = Field(default_factory=list, description="what went wrong, in words")
+    observations: list[str] = Field(
+        default_factory=list, description="facts about the train seen while segmenting that are not faults of "
+                                          "the data, in words (a wheel losing rail contact, for example)")
     sensor_health: list[SensorHealth] = Field(default_factory=list)
     clock: dict[str, tuple[int, float]] | None = Field(
         default=None, description="each sampling group's sample clock at the passage start: the (sample index, "

@@ -82,8 +82,9 @@ class SegmentService:
             elif isinstance(ev, PassageRecord):
                 self.session.put(keys.passage(site, keys.passage_key(ev.passage_id)), dumps(ev), **_RELIABLE)
                 self.counters.add("passages")
-                logger.info("passage %s ended: %d axles, direction %s%s", ev.passage_id, ev.axle_count,
-                            ev.direction, f", degraded: {ev.degraded}" if ev.degraded else "")
+                logger.info("passage %s ended: %d axles, direction %s%s%s", ev.passage_id, ev.axle_count,
+                            ev.direction, f", degraded: {ev.degraded}" if ev.degraded else "",
+                            f", observed: {ev.observations}" if ev.observations else "")
 
     def snapshot(self) -> dict[str, int]:
         return {**self.counters.snapshot(), **{f"segmenter_{k}": v for k, v in self.segmenter.counters.items()},

@@ -48,7 +48,8 @@ class Passage:
     foot_lost: np.ndarray | None = None
     foot_samples: int = 0
     foot_ptp: np.ndarray | None = None
-    notes: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)  # what went wrong: the record's `degraded`
+    observations: list[str] = field(default_factory=list)  # train facts, not faults
     counters_at_start: dict[str, int] = field(default_factory=dict)
     t_end: float | None = None
     open_windows: int = 0

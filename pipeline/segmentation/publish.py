@@ -198,4 +198,4 @@ class Publisher:
                       train_id=self.train.train_id if self.train else None,
                       clock={g.name: g.stream.anchor_at(g.stream.index_of(p.t_start))
                              for g in self.groups.values() if g.stream.started})
-        return passage_record(fields, axles, accel, health, notes)
+        return passage_record(fields, axles, accel, health, notes, list(p.observations))

@@ -97,10 +97,11 @@ def sensor_health(ids: list[str], lost_fraction: np.ndarray, max_ptp_nm: np.ndar
 
 
 def passage_record(fields: dict, axles: list[AxleRecord], acceleration_mps2: float,
-                   health: list[SensorHealth], notes: list[str]) -> PassageRecord:
+                   health: list[SensorHealth], notes: list[str], observations: list[str]) -> PassageRecord:
     """Assemble the ``trackside.passage/1`` record.
 
     ``fields``: passage_id, site, layout_id, t_start_s, t_end_s, direction, train_id, clock.
     """
     return PassageRecord(**fields, axle_count=len(axles), axles=axles,
-                         acceleration_mps2=acceleration_mps2, degraded=notes, sensor_health=health)
+                         acceleration_mps2=acceleration_mps2, degraded=notes, observations=observations,
+                         sensor_health=health)

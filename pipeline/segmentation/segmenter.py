@@ -570,10 +570,6 @@ class Segmenter:
             p.open_windows += 1
         p.last_window_end = max(p.last_window_end, t_hi)
 
-
-
-
-
     def _close(self, last_active: float, reason: str | None,
                capped: bool = False) -> list[tuple[float, int, Event]]:
         p = self._passage
@@ -583,7 +579,9 @@ class Segmenter:
         self._counters["dropped_pulse_clusters"] += p.tracker.dropped_clusters
         self._counters["axles_split_pulses"] += len(p.tracker.split_pulses)
         for k, (count, farthest) in sorted(p.tracker.split_pulses.items()):
-            p.notes.append(f"axle {k}: {count} pulses up to {farthest:.2f} m from it (closer than "
+            # a wheel's unloading dip (a flat, a light wheel) is a fact of the wheel, not bad data
+            p.observations.append(f"axle {k}: {count} pulse{'s' * (count != 1)} up to {farthest:.2f} m from it "
+                                  f"(closer than "
                            f"axle_split_m {self.params.axle_split_m:g} m) taken as its own split pulses, "
                            f"not a new axle")
         if reason:

@@ -387,6 +387,9 @@ def test_a_light_wheel_losing_contact_on_its_flat_is_still_one_axle(layout):
     for got, want in zip(records[0].axles, truth.axles):
         assert abs(got.t_s - want.t_s) < 0.01
     assert len(windows) == 8
+    # the wheel's own dip is reported as what it is, and does not mark the data degraded
+    assert any(note.startswith("axle 1:") and "split pulses" in note for note in records[0].observations)
+    assert not any("split" in note for note in records[0].degraded)
 
 
 def test_a_replay_from_the_recorded_margin_keeps_the_live_clock_bit_for_bit(layout):
