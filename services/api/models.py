@@ -105,6 +105,13 @@ class TrainReport(BaseModel):
     missing_wheels: list[str] = Field(description="'<axle>/<side>' still without a verdict")
     pending_wheels: list[str] = Field(default_factory=list,
                                       description="'<axle>/<side>' with an early verdict, polygon pending")
+    degraded: list[str] = Field(default_factory=list,
+                                description="what was wrong with the data of this passage, in words (the "
+                                            "segmenter's record): verdicts rest on what remained")
+    observations: list[str] = Field(default_factory=list,
+                                    description="facts about the train seen while segmenting, not data faults")
+    gratings_not_ok: dict[str, str] = Field(default_factory=dict,
+                                            description="sensor id -> status, for every grating not 'ok'")
     wheels: list[ReportWheelRow]
 
     model_config = ConfigDict(json_schema_extra={"examples": [{

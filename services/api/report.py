@@ -39,7 +39,10 @@ def train_report(passage: PassageRecord, verdicts: list[WheelVerdict], alarms: d
     return TrainReport(passage_id=passage.passage_id, site=passage.site, train_id=passage.train_id,
                        t_start_s=passage.t_start_s, t_end_s=passage.t_end_s, direction=passage.direction,
                        axle_count=passage.axle_count, complete=not missing and not pending,
-                       missing_wheels=missing, pending_wheels=pending, wheels=rows)
+                       missing_wheels=missing, pending_wheels=pending, degraded=passage.degraded,
+                       observations=passage.observations,
+                       gratings_not_ok={h.sensor_id: h.status for h in passage.sensor_health if h.status != "ok"},
+                       wheels=rows)
 
 
 def report_csv(report: TrainReport) -> str:

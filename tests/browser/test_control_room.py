@@ -1,6 +1,6 @@
 """The control-room page in headless Chromium: an alarm published while the page is open
-appears without a reload, its train's wheel diagram and strain plot show, and it can be
-acknowledged from the page.  Saves a screenshot to test-artifacts/.
+appears without a reload, its train's wheel diagram, data faults and strain plot show, and it
+can be acknowledged from the page.  Saves a screenshot to test-artifacts/.
 
 Needs Debian's chromium and chromium-driver (``.ci/install-browser``) and the test extra
 ``selenium``; skipped with the reason when either is missing.
@@ -51,8 +51,8 @@ def browser(tmp_path, monkeypatch):
         shutil.rmtree(profile, ignore_errors=True)
 
 
-def _recorded_train(data_dir, n, faulty):
-    p = make_passage(t_start_s=1_797_149_702.12 + 600 * n)
+def _recorded_train(data_dir, n, faulty, degraded=()):
+    p = make_passage(t_start_s=1_797_149_702.12 + 600 * n).model_copy(update={"degraded": list(degraded)})
     verdicts = wheels(p, faulty)
     return p, verdicts, recording_index(p, write_recording(data_dir, p, verdicts), alarms=len(faulty))
 
@@ -66,7 +66,8 @@ def test_a_new_alarm_appears_live_and_can_be_acknowledged(tmp_path, browser):
         wait.until(ec.text_to_be_present_in_element((By.ID, "link"), "live"))
         assert len(browser.find_elements(By.CSS_SELECTOR, "#alarms tbody tr")) == 1
 
-        p, verdicts, index = _recorded_train(tmp_path, 1, {(1, "left"): ("urgent", 0.3)})
+        p, verdicts, index = _recorded_train(tmp_path, 1, {(1, "left"): ("urgent", 0.3)},
+                                             degraded=["grating NF05 dead, excluded"])
         publish(app.state.ingestor, p, verdicts, index)
         new_id = alarm_id(p.passage_id, 1, "left")
         row = wait.until(ec.presence_of_element_located((By.CSS_SELECTOR, f'tr[data-alarm-id="{new_id}"]')))
@@ -77,6 +78,8 @@ def test_a_new_alarm_appears_live_and_can_be_acknowledged(tmp_path, browser):
         wait.until(ec.presence_of_element_located((By.CSS_SELECTOR, '#wheels circle.tier-urgent[data-wheel="1/left"]')))
         wait.until(ec.presence_of_element_located((By.CSS_SELECTOR, "#strain-plots svg path")))
         assert "tier urgent" in browser.find_element(By.ID, "wheel-verdict").text
+        # the operator sees that this train's verdicts rest on fewer gratings
+        assert "data degraded: grating NF05 dead" in browser.find_element(By.ID, "train-summary").text
 
         key = browser.find_element(By.ID, "key")
         key.send_keys(KEY, Keys.TAB)

@@ -6,7 +6,8 @@ import io
 import pytest
 from fastapi.testclient import TestClient
 
-from schemas.messages import Alarm, AxleRecord, FlatDefect, FlatResult, PassageRecord, PolygonResult, WheelVerdict
+from schemas.messages import (Alarm, AxleRecord, FlatDefect, FlatResult, PassageRecord, PolygonResult, SensorHealth,
+                              WheelVerdict)
 from services.api.app import create_app
 from services.api.models import RecordingIndex
 from services.api.store import Store
@@ -32,7 +33,10 @@ def client(tmp_path):
     store.add_passage(PassageRecord(passage_id=PID, site="demo-site", layout_id=1, t_start_s=12.3, t_end_s=27.95,
                                     direction="+x", axle_count=2,
                                     axles=[AxleRecord(index=1, t_s=13.1, speed_kmh=49.8),
-                                           AxleRecord(index=2, t_s=13.3, speed_kmh=49.8)]))
+                                           AxleRecord(index=2, t_s=13.3, speed_kmh=49.8)],
+                                    degraded=["grating NF05 dead, excluded"],
+                                    sensor_health=[SensorHealth(sensor_id="NF05", status="dead", lost_fraction=1.0),
+                                                   SensorHealth(sensor_id="NF06", status="ok", lost_fraction=0.01)]))
     for axle in (1, 2):
         for side in ("left", "right"):
             flat = (axle, side) == (1, "left")
@@ -88,6 +92,12 @@ def test_train_report_has_every_wheel_in_interchange_form(client):
     assert [w["side"] for w in first] == ["left", "right"]
     assert first[0]["flat"]["defects"][0]["depth_mm"] == 0.21
     assert first[0]["alarm"] == "maintenance"
+
+
+def test_the_wheel_report_says_which_data_the_verdicts_rest_on(client):
+    report = client.get(f"/api/v1/trains/{PID}/report").json()
+    assert report["degraded"] == ["grating NF05 dead, excluded"]
+    assert report["gratings_not_ok"] == {"NF05": "dead"} and report["observations"] == []
 
 
 @pytest.mark.parametrize("params", [{"limit": 0}, {"limit": "many"}, {"severity": "panic"},

@@ -143,7 +143,8 @@ async function selectTrain(passageId, axle, side) {
   catch (e) { document.getElementById("train-summary").textContent = e.message; return; }
   document.getElementById("train-summary").textContent =
     `${report.passage_id} · train ${report.train_id || "unknown"} · ${report.direction} · ${report.axle_count} axles` +
-    (report.complete ? "" : ` · waiting for ${report.missing_wheels.length} verdict(s)`);
+    (report.complete ? "" : ` · waiting for ${report.missing_wheels.length} verdict(s)`) +
+    (report.degraded.length ? ` · data degraded: ${report.degraded.join("; ")}` : "");
   while (svg.firstChild) svg.removeChild(svg.firstChild);
   const byWheel = new Map(report.wheels.map(w => [`${w.axle_index}/${w.side}`, w]));
   const pitch = 34, n = report.axle_count;
