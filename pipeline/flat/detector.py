@@ -44,7 +44,7 @@ from pipeline.flat.estimates import (chord_length_mm, depth_mm, hit_impact_frequ
                                      sleeper_cosine_at)
 from pipeline.flat.opposite import HitSummary, echo_source
 from pipeline.flat.params import FlatParams
-from pipeline.flat.posterior import GratingPosterior, predictives
+from pipeline.flat.posterior import GratingPosterior, column_moments, predictives
 from pipeline.flat.proximity import dataset_outliers
 from pipeline.flat.state import FlatSiteState
 from pipeline.flat.wheel import PreparedWheel
@@ -110,7 +110,7 @@ def unusable_gratings(layout: Layout, sensor_health: list[SensorHealth]) -> dict
 
 @dataclass(frozen=True)
 class GratingDatasets:
-    """Finite normalised samples of every (grating, wheel) dataset, grating by grating, in one array.
+    """Sufficient statistics of every (grating, wheel) dataset's finite normalised samples, grating by grating.
 
     Attributes
     ----------
@@ -118,62 +118,62 @@ class GratingDatasets:
         Gratings with at least one dataset, sorted, length n_gr.
     sets_per_grating : ndarray of int, shape (n_gr,)
     counts : ndarray of int, shape (n_sets,)
-        Samples of each dataset: grating by grating, each grating's wheels in sorted order.
-    samples : ndarray, shape (counts.sum(),)
-        The datasets' samples (microstrain) one after another, each in time order.
+        Samples of each dataset (>= 3): grating by grating, each grating's wheels in sorted order.
+    sums : ndarray, shape (n_sets,)
+        Their sums (microstrain).
+    squares : ndarray, shape (n_sets,)
+        Sums of their squared deviations from their mean (microstrain^2).
     """
 
     grating_ids: list[str]
     sets_per_grating: np.ndarray
     counts: np.ndarray
-    samples: np.ndarray
+    sums: np.ndarray
+    squares: np.ndarray
 
 
 def datasets_by_grating(normalised: dict[WheelKey, np.ndarray],
                         wheels: dict[WheelKey, PreparedWheel]) -> GratingDatasets:
-    """Finite normalised samples of every (grating, wheel) with at least 3 of them, wheels in sorted order."""
-    pieces, counts, ids, wheel_of = [], [], [], []
-    for key in sorted(wheels):
-        y = normalised[key].T.copy()  # (n_g, n_seg), contiguous: a boolean index of it is fast
-        finite = np.isfinite(y)
-        pieces.append(y[finite])  # each grating's samples in time order, one grating after another
-        counts.append(finite.sum(axis=1))
-        ids += wheels[key].grating_ids
-        wheel_of += [len(pieces) - 1] * len(wheels[key].grating_ids)
-    counts = np.concatenate(counts) if counts else np.zeros(0, dtype=int)
+    """Every (grating, wheel) with at least 3 finite normalised samples, wheels in sorted order."""
+    keys = sorted(wheels)
+    counts, sums, squares = column_moments([normalised[key] for key in keys])
+    ids = [g for key in keys for g in wheels[key].grating_ids]
     kept = np.flatnonzero(counts >= _MIN_DATASET_SAMPLES)
     grating_ids = sorted({ids[i] for i in kept.tolist()})
     rank_of = {g: r for r, g in enumerate(grating_ids)}
     ranks = np.array([rank_of[ids[i]] for i in kept.tolist()], dtype=int)
-    chosen = kept[np.argsort(ranks, kind="stable")].tolist()  # grating by grating, wheels still in sorted order
-    # Each chosen dataset is a slice of its wheel's finite samples (gratings one after another).
-    piece_start = np.cumsum([0] + [p.size for p in pieces])[:-1]
-    within_end = (np.cumsum(counts) - piece_start[wheel_of]).tolist() if wheel_of else []
-    count_list = counts.tolist()
-    samples = np.concatenate([pieces[wheel_of[i]][within_end[i] - count_list[i]:within_end[i]] for i in chosen]
-                             or [np.zeros(0)])
-    kept_counts = counts[chosen] if chosen else np.zeros(0, dtype=int)
-    return GratingDatasets(grating_ids, np.bincount(ranks, minlength=len(grating_ids)), kept_counts, samples)
+    chosen = kept[np.argsort(ranks, kind="stable")]  # grating by grating, wheels still in sorted order
+    return GratingDatasets(grating_ids, np.bincount(ranks, minlength=len(grating_ids)), counts[chosen],
+                           sums[chosen], squares[chosen])
 
 
 def update_posteriors(datasets: GratingDatasets, state: FlatSiteState,
                       params: FlatParams) -> tuple[dict[str, GratingPosterior], dict[str, int]]:
-    """Each grating's posterior after the passage's inlier datasets, and its outlier count."""
+    """Each grating's posterior after the passage's inlier datasets, and its outlier count.
+
+    One update with all of a grating's inliers pooled equals updating wheel by wheel
+    (conjugacy); the pooled sum of squared deviations is each dataset's own plus
+    n_i (ybar_i - ybar)^2.
+    """
     posteriors = dict(state.posteriors)
-    outliers = {}
-    is_outlier = dataset_outliers(datasets.samples, datasets.counts, datasets.sets_per_grating,
+    if not datasets.grating_ids:
+        return posteriors, {}
+    is_outlier = dataset_outliers(datasets.counts, datasets.sums, datasets.squares, datasets.sets_per_grating,
                                   params.outlier_proximity_fraction)
-    inlier_sample = np.repeat(~is_outlier, datasets.counts)
-    set_ends = np.cumsum(datasets.sets_per_grating).tolist()
-    sample_ends = np.cumsum(datasets.counts)[np.array(set_ends, dtype=int) - 1].tolist() if set_ends else []
-    set_start = sample_start = 0
-    for gid, set_end, sample_end in zip(datasets.grating_ids, set_ends, sample_ends):
+    first = np.cumsum(datasets.sets_per_grating) - datasets.sets_per_grating
+    counts = np.where(is_outlier, 0, datasets.counts)
+    n = np.add.reduceat(counts, first)
+    with np.errstate(invalid="ignore", divide="ignore"):  # a grating with no inlier: NaN, not used
+        mean = np.add.reduceat(np.where(is_outlier, 0.0, datasets.sums), first) / n
+        between = counts * np.square(datasets.sums / datasets.counts
+                                     - np.repeat(mean, datasets.sets_per_grating))
+    squares = np.add.reduceat(np.where(is_outlier, 0.0, datasets.squares + between), first)
+    outliers = {}
+    for gid, inliers, ybar, ss, n_out in zip(datasets.grating_ids, n.tolist(), mean.tolist(), squares.tolist(),
+                                             np.add.reduceat(is_outlier, first).tolist()):
         prior = posteriors.get(gid, GratingPosterior()).tempered(params.prior_max_samples)
-        # One batch update with all inliers equals updating wheel by wheel (conjugacy).
-        inliers = datasets.samples[sample_start:sample_end][inlier_sample[sample_start:sample_end]]
-        posteriors[gid] = prior.updated(inliers) if inliers.size else prior
-        outliers[gid] = int(is_outlier[set_start:set_end].sum())
-        set_start, sample_start = set_end, sample_end
+        posteriors[gid] = prior.updated_by_moments(float(inliers), ybar, ss) if inliers else prior
+        outliers[gid] = int(n_out)
     return posteriors, outliers
 
 

@@ -21,8 +21,12 @@ location mu and scale sqrt(beta (k + 1) / (alpha k)).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+
+from pipeline.flat.stacking import ELEMENTWISE_SAMPLES, cache_sized_chunks
 
 NON_INFORMATIVE_ALPHA = -0.5
 
@@ -56,16 +60,31 @@ class GratingPosterior(BaseModel):
             return self
         if not np.all(np.isfinite(y)):
             raise ValueError("posterior update needs finite samples (drop NaN first)")
-        n = float(y.size)
         ybar = float(np.mean(y))
-        squares = float(np.sum((y - ybar) ** 2))
+        return self.updated_by_moments(float(y.size), ybar, float(np.sum((y - ybar) ** 2)))
+
+    def updated_by_moments(self, n: float, mean: float, squares: float) -> GratingPosterior:
+        """Posterior after one more dataset given by its sufficient statistics (Eq. 5.12 needs no more).
+
+        Parameters
+        ----------
+        n : float
+            Samples in the dataset (> 0).
+        mean : float
+            Their mean ybar (microstrain).
+        squares : float
+            Sum of their squared deviations from ``mean``, SS (microstrain^2, >= 0).
+        """
+        if not (n > 0 and squares >= 0 and math.isfinite(mean)):
+            raise ValueError(f"posterior update needs n > 0, a finite mean and squares >= 0, got n={n}, "
+                             f"mean={mean}, squares={squares}")
         k_new = self.k + n
         # Valid by construction (n > 0, squares >= 0): skip pydantic's validation, ~20 us a call.
         return GratingPosterior.model_construct(
-            mu=(self.k * self.mu + n * ybar) / k_new,
+            mu=(self.k * self.mu + n * mean) / k_new,
             k=k_new,
             alpha=self.alpha + n / 2.0,
-            beta=self.beta + squares / 2.0 + self.k * n * (ybar - self.mu) ** 2 / (2.0 * k_new),
+            beta=self.beta + squares / 2.0 + self.k * n * (mean - self.mu) ** 2 / (2.0 * k_new),
         )
 
     def tempered(self, max_samples: float) -> GratingPosterior:
@@ -109,3 +128,42 @@ def predictives(posteriors: list[GratingPosterior]) -> tuple[np.ndarray, np.ndar
         raise ValueError("posterior is not yet informative: update it with data first")
     mu, k, alpha, beta = np.array([(p.mu, p.k, p.alpha, p.beta) for p in posteriors], dtype=float).reshape(-1, 4).T
     return 2.0 * alpha, mu, np.sqrt(beta * (k + 1.0) / (alpha * k))
+
+
+def column_moments(arrays: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sufficient statistics of the finite samples of every column of several arrays.
+
+    The columns become the rows of NaN-padded stacks (cache-sized), reduced along their
+    contiguous rows in a few passes rather than a few calls per array.
+
+    Parameters
+    ----------
+    arrays : list of ndarray, shape (n_i, m_i) each
+        E.g. wheels' normalised strain (samples, gratings), NaN where not observed.
+
+    Returns
+    -------
+    counts : ndarray of int, shape (sum m_i,)
+        Finite samples of each column, the arrays' columns one after another.
+    sums : ndarray, shape (sum m_i,)
+        Their sum (0 for a column with none).
+    squares : ndarray, shape (sum m_i,)
+        Sum of their squared deviations from their mean (0 for a column with none).
+    """
+    pieces = []
+    for chunk in cache_sized_chunks(arrays, [a.size for a in arrays], ELEMENTWISE_SAMPLES):
+        widths = [a.shape[1] for a in chunk]
+        rows = np.full((sum(widths), max(a.shape[0] for a in chunk)), np.nan)
+        for a, r0, r1 in zip(chunk, np.cumsum([0] + widths[:-1]).tolist(), np.cumsum(widths).tolist()):
+            rows[r0:r1, :a.shape[0]] = a.T
+        lost = ~np.isfinite(rows)
+        counts = rows.shape[1] - lost.sum(axis=1)
+        np.copyto(rows, 0.0, where=lost)
+        sums = rows.sum(axis=1)
+        rows -= (sums / np.maximum(counts, 1))[:, None]
+        np.copyto(rows, 0.0, where=lost)
+        pieces.append((counts, sums, np.einsum("ij,ij->i", rows, rows)))
+    if not pieces:
+        return np.zeros(0, dtype=int), np.zeros(0), np.zeros(0)
+    counts, sums, squares = (np.concatenate(p) for p in zip(*pieces))
+    return counts, sums, squares

@@ -20,6 +20,7 @@ import numpy as np
 import scipy.special
 
 from pipeline.flat.chauvenet import student_t_quantiles
+from pipeline.flat.posterior import column_moments
 
 _GRID_POINTS = 128
 
@@ -38,7 +39,8 @@ def _student_t_pdf(x: np.ndarray, df: np.ndarray, loc: np.ndarray, scale: np.nda
     return np.exp(pdf, out=pdf)
 
 
-def dataset_pdfs(samples: np.ndarray, counts: np.ndarray, group_sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def dataset_pdfs(counts: np.ndarray, sums: np.ndarray, squares: np.ndarray,
+                 group_sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Posterior predictive PDF of every dataset, on one grid per group of datasets.
 
     From the non-informative prior, the predictive of dataset i (n samples, mean ybar,
@@ -49,11 +51,14 @@ def dataset_pdfs(samples: np.ndarray, counts: np.ndarray, group_sizes: np.ndarra
 
     Parameters
     ----------
-    samples : ndarray, shape (counts.sum(),)
-        Every dataset's finite normalised strain samples (microstrain), dataset after
-        dataset, groups (gratings) in order.
     counts : ndarray of int, shape (n_sets,)
-        Samples of each dataset (>= 3).
+        Finite normalised strain samples of each dataset (>= 3), datasets of a group
+        (grating) after one another, groups in order.
+    sums : ndarray, shape (n_sets,)
+        Their sums (microstrain).
+    squares : ndarray, shape (n_sets,)
+        Sums of their squared deviations from their mean (microstrain^2); see
+        :func:`~pipeline.flat.posterior.column_moments`.
     group_sizes : ndarray of int, shape (n_groups,)
         Datasets of each group (>= 1), summing to n_sets.
 
@@ -66,11 +71,8 @@ def dataset_pdfs(samples: np.ndarray, counts: np.ndarray, group_sizes: np.ndarra
     """
     if np.any(counts < 3):
         raise ValueError(f"dataset {int(np.argmax(counts < 3))} has fewer than 3 samples")
-    offsets = np.concatenate([[0], np.cumsum(counts)[:-1]])
     sizes = counts.astype(float)
-    loc = np.add.reduceat(samples, offsets) / sizes
-    deviations = samples - np.repeat(loc, counts)
-    squares = np.add.reduceat(np.square(deviations, out=deviations), offsets)
+    loc = sums / sizes
     spread = np.sqrt(squares / (sizes - 1.0))
     df = sizes - 1.0
     scale = np.maximum(spread, 1e-12) * np.sqrt(1.0 + 1.0 / sizes)
@@ -132,16 +134,13 @@ def outlier_masks(groups: list[list[np.ndarray]], min_fraction_of_median: float)
     list of ndarray of bool, one per group, shape (len(group),)
     """
     sizes = [len(group) for group in groups]
-    datasets = [y for group in groups for y in group]
-    if not datasets:
-        return [np.zeros(n, dtype=bool) for n in sizes]
-    counts = np.array([np.asarray(y).size for y in datasets])
-    outliers = dataset_outliers(np.concatenate(datasets, axis=None, dtype=float), counts, np.array(sizes),
-                                min_fraction_of_median)
+    datasets = [np.asarray(y, dtype=float).reshape(-1, 1) for group in groups for y in group]
+    counts, sums, squares = column_moments(datasets)
+    outliers = dataset_outliers(counts, sums, squares, np.array(sizes, dtype=int), min_fraction_of_median)
     return np.split(outliers, np.cumsum(sizes)[:-1])
 
 
-def dataset_outliers(samples: np.ndarray, counts: np.ndarray, group_sizes: np.ndarray,
+def dataset_outliers(counts: np.ndarray, sums: np.ndarray, squares: np.ndarray, group_sizes: np.ndarray,
                      min_fraction_of_median: float) -> np.ndarray:
     """:func:`outlier_mask` of every group of datasets laid out as for :func:`dataset_pdfs`.
 
@@ -157,7 +156,7 @@ def dataset_outliers(samples: np.ndarray, counts: np.ndarray, group_sizes: np.nd
     if not np.any(group_sizes >= 3):
         return outliers
     # Each group's grid and PDFs depend on its own datasets only: the small groups come along unused.
-    _, pdfs = dataset_pdfs(samples, counts, group_sizes[group_sizes > 0])
+    _, pdfs = dataset_pdfs(counts, sums, squares, group_sizes[group_sizes > 0])
     first = (np.cumsum(group_sizes) - group_sizes).tolist()
     by_size: dict[int, list[int]] = {}
     for g, n in enumerate(group_sizes.tolist()):
