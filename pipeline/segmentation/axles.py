@@ -21,6 +21,8 @@ next axle's pulse starts about a metre or more later).
 from __future__ import annotations
 
 import math
+import operator
+import statistics
 from dataclasses import dataclass
 
 import numpy as np
@@ -63,56 +65,56 @@ def fit_line(x_m: np.ndarray, t_s: np.ndarray, x_mid_m: float) -> tuple[float, f
     inliers : np.ndarray
         bool, shape (n,); points within 5 robust sigmas (at least 3 cm) of the line.
     """
-    inliers = None  # every point, until some are rejected
-    t_in, x_in = t_s, x_m
+    # an axle has a few dozen points: plain floats, where numpy's per-call cost would
+    # be most of the time
+    x_all, t_all = x_m.tolist(), t_s.tolist()
+    inliers = None  # indices of the points in the fit; None: every point
+    t_in, x_in = t_all, x_all
     for _ in range(3):
-        # sum / size is what ndarray.mean computes, without its Python-level overhead
-        t_bar, x_bar = t_in.sum() / t_in.size, x_in.sum() / x_in.size
-        dt = t_in - t_bar
-        sxx = dt @ dt
-        v = (dt @ (x_in - x_bar)) / sxx if sxx > 0 else 0.0
-        residual = np.abs(x_m - (x_bar + v * (dt if inliers is None else t_s - t_bar)))
-        if residual.max() <= 0.03:
+        t_bar, x_bar = sum(t_in) / len(t_in), sum(x_in) / len(x_in)
+        dt = [t - t_bar for t in t_in]
+        sxx = sum(map(operator.mul, dt, dt))
+        v = sum(map(operator.mul, dt, [x - x_bar for x in x_in])) / sxx if sxx > 0 else 0.0
+        residual = [abs(x - (x_bar + v * (t - t_bar))) for x, t in zip(x_all, t_all)]
+        if max(residual) <= 0.03:
             break  # every point on the line: nothing to reject
-        r_in = residual if inliers is None else residual[inliers]
-        mad = _median(np.abs(r_in - _median(r_in)))
-        keep = residual <= max(5 * 1.4826 * mad, 0.03)
-        if keep.sum() < 2 or (keep.all() if inliers is None else np.array_equal(keep, inliers)):
+        r_in = residual if inliers is None else [residual[i] for i in inliers]
+        centre = statistics.median(r_in)
+        limit = max(5 * 1.4826 * statistics.median([abs(r - centre) for r in r_in]), 0.03)
+        keep = [i for i, r in enumerate(residual) if r <= limit]
+        if len(keep) < 2 or (len(keep) == len(x_all) if inliers is None else keep == inliers):
             break
         inliers = keep
-        t_in, x_in = t_s[inliers], x_m[inliers]
+        t_in, x_in = [t_all[i] for i in keep], [x_all[i] for i in keep]
     t_mid = t_bar + (x_mid_m - x_bar) / v if v != 0 else t_bar
-    t_mid, v = _with_curvature(x_in, t_in, x_mid_m, float(t_mid), float(v))
-    return t_mid, v, np.ones(x_m.size, dtype=bool) if inliers is None else inliers
+    t_mid, v = _with_curvature(x_in, t_in, x_mid_m, t_mid, v)
+    mask = np.ones(len(x_all), dtype=bool)
+    if inliers is not None:
+        mask[:] = False
+        mask[inliers] = True
+    return t_mid, v, mask
 
 
-def _median(values: np.ndarray) -> float:
-    """``np.median`` of a short finite 1-D array (a sort costs a tenth of its overhead)."""
-    ordered = np.sort(values)
-    half = ordered.size // 2
-    return float(ordered[half]) if ordered.size % 2 else float((ordered[half - 1] + ordered[half]) / 2)
-
-
-def _with_curvature(x_m: np.ndarray, t_s: np.ndarray, x_mid_m: float, t_mid: float,
+def _with_curvature(x_m: list[float], t_s: list[float], x_mid_m: float, t_mid: float,
                     v: float) -> tuple[float, float]:
-    """Refine the middle time and speed with a quadratic ``x(t)``.
+    """Refine the middle time and speed with a quadratic ``x(t)`` (points as lists).
 
     A train that speeds up or brakes hard changes speed while it crosses the 3 m; the
     quadratic gives the speed when the axle is at the middle instead of the mean speed.
     The line's answer is kept when the quadratic is ill-posed or disagrees wildly.
     """
-    if x_m.size < 6 or v == 0:
+    if len(x_m) < 6 or v == 0:
         return t_mid, v
-    tau = t_s - t_mid
-    tau_min, tau_max = float(tau.min()), float(tau.max())
+    tau = [t - t_mid for t in t_s]
+    tau_min, tau_max = min(tau), max(tau)
     scale = max(abs(tau_min), abs(tau_max), 1e-9)  # normal equations in a well-scaled variable
-    # rows 1, u, u^2 and y: one product gives every sum of the normal equations
-    basis = np.empty((4, x_m.size))
-    basis[0] = 1.0
-    np.divide(tau, scale, out=basis[1])
-    np.multiply(basis[1], basis[1], out=basis[2])
-    np.subtract(x_m, x_mid_m, out=basis[3])
-    (n, s1, s2, b0), (_, _, s3, b1), (_, _, s4, b2) = (basis[:3] @ basis.T).tolist()
+    u = [t / scale for t in tau]
+    u2 = [a * a for a in u]
+    y = [x - x_mid_m for x in x_m]
+    mul = operator.mul
+    n, s1, s2 = float(len(u)), sum(u), sum(u2)
+    s3, s4 = sum(map(mul, u, u2)), sum(map(mul, u2, u2))
+    b0, b1, b2 = sum(y), sum(map(mul, u, y)), sum(map(mul, u2, y))
     # Cramer's rule on the 3x3 normal equations [[n, s1, s2], [s1, s2, s3], [s2, s3, s4]]
     det = n * (s2 * s4 - s3 * s3) - s1 * (s1 * s4 - s3 * s2) + s2 * (s1 * s3 - s2 * s2)
     if abs(det) < 1e-12 * max(1.0, n * s2 * s4):
@@ -126,7 +128,6 @@ def _with_curvature(x_m: np.ndarray, t_s: np.ndarray, x_mid_m: float, t_mid: flo
     disc = c1 * c1 - 4 * c2 * c0
     if disc < 0:
         return t_mid, v
-    # plain floats: a handful of scalar operations, where numpy's per-call cost dominates
     root_a, root_b = (-c1 + math.sqrt(disc)) / (2 * c2), (-c1 - math.sqrt(disc)) / (2 * c2)
     root = root_a if abs(root_a) <= abs(root_b) else root_b
     v_mid = c1 + 2 * c2 * root
