@@ -36,8 +36,9 @@ class Hit:
     gratings: tuple[int, ...]
 
 
-def confirm_hits(masks: np.ndarray, standardised: np.ndarray, offsets: np.ndarray,
-                 min_gratings: int, merge_gap: int) -> list[Hit]:
+def confirm_hits(masks: np.ndarray, strain: np.ndarray, offsets: np.ndarray,
+                 min_gratings: int, merge_gap: int, loc: np.ndarray | float = 0.0,
+                 scale: np.ndarray | float = 1.0) -> list[Hit]:
     """Hits: stretches of time where at least ``min_gratings`` gratings are anomalous.
 
     Each grating's record is a segment of one common time axis: row g, column i of the
@@ -47,8 +48,10 @@ def confirm_hits(masks: np.ndarray, standardised: np.ndarray, offsets: np.ndarra
     ----------
     masks : ndarray of bool, shape (n_gratings, n_samples)
         Anomaly masks (exceedances with their neighbourhood).
-    standardised : ndarray, shape (n_gratings, n_samples)
-        (strain - predictive location) / predictive scale; NaN where not observed.
+    strain : ndarray, shape (n_gratings, n_samples)
+        Normalised strain; NaN where not observed.  Its standardised value
+        (strain - loc) / scale weighs the samples of a hit to place it, computed only at
+        anomalous samples of confirmed stretches.
     offsets : ndarray of int, shape (n_gratings,)
         Common-axis index of each row's first sample (>= 0).
     min_gratings : int
@@ -56,14 +59,16 @@ def confirm_hits(masks: np.ndarray, standardised: np.ndarray, offsets: np.ndarra
     merge_gap : int
         Confirmed stretches closer than this many samples are one anomaly dataset
         (the two pivot impacts of one flat, its ringing).
+    loc, scale : float or ndarray, shape (n_gratings,)
+        Each row's predictive location and scale (defaults: ``strain`` is standardised).
 
     Returns
     -------
     list of Hit, in time order; sample indices on the common axis.
     """
     masks = np.asarray(masks, dtype=bool)
-    if masks.ndim != 2 or masks.shape != np.shape(standardised) or len(offsets) != masks.shape[0]:
-        raise ValueError(f"masks {masks.shape}, standardised {np.shape(standardised)} and "
+    if masks.ndim != 2 or masks.shape != np.shape(strain) or len(offsets) != masks.shape[0]:
+        raise ValueError(f"masks {masks.shape}, strain {np.shape(strain)} and "
                          f"{len(offsets)} offsets do not match")
     grating, column = np.divmod(np.flatnonzero(masks), masks.shape[1])  # row-major, as np.nonzero; 2x faster
     if grating.size == 0:
@@ -82,12 +87,14 @@ def confirm_hits(masks: np.ndarray, standardised: np.ndarray, offsets: np.ndarra
         joined = starts[1:] - stops[:-1] <= merge_gap
         starts = starts[np.concatenate([[True], ~joined])]
         stops = stops[np.concatenate([~joined, [True]])]
-    energy = np.bincount(when, weights=np.nan_to_num(np.asarray(standardised)[grating, column]) ** 2,
-                         minlength=length)
     stretch = np.searchsorted(starts, when, side="right") - 1
     inside = (stretch >= 0) & (when < stops[np.maximum(stretch, 0)])
+    rows, at = grating[inside], when[inside]
+    standardised = (np.asarray(strain)[rows, column[inside]] - np.broadcast_to(loc, masks.shape[:1])[rows]
+                    ) / np.broadcast_to(scale, masks.shape[:1])[rows]
+    energy = np.bincount(at, weights=np.nan_to_num(standardised) ** 2, minlength=length)
     # Distinct (stretch, grating) pairs, sorted: each stretch's gratings ascending, in one pass.
-    pairs = np.unique(stretch[inside] * masks.shape[0] + grating[inside])
+    pairs = np.unique(stretch[inside] * masks.shape[0] + rows)
     pair_stretch, pair_grating = np.divmod(pairs, masks.shape[0])
     first_pair = np.searchsorted(pair_stretch, np.arange(starts.size + 1)).tolist()
     pair_grating = pair_grating.tolist()

@@ -46,6 +46,7 @@ from pipeline.flat.opposite import HitSummary, echo_source
 from pipeline.flat.params import FlatParams
 from pipeline.flat.posterior import GratingPosterior, column_moments, predictives
 from pipeline.flat.proximity import dataset_outliers
+from pipeline.flat.stacking import cache_sized_chunks
 from pipeline.flat.state import FlatSiteState
 from pipeline.flat.wheel import PreparedWheel
 
@@ -187,12 +188,13 @@ def judge_wheels(wheels: list[PreparedWheel], ys: list[np.ndarray], posteriors: 
                  params: FlatParams) -> list[Judged]:
     """:func:`judge_wheel` of several wheels, their gratings judged in stacked passes.
 
-    The used gratings of all wheels are the rows of one NaN-padded array (a padded sample
-    is never anomalous and dilates nothing into the wheel's own samples), limits come from
-    one predictive pass, and hits are confirmed in one call on a time axis where the
-    wheels lie apart by more than the merge gap, so no hit can join two wheels; every
-    (hit, grating) pair is measured in one masked pass.  Each wheel gets the same result
-    as alone (only the impact RMS that places a hit, not kept, is summed over a padded row).
+    The informative gratings of all wheels are the rows of NaN-padded arrays of cache size
+    (a padded sample is never anomalous and dilates nothing into the wheel's own samples),
+    limits come from one predictive pass, and hits are confirmed in one call on a time axis
+    where the wheels lie apart by more than the merge gap, so no hit can join two wheels;
+    every (hit, grating) pair is measured in one masked pass.  Each wheel gets the same
+    result as alone (only the impact RMS that places a hit, not kept, is summed over a
+    padded row).
 
     Parameters
     ----------
@@ -208,68 +210,93 @@ def judge_wheels(wheels: list[PreparedWheel], ys: list[np.ndarray], posteriors: 
     """
     judged: list[Judged | None] = [None] * len(wheels)
     informative = {g for g, p in posteriors.items() if p.is_informative}
-    batch = []  # (index, used grating ids, their columns, their finite sample counts)
-    for i, (wheel, y) in enumerate(zip(wheels, ys)):
-        counts = np.isfinite(y).sum(axis=0)
-        columns = [j for j, (gid, count) in enumerate(zip(wheel.grating_ids, counts.tolist()))
-                   if count >= _MIN_DATASET_SAMPLES and gid in informative]
-        used = [wheel.grating_ids[j] for j in columns]
-        if len(used) < params.min_gratings:
-            judged[i] = Judged(wheel, used, [], [], [], {})
+    columns_of: dict[tuple[str, ...], list[int]] = {}  # the informative columns; a rail's wheels mostly share them
+    candidates = []  # (index, informative columns)
+    for i, wheel in enumerate(wheels):
+        if wheel.grating_ids not in columns_of:
+            columns_of[wheel.grating_ids] = [j for j, gid in enumerate(wheel.grating_ids) if gid in informative]
+        columns = columns_of[wheel.grating_ids]
+        if len(columns) < params.min_gratings:
+            counts = np.isfinite(ys[i][:, columns]).sum(axis=0).tolist()
+            judged[i] = Judged(wheel, [wheel.grating_ids[j] for j, count in zip(columns, counts)
+                                       if count >= _MIN_DATASET_SAMPLES], [], [], [], {})
         else:
-            batch.append((i, used, columns, counts[columns]))
-    if not batch:
+            candidates.append((i, columns))
+    if not candidates:
         return judged
-    # Each grating's predictive once, then limits for every (wheel, grating) row of the batch at once.
-    ids = sorted({g for _, used, _, _ in batch for g in used})
-    row_of = {g: r for r, g in enumerate(ids)}
-    df, loc, scales = (values[[row_of[g] for _, used, _, _ in batch for g in used]]
-                       for values in predictives([posteriors[g] for g in ids]))
-    half_widths = chauvenet_half_widths(df, scales, np.concatenate([counts for _, _, _, counts in batch]))
-    chunk: list[tuple] = []
-    rows = longest = first_row = 0  # of the chunk being filled
-    for item in batch + [None]:
-        if chunk and (item is None or (rows + len(item[1])) * max(longest, ys[item[0]].shape[0])
-                      > _STACKED_SAMPLES):
-            limits = slice(first_row, first_row + rows)
-            for i, result in zip([c[0] for c in chunk], _judge_stack(chunk, wheels, ys, loc[limits], scales[limits],
-                                                                     half_widths[limits], params)):
-                judged[i] = result
-            chunk, first_row, rows, longest = [], first_row + rows, 0, 0
-        if item is not None:
-            chunk.append(item)
-            rows, longest = rows + len(item[1]), max(longest, ys[item[0]].shape[0])
+    # Each grating's predictive once.
+    ids = sorted({wheels[i].grating_ids[j] for i, columns in candidates for j in columns})
+    predictive = dict(zip(ids, zip(*(values.tolist() for values in predictives([posteriors[g] for g in ids])))))
+    for chunk in cache_sized_chunks(candidates, [len(columns) * ys[i].shape[0] for i, columns in candidates],
+                                    _STACKED_SAMPLES):
+        for i, result in _judge_stack(chunk, wheels, ys, predictive, params):
+            judged[i] = result
     return judged
 
 
-def _judge_stack(chunk: list[tuple], wheels: list[PreparedWheel], ys: list[np.ndarray], loc: np.ndarray,
-                 scales: np.ndarray, half_widths: np.ndarray, params: FlatParams) -> list[Judged]:
+def _judge_stack(chunk: list[tuple[int, list[int]]], wheels: list[PreparedWheel], ys: list[np.ndarray],
+                 predictive: dict[str, tuple[float, float, float]], params: FlatParams) -> list[tuple[int, Judged]]:
     """Judge the wheels of one chunk of :func:`judge_wheels` (see there).
 
-    ``loc``, ``scales`` and ``half_widths`` (microstrain, shape (n_rows,)) are the predictive
-    location and scale and the Chauvenet half-width of each (wheel, grating) row of the chunk.
+    ``chunk`` holds each wheel's index and its informative columns; ``predictive`` maps a
+    grating to its posterior predictive (df, loc, scale).  Returns (index, Judged) pairs.
     """
-    sizes = [len(used) for _, used, _, _ in chunk]
-    first = np.concatenate([[0], np.cumsum(sizes)]).tolist()
-    n_seg = [ys[i].shape[0] for i, _, _, _ in chunk]
-    series = np.full((first[-1], max(n_seg)), np.nan)  # (all used gratings, samples)
-    for (i, _, columns, _), r0, r1, n in zip(chunk, first[:-1], first[1:], n_seg):
-        series[r0:r1, :n] = ys[i].T if len(columns) == ys[i].shape[1] else ys[i].T[columns]  # all: no gather
+    widths = [len(columns) for _, columns in chunk]
+    first = np.cumsum([0] + widths).tolist()
+    series = np.full((first[-1], max(ys[i].shape[0] for i, _ in chunk)), np.nan)  # (informative gratings, samples)
+    for (i, columns), r0, r1 in zip(chunk, first[:-1], first[1:]):
+        series[r0:r1, :ys[i].shape[0]] = ys[i].T if len(columns) == ys[i].shape[1] else ys[i].T[columns]
+    counts = np.isfinite(series).sum(axis=1)
+    results = []
+    if not np.all(counts >= _MIN_DATASET_SAMPLES):  # a grating that lost its samples is not used
+        enough = (counts >= _MIN_DATASET_SAMPLES).tolist()
+        kept_rows, kept = [], []
+        for (i, columns), r0, r1 in zip(chunk, first[:-1], first[1:]):
+            rows = [r for r in range(r0, r1) if enough[r]]
+            used = [columns[r - r0] for r in rows]
+            if len(used) < params.min_gratings:
+                results.append((i, Judged(wheels[i], [wheels[i].grating_ids[j] for j in used], [], [], [], {})))
+            else:
+                kept_rows += rows
+                kept.append((i, used))
+        if not kept:
+            return results
+        chunk, series, counts = kept, series[kept_rows], counts[kept_rows]
+        widths = [len(columns) for _, columns in chunk]
+        first = np.cumsum([0] + widths).tolist()
+    used_ids = [[wheels[i].grating_ids[j] for j in columns] for i, columns in chunk]
+    df, loc, scales = (np.array(values) for values in zip(*(predictive[g] for used in used_ids for g in used)))
+    half_widths = chauvenet_half_widths(df, scales, counts)
+    judged = _judged_rows(chunk, used_ids, wheels, ys, series, loc, scales, half_widths, first, params)
+    return results + [(i, j) for (i, _), j in zip(chunk, judged)]
+
+
+def _judged_rows(chunk: list[tuple[int, list[int]]], used_ids: list[list[str]], wheels: list[PreparedWheel],
+                 ys: list[np.ndarray], series: np.ndarray, loc: np.ndarray, scales: np.ndarray,
+                 half_widths: np.ndarray, first: list[int], params: FlatParams) -> list[Judged]:
+    """Hits and checks of a chunk's wheels whose used gratings are the rows of ``series``.
+
+    ``series`` (n_rows, n_samples) holds each wheel's used gratings' normalised strain, NaN
+    padded, wheel k in rows ``first[k]:first[k + 1]``; ``loc``, ``scales`` and
+    ``half_widths`` (microstrain, shape (n_rows,)) are each row's predictive location and
+    scale and its Chauvenet half-width.  The strain minus the location is formed only for
+    the rows of wheels with a confirmed hit.
+    """
+    sizes = [len(columns) for _, columns in chunk]
+    n_seg = [ys[i].shape[0] for i, _ in chunk]
     lower, upper = loc - half_widths, loc + half_widths
     masks = np.empty(series.shape, dtype=bool)
-    centred = series - loc[:, None]
-    standardised = centred / scales[:, None]
     # Gratings' segments start at different window samples: each wheel's hits are confirmed on
     # one time axis whose sample 0 is its earliest segment start.
     starts = np.concatenate([wheels[i].segment_start if len(columns) == wheels[i].segment_start.size
-                             else wheels[i].segment_start[columns] for i, _, columns, _ in chunk])
+                             else wheels[i].segment_start[columns] for i, columns in chunk])
     earliest = np.minimum.reduceat(starts, first[:-1])
     all_offsets = starts - np.repeat(earliest, sizes)
     latest = np.maximum.reduceat(all_offsets, first[:-1]).tolist()
     origins = earliest.tolist()
     offsets = [all_offsets[r0:r1] for r0, r1 in zip(first[:-1], first[1:])]
     groups = {}
-    for k, (i, _, _, _) in enumerate(chunk):
+    for k, (i, _) in enumerate(chunk):
         wheel = wheels[i]
         neighbourhood = int(round(params.anomaly_neighbourhood_s * wheel.rate_hz))
         merge_gap = int(round(max(params.hit_merge_min_s, params.hit_merge_m / wheel.speed_mps)
@@ -286,8 +313,9 @@ def _judge_stack(chunk: list[tuple], wheels: list[PreparedWheel], ys: list[np.nd
         extents = [latest[k] + series.shape[1] + merge_gap + 1 for k in members]
         bases = np.concatenate([[0], np.cumsum(extents)[:-1]]).astype(int)
         row_bases = np.concatenate([[0], np.cumsum([sizes[k] for k in members])[:-1]]).astype(int)
-        found = confirm_hits(masks[rows], standardised[rows], np.concatenate(
-            [base + offsets for base, offsets in zip(bases, local)]), params.min_gratings, merge_gap)
+        found = confirm_hits(masks[rows], series[rows], np.concatenate(
+            [base + offsets for base, offsets in zip(bases, local)]), params.min_gratings, merge_gap,
+            loc[rows], scales[rows])
         for hit in found:
             m = int(np.searchsorted(bases, hit.start, side="right")) - 1
             base = int(bases[m])
@@ -295,7 +323,7 @@ def _judge_stack(chunk: list[tuple], wheels: list[PreparedWheel], ys: list[np.nd
                                         gratings=tuple(g - int(row_bases[m]) for g in hit.gratings)))
     # Every (hit, grating) pair of the chunk measured in one pass.
     pair_rows, pair_offsets, pair_hits = [], [], []
-    for k, (i, _, _, _) in enumerate(chunk):
+    for k, (i, _) in enumerate(chunk):
         if not hits[k]:
             continue
         local = offsets[k].tolist()
@@ -305,7 +333,7 @@ def _judge_stack(chunk: list[tuple], wheels: list[PreparedWheel], ys: list[np.nd
             pair_offsets += [local[g] for g in hit.gratings]
             pair_hits += [[hit.start, hit.stop, hit.sample, half]] * len(hit.gratings)
     if pair_rows:
-        largest, impact_rms = _hit_grating_peaks(centred, np.array(pair_rows), np.array(pair_offsets),
+        largest, impact_rms = _hit_grating_peaks(series, loc, np.array(pair_rows), np.array(pair_offsets),
                                                  np.array(pair_hits))
         largest, impact_rms = largest.tolist(), impact_rms.tolist()
     measured: list[list[tuple[list[float], list[float]]]] = []  # per wheel, per hit
@@ -315,14 +343,16 @@ def _judge_stack(chunk: list[tuple], wheels: list[PreparedWheel], ys: list[np.nd
         for hit in hits[k]:
             measured[k].append((largest[at:at + len(hit.gratings)], impact_rms[at:at + len(hit.gratings)]))
             at += len(hit.gratings)
-    spreads = _neighbour_fractions(chunk, wheels, hits, measured, centred, offsets, first, n_seg, params)
+    spreads = _neighbour_fractions(chunk, used_ids, wheels, hits, measured, series, loc, offsets, first, n_seg,
+                                   params)
     results = []
     lowers, uppers = lower.tolist(), upper.tolist()
-    for k, (i, used, columns, _) in enumerate(chunk):
+    for k, ((i, columns), used) in enumerate(zip(chunk, used_ids)):
         r0, r1 = first[k], first[k + 1]
         results.append(_checked_hits(wheels[i], used, columns, hits[k], measured[k], spreads[k],
-                                     centred[r0:r1, :n_seg[k]], offsets[k], origins[k], half_widths[r0:r1],
-                                     dict(zip(used, zip(lowers[r0:r1], uppers[r0:r1]))), params))
+                                     series[r0:r1, :n_seg[k]], loc[r0:r1], offsets[k], origins[k],
+                                     half_widths[r0:r1], dict(zip(used, zip(lowers[r0:r1], uppers[r0:r1]))),
+                                     params))
     return results
 
 
@@ -331,16 +361,18 @@ def _impact_half_samples(wheel: PreparedWheel, params: FlatParams) -> int:
     return max(int(round(0.5 * params.hit_merge_m / wheel.speed_mps * wheel.rate_hz)), 1)
 
 
-def _hit_grating_peaks(centred: np.ndarray, rows: np.ndarray, offsets: np.ndarray, hits: np.ndarray
-                       ) -> tuple[np.ndarray, np.ndarray]:
-    """Largest |strain| over each (hit, grating) pair's anomaly and the RMS over its impact.
+def _hit_grating_peaks(series: np.ndarray, loc: np.ndarray, rows: np.ndarray, offsets: np.ndarray,
+                       hits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Largest |strain - loc| over each (hit, grating) pair's anomaly and the RMS over its impact.
 
     Parameters
     ----------
-    centred : ndarray, shape (n_rows, n_samples)
-        Strain minus the predictive location (microstrain); NaN where not observed.
+    series : ndarray, shape (n_rows, n_samples)
+        Normalised strain (microstrain); NaN where not observed.
+    loc : ndarray, shape (n_rows,)
+        Each row's predictive location (microstrain).
     rows, offsets : ndarray of int, shape (n_pairs,)
-        Each pair's row of ``centred`` and that row's start on the hit's time axis.
+        Each pair's row of ``series`` and that row's start on the hit's time axis.
     hits : ndarray of int, shape (n_pairs, 4)
         The pair's hit on that axis: start, stop, excitation sample, impact half-width.
 
@@ -349,8 +381,8 @@ def _hit_grating_peaks(centred: np.ndarray, rows: np.ndarray, offsets: np.ndarra
     largest, impact_rms : ndarray, shape (n_pairs,)
         Microstrain; NaN where the span (impact) holds no finite sample.
     """
-    samples = np.arange(centred.shape[1])
-    magnitude = np.abs(centred[rows])
+    samples = np.arange(series.shape[1])
+    magnitude = np.abs(series[rows] - loc[rows, None])
     start, stop, at = (hits[:, c:c + 1] - offsets[:, None] for c in range(3))  # on the row's own samples
     half = hits[:, 3:4]
     lo, hi = np.maximum(start, 0), np.maximum(stop, 0)
@@ -368,10 +400,10 @@ def _strongest(gratings: tuple[int, ...], largest: list[float]) -> int | None:
     return -max(finite)[1] if finite else None
 
 
-def _neighbour_fractions(chunk: list[tuple], wheels: list[PreparedWheel], hits: list[list[Hit]],
-                         measured: list[list[tuple[list[float], list[float]]]], centred: np.ndarray,
-                         offsets: list[np.ndarray], first: list[int], n_seg: list[int], params: FlatParams
-                         ) -> list[list[tuple[tuple[str, str], float] | None]]:
+def _neighbour_fractions(chunk: list[tuple[int, list[int]]], used_ids: list[list[str]], wheels: list[PreparedWheel],
+                         hits: list[list[Hit]], measured: list[list[tuple[list[float], list[float]]]],
+                         series: np.ndarray, loc: np.ndarray, offsets: list[np.ndarray], first: list[int],
+                         n_seg: list[int], params: FlatParams) -> list[list[tuple[tuple[str, str], float] | None]]:
     """Per wheel and hit: the strongest grating's two adjacent gratings and the larger one's share of its impact RMS.
 
     The share is the larger of the two adjacent gratings' RMS over the hit's impact divided
@@ -385,15 +417,16 @@ def _neighbour_fractions(chunk: list[tuple], wheels: list[PreparedWheel], hits: 
 
     Parameters
     ----------
-    chunk, wheels, hits : as in :func:`_judge_stack`
+    chunk, used_ids, wheels, hits : as in :func:`_judged_rows`
     measured : list of list of (list of float, list of float)
         Per wheel and hit, its gratings' largest |strain| and impact RMS (NaN where none).
-    centred : ndarray, shape (n_rows, n_samples)
-        The chunk's used gratings' strain minus the predictive location, one row per (wheel, grating).
+    series, loc : ndarray, shape (n_rows, n_samples) and (n_rows,)
+        The chunk's used gratings' normalised strain and predictive location, one row per
+        (wheel, grating).
     offsets : list of ndarray of int
         Per wheel, its used gratings' segment starts on its hits' time axis.
     first : list of int
-        Per wheel, its first row of ``centred`` (and the end).
+        Per wheel, its first row of ``series`` (and the end).
     n_seg : list of int
         Per wheel, its samples per row.
     params : FlatParams
@@ -402,7 +435,7 @@ def _neighbour_fractions(chunk: list[tuple], wheels: list[PreparedWheel], hits: 
     pending: dict[int, list[tuple[int, int, list[int], float]]] = {}  # by n_seg: (wheel, hit, adjacent, rms)
     pairs: dict[int, tuple[list, list, list]] = {}  # by n_seg: rows, their starts, their hit spans
     adjacencies: dict[tuple, list[list[bool]]] = {}  # by (grating ids, used columns)
-    for k, (i, _, columns, _) in enumerate(chunk):
+    for k, (i, columns) in enumerate(chunk):
         if not hits[k]:
             continue
         wheel = wheels[i]
@@ -429,27 +462,28 @@ def _neighbour_fractions(chunk: list[tuple], wheels: list[PreparedWheel], hits: 
             row_starts += [starts[j] for j in adjacent]
             spans += [[hit.start, hit.stop, hit.sample, half]] * 2
     for length, (rows, row_starts, spans) in pairs.items():
-        _, neighbour_rms = _hit_grating_peaks(centred[:, :length], np.array(rows), np.array(row_starts),
+        _, neighbour_rms = _hit_grating_peaks(series[:, :length], loc, np.array(rows), np.array(row_starts),
                                               np.array(spans))
         for (k, h, adjacent, strongest_rms), pair in zip(pending[length], neighbour_rms.reshape(-1, 2).tolist()):
             if math.isfinite(pair[0]) and math.isfinite(pair[1]):
-                used = chunk[k][1]
+                used = used_ids[k]
                 spreads[k][h] = (used[adjacent[0]], used[adjacent[1]]), max(pair) / strongest_rms
     return spreads
 
 
 def _checked_hits(wheel: PreparedWheel, used: list[str], columns: list[int], hits: list[Hit],
                   measured: list[tuple[list[float], list[float]]],
-                  spreads: list[tuple[tuple[str, str], float] | None], centred: np.ndarray, offsets: np.ndarray,
-                  origin: int, half_widths: np.ndarray, limits: dict[str, tuple[float, float]],
+                  spreads: list[tuple[tuple[str, str], float] | None], series: np.ndarray, loc: np.ndarray,
+                  offsets: np.ndarray, origin: int, half_widths: np.ndarray, limits: dict[str, tuple[float, float]],
                   params: FlatParams) -> Judged:
     """One wheel's confirmed hits with their peaks and the per-wheel plausibility checks.
 
     ``measured`` holds per hit its gratings' largest |strain| and impact RMS
     (:func:`_hit_grating_peaks`, NaN where none), ``spreads`` per hit its strongest grating's
-    neighbours' share of its impact RMS (:func:`_neighbour_fractions`).  ``centred`` is the used gratings' strain
-    minus the predictive location, shape (n_used, n_seg); ``offsets`` their segments' start
-    on the hits' time axis, whose sample 0 is window sample ``origin``.
+    neighbours' share of its impact RMS (:func:`_neighbour_fractions`).  ``series`` is the used
+    gratings' normalised strain, shape (n_used, n_seg), ``loc`` their predictive location,
+    shape (n_used,); ``offsets`` their segments' start on the hits' time axis, whose sample 0
+    is window sample ``origin``.
     """
     background = None  # computed for the first hit that needs it: most wheels have none
     summaries, peaks, rejected = [], [], {}
@@ -488,7 +522,7 @@ def _checked_hits(wheel: PreparedWheel, used: list[str], columns: list[int], hit
                            "not an impact on the rail")
         else:
             if background is None:
-                background = periodic_background_ue(centred, offsets, params.min_gratings)
+                background = periodic_background_ue(series - loc[:, None], offsets, params.min_gratings)
             if per_grating[strongest] < params.min_peak_over_background * background:
                 rejected[i] = (f"peak {per_grating[strongest]:.2f} ue is below {params.min_peak_over_background} "
                                f"x the wheel's periodic background ({background:.2f} ue): out-of-roundness "
