@@ -27,7 +27,7 @@ from schemas.messages import WheelWindow
 
 from pipeline.flat.params import FlatParams
 from pipeline.flat.smoothing import impulse_response_half_length, passes_for_wavelength, repeated_savgol_periodic
-from pipeline.flat.stacking import cache_sized_chunks
+from pipeline.flat.stacking import ELEMENTWISE_SAMPLES, cache_sized_chunks
 
 FOOT_GROUP = "foot"
 CROSSING_SEARCH_M = 0.08
@@ -160,6 +160,18 @@ def _fill_lost(strain: np.ndarray) -> np.ndarray:
     return np.where(lost, filled, strain)
 
 
+def _flat_memory(values: np.ndarray) -> tuple[np.ndarray, int, int]:
+    """A 2-D array's memory as 1-D (C or Fortran order; a copy only if neither) and its row and column steps.
+
+    Element [i, j] is ``flat[i * row_step + j * column_step]``: one 1-D take of such indices
+    is cheaper than 2-D fancy indexing.
+    """
+    if not (values.flags.c_contiguous or values.flags.f_contiguous):
+        values = np.ascontiguousarray(values)
+    row_step, column_step = (s // values.itemsize for s in values.strides)
+    return values.ravel(order="K"), row_step, column_step
+
+
 def _segments(values: np.ndarray, columns: np.ndarray, centres: np.ndarray, before: int, length: int
               ) -> tuple[np.ndarray, np.ndarray]:
     """Per j, ``values[centres[j] - before : centres[j] - before + length, columns[j]]``, mirrored past the ends.
@@ -171,13 +183,10 @@ def _segments(values: np.ndarray, columns: np.ndarray, centres: np.ndarray, befo
     n = values.shape[0]
     start = centres - before
     inside = start.min() >= 0 and start.max() + length <= n
-    contiguous = values.flags.c_contiguous or values.flags.f_contiguous
-    if inside and contiguous:
-        # Flat indices into the window's memory (C or Fortran order, no copy): one 1-D take is
-        # cheaper than 2-D fancy indexing.
-        row_step, column_step = (s // values.itemsize for s in values.strides)
+    if inside and (values.flags.c_contiguous or values.flags.f_contiguous):
+        flat, row_step, column_step = _flat_memory(values)
         at = (start * row_step + columns * column_step)[None, :] + (np.arange(length) * row_step)[:, None]
-        return values.ravel(order="K").take(at), start
+        return flat.take(at), start
     rows = start[None, :] + np.arange(length)[:, None]
     if not inside:
         # Even reflection keeps the quasi-static curve smooth where a segment leaves the window.
@@ -566,15 +575,31 @@ def neighbour_loads_kN(plans: list[_Plan], window_columns: np.ndarray, t_cross_s
     side_m = np.arange(round(max(table[0, 0], NEIGHBOUR_NEAREST_M) / NEIGHBOUR_STEP_M),
                        round(table[-1, 0] / NEIGHBOUR_STEP_M) + 1) * NEIGHBOUR_STEP_M
     u_m = np.concatenate([-side_m, side_m])  # the wheel's two sides, each nearest first
-    loads = np.full((len(plans), u_m.size, max(widths)), np.nan)
-    lo = 0
-    for k, (plan, width) in enumerate(zip(plans, widths)):
-        hi = lo + width
-        rows = np.rint((t_cross_s[None, lo:hi] + u_m[:, None] / speed_mps[k] - plan.t0_s) * plan.rate_hz).astype(int)
-        inside = (rows >= 0) & (rows < plan.frame_count)
-        seen = plan.strain[np.where(inside, rows, 0), window_columns[None, lo:hi]]
-        loads[k, :, :width] = np.where(inside, seen, np.nan) / peak_ue_per_kN[None, lo:hi]
-        lo = hi
+    # Read grating by grating, each along its column (the segmenter's windows are Fortran
+    # ordered, and cold in cache here); the rows read are found for a chunk of wheels at once.
+    n_w, widest = len(plans), max(widths)
+    loads = np.full((n_w, u_m.size, widest), np.nan)
+    memory = [_flat_memory(p.strain) for p in plans]
+    per_column = lambda values: np.repeat(values, widths)  # noqa: E731
+    rate_hz = per_column([p.rate_hz for p in plans])
+    crossing_row = (t_cross_s - per_column([p.t0_s for p in plans])) * rate_hz
+    rows_per_m = (rate_hz / per_column(speed_mps))[:, None]
+    frame_count = per_column([p.frame_count for p in plans])[:, None]
+    row_step = per_column([m[1] for m in memory])[:, None]
+    column_start = per_column([m[2] for m in memory]) * window_columns
+    first = np.cumsum([0] + widths[:-1]).tolist()
+    for chunk in cache_sized_chunks(list(range(n_w)), [w * u_m.size for w in widths], ELEMENTWISE_SAMPLES):
+        lo, hi = first[chunk[0]], first[chunk[-1]] + widths[chunk[-1]]
+        rows = np.rint(crossing_row[lo:hi, None] + u_m[None, :] * rows_per_m[lo:hi])
+        inside = (rows >= 0) & (rows < frame_count[lo:hi])
+        rows *= row_step[lo:hi]
+        rows += column_start[lo:hi, None]
+        at = rows.astype(np.intp)
+        for k in chunk:
+            a, b = first[k] - lo, first[k] - lo + widths[k]
+            seen = memory[k][0].take(at[a:b], mode="clip")  # rows outside the window: masked below
+            seen /= peak_ue_per_kN[lo + a:lo + b, None]
+            np.copyto(loads[k, :, :widths[k]], seen.T, where=inside[a:b].T)
     # Median over the gratings seen by one sort (NaN sorts last; nanmedian is 10x slower here).
     count = np.isfinite(loads).sum(axis=2)
     ordered = np.sort(loads, axis=2)
