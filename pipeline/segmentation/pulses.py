@@ -54,16 +54,26 @@ class PulseFinder:
         self.min_samples = min_samples
         self.active = np.zeros(n_columns, dtype=bool)
         self.open_start = np.zeros(n_columns, dtype=np.int64)
+        # what rewind needs of the last run: its start, block length, state after every
+        # block, open starts before it and its transitions sorted by column, then time
+        self._last_run: tuple | None = None
 
     def reset(self) -> None:
         self.active[:] = False
+        self._last_run = None
 
-    def snapshot(self) -> tuple[np.ndarray, np.ndarray]:
-        """Copy of the trigger state, to run the same stretch again from it."""
-        return self.active.copy(), self.open_start.copy()
-
-    def restore(self, state: tuple[np.ndarray, np.ndarray]) -> None:
-        self.active[:], self.open_start[:] = state
+    def rewind(self, n_blocks: int) -> None:
+        """Set the trigger state to what it was after the first ``n_blocks`` blocks of the
+        last :meth:`run` (what running those blocks alone would have left)."""
+        start_index, block_len, state_after, open_start, index, column, rising = self._last_run
+        self.active = state_after[n_blocks - 1].copy()
+        # a column's open pulse starts at its latest rise so far (transitions sorted by
+        # column, then time), else where it had opened before that run
+        rose = rising & (index < start_index + n_blocks * block_len)
+        rise_column, rise_index = column[rose], index[rose]
+        latest = np.flatnonzero(np.append(rise_column[1:] != rise_column[:-1], True)) if rise_column.size else []
+        self.open_start = open_start.copy()
+        self.open_start[rise_column[latest]] = rise_index[latest]
 
     def run(self, start_index: int, block_len: int, strain_lo: np.ndarray, strain_hi: np.ndarray,
             lost: np.ndarray, enabled: np.ndarray, cell_strain) -> PulseSpan:
@@ -137,7 +147,9 @@ class PulseFinder:
         column = np.concatenate(t_col)
         rising = np.concatenate(t_rise)
         order = np.lexsort((index, column))
-        spans = self._pair(index[order], column[order], rising[order])
+        index, column, rising = index[order], column[order], rising[order]
+        self._last_run = (start_index, block_len, state_after, self.open_start.copy(), index, column, rising)
+        spans = self._pair(index, column, rising)
         self.active = state_after[-1].copy()
         return spans
 

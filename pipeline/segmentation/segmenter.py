@@ -419,7 +419,6 @@ class Segmenter:
             return self._foot_strain(index, column, s.read_samples(index, column), ref)
 
         # the pulse finder counts on the detection grid; centroids use every sample
-        finder_state = self._pulses.snapshot()
         grid = self._pulses.run(start // step, n_detect, strain_lo, strain_hi, stats.lost,
                                 p.foot_enabled, cell_strain)
         spans = PulseSpan(grid.column, grid.start * step, grid.end * step)
@@ -522,10 +521,7 @@ class Segmenter:
             return closed_at, events
         if stop_at is not None:
             # the trigger state after this stretch's last block, from the old reference
-            self._pulses.restore(finder_state)
-            done = k + 1
-            self._pulses.run(start // step, n_detect, strain_lo[:done], strain_hi[:done],
-                             stats.lost[:done], p.foot_enabled, cell_strain)
+            self._pulses.rewind(k + 1)
         return stop_at, events
 
     # ------------------------------------------------------------------ progress

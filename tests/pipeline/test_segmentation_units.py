@@ -52,33 +52,57 @@ def naive_pulses(strain: np.ndarray, on: float, off: float, min_samples: int):
     return sorted(out, key=lambda p: (p[2], p[0]))
 
 
+def finder_pulses(finder: PulseFinder, strain: np.ndarray, lo: int, hi: int, block_len: int):
+    """(column, start, end) of the pulses ``finder`` finds in samples [lo, hi) of ``strain``."""
+    part = strain[lo:hi].reshape(-1, block_len, strain.shape[1])
+    spans = finder.run(lo, block_len, np.fmin.reduce(part, axis=1), np.fmax.reduce(part, axis=1),
+                       np.isnan(part).sum(axis=1), np.ones(strain.shape[1], dtype=bool),
+                       lambda b, c: part[b, :, c])
+    return list(zip(spans.column.tolist(), spans.start.tolist(), spans.end.tolist()))
+
+
 def run_finder(strain: np.ndarray, block_len: int, splits: list[int]):
     finder = PulseFinder(strain.shape[1], 15.0, 5.0, 3)
-    enabled = np.ones(strain.shape[1], dtype=bool)
     found = []
     for lo, hi in zip([0] + splits, splits + [strain.shape[0]]):
-        part = strain[lo:hi].reshape(-1, block_len, strain.shape[1])
-        lost = np.isnan(part).sum(axis=1)
-        spans = finder.run(lo, block_len, np.fmin.reduce(part, axis=1), np.fmax.reduce(part, axis=1),
-                           lost, enabled,
-                           lambda b, c, part=part: part[b, :, c])
-        found += list(zip(spans.column.tolist(), spans.start.tolist(), spans.end.tolist()))
+        found += finder_pulses(finder, strain, lo, hi, block_len)
     return found
 
 
-def test_pulse_finder_is_the_sample_by_sample_trigger_for_any_run_split():
+def noisy_bumps() -> np.ndarray:
+    """Strain, shape (4000, 5): four wheel bumps in noise that crosses both thresholds often,
+    5 % lost samples, whole lost blocks and a steady stretch between the thresholds."""
     rng = np.random.default_rng(1)
-    n, m, block_len = 4000, 5, 50
+    n, m = 4000, 5
     t = np.arange(n)
     bumps = sum(60 * np.exp(-0.5 * ((t - c) / 40.0) ** 2) for c in (500, 1400, 1480, 3000))
-    strain = bumps[:, None] + rng.normal(0, 4, (n, m))  # noise crosses both thresholds often
+    strain = bumps[:, None] + rng.normal(0, 4, (n, m))
     strain[rng.random((n, m)) < 0.05] = np.nan
     strain[1000:1100, 2] = np.nan  # whole blocks lost keep the state
     strain[2000:2150, 3] = 30.0  # steady between-the-thresholds stretch
+    return strain
+
+
+def test_pulse_finder_is_the_sample_by_sample_trigger_for_any_run_split():
+    strain = noisy_bumps()
     expected = naive_pulses(strain, 15.0, 5.0, 3)
     assert len(expected) > 20
-    for splits in ([], [50, 100, 1500], list(range(50, n, 50)), [1950, 2050, 3950]):
-        assert run_finder(strain, block_len, splits) == expected
+    for splits in ([], [50, 100, 1500], list(range(50, strain.shape[0], 50)), [1950, 2050, 3950]):
+        assert run_finder(strain, 50, splits) == expected
+
+
+@pytest.mark.parametrize("start, stop", [(0, 1050), (0, 1400), (1350, 1450), (1350, 2100)])
+def test_a_rewound_pulse_finder_goes_on_as_if_its_run_had_ended_there(start, stop):
+    # the segmenter's use: a run from ``start`` is looked at again from ``stop`` on (new
+    # reference), its pulses ending before ``stop`` kept; ``stop`` inside pulses (one opened
+    # before the run), in a lost and in a steady stretch
+    strain = noisy_bumps()
+    finder = PulseFinder(strain.shape[1], 15.0, 5.0, 3)
+    kept = finder_pulses(finder, strain, 0, start, 50) if start else []
+    kept += [p for p in finder_pulses(finder, strain, start, strain.shape[0], 50) if p[2] < stop]
+    finder.rewind((stop - start) // 50)
+    found = kept + finder_pulses(finder, strain, stop, strain.shape[0], 50)
+    assert sorted(found, key=lambda p: (p[2], p[0])) == naive_pulses(strain, 15.0, 5.0, 3)
 
 
 def test_pulse_centroid_is_the_bump_centre_despite_a_spike():
