@@ -672,13 +672,13 @@ def wheel_result(j: Judged, diameter_m: float, circumference_m: tuple[float, flo
     its sleeper bay.
     """
     wheel = j.wheel
-    static = wheel.static_load_kN if np.isfinite(wheel.static_load_kN) else None
+    static = wheel.static_load_kN if math.isfinite(wheel.static_load_kN) else None
     # The depth relation was fitted to the load as the gratings see it (neighbours' share in).
-    seen = wheel.seen_load_kN if np.isfinite(wheel.seen_load_kN) else None
+    seen = wheel.seen_load_kN if math.isfinite(wheel.seen_load_kN) else None
     circumference = np.pi * diameter_m
     kept = [i for i in range(len(j.hits)) if i not in j.rejected]
-    rolled = np.array([wheel.speed_mps * (j.summaries[i].t_s - wheel.t_mid_s) for i in kept])
-    groups = group_by_revolution(rolled, circumference_m, params.revolution_tolerance_m)
+    groups = group_by_revolution(np.array([wheel.speed_mps * (j.summaries[i].t_s - wheel.t_mid_s) for i in kept]),
+                                 circumference_m, params.revolution_tolerance_m) if kept else []
     defects = []
     for group in groups:
         members = [kept[g] for g in group]
@@ -700,8 +700,8 @@ def wheel_result(j: Judged, diameter_m: float, circumference_m: tuple[float, flo
             impact_kN=impact_kN(static, peak, params) if static is not None else None,
             tread_position_deg=float((360.0 * s_first / circumference) % 360.0),
             gratings=sorted({g for i in members for g in j.peaks_by_grating[i]})))
-    crossing = wheel.crossing_loads_kN[np.isfinite(wheel.crossing_loads_kN)]
-    candidates = ([float(crossing.max())] if crossing.size else []) + [
+    crossing = {g: v for g, v in zip(wheel.grating_ids, wheel.crossing_loads_kN.tolist()) if math.isfinite(v)}
+    candidates = ([max(crossing.values())] if crossing else []) + [
         d.impact_kN for d in defects if d.impact_kN is not None]
     peak_dynamic = max(candidates, default=None)
     evidence = {
@@ -712,8 +712,7 @@ def wheel_result(j: Judged, diameter_m: float, circumference_m: tuple[float, flo
         "limits_ue": {g: list(v) for g, v in j.limits.items()},
         "periodic_background_ue": j.background_ue if math.isfinite(j.background_ue) else None,
         "seen_load_kN": seen,  # what the depth relation takes (bench/flat_calibrate.py refits it)
-        "crossing_loads_kN": {g: v for g, v in zip(wheel.grating_ids, wheel.crossing_loads_kN.tolist())
-                              if math.isfinite(v)},
+        "crossing_loads_kN": crossing,
         "hits": [{"t_s": j.summaries[i].t_s,
                   "x_m": wheel.position_m(j.summaries[i].t_s),
                   "peak_ue": j.summaries[i].peak_ue,

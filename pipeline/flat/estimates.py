@@ -80,6 +80,7 @@ hit's largest anomaly A on any grating) was fitted on fresh flats on EMU cars at
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import numpy as np
@@ -154,12 +155,18 @@ def pulse_frequency_hz(strain_ue: np.ndarray, rate_hz: float) -> float | None:
     x = np.asarray(strain_ue, dtype=float)
     if np.isfinite(x).sum() < 3:
         return None
-    energy = np.nanmean(x * x)
+    energy = _nan_mean(x * x)
     differences = np.diff(x)
     if not (energy > 0 and np.isfinite(differences).any()):
         return None
-    ratio = np.nanmean(differences * differences) / energy
+    ratio = _nan_mean(differences * differences) / energy
     return float(rate_hz / np.pi * np.arcsin(min(np.sqrt(ratio) / 2.0, 1.0)))
+
+
+def _nan_mean(values: np.ndarray) -> np.float64:
+    """``np.nanmean`` of a 1-D array with at least one non-NaN value, the same sum, without its ~20 us of overhead."""
+    kept = ~np.isnan(values)
+    return np.where(kept, values, 0.0).sum() / kept.sum()
 
 
 def hit_impact_frequencies_hz(wheel: PreparedWheel, t_s: float, peaks_ue: dict[str, float],
@@ -185,9 +192,15 @@ def sleeper_cosine_at(x_m: float, sleepers_x_m: Sequence[float]) -> float:
 
     s is the distance (m) to the nearest sleeper, p the sleepers' median spacing (m).
     """
-    pitch = float(np.median(np.diff(np.asarray(sleepers_x_m, dtype=float))))
-    offset = float(sleeper_offsets(np.array([x_m]), list(sleepers_x_m))[0])
-    return float(np.cos(2.0 * np.pi * offset / pitch))
+    sleepers = tuple(sleepers_x_m)
+    offset = float(sleeper_offsets(np.array([x_m]), sleepers)[0])
+    return float(np.cos(2.0 * np.pi * offset / _sleeper_pitch_m(sleepers)))
+
+
+@functools.lru_cache(maxsize=8)
+def _sleeper_pitch_m(sleepers_x_m: tuple[float, ...]) -> float:
+    """Median spacing (m) of a layout's sleepers; a site has one layout, so this is computed once."""
+    return float(np.median(np.diff(np.asarray(sleepers_x_m, dtype=float))))
 
 
 def depth_mm(peak_ue: float, speed_mps: float, static_load_kN: float | None, params: FlatParams, *,
