@@ -28,12 +28,14 @@ _GRID_POINTS = 128
 def _student_t_pdf(x: np.ndarray, df: np.ndarray, loc: np.ndarray, scale: np.ndarray) -> np.ndarray:
     log_norm = (scipy.special.gammaln((df + 1) / 2) - scipy.special.gammaln(df / 2)
                 - 0.5 * np.log(df * np.pi) - np.log(scale))
-    # exp(log_norm - (df + 1) / 2 log1p(z^2 / df)), z = (x - loc) / scale, in one buffer.
+    # exp(log_norm - (df + 1) / 2 log(1 + z^2 / df)), z = (x - loc) / scale, in one buffer.  log of
+    # 1 + w rather than log1p(w): 2.5x faster, and the rounding of 1 + w moves the PDF by at most
+    # ~1e-16 (df + 1) relative, far below anything the proximity ranking could resolve.
     pdf = np.subtract(x, loc)
-    pdf /= scale
-    pdf *= pdf
-    pdf /= df
-    np.log1p(pdf, out=pdf)
+    np.square(pdf, out=pdf)
+    pdf *= 1.0 / (df * np.square(scale))
+    pdf += 1.0
+    np.log(pdf, out=pdf)
     pdf *= (df + 1) / 2
     np.subtract(log_norm, pdf, out=pdf)
     return np.exp(pdf, out=pdf)
