@@ -172,28 +172,32 @@ def _flat_memory(values: np.ndarray) -> tuple[np.ndarray, int, int]:
     return values.ravel(order="K"), row_step, column_step
 
 
-def _segments(values: np.ndarray, columns: np.ndarray, centres: np.ndarray, before: int, length: int
-              ) -> tuple[np.ndarray, np.ndarray]:
+def _segments(values: np.ndarray, columns: np.ndarray, centres: np.ndarray, before: int, out: np.ndarray
+              ) -> np.ndarray:
     """Per j, ``values[centres[j] - before : centres[j] - before + length, columns[j]]``, mirrored past the ends.
 
     Indexes the window directly (no copy of its whole columns: at 10 km/h a window is ~7x
-    longer than the segments).  Returns the (length, n_g) segments and the (n_g,) window
-    index of their first row.
+    longer than the segments) and writes the (length, n_g) segments into ``out``; returns
+    the (n_g,) window index of their first row.
     """
     n = values.shape[0]
+    length = out.shape[0]
     start = centres - before
     inside = start.min() >= 0 and start.max() + length <= n
-    if inside and (values.flags.c_contiguous or values.flags.f_contiguous):
+    if inside and (values.flags.c_contiguous or values.flags.f_contiguous) and out.T.flags.c_contiguous:
+        # Segment by segment, straight into a Fortran-ordered stack's columns (no transposing copy).
         flat, row_step, column_step = _flat_memory(values)
-        at = (start * row_step + columns * column_step)[None, :] + (np.arange(length) * row_step)[:, None]
-        return flat.take(at), start
+        at = (start * row_step + columns * column_step)[:, None] + (np.arange(length) * row_step)[None, :]
+        flat.take(at, out=out.T, mode="clip")  # every index is inside: clip only skips take's buffering
+        return start
     rows = start[None, :] + np.arange(length)[:, None]
     if not inside:
         # Even reflection keeps the quasi-static curve smooth where a segment leaves the window.
         period = 2 * n
         rows = np.mod(rows, period)
         rows = np.where(rows < n, rows, period - 1 - rows)
-    return values[rows, columns[None, :]], start
+    out[...] = values[rows, columns[None, :]]
+    return start
 
 
 def _peak_offsets(smooth: np.ndarray, centre_row: int, half_width: int) -> np.ndarray:
@@ -402,7 +406,7 @@ def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> li
     start = np.empty(bounds[-1], dtype=int)
     for p, a, b in zip(plans, bounds[:-1], bounds[1:]):
         if b > a:
-            raw[:, a:b], start[a:b] = _segments(p.strain, p.columns, p.centres, zone + pad, length)
+            start[a:b] = _segments(p.strain, p.columns, p.centres, zone + pad, raw[:, a:b])
     lost = np.isnan(raw)
     judged_rows = slice(pad, pad + 2 * zone + 1)
 
@@ -511,7 +515,8 @@ def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> li
                            / at_crossing.sum(axis=0))  # NaN where no sample near the crossing
     peak_ue_per_kN = influence_peak(sleeper_offsets(x_g, layout.sleepers_x_m), params)
     crossing_loads = crossing_strain / peak_ue_per_kN
-    residual = residual[:, columns]
+    if columns.size < residual.shape[1]:  # with every column kept the stack is already the wheels' residual
+        residual = residual[:, columns]
     seen_loads = _group_medians(crossing_loads, owner, np.isfinite(crossing_loads), len(fitted))
     static_loads = seen_loads
     if params.neighbour_influence_ratio:
