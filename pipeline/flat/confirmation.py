@@ -125,11 +125,12 @@ def group_by_revolution(rolled_m: np.ndarray, circumference_m: float | tuple[flo
     list of list of int
         Hit indices of each defect, defects ordered by their first hit, indices ascending.
     """
-    rolled = np.asarray(rolled_m, dtype=float)
-    if rolled.size == 0:  # most wheels: nothing kept
+    # Plain floats: a wheel has a few hits, numpy's per-scalar cost would dominate.
+    rolled = np.asarray(rolled_m, dtype=float).ravel().tolist()
+    if not rolled:  # most wheels: nothing kept
         return []
-    shortest, longest = np.broadcast_to(np.asarray(circumference_m, dtype=float), (2,))
-    n = rolled.size
+    shortest, longest = np.broadcast_to(np.asarray(circumference_m, dtype=float), (2,)).tolist()
+    n = len(rolled)
     defect_of = list(range(n))
 
     def root(i: int) -> int:

@@ -52,9 +52,10 @@ from pipeline.flat.wheel import PreparedWheel
 
 WheelKey = tuple[int, str]
 _MIN_DATASET_SAMPLES = 3
-_STACKED_SAMPLES = 100_000
-"""Padded samples :func:`judge_wheels` stacks in one pass: ~0.8 MB per array stays in cache (larger
-stacks measured slower, 10-120 km/h)."""
+_STACKED_SAMPLES = 300_000
+"""Samples :func:`judge_wheels` stacks in one pass (~2.4 MB per float64 array): with the strain
+minus the location formed only for wheels with a hit, fewer, larger stacks measured faster than
+100k (judge_wheels -10 % at 10-120 km/h); 600k and more slower again."""
 
 
 @dataclass(frozen=True)
@@ -572,6 +573,8 @@ def mark_echoes(judged: dict[WheelKey, Judged], timing: dict[WheelKey, tuple[flo
     """
     for key in sorted(targets):
         j = judged[key]
+        if len(j.rejected) == len(j.summaries):  # nothing left to reject (most wheels)
+            continue
         near = [o for k, o in judged.items() if wheel_spacing_m(timing, key, k) <= params.echo_reach_m]
         kept = [(o.wheel.rail, o.summaries[i]) for o in near for i in range(len(o.hits)) if i not in o.rejected]
         coincidence_s = params.opposite_coincidence_m / j.wheel.speed_mps
@@ -643,10 +646,12 @@ def mark_ringing(judged: dict[WheelKey, Judged], circumferences: dict[WheelKey, 
                     spans.append((j.wheel.t_mid_s + near / j.wheel.speed_mps,
                                    j.wheel.t_mid_s + far / j.wheel.speed_mps))
             defects.append((j.summaries[strongest].peak_ue, key, strongest, spans))
+    # Targets with a hit left to reject (most wheels have none); rejecting only removes hits.
+    live = sorted(k for k in targets if len(judged[k].rejected) < len(judged[k].summaries))
     for peak, source, strongest, spans in sorted(defects, key=lambda d: (-d[0], d[1])):
         if strongest in judged[source].rejected:
             continue
-        for key in sorted(targets - {source}):
+        for key in [k for k in live if k != source]:
             if wheel_spacing_m(timing, key, source) > params.ringing_reach_m:
                 continue
             j = judged[key]
