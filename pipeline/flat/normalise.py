@@ -61,10 +61,13 @@ def _sample_columns(values: np.ndarray, rows: np.ndarray, columns: np.ndarray | 
     return out
 
 
-def _nan_median_first_axis(stack: np.ndarray) -> np.ndarray:
-    """Median over axis 0 ignoring NaN (NaN where all are NaN); a sort, faster than nanmedian."""
+def _nan_median_first_axis(stack: np.ndarray, finite: np.ndarray | None = None) -> np.ndarray:
+    """Median over axis 0 ignoring NaN (NaN where all are NaN); a sort, faster than nanmedian.
+
+    ``finite`` is ``np.isfinite(stack)`` when the caller has it already.
+    """
     ordered = np.sort(stack, axis=0)  # NaN sort last
-    count = np.isfinite(stack).sum(axis=0)
+    count = (np.isfinite(stack) if finite is None else finite).sum(axis=0)
     low = np.clip((count - 1) // 2, 0, None)
     high = np.clip(count // 2, 0, None)
     pick = lambda k: np.take_along_axis(ordered, k[None], axis=0)[0]  # noqa: E731
@@ -104,11 +107,13 @@ def fuse_ideal_responses(wheels: list[PreparedWheel], own_zone_m: float,
     for same_rows in by_rows.values():
         for members in cache_sized_chunks(same_rows, [grid.size * len(loaded[k].grating_ids) for k in same_rows],
                                           ELEMENTWISE_SAMPLES):
-            values = [loaded[k].residual_ue / loaded[k].seen_load_kN for k in members]
+            widths = [len(loaded[k].grating_ids) for k in members]
+            values = np.hstack([loaded[k].residual_ue for k in members])
+            values /= np.repeat([loaded[k].seen_load_kN for k in members], widths)
             # u is linear in the segment row: u[i, j] = u[0, j] + i * du.
-            rows = [np.subtract.outer(grid, loaded[k].u_m[0]) / (loaded[k].speed_mps / loaded[k].rate_hz)
-                    for k in members]
-            sampled = _sample_columns(*(np.hstack(v) if len(v) > 1 else v[0] for v in (values, rows)))
+            rows = np.subtract.outer(grid, np.concatenate([loaded[k].u_m[0] for k in members]))
+            rows /= np.repeat([loaded[k].speed_mps / loaded[k].rate_hz for k in members], widths)
+            sampled = _sample_columns(values, rows)
             lo = 0
             for k in members:
                 w = loaded[k]
@@ -120,8 +125,9 @@ def fuse_ideal_responses(wheels: list[PreparedWheel], own_zone_m: float,
                     columns = [column_of[g] for g in w.grating_ids]
                 stack[k][:, columns] = sampled[:, lo:hi]
                 lo = hi
-    seen_by = np.isfinite(stack).any(axis=1).sum(axis=0)
-    median = _nan_median_first_axis(stack)
+    finite = np.isfinite(stack)
+    seen_by = finite.any(axis=1).sum(axis=0)
+    median = _nan_median_first_axis(stack, finite)
     return {g: (grid, median[:, i]) for g, i in column_of.items() if seen_by[i] >= min_wheels}
 
 
