@@ -431,7 +431,8 @@ class AxleTracker:
         if self._distinct(members) < self.min_gratings:
             return None
         t_mid, v, inliers = fit_line(self._x[members], self._t[members], self.x_mid)
-        if abs(v) < 1e-6 or (not inliers.all() and self._distinct(members[inliers]) < self.min_gratings):
+        if abs(v) < 1e-6 or (np.count_nonzero(inliers) < inliers.size
+                              and self._distinct(members[inliers]) < self.min_gratings):
             return None
         return t_mid, v, inliers
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.segmentation.stream import ring_slots
+from pipeline.segmentation.stream import all_set, ring_slots
 
 # grating status codes: STATUS_NAMES[code]; OK is 0 so that a nonzero code is a problem
 STATUS_NAMES = ("ok", "stuck", "dead", "excluded")
@@ -65,7 +65,7 @@ class HealthSoFar:
             self.next_push = max(0, history.pushed - history.capacity)
         slots = ring_slots(self.next_push, history.pushed - self.next_push, history.capacity)
         t_mid = history.t_mid[slots]
-        if (t_mid[1:] >= t_mid[:-1]).all():
+        if all_set(t_mid[1:] >= t_mid[:-1]):
             # block times only increase (no clock jump among them): the blocks counted
             # are one slice, read without masks and copies
             lo, hi = np.searchsorted(t_mid, (self.t_upto_s, t_s)).tolist()

@@ -14,6 +14,12 @@ from dataclasses import dataclass
 import numpy as np
 
 
+def all_set(mask: np.ndarray) -> bool:
+    """``mask.all()`` for a bool array, by counting: a ufunc reduction costs a few
+    microseconds per call, several times ``count_nonzero``'s, and these run per window."""
+    return np.count_nonzero(mask) == mask.size
+
+
 def ring_slots(first: int, n: int, capacity: int) -> slice | np.ndarray:
     """Slots of ring positions ``first .. first + n - 1`` in a ring of ``capacity``: a
     slice (one piece, a view when indexing) unless they wrap around its end."""
@@ -247,7 +253,7 @@ class GroupStream:
         start = self.next_block
         slots = ring_slots(start, n_blocks * bl, self.ring_len)
         filled = self._filled[slots]
-        n_ready = n_blocks if filled.all() else self._ready_blocks(start, filled.reshape(n_blocks, bl), final)
+        n_ready = n_blocks if all_set(filled) else self._ready_blocks(start, filled.reshape(n_blocks, bl), final)
         if n_ready == 0:
             return None
         n = n_ready * bl
@@ -255,7 +261,7 @@ class GroupStream:
         filled = filled[:n]
         # a view where the ring is in one piece: used before the ring moves on
         values = self._ring[slots][:n] if isinstance(slots, slice) else self._ring.take(slots[:n], axis=0)
-        if received == n and filled.all():
+        if received == n and all_set(filled):
             missing = 0
         else:
             if isinstance(slots, slice):
@@ -301,7 +307,7 @@ class GroupStream:
         else:
             slots = np.arange(keep_lo, keep_hi) % self.ring_len
             rows, filled = self._ring.take(slots, axis=0)[:, cols], self._filled[slots]
-        if not filled.all():
+        if not all_set(filled):
             rows[~filled] = np.nan
         if keep_lo == lo and keep_hi == hi:
             return rows
