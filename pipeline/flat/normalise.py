@@ -23,41 +23,47 @@ from pipeline.flat.state import IDEAL_DECIMALS, FlatSiteState, LearnedIdeal, ide
 from pipeline.flat.wheel import PreparedWheel
 
 
-def _sample_columns(values: np.ndarray, rows: np.ndarray, columns: np.ndarray | None = None,
-                    outside: float = np.nan) -> np.ndarray:
-    """Linear interpolation of columns of ``values`` at fractional ``rows``.
+def _nan_padded(n_rows: int, n_columns: int) -> np.ndarray:
+    """An uninitialised (n_rows + 2, n_columns) array with NaN in its first and last rows (see :func:`_sample_columns`)."""
+    padded = np.empty((n_rows + 2, n_columns))
+    padded[0] = padded[-1] = np.nan
+    return padded
+
+
+def _sample_columns(padded: np.ndarray, rows: np.ndarray, columns: np.ndarray | None = None) -> np.ndarray:
+    """Linear interpolation of columns of values at fractional ``rows``; NaN outside [0, n - 1).
+
+    The values come with a row of NaN before and after them (:func:`_nan_padded`): a sample
+    outside them reads one of those rows, so it needs no mask of its own.
 
     Parameters
     ----------
-    values : ndarray, shape (n, m_all)
+    padded : ndarray, shape (n + 2, m_all)
+        NaN, the (n, m_all) values, NaN.
     rows : ndarray, shape (k, m)
-        Fractional row index per output sample and column.
+        Fractional row index into the values per output sample and column; overwritten.
     columns : ndarray of int, shape (m,), optional
-        Which column of ``values`` each column of ``rows`` reads; all m_all = m in order
+        Which column of the values each column of ``rows`` reads; all m_all = m in order
         by default.
-    outside : float
-        Value outside [0, n - 1].
 
     Returns
     -------
     ndarray, shape (k, m)
     """
-    n, m_all = values.shape
+    n, m_all = padded.shape[0] - 2, padded.shape[1]
     base = np.floor(rows)
-    clipped = np.clip(base, 0, n - 2)
-    outside_rows = clipped != base
-    frac = np.subtract(rows, clipped, out=base)  # clipped holds whole numbers: rows - int(clipped)
+    np.clip(base, -1, n - 1, out=base)  # -1 and n - 1 read a NaN row
+    frac = np.subtract(rows, base, out=rows)  # base holds whole numbers
     # Flat indices into the raveled values: one 1-D take is cheaper than 2-D fancy indexing.
-    at = clipped.astype(np.intp)
+    at = base.astype(np.intp)
     at *= m_all
-    at += np.arange(rows.shape[1]) if columns is None else columns
-    flat = np.ascontiguousarray(values).ravel()
+    at += m_all + (np.arange(rows.shape[1]) if columns is None else columns)  # past the leading NaN row
+    flat = np.ascontiguousarray(padded).ravel()
     after = flat[m_all:].take(at)  # the next row's value
     after *= frac
     out = flat.take(at)
     out *= np.subtract(1.0, frac, out=frac)
     out += after
-    out[outside_rows] = outside
     return out
 
 
@@ -108,7 +114,8 @@ def fuse_ideal_responses(wheels: list[PreparedWheel], own_zone_m: float,
         for members in cache_sized_chunks(same_rows, [grid.size * len(loaded[k].grating_ids) for k in same_rows],
                                           ELEMENTWISE_SAMPLES):
             widths = [len(loaded[k].grating_ids) for k in members]
-            values = np.hstack([loaded[k].residual_ue for k in members])
+            values = _nan_padded(loaded[members[0]].residual_ue.shape[0], sum(widths))
+            np.concatenate([loaded[k].residual_ue for k in members], axis=1, out=values[1:-1])
             values /= np.repeat([loaded[k].seen_load_kN for k in members], widths)
             # u is linear in the segment row: u[i, j] = u[0, j] + i * du.
             rows = np.subtract.outer(grid, np.concatenate([loaded[k].u_m[0] for k in members]))
@@ -143,8 +150,10 @@ def normalised_strains(wheels: list[PreparedWheel], ideal: dict[str, tuple[np.nd
         column_of = columns_by_length.setdefault(curve.size, {})
         column_of[gid] = len(column_of)
     # By curve length: the (n_grid, n_curves) table of the curves and each grating's column in it.
-    tables = {n: (np.column_stack([ideal[g][1] for g in column_of]), column_of)
-              for n, column_of in columns_by_length.items()}
+    tables = {}
+    for n, column_of in columns_by_length.items():
+        tables[n] = _nan_padded(n, len(column_of)), column_of
+        np.stack([ideal[g][1] for g in column_of], axis=1, out=tables[n][0][1:-1])
     results: list[np.ndarray | None] = [None] * len(wheels)
     # Wheels whose rows and template share a shape are corrected in one pass over all their
     # columns: each column gets the numbers it gets alone.
@@ -171,9 +180,9 @@ def normalised_strains(wheels: list[PreparedWheel], ideal: dict[str, tuple[np.nd
             rows -= grid_start
             rows /= grid_step
             widths = [len(with_ideal) for _, with_ideal, _ in members]
-            correction = _sample_columns(tables[size][0], rows, np.concatenate([c for _, _, c in members]),
-                                         outside=0.0)
-            np.copyto(correction, 0.0, where=np.isnan(correction))  # zero where the ideal is unknown (not seen yet)
+            correction = _sample_columns(tables[size][0], rows, np.concatenate([c for _, _, c in members]))
+            # Zero where the ideal is unknown (not seen yet) and outside its grid.
+            np.copyto(correction, 0.0, where=np.isnan(correction))
             correction *= np.repeat([wheels[k].seen_load_kN for k, _, _ in members], widths)
             # Wheels with an ideal at every grating: their normalised strain is a view of one array.
             normalised = np.subtract(stacked("residual_ue"), correction, out=correction)
