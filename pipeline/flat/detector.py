@@ -344,8 +344,7 @@ def _judged_rows(chunk: list[tuple[int, list[int]]], used_ids: list[list[str]], 
         for hit in hits[k]:
             measured[k].append((largest[at:at + len(hit.gratings)], impact_rms[at:at + len(hit.gratings)]))
             at += len(hit.gratings)
-    spreads = _neighbour_fractions(chunk, used_ids, wheels, hits, measured, series, loc, offsets, first, n_seg,
-                                   params)
+    spreads = _neighbour_fractions(chunk, used_ids, wheels, hits, measured, series, loc, offsets, first, params)
     results = []
     lowers, uppers = lower.tolist(), upper.tolist()
     for k, ((i, columns), used) in enumerate(zip(chunk, used_ids)):
@@ -382,17 +381,28 @@ def _hit_grating_peaks(series: np.ndarray, loc: np.ndarray, rows: np.ndarray, of
     largest, impact_rms : ndarray, shape (n_pairs,)
         Microstrain; NaN where the span (impact) holds no finite sample.
     """
-    samples = np.arange(series.shape[1])
-    magnitude = np.abs(series[rows] - loc[rows, None])
-    start, stop, at = (hits[:, c:c + 1] - offsets[:, None] for c in range(3))  # on the row's own samples
-    half = hits[:, 3:4]
-    lo, hi = np.maximum(start, 0), np.maximum(stop, 0)
-    largest = np.fmax.reduce(np.where((samples >= lo) & (samples < hi), magnitude, np.nan), axis=1)
-    in_impact = ((samples >= np.maximum(at - half, lo)) & (samples < np.minimum(at + half + 1, hi))
+    n_samples = series.shape[1]
+    start, stop, at, half = hits.T
+    lo, hi = (np.clip(edge - offsets, 0, n_samples) for edge in (start, stop))  # on the row's own samples
+    # Only the samples of each pair's span, one after another (a hit spans a small part of a row).
+    lengths = np.maximum(hi - lo, 0)
+    spanned = np.flatnonzero(lengths)
+    first = np.cumsum(lengths) - lengths
+    within = np.arange(int(lengths.sum())) - np.repeat(first, lengths)  # sample index within the span
+    magnitude = np.abs(np.ravel(series)[np.repeat(rows * n_samples + lo, lengths) + within]
+                       - np.repeat(loc[rows], lengths))
+    impact_start = np.maximum(at - offsets - half, lo) - lo
+    impact_stop = np.minimum(at - offsets + half + 1, hi) - lo
+    in_impact = ((within >= np.repeat(impact_start, lengths)) & (within < np.repeat(impact_stop, lengths))
                  & np.isfinite(magnitude))
-    counts = in_impact.sum(axis=1)
-    with np.errstate(invalid="ignore"):
-        return largest, np.sqrt(np.square(np.where(in_impact, magnitude, 0.0)).sum(axis=1) / counts)
+    largest, impact_rms = np.full(rows.size, np.nan), np.full(rows.size, np.nan)
+    if spanned.size:
+        largest[spanned] = np.fmax.reduceat(magnitude, first[spanned])
+        counts = np.add.reduceat(in_impact, first[spanned])
+        with np.errstate(invalid="ignore"):
+            impact_rms[spanned] = np.sqrt(np.add.reduceat(np.where(in_impact, magnitude, 0.0) ** 2, first[spanned])
+                                          / counts)
+    return largest, impact_rms
 
 
 def _strongest(gratings: tuple[int, ...], largest: list[float]) -> int | None:
@@ -404,7 +414,7 @@ def _strongest(gratings: tuple[int, ...], largest: list[float]) -> int | None:
 def _neighbour_fractions(chunk: list[tuple[int, list[int]]], used_ids: list[list[str]], wheels: list[PreparedWheel],
                          hits: list[list[Hit]], measured: list[list[tuple[list[float], list[float]]]],
                          series: np.ndarray, loc: np.ndarray, offsets: list[np.ndarray], first: list[int],
-                         n_seg: list[int], params: FlatParams) -> list[list[tuple[tuple[str, str], float] | None]]:
+                         params: FlatParams) -> list[list[tuple[tuple[str, str], float] | None]]:
     """Per wheel and hit: the strongest grating's two adjacent gratings and the larger one's share of its impact RMS.
 
     The share is the larger of the two adjacent gratings' RMS over the hit's impact divided
@@ -413,8 +423,7 @@ def _neighbour_fractions(chunk: list[tuple[int, list[int]]], used_ids: list[list
     long low-speed anomaly).  None unless both gratings one pitch either side are used and
     observed over the hit (an end grating, a dead or lost neighbour: the nearer side of the
     impact is unknown, so nothing is judged), or when the strongest grating has no impact RMS.
-    Every pair of the chunk is measured in one pass per segment length (each row over the
-    wheel's own samples, as alone).
+    Every pair of the chunk is measured in one pass (a row's padding is NaN: no sample).
 
     Parameters
     ----------
@@ -428,13 +437,11 @@ def _neighbour_fractions(chunk: list[tuple[int, list[int]]], used_ids: list[list
         Per wheel, its used gratings' segment starts on its hits' time axis.
     first : list of int
         Per wheel, its first row of ``series`` (and the end).
-    n_seg : list of int
-        Per wheel, its samples per row.
     params : FlatParams
     """
     spreads: list[list] = [[None] * len(h) for h in hits]
-    pending: dict[int, list[tuple[int, int, list[int], float]]] = {}  # by n_seg: (wheel, hit, adjacent, rms)
-    pairs: dict[int, tuple[list, list, list]] = {}  # by n_seg: rows, their starts, their hit spans
+    pending: list[tuple[int, int, list[int], float]] = []  # (wheel, hit, adjacent, rms)
+    rows, row_starts, spans = [], [], []  # of the adjacent gratings: their rows, starts and hit spans
     adjacencies: dict[tuple, list[list[bool]]] = {}  # by (grating ids, used columns)
     for k, (i, columns) in enumerate(chunk):
         if not hits[k]:
@@ -457,15 +464,13 @@ def _neighbour_fractions(chunk: list[tuple[int, list[int]]], used_ids: list[list
             adjacent = [j for j, near in enumerate(adjacency[hit.gratings[n]]) if near]
             if len(adjacent) != 2:
                 continue
-            pending.setdefault(n_seg[k], []).append((k, h, adjacent, impact_rms[n]))
-            rows, row_starts, spans = pairs.setdefault(n_seg[k], ([], [], []))
+            pending.append((k, h, adjacent, impact_rms[n]))
             rows += [first[k] + j for j in adjacent]
             row_starts += [starts[j] for j in adjacent]
             spans += [[hit.start, hit.stop, hit.sample, half]] * 2
-    for length, (rows, row_starts, spans) in pairs.items():
-        _, neighbour_rms = _hit_grating_peaks(series[:, :length], loc, np.array(rows), np.array(row_starts),
-                                              np.array(spans))
-        for (k, h, adjacent, strongest_rms), pair in zip(pending[length], neighbour_rms.reshape(-1, 2).tolist()):
+    if rows:
+        _, neighbour_rms = _hit_grating_peaks(series, loc, np.array(rows), np.array(row_starts), np.array(spans))
+        for (k, h, adjacent, strongest_rms), pair in zip(pending, neighbour_rms.reshape(-1, 2).tolist()):
             if math.isfinite(pair[0]) and math.isfinite(pair[1]):
                 used = used_ids[k]
                 spreads[k][h] = (used[adjacent[0]], used[adjacent[1]]), max(pair) / strongest_rms
