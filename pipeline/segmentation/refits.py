@@ -8,8 +8,6 @@ other groups' references follow refit by refit when their parts of later windows
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from pipeline.segmentation.axles import AxlePass
@@ -36,16 +34,20 @@ class Refitter:
         self.params = params
         self.x_mid = x_mid_m
 
-    def gap_span(self, prev: AxlePass, new: AxlePass, x_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """When each grating at ``x_m`` (shape (m,)) is unloaded between two axles.
+    def gap_spans(self, gaps: list[tuple[AxlePass, AxlePass]], x_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """When each grating at ``x_m`` (shape (m,)) is unloaded between the two axles of
+        each gap (earlier, later).
 
-        From when ``prev`` is ``anchor_clear_m`` past the grating until ``new`` is that
-        far before it, in seconds since the trigger, shapes (m,).
+        From when the earlier axle is ``anchor_clear_m`` past the grating until the later
+        one is that far before it, in seconds since the trigger, shapes (len(gaps), m)
+        (at least one gap).
         """
+        prev_t, prev_v, new_t, new_v = np.array([(prev.t_mid_s, prev.velocity_mps, new.t_mid_s, new.velocity_mps)
+                                                 for prev, new in gaps]).T[:, :, None]
         dx = x_m - self.x_mid
         clear = self.params.anchor_clear_m
-        lo = prev.t_mid_s + (dx + math.copysign(clear, prev.velocity_mps)) / prev.velocity_mps
-        hi = new.t_mid_s + (dx - math.copysign(clear, new.velocity_mps)) / new.velocity_mps
+        lo = prev_t + (dx + np.copysign(clear, prev_v)) / prev_v
+        hi = new_t + (dx - np.copysign(clear, new_v)) / new_v
         return lo, hi
 
     def refit_foot(self, p: Passage) -> None:
@@ -62,7 +64,7 @@ class Refitter:
         if np.sign(prev.velocity_mps) != np.sign(new.velocity_mps):
             return
         foot = self.foot
-        lo, hi = self.gap_span(prev, new, foot.x)
+        (lo,), (hi,) = self.gap_spans([(prev, new)], foot.x)
         if not ((hi - lo) * foot.rate >= foot.block_len).any():
             return
         p.quiet_gaps.append((prev, new))
@@ -100,13 +102,14 @@ class Refitter:
         at_lo, at_hi = block_pos[rows] - half_block, block_pos[rows] + half_block
         before = h.in_interval(p.t_start - prm.baseline_fit_s, p.t_start, p.exclude)[rows]
         quiet = np.repeat(before[:, None], len(g.ids), axis=1)
-        for prev, new in p.quiet_gaps[:n_gaps]:
-            lo, hi = self.gap_span(prev, new, g.x)
-            lo, hi = position(lo), position(hi)
-            if hi.max() >= fit_from:
-                # only blocks inside the gap's widest span can be quiet for some grating
-                inside = np.flatnonzero((at_lo >= lo.min()) & (at_hi <= hi.max()))
-                quiet[inside] |= (at_lo[inside, None] >= lo) & (at_hi[inside, None] <= hi)
+        lo, hi = self.gap_spans(p.quiet_gaps[:n_gaps], g.x)
+        lo, hi = position(lo), position(hi)
+        recent = np.flatnonzero(hi.max(axis=1) >= fit_from)
+        # only blocks inside a gap's widest span can be quiet for some grating
+        in_span = (at_lo[:, None] >= lo[recent].min(axis=1)) & (at_hi[:, None] <= hi[recent].max(axis=1))
+        for gap, spanned in zip(recent.tolist(), in_span.T):
+            inside = np.flatnonzero(spanned)
+            quiet[inside] |= (at_lo[inside, None] >= lo[gap]) & (at_hi[inside, None] <= hi[gap])
         # blocks unloaded for no grating add only zeros to the fit's sums: left out
         used = np.flatnonzero(quiet.any(axis=1))
         return refit_reference(base, h.index_mid[rows[used]], h.mean[rows[used]], quiet[used],
