@@ -114,16 +114,20 @@ def repeated_savgol_periodic(signal: np.ndarray, passes, axis: int = 0) -> np.nd
         if x.ndim != 2 or axis != 0 or np.shape(passes) != x.shape[1:]:
             raise ValueError(f"passes per column need a 2-D signal filtered along axis 0 and one count per "
                              f"column; got signal shape {x.shape}, axis {axis}, passes shape {np.shape(passes)}")
-        distinct, column_of = np.unique(passes, return_inverse=True)
-        gains = [_cascade_gain(n, _checked_passes(m)) for m in distinct.tolist()]
-        gain = np.stack(gains)[column_of] if gains else np.empty((0, n // 2 + 1))  # (columns, frequencies)
+        passes = np.asarray(passes)
+        # Runs of columns with the same passes (a wheel's gratings): each run's spectrum is
+        # scaled in place by its one gain, no (columns, frequencies) table of gains.
+        starts = np.flatnonzero(np.diff(passes, prepend=passes[:1] - 1)).tolist()
+        runs = [(slice(a, b), _cascade_gain(n, _checked_passes(m)))
+                for a, b, m in zip(starts, starts[1:] + [passes.size], passes[starts].tolist())]
     else:
-        gain = _cascade_gain(n, _checked_passes(passes))
+        runs = [(Ellipsis, _cascade_gain(n, _checked_passes(passes)))]
     # Transformed along the last axis of a view with the time axis last: for a Fortran-ordered
     # stack (each column contiguous) the spectrum is then contiguous per column too, and the
     # inverse FFT reads it without strides (1.5x faster on a 10 km/h stack); the same numbers.
     spectrum = scipy.fft.rfft(np.moveaxis(x, axis, -1), axis=-1)
-    spectrum *= gain
+    for columns, gain in runs:
+        spectrum[columns] *= gain
     # Not overwrite_x: in place it measured up to twice as slow on a wheel stack.
     return np.moveaxis(scipy.fft.irfft(spectrum, n=n, axis=-1), -1, axis)
 
