@@ -400,12 +400,14 @@ class Segmenter:
         s = foot.stream
         bl = foot.block_len
         n_blocks = stats.maximum.shape[0]
-        block_start = start + bl * np.arange(n_blocks)
-        t_first = s.times_of(block_start)
-        t_next = s.times_of(block_start + bl)
+        # each block's start and end: the K + 1 block edges, every value taken once
+        edges = start + bl * np.arange(n_blocks + 1)
+        block_start, block_end = edges[:-1], edges[1:]
+        t_edges = s.times_of(edges)
+        t_first, t_next = t_edges[:-1], t_edges[1:]
         ref = p.foot_reference
-        ref_a = ref.at(block_start)
-        ref_b = ref.at(block_start + bl)
+        ref_edges = ref.at(edges)
+        ref_a, ref_b = ref_edges[:-1], ref_edges[1:]
         strain_hi = (stats.maximum - np.minimum(ref_a, ref_b)) * self._foot_scale
         strain_lo = (stats.minimum - np.maximum(ref_a, ref_b)) * self._foot_scale
         step, n_detect = foot.step, foot.detect_len
@@ -448,12 +450,12 @@ class Segmenter:
         over_cap_l = (t_first - p.t_start > prm.max_passage_s).tolist()
         quiet_l = (active < prm.trigger_off_ue).tolist()
         all_lost_l, block_start_l = all_lost.tolist(), block_start.tolist()
-        rel_next_l = ((block_start + bl - p.trigger_index) / foot.rate).tolist()
+        rel_next_l = ((block_end - p.trigger_index) / foot.rate).tolist()
         # blocks that lost most samples of both rails' entry gratings, per travel direction
         mostly_lost = 2 * stats.lost > n_detect
         blind = {d: mostly_lost[:, e.columns].all(axis=1) for d, e in p.entry.items()}
         blind_l = (blind[1] | blind[-1]).tolist()
-        step_l = (((block_start + bl) % self._progress_len == 0) & (block_start + bl > p.trigger_index)).tolist()
+        step_l = ((block_end % self._progress_len == 0) & (block_end > p.trigger_index)).tolist()
         # progress steps in plain floats, from facts that change only with the axles and
         # the lost-data bounds (see Passage.step_facts)
         facts = None
