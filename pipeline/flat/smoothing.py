@@ -27,6 +27,7 @@ by the fused ideal response (:mod:`pipeline.flat.normalise`).
 from __future__ import annotations
 
 import functools
+import math
 
 import numpy as np
 import scipy.fft
@@ -34,7 +35,7 @@ import scipy.fft
 SG5_QUADRATIC_KERNEL = np.array([-3.0, 12.0, 17.0, 12.0, -3.0]) / 35.0
 """5-point quadratic (and cubic) Savitzky-Golay smoothing weights (Savitzky and Golay 1964)."""
 
-_HALF_GAIN_CONSTANT = 35.0 * np.log(2.0) / 3.0
+_HALF_GAIN_CONSTANT = float(35.0 * np.log(2.0) / 3.0)  # a plain float: the scalar helpers run per wheel
 
 
 def savgol_response(omega: np.ndarray) -> np.ndarray:
@@ -159,4 +160,4 @@ def impulse_response_half_length(passes: int) -> int:
     within 6 / w_half (0.3 % beyond 8 / w_half).
     """
     omega_half = (_HALF_GAIN_CONSTANT / max(passes, 1)) ** 0.25
-    return int(np.ceil(6.0 / omega_half)) + 2
+    return math.ceil(6.0 / omega_half) + 2

@@ -16,6 +16,7 @@ travel) of the wheel past its grating; the round-wheel response is a function of
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass, field
 
@@ -258,7 +259,6 @@ class _Plan:
     x_mid_m: float
     columns: np.ndarray
     x_g: np.ndarray
-    centres: np.ndarray
     excluded: dict[str, str]
     passes: int
     zone: int
@@ -332,14 +332,12 @@ def _plan(geometry: _RailGeometry, layout: Layout, window: WheelWindow, unusable
     # the crossing search and the filter's impulse response on both sides.
     passes = passes_for_wavelength(max(speed0, params.min_speed_kmh / 3.6), rate,
                                    params.cutoff_wavelength_m)
-    zone = int(np.ceil((params.own_zone_m + CROSSING_SEARCH_M) * rate
-                       / max(speed0, params.min_speed_kmh / 3.6)))
+    zone = math.ceil((params.own_zone_m + CROSSING_SEARCH_M) * rate / max(speed0, params.min_speed_kmh / 3.6))
     pad = impulse_response_half_length(passes)
-    centres = np.rint((header.t_center_s + direction * (x_g - x_mid) / speed0 - group.t0_s) * rate).astype(int)
     # A 5-smooth segment length keeps the FFT fast (a prime length costs 5x).
     length = scipy.fft.next_fast_len(2 * (zone + pad) + 1, real=True)
     return _Plan(window, strain, group.t0_s, group.frame_count, group.sensor_ids, rate, direction, speed0,
-                 x_mid, columns, x_g, centres, excluded, passes, zone, pad, length)
+                 x_mid, columns, x_g, excluded, passes, zone, pad, length)
 
 
 def prepare_wheel(layout: Layout, window: WheelWindow, unusable: dict[str, str],
@@ -414,9 +412,16 @@ def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> li
     bounds = np.cumsum([0] + [len(p.columns) for p in plans])
     raw = np.empty((length, bounds[-1]), order="F")  # each column contiguous: the FFT runs along it
     start = np.empty(bounds[-1], dtype=int)
-    for p, a, b in zip(plans, bounds[:-1], bounds[1:]):
+    # Segments centred on the crossings the headers predict (window rows), all columns at once.
+    of_plans = lambda values: np.repeat(values, np.diff(bounds))  # noqa: E731
+    x_all = np.concatenate([p.x_g for p in plans])
+    centres = np.rint((of_plans([p.window.header.t_center_s for p in plans])
+                       + of_plans([p.direction for p in plans]) * (x_all - of_plans([p.x_mid_m for p in plans]))
+                       / of_plans([p.speed0_mps for p in plans]) - of_plans([p.t0_s for p in plans]))
+                      * rate).astype(int)
+    for p, a, b in zip(plans, bounds[:-1].tolist(), bounds[1:].tolist()):
         if b > a:
-            start[a:b] = _segments(p.strain, p.columns, p.centres, zone + pad, raw[:, a:b])
+            start[a:b] = _segments(p.strain, p.columns, centres[a:b], zone + pad, raw[:, a:b])
     lost = np.isnan(raw)
     judged_rows = slice(pad, pad + 2 * zone + 1)
 
@@ -437,7 +442,6 @@ def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> li
     any_lost = bool(lost_count.any())
     lost, start = lost[judged_rows], start + pad
     residual = (np.where(lost, np.nan, filled[judged_rows]) if any_lost else raw[judged_rows]) - smooth
-    x_all = np.concatenate([p.x_g for p in plans])
 
     fitted = []  # (slot, plan, stack columns, ids, excluded) of wheels with gratings
     searches = []  # their crossing-search half-widths (samples)
