@@ -44,7 +44,7 @@ from pipeline.flat.estimates import (chord_length_mm, depth_mm, hit_impact_frequ
                                      sleeper_cosine_at)
 from pipeline.flat.opposite import HitSummary, echo_source
 from pipeline.flat.params import FlatParams
-from pipeline.flat.posterior import GratingPosterior, column_moments, predictives
+from pipeline.flat.posterior import GratingPosterior, column_moments, predictives, row_moments
 from pipeline.flat.proximity import dataset_outliers
 from pipeline.flat.stacking import cache_sized_chunks
 from pipeline.flat.state import FlatSiteState
@@ -88,7 +88,10 @@ class Judged:
 
     ``rejected`` maps a confirmed hit's index to why it is not this wheel's defect;
     ``background_ue`` is the wheel's periodic background (:mod:`.background`, microstrain),
-    NaN when no hit came as far as being compared with it.
+    NaN when no hit came as far as being compared with it.  ``moments`` holds the
+    :func:`~pipeline.flat.posterior.column_moments` of the normalised strain it was judged on,
+    one per grating of the wheel, when every grating was stacked for judging (else None), so
+    the posterior update need not read the samples again.
     """
 
     wheel: PreparedWheel
@@ -99,6 +102,7 @@ class Judged:
     limits: dict[str, tuple[float, float]]
     rejected: dict[int, str] = field(default_factory=dict)
     background_ue: float = float("nan")
+    moments: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
 
 def unusable_gratings(layout: Layout, sensor_health: list[SensorHealth]) -> dict[str, str]:
@@ -134,11 +138,25 @@ class GratingDatasets:
     squares: np.ndarray
 
 
-def datasets_by_grating(normalised: dict[WheelKey, np.ndarray],
-                        wheels: dict[WheelKey, PreparedWheel]) -> GratingDatasets:
-    """Every (grating, wheel) with at least 3 finite normalised samples, wheels in sorted order."""
+def datasets_by_grating(normalised: dict[WheelKey, np.ndarray], wheels: dict[WheelKey, PreparedWheel],
+                        known: dict[WheelKey, tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None
+                        ) -> GratingDatasets:
+    """Every (grating, wheel) with at least 3 finite normalised samples, wheels in sorted order.
+
+    ``known`` may give wheels' :func:`~pipeline.flat.posterior.column_moments` of ``normalised``
+    already computed (:attr:`Judged.moments`); the others are computed here.
+    """
     keys = sorted(wheels)
-    counts, sums, squares = column_moments([normalised[key] for key in keys])
+    known = known or {}
+    missing = [key for key in keys if key not in known]
+    computed = column_moments([normalised[key] for key in missing])
+    ends = np.cumsum([normalised[key].shape[1] for key in missing]).tolist()
+    spans = dict(zip(missing, zip([0] + ends[:-1], ends)))
+    parts = [known[key] if key in known else tuple(m[spans[key][0]:spans[key][1]] for m in computed)
+             for key in keys]
+    if not parts:
+        return GratingDatasets([], np.zeros(0, dtype=int), np.zeros(0, dtype=int), np.zeros(0), np.zeros(0))
+    counts, sums, squares = (np.concatenate([part[m] for part in parts]) for m in range(3))
     ids = [g for key in keys for g in wheels[key].grating_ids]
     kept = np.flatnonzero(counts >= _MIN_DATASET_SAMPLES)
     grating_ids = sorted({ids[i] for i in kept.tolist()})
@@ -247,7 +265,10 @@ def _judge_stack(chunk: list[tuple[int, list[int]]], wheels: list[PreparedWheel]
     series = np.full((first[-1], max(ys[i].shape[0] for i, _ in chunk)), np.nan)  # (informative gratings, samples)
     for (i, columns), r0, r1 in zip(chunk, first[:-1], first[1:]):
         series[r0:r1, :ys[i].shape[0]] = ys[i].T if len(columns) == ys[i].shape[1] else ys[i].T[columns]
-    counts = np.isfinite(series).sum(axis=1)
+    counts, sums, squares = _stack_moments(series, [ys[i].shape[0] for i, _ in chunk], first)
+    # A wheel judged on every grating keeps its moments for the posterior update.
+    moments = {i: (counts[r0:r1], sums[r0:r1], squares[r0:r1])
+               for (i, columns), r0, r1 in zip(chunk, first[:-1], first[1:]) if len(columns) == ys[i].shape[1]}
     results = []
     if not np.all(counts >= _MIN_DATASET_SAMPLES):  # a grating that lost its samples is not used
         enough = (counts >= _MIN_DATASET_SAMPLES).tolist()
@@ -256,7 +277,8 @@ def _judge_stack(chunk: list[tuple[int, list[int]]], wheels: list[PreparedWheel]
             rows = [r for r in range(r0, r1) if enough[r]]
             used = [columns[r - r0] for r in rows]
             if len(used) < params.min_gratings:
-                results.append((i, Judged(wheels[i], [wheels[i].grating_ids[j] for j in used], [], [], [], {})))
+                results.append((i, Judged(wheels[i], [wheels[i].grating_ids[j] for j in used], [], [], [], {},
+                                          moments=moments.get(i))))
             else:
                 kept_rows += rows
                 kept.append((i, used))
@@ -268,8 +290,27 @@ def _judge_stack(chunk: list[tuple[int, list[int]]], wheels: list[PreparedWheel]
     used_ids = [[wheels[i].grating_ids[j] for j in columns] for i, columns in chunk]
     df, loc, scales = (np.array(values) for values in zip(*(predictive[g] for used in used_ids for g in used)))
     half_widths = chauvenet_half_widths(df, scales, counts)
-    judged = _judged_rows(chunk, used_ids, wheels, ys, series, loc, scales, half_widths, first, params)
-    return results + [(i, j) for (i, _), j in zip(chunk, judged)]
+    for (i, _), judged in zip(chunk, _judged_rows(chunk, used_ids, wheels, ys, series, loc, scales, half_widths,
+                                                  first, params)):
+        judged.moments = moments.get(i)
+        results.append((i, judged))
+    return results
+
+
+def _stack_moments(series: np.ndarray, n_seg: list[int], first: list[int]
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`~pipeline.flat.posterior.row_moments` of a judged stack, each wheel's rows over its own n_seg samples.
+
+    So a wheel's numbers are those it gets alone (a sum over padding would group its samples
+    differently).  ``first`` gives each wheel's first row (and the end).
+    """
+    if len(set(n_seg)) == 1:  # usually: no padding
+        return row_moments(series[:, :n_seg[0]])
+    counts, sums, squares = np.zeros(series.shape[0], dtype=int), np.zeros(series.shape[0]), np.zeros(series.shape[0])
+    for length in set(n_seg):
+        rows = np.concatenate([np.arange(r0, r1) for n, r0, r1 in zip(n_seg, first[:-1], first[1:]) if n == length])
+        counts[rows], sums[rows], squares[rows] = row_moments(series[rows, :length])
+    return counts, sums, squares
 
 
 def _judged_rows(chunk: list[tuple[int, list[int]]], used_ids: list[list[str]], wheels: list[PreparedWheel],

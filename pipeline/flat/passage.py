@@ -208,7 +208,10 @@ class FlatPassage:
             judged_late = [w for w in on_rail if w.key in late]
             for w, y in zip(judged_late, normalised_strains(judged_late, ideal, params.own_zone_m)):
                 self._normalised[w.key] = y
-        posteriors, outliers = update_posteriors(datasets_by_grating(self._normalised, self._wheels),
+        # Wheels judged early on the site's learning were summed then; the late ones' strain is new.
+        known = {k: j.moments for k, j in self._alone.items() if j is not None and j.moments is not None
+                 and k not in late}
+        posteriors, outliers = update_posteriors(datasets_by_grating(self._normalised, self._wheels, known),
                                                  self.state, params)
         judged = dict(self._decided)
         for key, late_judged in zip(late, judge_wheels([self._wheels[k] for k in late],

@@ -133,8 +133,9 @@ def predictives(posteriors: list[GratingPosterior]) -> tuple[np.ndarray, np.ndar
 def column_moments(arrays: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sufficient statistics of the finite samples of every column of several arrays.
 
-    The columns become the rows of NaN-padded stacks (cache-sized), reduced along their
-    contiguous rows in a few passes rather than a few calls per array.
+    Arrays with as many rows are stacked column-wise into the rows of cache-sized arrays
+    and reduced along those contiguous rows, a few passes rather than a few calls per
+    array; each column gets the same numbers, bit for bit, as alone.
 
     Parameters
     ----------
@@ -150,20 +151,29 @@ def column_moments(arrays: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np
     squares : ndarray, shape (sum m_i,)
         Sum of their squared deviations from their mean (0 for a column with none).
     """
-    pieces = []
-    for chunk in cache_sized_chunks(arrays, [a.size for a in arrays], ELEMENTWISE_SAMPLES):
-        widths = [a.shape[1] for a in chunk]
-        rows = np.full((sum(widths), max(a.shape[0] for a in chunk)), np.nan)
-        for a, r0, r1 in zip(chunk, np.cumsum([0] + widths[:-1]).tolist(), np.cumsum(widths).tolist()):
-            rows[r0:r1, :a.shape[0]] = a.T
-        lost = ~np.isfinite(rows)
-        counts = rows.shape[1] - lost.sum(axis=1)
-        np.copyto(rows, 0.0, where=lost)
-        sums = rows.sum(axis=1)
-        rows -= (sums / np.maximum(counts, 1))[:, None]
-        np.copyto(rows, 0.0, where=lost)
-        pieces.append((counts, sums, np.einsum("ij,ij->i", rows, rows)))
-    if not pieces:
-        return np.zeros(0, dtype=int), np.zeros(0), np.zeros(0)
-    counts, sums, squares = (np.concatenate(p) for p in zip(*pieces))
+    ends = np.cumsum([0] + [a.shape[1] for a in arrays]).tolist()
+    counts, sums, squares = np.zeros(ends[-1], dtype=int), np.zeros(ends[-1]), np.zeros(ends[-1])
+    by_length: dict[int, list[int]] = {}
+    for k, a in enumerate(arrays):
+        by_length.setdefault(a.shape[0], []).append(k)
+    for length, members in by_length.items():
+        for chunk in cache_sized_chunks(members, [arrays[k].size for k in members], ELEMENTWISE_SAMPLES):
+            rows = np.concatenate([arrays[k].T for k in chunk]) if len(chunk) > 1 else arrays[chunk[0]].T
+            columns = np.concatenate([np.arange(ends[k], ends[k + 1]) for k in chunk])
+            counts[columns], sums[columns], squares[columns] = row_moments(rows)
     return counts, sums, squares
+
+
+def row_moments(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`column_moments` of the rows of one array, shape (n_rows, n), NaN where not observed.
+
+    Returns counts, sums and squares, each of shape (n_rows,); each row's numbers depend on
+    its own samples only (not on the other rows or the array's layout); ``rows`` is not modified.
+    """
+    lost = ~np.isfinite(rows)
+    counts = rows.shape[1] - lost.sum(axis=1)
+    centred = np.where(lost, 0.0, rows)  # a contiguous copy whatever the layout of rows
+    sums = centred.sum(axis=1)
+    centred -= (sums / np.maximum(counts, 1))[:, None]
+    np.copyto(centred, 0.0, where=lost)
+    return counts, sums, np.square(centred, out=centred).sum(axis=1)

@@ -1,9 +1,11 @@
 """Posterior updates from datasets' sufficient statistics equal updates from their samples."""
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
-from pipeline.flat.detector import GratingDatasets, update_posteriors
+from pipeline.flat.detector import GratingDatasets, datasets_by_grating, update_posteriors
 from pipeline.flat.params import FlatParams
 from pipeline.flat.posterior import GratingPosterior, column_moments
 from pipeline.flat.proximity import outlier_mask
@@ -54,3 +56,19 @@ def test_update_by_moments_refuses_what_no_dataset_has():
         GratingPosterior().updated_by_moments(5.0, 1.0, -1.0)
     with pytest.raises(ValueError, match="finite mean"):
         GratingPosterior().updated_by_moments(5.0, float("nan"), 1.0)
+
+
+def test_datasets_from_known_moments_equal_those_summed_afresh():
+    rng = np.random.default_rng(9)
+    wheels = {(1, "left"): SimpleNamespace(grating_ids=("NF01", "NF02", "NF03")),
+              (1, "right"): SimpleNamespace(grating_ids=("SF01", "SF02", "SF03")),
+              (2, "left"): SimpleNamespace(grating_ids=("NF02", "NF03"))}
+    normalised = {key: rng.normal(size=(40, len(w.grating_ids))) for key, w in wheels.items()}
+    normalised[(2, "left")][:39, 1] = np.nan  # one sample left: not a dataset
+    judged_early = {key: column_moments([normalised[key]]) for key in [(1, "right"), (2, "left")]}
+    afresh = datasets_by_grating(normalised, wheels)
+    reused = datasets_by_grating(normalised, wheels, judged_early)
+    assert afresh.grating_ids == reused.grating_ids == ["NF01", "NF02", "NF03", "SF01", "SF02", "SF03"]
+    assert afresh.sets_per_grating.tolist() == reused.sets_per_grating.tolist() == [1, 2, 1, 1, 1, 1]
+    for name in ("counts", "sums", "squares"):
+        np.testing.assert_array_equal(getattr(afresh, name), getattr(reused, name))
