@@ -390,10 +390,11 @@ def _judged_rows(chunk: list[tuple[int, list[int]]], used_ids: list[list[str]], 
     lowers, uppers = lower.tolist(), upper.tolist()
     for k, ((i, columns), used) in enumerate(zip(chunk, used_ids)):
         r0, r1 = first[k], first[k + 1]
+        limits = dict(zip(used, zip(lowers[r0:r1], uppers[r0:r1])))
         results.append(_checked_hits(wheels[i], used, columns, hits[k], measured[k], spreads[k],
                                      series[r0:r1, :n_seg[k]], loc[r0:r1], offsets[k], origins[k],
-                                     half_widths[r0:r1], dict(zip(used, zip(lowers[r0:r1], uppers[r0:r1]))),
-                                     params))
+                                     half_widths[r0:r1], limits, params) if hits[k]
+                       else Judged(wheels[i], used, [], [], [], limits))  # most wheels
     return results
 
 

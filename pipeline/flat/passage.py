@@ -40,7 +40,7 @@ arrives after a later one still counts, but an axle already released stays as re
 from __future__ import annotations
 
 import bisect
-import dataclasses
+import copy
 import warnings
 
 import numpy as np
@@ -79,7 +79,9 @@ def context_distance_m(params: FlatParams) -> float:
 
 def _fresh(judged: Judged) -> Judged:
     """A copy whose rejections can be marked without touching the original."""
-    return dataclasses.replace(judged, rejected=dict(judged.rejected))
+    fresh = copy.copy(judged)  # dataclasses.replace re-runs __init__: 4x slower
+    fresh.rejected = dict(judged.rejected)
+    return fresh
 
 
 def _half_array_m(layout: Layout) -> float:
@@ -129,6 +131,7 @@ class FlatPassage:
                                  if p.is_informative and g in state.ideals
                                  and state.ideals[g].weight >= params.ideal_min_wheels and g in self._site_ideal}
         self._windows: dict[WheelKey, WheelWindow] = {}
+        self._axle_keys: dict[int, list[WheelKey]] = {}  # an axle's wheels with a window, sides in order
         self._progress: list[PassageProgress] = []  # sorted by t_known_s
         self._known_times: list[float] = []  # their t_known_s
         self._final: PassageProgress | None = None  # the passage record, at finish
@@ -153,6 +156,7 @@ class FlatPassage:
         if key in self._windows:
             raise ValueError(f"two windows for axle {key[0]} {key[1]}")
         self._windows[key] = window
+        self._axle_keys[key[0]] = [(key[0], s) for s in SIDES if (key[0], s) in self._windows]
         self._timings.pop(key[0], None)  # the axle's timing takes this window's header into account
         return self._release()
 
@@ -241,7 +245,7 @@ class FlatPassage:
         return self._progress[i] if i < len(self._progress) else self._final
 
     def _keys_of(self, axle: int) -> list[WheelKey]:
-        return [(axle, s) for s in SIDES if (axle, s) in self._windows]
+        return self._axle_keys.get(axle, [])
 
     def _timing(self, axle: int) -> tuple[float, float]:
         """(t_mid s, speed m/s) of an axle from its window headers; the slower wheel's speed."""
@@ -257,15 +261,16 @@ class FlatPassage:
         none (no surviving hit) are decided too, as their verdict cannot depend on it."""
         released: dict[WheelKey, FlatWheelResult] = {}
         axle, waiting = self._next_axle, False
+        axles = sorted(self._axle_keys) if self._final is not None else []
         while True:
             if self._final is None:
                 if len(self._keys_of(axle)) < len(SIDES):
                     break
             else:
-                remaining = sorted({a for a, _ in self._windows if a >= axle})
-                if not remaining:
+                at = bisect.bisect_left(axles, axle)
+                if at == len(axles):
                     break
-                axle = remaining[0]
+                axle = axles[at]
             if not self._settled(axle):
                 decided = self._judge_axle(axle, alone_only=waiting)
                 if decided is None:
