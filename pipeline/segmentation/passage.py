@@ -35,10 +35,12 @@ class Passage:
     foot_enabled: np.ndarray
     start_status: dict[str, np.ndarray] = field(default_factory=dict)  # status codes (see .health)
     references: dict[str, ReferenceLine] = field(default_factory=dict)
-    # (group, rail) -> the columns (and their ids) of that rail's windows
-    window_columns: dict[tuple[str, str], tuple[np.ndarray, list[str]]] = field(default_factory=dict)
-    # (group, rail) -> the conversion of those columns against the latest reference used
-    conversions: dict[tuple[str, str], ColumnConversion] = field(default_factory=dict)
+    # group -> the columns in the windows of both rails, and where each rail's are among
+    # them (and their ids)
+    window_columns: dict[str, tuple[np.ndarray, dict[str, tuple[slice | np.ndarray, list[str]]]]] = field(
+        default_factory=dict)
+    # group -> the conversion of those columns against the latest reference used
+    conversions: dict[str, ColumnConversion] = field(default_factory=dict)
     next_check: float | None = None
     axles: list[AxlePass] = field(default_factory=list)  # times: seconds since the trigger
     axle_times: list[float] = field(default_factory=list)  # when each axle passed the middle

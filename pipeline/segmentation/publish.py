@@ -25,6 +25,13 @@ from schemas.messages import PassageProgress, PassageRecord, PassageStarted, Whe
 Event = PassageStarted | WheelWindow | PassageProgress | PassageRecord
 
 
+def _positions(mask: np.ndarray) -> slice | np.ndarray:
+    """Where ``mask`` (bool, shape (c,)) is set: a slice when that is one piece (a view
+    when indexing), else the indices."""
+    at = np.flatnonzero(mask)
+    return slice(int(at[0]), int(at[-1]) + 1) if at.size and at[-1] - at[0] + 1 == at.size else at
+
+
 class Publisher:
     """What the segmenter still owes: window plans, progress steps and closing passages.
 
@@ -81,6 +88,7 @@ class Publisher:
         # every group cuts its part of every window it has processed, not only of the
         # first one waiting: a group that runs ahead must not overwrite its ring first
         for g in self.groups.values():
+            both_sides: dict[tuple[int, int], tuple[int, np.ndarray]] = {}  # see _cut
             for i, plan in enumerate(self.windows):
                 if g.name in plan.parts:
                     continue
@@ -89,7 +97,7 @@ class Publisher:
                 if not (done or force or i < overflow):
                     break
                 plan.forced |= not (done or force)
-                plan.parts[g.name] = self._cut(plan, g)
+                plan.parts[g.name] = self._cut(plan, g, both_sides)
         while self.windows and len(self.windows[0].parts) == len(self.groups):
             plan = self.windows.pop(0)
             if plan.forced:
@@ -132,26 +140,46 @@ class Publisher:
             return bisect.bisect_left(steps, True, lo=forced, key=waiting)
         return next((i for i in range(forced, len(steps)) if waiting(steps[i])), len(steps))
 
-    def _cut(self, plan: WindowPlan, g: SamplingGroup) -> GroupPart:
+    def _cut(self, plan: WindowPlan, g: SamplingGroup,
+             both_sides: dict[tuple[int, int], tuple[int, np.ndarray]]) -> GroupPart:
+        """Group ``g``'s part of a window.
+
+        Both wheels of an axle span the same samples against the same reference: the
+        strain of both rails' gratings is converted at once (one read, one conversion),
+        kept in ``both_sides`` (axle key -> first sample index, strain) for the other
+        wheel cut in the same pass over the waiting windows, and each wheel takes its
+        rail's columns: a read-only view where they are one piece (in the layout's order
+        a rail's gratings are), so no consumer can change the other wheel's numbers."""
         p = self.passages[plan.passage_key]
         s = g.stream
         if not s.started:
             return GroupPart(0, plan.t_lo_s, [], np.empty((0, 0)))
-        reference, status = p.group_state(g, self.foot, self.params)
-        key = g.name, plan.rail
-        if key not in p.window_columns:  # the status is fixed for the passage
-            columns = np.flatnonzero((g.rails == plan.rail) & (status == OK))
-            p.window_columns[key] = columns, [g.ids[c] for c in columns]
-        columns, ids = p.window_columns[key]
-        if g is self.foot:
-            reference = plan.foot_reference
-            lo, hi = plan.foot_range
+        if g.name not in p.window_columns:  # the status is fixed for the passage
+            status = p.group_state(g, self.foot, self.params)[1]
+            columns = np.flatnonzero(status == OK)
+            of_rail = {}
+            for rail in set(g.rails.tolist()):
+                at = _positions(g.rails[columns] == rail)
+                of_rail[rail] = at, [g.ids[c] for c in columns[at]]
+            p.window_columns[g.name] = columns, of_rail
+        columns, of_rail = p.window_columns[g.name]
+        at, ids = of_rail[plan.rail]
+        axle_key = plan.passage_key, plan.axle_index
+        if axle_key in both_sides:
+            lo, strain = both_sides.pop(axle_key)
         else:
-            reference = self.refits.group_reference(p, g, plan.refits)
-            lo, hi = sample_range(plan.t_lo_s, plan.t_hi_s, s.index_of)
-        if key not in p.conversions or p.conversions[key].reference is not reference:  # refitted
-            p.conversions[key] = column_conversion(reference, columns, g.k)
-        return GroupPart(lo, s.time_of(lo), list(ids), strain_of(s.read(lo, hi + 1, columns), lo, p.conversions[key]))
+            if g is self.foot:
+                reference = plan.foot_reference
+                lo, hi = plan.foot_range
+            else:
+                reference = self.refits.group_reference(p, g, plan.refits)
+                lo, hi = sample_range(plan.t_lo_s, plan.t_hi_s, s.index_of)
+            if g.name not in p.conversions or p.conversions[g.name].reference is not reference:  # refitted
+                p.conversions[g.name] = column_conversion(reference, columns, g.k)
+            strain = strain_of(s.read(lo, hi + 1, columns), lo, p.conversions[g.name])
+            strain.flags.writeable = False
+            both_sides[axle_key] = lo, strain
+        return GroupPart(lo, s.time_of(lo), list(ids), strain[:, at])
 
     def _window(self, plan: WindowPlan) -> WheelWindow:
         p = self.passages[plan.passage_key]

@@ -116,6 +116,8 @@ def test_every_axle_found_with_speed_direction_numbering_and_side(layout, consis
         assert (rows > 0.15 * len(strain)).all() and (rows < 0.85 * len(strain)).all()
         near = np.array([np.nanmax(strain[r - 3:r + 4, j]) for j, r in enumerate(rows)])
         assert (near > 0.8 * np.nanmax(strain, axis=0)).all()
+        # read-only, as a decoded window is: it may share memory with its axle's other wheel
+        assert not any(a.flags.writeable for a in w.strain_ue.values())
 
 
 def test_progress_knows_the_track_behind_the_last_axle_is_empty_long_before_the_record(layout):
