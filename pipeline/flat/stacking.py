@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-STACKED_SAMPLES = 200_000
-"""Samples of one array of a stacked filtering pass (~1.6 MB of float64): larger stacks measured
-slower (10-120 km/h; 64 wheels at 10 km/h in one stack make 20-30 MB arrays)."""
+STACKED_SAMPLES = 400_000
+"""Samples of one array of a stacked filtering pass (~3.2 MB of float64): an 8-car passage's
+preparation measured fastest at 400-600k (against 200k: 10 km/h 115 -> 103 ms, 30 km/h 47 -> 44,
+120 km/h 21.6 -> 19.7); 64 wheels at 10 km/h in one stack would make 20-30 MB arrays."""
 ELEMENTWISE_SAMPLES = 50_000
 """Samples of one array of a chain of elementwise passes (interpolation): its temporaries stay
 in the core's 1 MB L2 (200k measured 25 % slower at 10 km/h, 25k slower at 120 km/h)."""
