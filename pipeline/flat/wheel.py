@@ -603,17 +603,16 @@ def neighbour_loads_kN(plans: list[_Plan], window_columns: np.ndarray, t_cross_s
     rate_hz = per_column([p.rate_hz for p in plans])
     crossing_row = (t_cross_s - per_column([p.t0_s for p in plans])) * rate_hz
     rows_per_m = (rate_hz / per_column(speed_mps))[:, None]
-    frame_count = per_column([p.frame_count for p in plans])[:, None]
+    frame_count = per_column(np.array([p.frame_count for p in plans], dtype=np.uintp))[:, None]
     row_step = per_column([m[1] for m in memory])[:, None]
     column_start = per_column([m[2] for m in memory]) * window_columns
     first = np.cumsum([0] + widths[:-1]).tolist()
     for chunk in cache_sized_chunks(list(range(n_w)), [w * u_m.size for w in widths], ELEMENTWISE_SAMPLES):
         lo, hi = first[chunk[0]], first[chunk[-1]] + widths[chunk[-1]]
-        rows = np.rint(crossing_row[lo:hi, None] + u_m[None, :] * rows_per_m[lo:hi])
-        inside = (rows >= 0) & (rows < frame_count[lo:hi])
-        rows *= row_step[lo:hi]
-        rows += column_start[lo:hi, None]
-        at = rows.astype(np.intp)
+        at = np.rint(crossing_row[lo:hi, None] + u_m[None, :] * rows_per_m[lo:hi]).astype(np.intp)
+        inside = at.view(np.uintp) < frame_count[lo:hi]  # a row before the first wraps to a huge unsigned
+        at *= row_step[lo:hi]
+        at += column_start[lo:hi, None]
         for k in chunk:
             a, b = first[k] - lo, first[k] - lo + widths[k]
             seen = memory[k][0].take(at[a:b], mode="clip")  # rows outside the window: masked below
