@@ -36,24 +36,50 @@ def periodic_background_ue(centred_ue: np.ndarray, offsets: np.ndarray, min_grat
     float
         The background (microstrain); NaN when no time has ``min_gratings`` gratings.
     """
+    return periodic_backgrounds_ue(centred_ue, offsets, [np.shape(centred_ue)[0]], min_gratings)[0]
+
+
+def periodic_backgrounds_ue(centred_ue: np.ndarray, offsets: np.ndarray, sizes: list[int],
+                            min_gratings: int) -> list[float]:
+    """:func:`periodic_background_ue` of several wheels whose gratings are consecutive rows of one array.
+
+    Each wheel's time axis is laid after the previous one's, so all wheels are reduced in
+    one pass; each gets the same number as alone.
+
+    Parameters
+    ----------
+    centred_ue : ndarray, shape (n_rows, n_samples)
+        As for :func:`periodic_background_ue`, the wheels' rows one after another (NaN padded).
+    offsets : ndarray of int, shape (n_rows,)
+        Each row's first sample on its own wheel's axis (>= 0).
+    sizes : list of int
+        Rows of each wheel, summing to n_rows.
+    min_gratings : int
+
+    Returns
+    -------
+    list of float, one per wheel.
+    """
     centred_ue = np.asarray(centred_ue, dtype=float)
-    n_gratings, n_samples = centred_ue.shape
+    n_rows, n_samples = centred_ue.shape
     offsets = np.asarray(offsets, dtype=int)
-    if offsets.shape != (n_gratings,) or (n_gratings and offsets.min() < 0):
-        raise ValueError(f"need {n_gratings} non-negative offsets, got {offsets.tolist()}")
-    if n_gratings == 0:
-        return float("nan")
-    length = int(offsets.max()) + n_samples
+    if offsets.shape != (n_rows,) or sum(sizes) != n_rows or (n_rows and offsets.min() < 0):
+        raise ValueError(f"need {n_rows} non-negative offsets in wheels of {sizes} rows, got {offsets.tolist()}")
+    first = np.cumsum([0] + list(sizes)).tolist()
+    lengths = [int(offsets[r0:r1].max()) + n_samples if r1 > r0 else 0 for r0, r1 in zip(first[:-1], first[1:])]
+    bases = np.cumsum([0] + lengths).tolist()
     finite = np.isfinite(centred_ue)
-    when = offsets[:, None] + np.arange(n_samples)[None, :]
-    observed = np.bincount(when[finite], minlength=length) >= min_gratings
-    if not observed.any():
-        return float("nan")
-    largest = np.full(length, -np.inf)
+    when = (np.repeat(bases[:-1], sizes) + offsets)[:, None] + np.arange(n_samples)[None, :]
+    observed = np.bincount(when[finite], minlength=bases[-1]) >= min_gratings
+    largest = np.full(bases[-1], -np.inf)
     # One unbuffered scatter-maximum of every observed sample onto its time (a NaN-padded
     # (n_gratings, length) array and nanmax was 5x slower than a loop over rows, this is faster still).
     np.maximum.at(largest, when[finite], np.abs(centred_ue[finite]))
-    # np.median's value by one sort, without its ~50 us of per-call overhead.
-    ordered = np.sort(largest[observed])
-    half = ordered.size // 2
-    return float(ordered[half] if ordered.size % 2 else (ordered[half - 1] + ordered[half]) / 2.0)
+    backgrounds = []
+    for b0, b1 in zip(bases[:-1], bases[1:]):
+        # np.median's value by one sort, without its ~50 us of per-call overhead.
+        ordered = np.sort(largest[b0:b1][observed[b0:b1]])
+        half = ordered.size // 2
+        backgrounds.append(float("nan") if not ordered.size else
+                           float(ordered[half] if ordered.size % 2 else (ordered[half - 1] + ordered[half]) / 2.0))
+    return backgrounds

@@ -37,7 +37,7 @@ import numpy as np
 from schemas.layout import Layout
 from schemas.messages import FlatDefect, FlatResult, SensorHealth
 
-from pipeline.flat.background import periodic_background_ue
+from pipeline.flat.background import periodic_backgrounds_ue
 from pipeline.flat.chauvenet import anomaly_mask, chauvenet_half_widths
 from pipeline.flat.confirmation import Hit, confirm_hits, group_by_revolution
 from pipeline.flat.estimates import (chord_length_mm, depth_mm, hit_impact_frequencies_hz, impact_amplitude_ue, impact_kN,
@@ -211,9 +211,8 @@ def judge_wheels(wheels: list[PreparedWheel], ys: list[np.ndarray], posteriors: 
     (a padded sample is never anomalous and dilates nothing into the wheel's own samples),
     limits come from one predictive pass, and hits are confirmed in one call on a time axis
     where the wheels lie apart by more than the merge gap, so no hit can join two wheels;
-    every (hit, grating) pair is measured in one masked pass.  Each wheel gets the same
-    result as alone (only the impact RMS that places a hit, not kept, is summed over a
-    padded row).
+    every (hit, grating) pair is measured in one pass over the samples of its span.  Each
+    wheel gets the same result as alone, bit for bit.
 
     Parameters
     ----------
@@ -325,7 +324,6 @@ def _judged_rows(chunk: list[tuple[int, list[int]]], used_ids: list[list[str]], 
     the rows of wheels with a confirmed hit.
     """
     sizes = [len(columns) for _, columns in chunk]
-    n_seg = [ys[i].shape[0] for i, _ in chunk]
     lower, upper = loc - half_widths, loc + half_widths
     masks = np.empty(series.shape, dtype=bool)
     # Gratings' segments start at different window samples: each wheel's hits are confirmed on
@@ -386,14 +384,19 @@ def _judged_rows(chunk: list[tuple[int, list[int]]], used_ids: list[list[str]], 
             measured[k].append((largest[at:at + len(hit.gratings)], impact_rms[at:at + len(hit.gratings)]))
             at += len(hit.gratings)
     spreads = _neighbour_fractions(chunk, used_ids, wheels, hits, measured, series, loc, offsets, first, params)
+    # The periodic background of every wheel with a hit in one pass (a hit may not need it).
+    hit_wheels = [k for k in range(len(chunk)) if hits[k]]
+    hit_rows = np.concatenate([np.arange(first[k], first[k + 1]) for k in hit_wheels]) if hit_wheels else []
+    backgrounds = dict(zip(hit_wheels, periodic_backgrounds_ue(
+        series[hit_rows] - loc[hit_rows, None], all_offsets[hit_rows], [sizes[k] for k in hit_wheels],
+        params.min_gratings))) if hit_wheels else {}
     results = []
     lowers, uppers = lower.tolist(), upper.tolist()
     for k, ((i, columns), used) in enumerate(zip(chunk, used_ids)):
         r0, r1 = first[k], first[k + 1]
         limits = dict(zip(used, zip(lowers[r0:r1], uppers[r0:r1])))
-        results.append(_checked_hits(wheels[i], used, columns, hits[k], measured[k], spreads[k],
-                                     series[r0:r1, :n_seg[k]], loc[r0:r1], offsets[k], origins[k],
-                                     half_widths[r0:r1], limits, params) if hits[k]
+        results.append(_checked_hits(wheels[i], used, columns, hits[k], measured[k], spreads[k], backgrounds[k],
+                                     origins[k], half_widths[r0:r1], limits, params) if hits[k]
                        else Judged(wheels[i], used, [], [], [], limits))  # most wheels
     return results
 
@@ -521,19 +524,18 @@ def _neighbour_fractions(chunk: list[tuple[int, list[int]]], used_ids: list[list
 
 def _checked_hits(wheel: PreparedWheel, used: list[str], columns: list[int], hits: list[Hit],
                   measured: list[tuple[list[float], list[float]]],
-                  spreads: list[tuple[tuple[str, str], float] | None], series: np.ndarray, loc: np.ndarray,
-                  offsets: np.ndarray, origin: int, half_widths: np.ndarray, limits: dict[str, tuple[float, float]],
-                  params: FlatParams) -> Judged:
+                  spreads: list[tuple[tuple[str, str], float] | None], periodic_background: float, origin: int,
+                  half_widths: np.ndarray, limits: dict[str, tuple[float, float]], params: FlatParams) -> Judged:
     """One wheel's confirmed hits with their peaks and the per-wheel plausibility checks.
 
     ``measured`` holds per hit its gratings' largest |strain| and impact RMS
     (:func:`_hit_grating_peaks`, NaN where none), ``spreads`` per hit its strongest grating's
-    neighbours' share of its impact RMS (:func:`_neighbour_fractions`).  ``series`` is the used
-    gratings' normalised strain, shape (n_used, n_seg), ``loc`` their predictive location,
-    shape (n_used,); ``offsets`` their segments' start on the hits' time axis, whose sample 0
-    is window sample ``origin``.
+    neighbours' share of its impact RMS (:func:`_neighbour_fractions`), ``periodic_background``
+    the wheel's (:func:`~pipeline.flat.background.periodic_background_ue`, microstrain), kept in
+    the result only when a hit came as far as being compared with it.  The hits' time axis
+    starts at window sample ``origin``.
     """
-    background = None  # computed for the first hit that needs it: most wheels have none
+    background = None  # set at the first hit compared with it: most wheels have none
     summaries, peaks, rejected = [], [], {}
     for i, (hit, (largest, impact_rms), spread) in enumerate(zip(hits, measured, spreads)):
         per_grating = {used[g]: v for g, v in zip(hit.gratings, largest) if v == v}
@@ -569,8 +571,7 @@ def _checked_hits(wheel: PreparedWheel, used: list[str], columns: list[int], hit
                            f"min_neighbour_fraction {params.min_neighbour_fraction}: one grating disturbed, "
                            "not an impact on the rail")
         else:
-            if background is None:
-                background = periodic_background_ue(series - loc[:, None], offsets, params.min_gratings)
+            background = periodic_background
             if per_grating[strongest] < params.min_peak_over_background * background:
                 rejected[i] = (f"peak {per_grating[strongest]:.2f} ue is below {params.min_peak_over_background} "
                                f"x the wheel's periodic background ({background:.2f} ue): out-of-roundness "

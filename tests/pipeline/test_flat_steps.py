@@ -7,7 +7,7 @@ import scipy.signal
 import scipy.special
 import scipy.stats
 
-from pipeline.flat.background import periodic_background_ue
+from pipeline.flat.background import periodic_background_ue, periodic_backgrounds_ue
 from pipeline.flat.chauvenet import anomaly_mask, chauvenet_limits, student_t_quantiles
 from pipeline.flat.confirmation import confirm_hits, group_by_revolution
 from pipeline.flat.posterior import GratingPosterior
@@ -289,6 +289,22 @@ def test_periodic_background_is_the_median_largest_anomaly_where_enough_gratings
     struck[:, 700:705] = 50.0
     assert periodic_background_ue(struck, offsets, 3) == pytest.approx(expected, rel=0.05)
     assert np.isnan(periodic_background_ue(rows, offsets, 4))
+
+
+def test_periodic_backgrounds_of_stacked_wheels_equal_each_alone():
+    rng = np.random.default_rng(12)
+    wheels = []
+    for n_gratings, n_samples in ((3, 200), (4, 150), (2, 120), (0, 150)):
+        rows = rng.normal(size=(n_gratings, 200)) * rng.uniform(1, 4, size=(n_gratings, 1))
+        rows[:, n_samples:] = np.nan  # this wheel's own samples end there: NaN padding
+        rows[:, :rng.integers(0, 30)] = np.nan
+        wheels.append((rows, rng.integers(0, 80, size=n_gratings)))
+    together = periodic_backgrounds_ue(np.concatenate([rows for rows, _ in wheels]),
+                                       np.concatenate([offsets for _, offsets in wheels]),
+                                       [len(offsets) for _, offsets in wheels], 2)
+    alone = [periodic_background_ue(rows, offsets, 2) for rows, offsets in wheels]
+    assert np.isfinite(alone[:3]).all() and np.isnan(alone[3])
+    np.testing.assert_array_equal(together, alone)
 
 
 def test_periodic_background_refuses_offsets_that_do_not_match_the_rows():
