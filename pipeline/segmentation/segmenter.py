@@ -51,7 +51,7 @@ from pipeline.segmentation.pulses import PulseFinder, PulseSpan, pulse_centroids
 from pipeline.segmentation.records import direction_of
 from pipeline.segmentation.refits import Refitter
 from pipeline.segmentation.stream import Run
-from pipeline.segmentation.trigger import Trigger, rank_largest
+from pipeline.segmentation.trigger import Trigger, activity_reaches
 from pipeline.segmentation.windows import WindowPlan, window_span
 from schemas.keys import passage_id as make_passage_id
 from schemas.layout import Layout
@@ -436,7 +436,8 @@ class Segmenter:
             pulse_span = np.empty((0, 2))
         cut = np.searchsorted(pulse_block, np.arange(n_blocks + 1), side="left")
         p.tracker.offer(foot.x[spans.column], pulse_time, spans.column, pulse_span)
-        active = rank_largest((stats.maximum - ref_a) * self._foot_scale, p.foot_enabled, prm.trigger_rank)
+        active = activity_reaches((stats.maximum - ref_a) * self._foot_scale, p.foot_enabled, prm.trigger_rank,
+                                  prm.trigger_off_ue)
         all_lost = (stats.lost == n_detect)[:, self._foot_usable].all(axis=1)
         block_s = foot.block_s
         events: list[tuple[float, int, Event]] = []
@@ -448,7 +449,7 @@ class Segmenter:
         cut_l, t_next_l = cut.tolist(), t_next.tolist()
         after_trigger_l = (block_start >= p.trigger_index).tolist()
         over_cap_l = (t_first - p.t_start > prm.max_passage_s).tolist()
-        quiet_l = (active < prm.trigger_off_ue).tolist()
+        quiet_l = (~active).tolist()
         all_lost_l, block_start_l = all_lost.tolist(), block_start.tolist()
         rel_next_l = ((block_end - p.trigger_index) / foot.rate).tolist()
         # blocks that lost most samples of both rails' entry gratings, per travel direction

@@ -16,16 +16,16 @@ from pipeline.segmentation.params import SegmentationParams
 from pipeline.segmentation.stream import Run
 
 
-def rank_largest(strain_ue: np.ndarray, columns: np.ndarray, rank: int) -> np.ndarray:
-    """The ``rank``-largest value of each row (shape (K, m)) over ``columns`` (-inf for
-    NaN), shape (K,)."""
-    vals = strain_ue[:, columns]
-    vals[np.isnan(vals)] = -np.inf
-    # the rank is small: taking out the largest value rank - 1 times beats a partition
-    rows = np.arange(vals.shape[0])
-    for _ in range(min(rank, vals.shape[1]) - 1):
-        vals[rows, vals.argmax(axis=1)] = -np.inf
-    return vals.max(axis=1)
+def activity_reaches(strain_ue: np.ndarray, columns: np.ndarray, rank: int, level_ue: float) -> np.ndarray:
+    """Does the ``rank``-largest strain of each row (shape (K, m)) over ``columns`` (bool,
+    shape (m,); NaN counts as no strain) reach ``level_ue``?  bool, shape (K,); the
+    largest of fewer columns than ``rank`` is their smallest, and no column reaches nothing.
+
+    The ``rank``-largest value reaches a level exactly when ``rank`` values do: counted,
+    not sorted out.
+    """
+    reached = np.count_nonzero((strain_ue >= level_ue) & columns, axis=1)
+    return reached >= max(1, min(rank, np.count_nonzero(columns)))
 
 
 class Trigger:
@@ -79,8 +79,8 @@ class Trigger:
             ref = self._idle_reference(epoch)
             if ref is not None:
                 strain_max = (stats.maximum[k:stop] - ref) * self.scale
-                hit = np.flatnonzero(rank_largest(strain_max, self.usable, self.params.trigger_rank)
-                                     >= self.params.trigger_on_ue)
+                hit = np.flatnonzero(activity_reaches(strain_max, self.usable, self.params.trigger_rank,
+                                                      self.params.trigger_on_ue))
                 if hit.size:
                     return k + int(hit[0])
             k = stop

@@ -15,6 +15,7 @@ from pipeline.segmentation.health import HealthSoFar
 from pipeline.segmentation.progress import entry_gratings, least_travel_s
 from pipeline.segmentation.pulses import PulseFinder, pulse_centroids
 from pipeline.segmentation.stream import GroupStream
+from pipeline.segmentation.trigger import activity_reaches
 from schemas.layout import hybrid_layout, parse_layout
 from schemas.messages import PassageRecord, PassageStarted, WheelWindow
 
@@ -359,6 +360,20 @@ def test_activity_is_the_trigger_rank_largest_strain_so_two_bad_gratings_never_t
     foot[3 * 5000:, columns] += 100.0 * k[columns] * 1e-3
     events = feed_foot_only(layout, foot)
     assert [type(e) for e in events].count(PassageStarted) == passages
+
+
+@pytest.mark.parametrize("n_columns", [0, 2, 7])
+def test_activity_reaches_a_level_when_the_rank_largest_strain_does(n_columns):
+    rng = np.random.default_rng(4)
+    strain = rng.choice([0.0, 5.0, 8.0, 12.0, np.nan], size=(300, 7))  # ties and lost peaks
+    columns = np.zeros(7, dtype=bool)
+    columns[rng.permutation(7)[:n_columns]] = True
+    for rank in (1, 3, 9):
+        # the definition: the rank-largest value (NaN as no strain) of the chosen columns
+        ordered = -np.sort(-np.nan_to_num(strain[:, columns], nan=-np.inf), axis=1)
+        expected = (ordered[:, min(rank, n_columns) - 1] >= 8.0 if n_columns
+                    else np.zeros(len(strain), dtype=bool))
+        assert np.array_equal(activity_reaches(strain, columns, rank, 8.0), expected)
 
 
 def test_axle_tracker_bounds_only_the_pulses_released_to_it():
