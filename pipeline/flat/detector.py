@@ -46,7 +46,7 @@ from pipeline.flat.opposite import HitSummary, echo_source
 from pipeline.flat.params import FlatParams
 from pipeline.flat.posterior import GratingPosterior, column_moments, predictives, row_moments
 from pipeline.flat.proximity import dataset_outliers
-from pipeline.flat.stacking import cache_sized_chunks
+from pipeline.flat.stacking import ELEMENTWISE_SAMPLES, cache_sized_chunks
 from pipeline.flat.state import FlatSiteState
 from pipeline.flat.wheel import PreparedWheel
 
@@ -384,12 +384,14 @@ def _judged_rows(chunk: list[tuple[int, list[int]]], used_ids: list[list[str]], 
             measured[k].append((largest[at:at + len(hit.gratings)], impact_rms[at:at + len(hit.gratings)]))
             at += len(hit.gratings)
     spreads = _neighbour_fractions(chunk, used_ids, wheels, hits, measured, series, loc, offsets, first, params)
-    # The periodic background of every wheel with a hit in one pass (a hit may not need it).
+    # The periodic background of the wheels with a hit, a cache-sized stack of them at a time
+    # (a hit may not need it).
     hit_wheels = [k for k in range(len(chunk)) if hits[k]]
-    hit_rows = np.concatenate([np.arange(first[k], first[k + 1]) for k in hit_wheels]) if hit_wheels else []
-    backgrounds = dict(zip(hit_wheels, periodic_backgrounds_ue(
-        series[hit_rows] - loc[hit_rows, None], all_offsets[hit_rows], [sizes[k] for k in hit_wheels],
-        params.min_gratings))) if hit_wheels else {}
+    backgrounds = {}
+    for group in cache_sized_chunks(hit_wheels, [sizes[k] * series.shape[1] for k in hit_wheels], ELEMENTWISE_SAMPLES):
+        rows = np.concatenate([np.arange(first[k], first[k + 1]) for k in group])
+        backgrounds.update(zip(group, periodic_backgrounds_ue(series[rows] - loc[rows, None], all_offsets[rows],
+                                                              [sizes[k] for k in group], params.min_gratings)))
     results = []
     lowers, uppers = lower.tolist(), upper.tolist()
     for k, ((i, columns), used) in enumerate(zip(chunk, used_ids)):
