@@ -310,9 +310,10 @@ class AxleTracker:
         """
         if self._bound is None:
             self._merge_released()
-            self._bound = float(np.min(self._middle_bounds(np.concatenate([self._x, self._dropped_x]),
-                                                           np.concatenate([self._t, self._dropped_t])),
-                                       initial=np.inf))
+            bound = np.minimum.reduce(self._middle_bounds(self._x, self._t), initial=np.inf)
+            if self._dropped_t.size:
+                bound = min(bound, np.minimum.reduce(self._middle_bounds(self._dropped_x, self._dropped_t)))
+            self._bound = float(bound)
         return self._bound
 
     def _middle_bounds(self, x_m: np.ndarray, t_s: np.ndarray) -> np.ndarray:

@@ -101,13 +101,12 @@ class PulseFinder:
         on, off = self.on_ue, self.off_ue
         n_blocks, m = strain_hi.shape
         # a cell whose every read sample is below off (above on) ends low (high), NaN or not
-        seen = (lost < block_len) & enabled
-        low = seen & (strain_hi < off - _BOUND_SLACK_UE)
-        high = seen & (strain_lo > on + _BOUND_SLACK_UE)
+        # (the bounds of an all-NaN cell are NaN: neither); an all-NaN cell, one between
+        # the thresholds and a disabled column carry the state; the rest are looked at
+        low = (strain_hi < off - _BOUND_SLACK_UE) & enabled
+        high = (strain_lo > on + _BOUND_SLACK_UE) & enabled
         between = (strain_lo > off + _BOUND_SLACK_UE) & (strain_hi < on - _BOUND_SLACK_UE)
-        carry = (lost == block_len) | between | ~enabled
-        unsure = ~(low | high | carry)
-        ub, uc = np.nonzero(unsure)
+        ub, uc = np.nonzero(enabled & ~(low | high | between | (lost == block_len)))
 
         # states are set as 2 * position + state (-1: left unchanged), so that a running
         # maximum gives the latest setting so far and its lowest bit the state it set
