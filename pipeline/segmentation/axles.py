@@ -20,6 +20,7 @@ next axle's pulse starts about a metre or more later).
 
 from __future__ import annotations
 
+import functools
 import math
 import operator
 import statistics
@@ -142,17 +143,32 @@ def leading_velocity(x_m: np.ndarray, t_s: np.ndarray, column: np.ndarray) -> fl
     The first pulse a grating sees belongs to the leading axle, whatever the direction;
     the robust slope ignores the odd grating that missed it.  None with < 4 positions.
     """
-    _, first = np.unique(column, return_index=True)
-    if np.unique(x_m[first]).size < 4:
+    first_of: dict[int, int] = {}
+    for k, c in enumerate(column.tolist()):
+        first_of.setdefault(c, k)
+    first = np.fromiter(first_of.values(), dtype=np.int64, count=len(first_of))
+    x, t = x_m[first], t_s[first]
+    if len(set(x.tolist())) < 4:
         return None
-    # Theil-Sen: the median slope over all pairs of distinct times
-    i, j = np.triu_indices(first.size, 1)
-    dt = t_s[first][j] - t_s[first][i]
+    # Theil-Sen: the median slope over all pairs of distinct times (each pair once, either way round)
+    i, j = _pairs(first.size)
+    dt = t[j] - t[i]
     distinct = dt != 0
     if not distinct.any():
         return None
-    slope = float(np.median((x_m[first][j] - x_m[first][i])[distinct] / dt[distinct]))
+    slopes = np.sort((x[j] - x[i])[distinct] / dt[distinct])
+    half = slopes.size // 2
+    slope = float(slopes[half] if slopes.size % 2 else (slopes[half - 1] + slopes[half]) / 2)  # np.median's
     return slope if np.isfinite(slope) and slope != 0 else None
+
+
+@functools.lru_cache(maxsize=64)
+def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices (i, j) of every pair i < j of n items (``np.triu_indices(n, 1)``), cached
+    (read-only)."""
+    i, j = np.triu_indices(n, 1)
+    i.flags.writeable = j.flags.writeable = False
+    return i, j
 
 
 class AxleTracker:

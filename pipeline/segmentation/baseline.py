@@ -49,19 +49,20 @@ def block_stats(values: np.ndarray, block_len: int) -> BlockStats:
     # contiguous rows of K * m cells instead of short rows per block
     blocks = np.empty((block_len, n_blocks, m))
     blocks[...] = values.reshape(n_blocks, block_len, m).transpose(1, 0, 2)
+    maximum = np.fmax.reduce(blocks, axis=0)
     mean = blocks.sum(axis=0).ravel()
-    holed = np.flatnonzero(np.isnan(mean))  # only these cells need their NaN counted
     mean /= block_len
-    lost = np.zeros(n_blocks * m, dtype=np.int64)
+    # a cell with a NaN has a NaN sum; one whose every sample is lost (a dead grating) has
+    # a NaN maximum too and keeps its NaN mean: only the partly lost ones are looked into
+    empty = np.isnan(maximum).ravel()
+    lost = np.where(empty, block_len, 0)
+    holed = np.flatnonzero(np.isnan(mean) & ~empty)
     if holed.size:
         cells = blocks.reshape(block_len, -1).T[holed]  # (h, block_len)
         lost_mask = np.isnan(cells)
         lost[holed] = lost_mask.sum(axis=1)
-        valid = block_len - lost[holed]
-        mean[holed] = np.where(valid > 0, np.where(lost_mask, 0.0, cells).sum(axis=1) / np.maximum(valid, 1),
-                               np.nan)
-    return BlockStats(mean.reshape(n_blocks, m), np.fmax.reduce(blocks, axis=0),
-                      np.fmin.reduce(blocks, axis=0), lost.reshape(n_blocks, m))
+        mean[holed] = np.where(lost_mask, 0.0, cells).sum(axis=1) / (block_len - lost[holed])
+    return BlockStats(mean.reshape(n_blocks, m), maximum, np.fmin.reduce(blocks, axis=0), lost.reshape(n_blocks, m))
 
 
 @dataclass(frozen=True)
