@@ -34,6 +34,7 @@ end, progress step, passage end).
 from __future__ import annotations
 
 import math
+import operator
 import sys
 from collections import Counter
 
@@ -57,6 +58,7 @@ from schemas.keys import passage_id as make_passage_id
 from schemas.layout import Layout
 from schemas.messages import PassageStarted
 
+_BY_TIME_THEN_SEQUENCE = operator.itemgetter(0, 1)  # of a (time, sequence, event) item
 _AXLE_LOOK_M = 2.5  # an open passage's foot data is looked at at least every this much travel
 _COUNTERS = ("malformed_batches", "passages", "passages_capped", "passages_without_axles",
              "axles", "axles_split_pulses", "windows", "windows_clipped", "windows_forced",
@@ -219,7 +221,7 @@ class Segmenter:
 
     @staticmethod
     def _sorted(events: list[tuple[float, int, Event]]) -> list[Event]:
-        return [e for _, _, e in sorted(events, key=lambda item: (item[0], item[1]))]
+        return [e for _, _, e in sorted(events, key=_BY_TIME_THEN_SEQUENCE)]
 
     # ------------------------------------------------------------------ runs of blocks
     def _drain(self, g: SamplingGroup, final: bool) -> list[tuple[float, int, Event]]:
