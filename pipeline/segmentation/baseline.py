@@ -101,7 +101,7 @@ def refit_reference(reference: ReferenceLine, index_mid: np.ndarray, mean_nm: np
     reference : ReferenceLine
         The current line; columns without a quiet block keep it.
     index_mid : np.ndarray
-        Mid sample index of each block, shape (r,).
+        Mid sample index of each block, ascending, shape (r,), r >= 1.
     mean_nm : np.ndarray
         Block means, nm, shape (r, m) (NaN: block all lost).
     quiet : np.ndarray
@@ -123,7 +123,8 @@ def refit_reference(reference: ReferenceLine, index_mid: np.ndarray, mean_nm: np
     y_bar = y.sum(axis=0) / n_safe
     di = np.where(w, i - i_bar, 0.0)
     sxx = (di * di).sum(axis=0)
-    span = np.where(w, i, -np.inf).max(axis=0) - np.where(w, i, np.inf).min(axis=0)
+    # blocks in sample order: a column's span runs from its first to its last block used
+    span = index_mid[len(w) - 1 - np.argmax(w[::-1], axis=0)] - index_mid[np.argmax(w, axis=0)]
     own_slope = (n >= 2) & (sxx > 0) & (span >= min_span_samples)
     slope = np.where(own_slope, (di * (y - y_bar)).sum(axis=0) / np.where(sxx > 0, sxx, 1.0),
                      reference.slope_nm_per_sample)

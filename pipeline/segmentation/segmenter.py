@@ -51,7 +51,7 @@ from pipeline.segmentation.publish import Event, Publisher
 from pipeline.segmentation.pulses import PulseFinder, PulseSpan, pulse_centroids
 from pipeline.segmentation.records import direction_of
 from pipeline.segmentation.refits import Refitter
-from pipeline.segmentation.stream import Run
+from pipeline.segmentation.stream import Run, all_set
 from pipeline.segmentation.trigger import Trigger, activity_reaches
 from pipeline.segmentation.windows import WindowPlan, window_span
 from schemas.keys import passage_id as make_passage_id
@@ -513,9 +513,12 @@ class Segmenter:
             if stop_at is not None:
                 break
         p.open_steps += n_steps
-        counted = (t_first >= p.t_start) & (np.arange(n_blocks) <= k)
-        p.foot_lost += stats.lost[counted].sum(axis=0)
-        p.foot_samples += int(counted.sum()) * n_detect
+        # the blocks taken from the passage start on: usually all of them (one slice)
+        after_start = t_first[:k + 1] >= p.t_start
+        counted = slice(0, k + 1) if all_set(after_start) else np.flatnonzero(after_start)
+        lost = stats.lost[counted]
+        p.foot_lost += lost.sum(axis=0)
+        p.foot_samples += len(lost) * n_detect
         p.foot_ptp = np.fmax(p.foot_ptp, np.fmax.reduce(stats.maximum[counted] - stats.minimum[counted],
                                                         axis=0, initial=-np.inf))
         if closed_at is not None:
