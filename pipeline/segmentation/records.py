@@ -74,7 +74,7 @@ def grating_health(lost_fraction: np.ndarray, max_ptp_nm: np.ndarray, faulty: np
     A grating found dead or stuck before the passage (and so left out of it) keeps that
     status; one that delivered nothing at all during the passage is dead.
     """
-    lost = np.minimum(np.maximum(np.where(np.isnan(lost_fraction), 1.0, lost_fraction), 0.0), 1.0)
+    lost = np.fmax(np.fmin(lost_fraction, 1.0), 0.0)  # clipped to [0, 1], NaN (nothing observed) to 1
     status = grating_status(lost, max_ptp_nm, faulty, dead_lost_fraction, stuck_nm)
     if status_at_start is not None:
         status = np.where((status_at_start != OK) & (status == OK), status_at_start, status)
