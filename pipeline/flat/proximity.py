@@ -166,7 +166,8 @@ def dataset_outliers(counts: np.ndarray, sums: np.ndarray, squares: np.ndarray, 
             by_size.setdefault(n, []).append(first[g])
     for n, starts in by_size.items():
         rows = (np.array(starts)[:, None] + np.arange(n)[None, :]).ravel()
-        similarity = similarity_matrix(pdfs[rows].reshape(len(starts), n, -1))
+        # Usually every grating has as many datasets (its rail's wheels): all PDFs in order, no copy.
+        similarity = similarity_matrix((pdfs if rows.size == len(pdfs) else pdfs[rows]).reshape(len(starts), n, -1))
         medoid = np.argmax(similarity.sum(axis=-2), axis=-1)
         to_medoid = similarity[np.arange(len(starts)), medoid]
         outliers[rows] = (to_medoid < min_fraction_of_median * np.median(to_medoid, axis=-1, keepdims=True)).ravel()
