@@ -682,17 +682,17 @@ def mark_ringing(judged: dict[WheelKey, Judged], circumferences: dict[WheelKey, 
             continue
         shortest, longest = circumferences[key]
         most = ringing_turns(shortest, half_array_m, params)
-        rolled = np.array([_rolled_m(j, i) for i in kept])
-        for group in group_by_revolution(rolled, (shortest, longest), params.revolution_tolerance_m):
+        rolled = {i: _rolled_m(j, i) for i in kept}
+        for group in group_by_revolution(list(rolled.values()), (shortest, longest), params.revolution_tolerance_m):
             members = [kept[g] for g in group]
             strongest = max(members, key=lambda i: j.summaries[i].peak_ue)
-            s0 = _rolled_m(j, strongest)
+            s0 = rolled[strongest]
             spans = []
             for turns in [t for n in range(1, most + 1) for t in (-n, n)]:
                 near, far = sorted((s0 + turns * shortest, s0 + turns * longest))
                 near -= params.revolution_tolerance_m
                 far += params.revolution_tolerance_m
-                if all(not near <= _rolled_m(j, i) <= far for i in members):
+                if all(not near <= rolled[i] <= far for i in members):
                     spans.append((j.wheel.t_mid_s + near / j.wheel.speed_mps,
                                    j.wheel.t_mid_s + far / j.wheel.speed_mps))
             defects.append((j.summaries[strongest].peak_ue, key, strongest, spans))
