@@ -20,7 +20,6 @@ axle whose windows are not out yet.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -85,12 +84,15 @@ def entry_gratings(x_m: np.ndarray, rails: np.ndarray, usable: np.ndarray, x_mid
     return EntryGratings(columns, distance)
 
 
-def least_travel_s(distance_m: float, speed_mps: float, accel_mps2: float, max_speed_mps: float) -> float:
-    """Shortest time to cover ``distance_m`` from at most ``speed_mps``, speeding up by at
-    most ``accel_mps2`` and never above ``max_speed_mps``, s (negative for a negative
-    distance: covered that long ago at the top speed)."""
-    if distance_m <= 0:
-        return distance_m / max_speed_mps
+def least_travel_s(distance_m: np.ndarray, speed_mps: np.ndarray, accel_mps2: float,
+                   max_speed_mps: float) -> np.ndarray:
+    """Shortest time to cover ``distance_m`` from at most ``speed_mps`` (arrays of one
+    shape, or numbers), speeding up by at most ``accel_mps2`` and never above
+    ``max_speed_mps``, s (negative for a negative distance: covered that long ago at the
+    top speed)."""
+    distance = np.asarray(distance_m, dtype=float)
+    top = distance / max_speed_mps
+    ahead = np.where(distance > 0, distance, 1.0)  # the kinematics only where there is a way to go
     # u t + a t^2 / 2 = d, in the form that stays exact for small a
-    accelerating = 2 * distance_m / (speed_mps + math.sqrt(speed_mps * speed_mps + 2 * accel_mps2 * distance_m))
-    return max(accelerating, distance_m / max_speed_mps)
+    accelerating = 2 * ahead / (speed_mps + np.sqrt(speed_mps * speed_mps + 2 * accel_mps2 * ahead))
+    return np.where(distance > 0, np.maximum(accelerating, top), top)

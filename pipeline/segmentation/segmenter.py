@@ -453,18 +453,20 @@ class Segmenter:
         over_cap_l = (t_first - p.t_start > prm.max_passage_s).tolist()
         quiet_l = (~active).tolist()
         all_lost_l, block_start_l = all_lost.tolist(), block_start.tolist()
-        rel_next_l = ((block_end - p.trigger_index) / foot.rate).tolist()
+        rel_next = (block_end - p.trigger_index) / foot.rate
+        rel_next_l = rel_next.tolist()
         # blocks that lost most samples of both rails' entry gratings, per travel direction
         mostly_lost = 2 * stats.lost > n_detect
         blind = {d: mostly_lost[:, e.columns].all(axis=1) for d, e in p.entry.items()}
         blind_l = (blind[1] | blind[-1]).tolist()
         step_l = ((block_end % self._progress_len == 0) & (block_end > p.trigger_index)).tolist()
-        # progress steps in plain floats, from facts that change only with the axles and
-        # the lost-data bounds (see Passage.step_facts)
+        # progress steps: at each, the facts that change only with the axles and the
+        # lost-data bounds (see Passage.step_facts) and the tracker's bound; their bounds
+        # are worked out for all of them after the loop (_queue_steps)
         facts = None
-        n_steps = 0
-        max_speed, factor, accel, health_len = (self._max_speed, self._speed_factor, prm.max_accel_mps2,
-                                                self._health_len)
+        step_at: list[int] = []
+        step_facts: list[tuple] = []
+        step_pooled: list[float] = []
         for k in range(n_blocks):
             a, b = cut_l[k], cut_l[k + 1]
             if b > a:
@@ -490,16 +492,9 @@ class Segmenter:
             if step_l[k]:
                 if facts is None or facts[0] != len(p.axles):
                     facts = p.step_facts(prm.pulse_lag_m, self._slack_m)
-                n_axles, v_last, t_last, distance, blind_bound = facts
-                speed = max_speed if v_last is None else min(max_speed, factor * v_last
-                                                             + accel * max(rel_now - t_last, 0.0))
-                unseen = rel_now + least_travel_s(distance, speed, accel, max_speed)
-                index = block_start_l[k] + bl
-                self._out.steps.append(ProgressStep(p.key, index, t_now, n_axles,
-                                                   min(unseen, p.tracker.earliest_middle_s(), blind_bound),
-                                                   index % health_len == 0))
-                n_steps += 1
-                p.last_step_t = t_now
+                step_at.append(k)
+                step_facts.append(facts)
+                step_pooled.append(p.tracker.earliest_middle_s())
             if after_trigger_l[k]:
                 if p.quiet_s >= prm.quiet_min_s and p.quiet_s >= p.quiet_needed(rel_now, prm):
                     closed_at = block_start_l[k] + bl
@@ -512,7 +507,8 @@ class Segmenter:
                     break
             if stop_at is not None:
                 break
-        p.open_steps += n_steps
+        if step_at:
+            self._queue_steps(p, np.array(step_at), step_facts, step_pooled, block_end, t_next, rel_next)
         # the blocks taken from the passage start on: usually all of them (one slice)
         after_start = t_first[:k + 1] >= p.t_start
         counted = slice(0, k + 1) if all_set(after_start) else np.flatnonzero(after_start)
@@ -533,6 +529,31 @@ class Segmenter:
         return stop_at, events
 
     # ------------------------------------------------------------------ progress
+    def _queue_steps(self, p: Passage, at: np.ndarray, facts: list[tuple], pooled: list[float],
+                     block_end: np.ndarray, t_next: np.ndarray, rel_next: np.ndarray) -> None:
+        """Queue the progress steps at the ends of blocks ``at`` (offsets in the stretch,
+        shape (s,)) of passage ``p``, each with its step facts and the tracker's bound then.
+
+        An unseen axle's speed is at most the last axle's (plus the margin), growing by at
+        most the largest acceleration since, and never above the top speed (any speed up
+        to it before the first axle); see :mod:`.progress` for the bound."""
+        prm = self.params
+        n_axles, v_last, t_last, distance, blind_bound = zip(*facts)
+        rel = rel_next[at]
+        known = np.array([v is not None for v in v_last])
+        speed = np.full(at.size, self._max_speed)
+        if known.any():
+            grown = (self._speed_factor * np.array(v_last, dtype=float)[known]
+                     + prm.max_accel_mps2 * np.maximum(rel[known] - np.array(t_last)[known], 0.0))
+            speed[known] = np.minimum(self._max_speed, grown)
+        unseen = rel + least_travel_s(np.array(distance), speed, prm.max_accel_mps2, self._max_speed)
+        bound = np.minimum(np.minimum(unseen, pooled), blind_bound)
+        index = block_end[at]
+        t_step = t_next[at]
+        self._out.steps += [ProgressStep(p.key, i, t, n, b, check) for i, t, n, b, check in zip(
+            index.tolist(), t_step.tolist(), n_axles, bound.tolist(), (index % self._health_len == 0).tolist())]
+        p.open_steps += at.size
+        p.last_step_t = float(t_step[-1])
 
 
 
