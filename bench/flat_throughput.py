@@ -8,7 +8,8 @@ flat) per speed, then, on a site state learned from that passage:
 - feeds the windows and progress messages every 50 ms of stream time (made from the
   passage record, as the segmenter's contract says) in time order to a ``FlatPassage``
   and prints the CPU time of the calls that released verdicts (the latency a live worker
-  adds after a wheel's windows and its context have arrived) and how long after its axle
+  adds after a wheel's windows and its context have arrived; the objects made before are
+  frozen out of the garbage collector's passes, as the worker's start-up objects are) and how long after its axle
   passed the array middle each wheel was released, in stream time.
 
 Run it on an otherwise idle core: the figures are measured in one run, not a promise.
@@ -35,6 +36,7 @@ from interrogator_sim.thesis import thesis_test1_scenario  # noqa: E402
 from pipeline.flat import FlatParams, FlatPassage, context_distance_m, detect_flats  # noqa: E402
 from schemas.layout import default_layout  # noqa: E402
 from schemas.messages import PassageProgress, PassageStarted, WheelWindow  # noqa: E402
+from services.runtime import freeze_startup_objects  # noqa: E402
 
 PROGRESS_STEP_S = 0.05
 
@@ -95,6 +97,7 @@ def main() -> None:
         duration = passage.t_end_s - passage.t_start_s
         print(f"{speed:g} km/h: {len(windows)} wheels, passage {duration:.1f} s, detection "
               f"{best * 1e3:.0f} ms CPU -> {duration / best:.0f}x real time")
+        freeze_startup_objects()  # as `trackside detect` does: no ~30 ms collector pass over the imports
         cpu, waits, released = early_latency(layout, passage, windows, params, state)
         if cpu:
             print(f"  early verdicts: {released} of {len(windows)} wheels before the passage end; releasing "

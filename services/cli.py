@@ -10,7 +10,7 @@ import sys
 import time
 from pathlib import Path
 
-from services.runtime import SOFTWARE_VERSION, die_with_parent, setup_logging, stop_on_signals
+from services.runtime import SOFTWARE_VERSION, die_with_parent, freeze_startup_objects, setup_logging, stop_on_signals
 from services.settings import Settings, SettingsError, load_settings
 from services.transport import DEFAULT_HUB
 
@@ -107,7 +107,9 @@ def cmd_segment(args) -> int:
     setup_logging("segment")
     settings = _settings(args)
     stop = stop_on_signals()
-    SegmentService(_layout(settings), settings.connect, train=_train(settings)).run(stop)
+    service = SegmentService(_layout(settings), settings.connect, train=_train(settings))
+    freeze_startup_objects()
+    service.run(stop)
     return 0
 
 
@@ -125,6 +127,7 @@ def cmd_detect(args) -> int:
                                 instance=settings.instance, max_passage_s=settings.max_passage_s)
     except ValueError as err:
         raise SettingsError(str(err)) from None
+    freeze_startup_objects()
     service.run(stop)
     return 0
 

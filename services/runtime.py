@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ctypes
+import gc
 import logging
 import os
 import signal
@@ -31,6 +32,15 @@ def stop_on_signals() -> threading.Event:
     signal.signal(signal.SIGINT, _handler)
     signal.signal(signal.SIGTERM, _handler)
     return stop
+
+
+def freeze_startup_objects() -> None:
+    """Keep what start-up created (modules, layout, configuration, site state: ~80k objects)
+    out of the cyclic garbage collector's full passes.  Each pass over them took ~30 ms on
+    this machine, inside whichever call happened to trigger it (a wheel's release: half the
+    50 ms a verdict may take).  They live as long as the process, so nothing is lost."""
+    gc.collect()
+    gc.freeze()
 
 
 def die_with_parent() -> None:
