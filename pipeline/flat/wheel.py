@@ -620,9 +620,9 @@ def neighbour_loads_kN(plans: list[_Plan], window_columns: np.ndarray, t_cross_s
             np.copyto(loads[k, :, :widths[k]], seen.T, where=inside[a:b].T)
     # Median over the gratings seen by one sort (NaN sorts last; nanmedian is 10x slower here).
     count = np.isfinite(loads).sum(axis=2)
-    ordered = np.sort(loads, axis=2)
-    middle = (np.take_along_axis(ordered, (np.maximum(count - 1, 0) // 2)[..., None], axis=2)
-              + np.take_along_axis(ordered, (count // 2)[..., None], axis=2))[..., 0] / 2.0
+    ordered = np.sort(loads, axis=2).ravel()
+    row_start = np.arange(0, ordered.size, widest).reshape(count.shape)  # each profile point's gratings
+    middle = (ordered.take(row_start + np.maximum(count - 1, 0) // 2) + ordered.take(row_start + count // 2)) / 2.0
     # A median of fewer than 3 gratings is one grating's noise: unseen, below any neighbour.
     profile = np.where(count >= 3, middle, -np.inf).reshape(len(plans), 2, side_m.size)
     at = np.argmax(profile, axis=2)
