@@ -144,6 +144,7 @@ def cmd_api(args) -> int:
     app = create_app(settings.data_dir / "trackside.sqlite", connect=settings.connect,
                      data_dir=settings.data_dir, api_key=settings.api_key,
                      protect_reads=settings.api_protect_reads, retention=retention)
+    freeze_startup_objects()
     # Live-event streams would otherwise hold a shutdown open.
     uvicorn.run(app, host=settings.api_host, port=settings.api_port, log_level="warning",
                 timeout_graceful_shutdown=2)
