@@ -72,12 +72,12 @@ def _nan_median_first_axis(stack: np.ndarray, finite: np.ndarray | None = None) 
 
     ``finite`` is ``np.isfinite(stack)`` when the caller has it already.
     """
-    ordered = np.sort(stack, axis=0)  # NaN sort last
+    ordered = np.sort(stack, axis=0).ravel()  # NaN sort last
     count = (np.isfinite(stack) if finite is None else finite).sum(axis=0)
-    low = np.clip((count - 1) // 2, 0, None)
-    high = np.clip(count // 2, 0, None)
-    pick = lambda k: np.take_along_axis(ordered, k[None], axis=0)[0]  # noqa: E731
-    return np.where(count > 0, 0.5 * (pick(low) + pick(high)), np.nan)
+    # Flat index of the k-th of each position's sorted values: k rows of the other axes on.
+    position = np.arange(count.size).reshape(count.shape)
+    pick = lambda k: ordered.take(np.clip(k, 0, None) * count.size + position)  # noqa: E731
+    return np.where(count > 0, 0.5 * (pick((count - 1) // 2) + pick(count // 2)), np.nan)
 
 
 def fuse_ideal_responses(wheels: list[PreparedWheel], own_zone_m: float,
