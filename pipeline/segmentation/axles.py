@@ -411,7 +411,7 @@ class AxleTracker:
                 continue
             t_mid, v, inliers = fit
             used = members[inliers]
-            out.append(AxlePass(t_mid, v, self._distinct(used),
+            out.append(AxlePass(t_mid, v, used.size,
                                 tuple(sorted(set(self.column_rails[self._col[used]].tolist())))))
             self.velocity_hint = v
             if self.direction is None:
@@ -440,16 +440,13 @@ class AxleTracker:
                 earliest[c] = (t, i)
         return np.array(sorted(i for _, i in earliest.values()), dtype=np.int64)
 
-    def _distinct(self, members: np.ndarray) -> int:
-        """Number of distinct gratings among pulses ``members``."""
-        return int(np.count_nonzero(np.bincount(self._col[members])))
-
     def _fit(self, members: np.ndarray):
-        if self._distinct(members) < self.min_gratings:
+        """Line fit of pulses ``members``, one per grating (as :meth:`_leading` gives them,
+        so their count is the gratings'); None with too few gratings in or after it."""
+        if members.size < self.min_gratings:
             return None
         t_mid, v, inliers = fit_line(self._x[members], self._t[members], self.x_mid)
-        if abs(v) < 1e-6 or (np.count_nonzero(inliers) < inliers.size
-                              and self._distinct(members[inliers]) < self.min_gratings):
+        if abs(v) < 1e-6 or np.count_nonzero(inliers) < self.min_gratings:
             return None
         return t_mid, v, inliers
 
