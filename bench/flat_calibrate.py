@@ -16,8 +16,12 @@ simulator, the segmentation and ``detect_flats`` with the current parameters, an
   + (g0 + g1 ln v) ln(g / f_ref) + s cos(2 pi x_s / p)
   (A* = the strongest revolution's anomaly at the impact point, f and g the RMS
   frequencies of its impact pulse and of the pulse's slope, x_s its distance from the
-  nearest sleeper; v in m/s; P the estimated static
-  wheel load) by robust least squares on the detected defects of both kinds together;
+  nearest sleeper; v in m/s; P the wheel load as the gratings see it, its neighbours' share in,
+  evidence "seen_load_kN") by robust least squares on the detected defects of both kinds together
+  (the pooled relation), and again on each kind alone (``depth_fresh_coefficients``,
+  ``depth_rounded_coefficients``);
+* ``depth_kind_weights``: the logistic model of P(rounded) over ``KIND_TERMS``, by maximum
+  likelihood (a small ridge) on the same defects;
 * ``impact_coefficients``: P_max - P_static = k0 + k1 A (kN, A the hit's largest anomaly)
   against the simulator's peak hit force, on fresh flats at <= 50 km/h.
 
@@ -27,8 +31,9 @@ vehicles of random kind, speed 10-120 km/h and depth 0.1-0.4 mm (seeds 5000 + ru
 generator 21).  Hold-out: ``--holdout-runs`` more (seeds 7000 + run, generator 22).  All
 disjoint from the benchmarks (bench/flat_random.py seeds 1-3, bench/flat_blind_test.py).
 
-Printed: the residual of the previous relation (without the sharpness, edge and sleeper terms)
-and of the new one against candidate factors on the calibration set, the values to paste
+Printed: the residual of the pooled relation and of the by-kind relations (as the detector
+takes them: the kind model's call, the pooled relation where a frequency is missing) against
+candidate factors on the calibration set, the values to paste
 into ``pipeline/flat/params.py``, the fit errors, a 4-fold cross-validated figure and the
 hold-out figure per kind.
 
@@ -46,6 +51,7 @@ from pathlib import Path
 
 import numpy as np
 import scipy.optimize
+import scipy.special
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -53,7 +59,8 @@ from harness import simulate_and_segment  # noqa: E402
 
 from pipeline.flat import FlatParams, detect_flats  # noqa: E402
 from pipeline.flat.detector import unusable_gratings  # noqa: E402
-from pipeline.flat.estimates import hit_impact_frequencies_hz, impact_amplitude_ue, sleeper_cosine_at  # noqa: E402
+from pipeline.flat.estimates import (depth_terms, hit_impact_frequencies_hz, impact_amplitude_ue,  # noqa: E402
+                                     kind_terms, sleeper_cosine_at)
 from pipeline.flat.wheel import influence_peak, prepare_wheels, sleeper_offsets  # noqa: E402
 from schemas.layout import default_layout  # noqa: E402
 
@@ -63,12 +70,8 @@ SPEEDS_KMH = (10, 15, 20, 25, 35, 50, 65, 85, 105, 120)
 VEHICLES = ("emu8", "metro6", "freight4_empty", "freight4_loaded")
 FLAT_WHEELS = ("1/left", "2/right", "3/right", "4/left")
 COLUMNS = ["depth_mm", "speed_mps", "peak_ue", "amplitude_ue", "peak_force_kN", "static_kN",
-           "estimated_static_kN", "rounded", "impact_hz", "slope_hz", "sleeper_cosine", "to_sleeper_m", "to_grating_m",
+           "seen_load_kN", "rounded", "impact_hz", "slope_hz", "sleeper_cosine", "to_sleeper_m", "to_grating_m",
            "revolution_spread", "vehicle", "tread_deg", "holdout"]
-MODEL_TERMS = ("1", "ln A*", "(ln A*)^2", "ln v", "(ln v)^2", "(ln v)^3", "ln P/P_ref", "ln P/P_ref ln v",
-               "ln f/f_ref", "ln f/f_ref ln v", "ln f/f_ref (ln v)^2", "ln g/f_ref", "ln g/f_ref ln v",
-               "cos 2 pi x_s/p")
-PREVIOUS_TERMS = 8  # the relation before the sharpness and sleeper terms (the last column)
 SLOPE_FLOOR, SLOPE_FLOOR_UE = 0.3, 3.0  # d ln d / d ln A* held >= 0.3 at A* = 3 ue (robust_fit)
 
 
@@ -108,11 +111,7 @@ def simulated_features(layout, params: FlatParams, jobs, rng: np.random.Generato
                   f"{[p.axle_count for p, _ in passages]} for {len(truths[0].axles)}")
             continue
         (passage, windows), truth = passages[0], truths[0]
-        try:
-            results, _ = detect_flats(layout, passage, windows, params, None)
-        except IndexError as error:  # reported to the lead: pipeline.flat.wheel._group_medians on an empty group
-            print(f"skipped run {seed_base + n}: detect_flats raised {error!r}")
-            continue
+        results, _ = detect_flats(layout, passage, windows, params, None)
         prepared = {w.key: w for w in prepare_wheels(layout, windows, unusable_gratings(layout, passage.sensor_health),
                                                      params)}
         by_wheel = {(a.index, w.side): w for a in truth.axles for w in a.wheels}
@@ -140,7 +139,7 @@ def simulated_features(layout, params: FlatParams, jobs, rng: np.random.Generato
                 features.append((flat.depth_mm, speed / 3.6, strongest["peak_ue"],
                                  impact_amplitude_ue(strongest["peak_ue_by_grating"], foot_ids, foot_x, x, params),
                                  truth_hit.peak_force_kN, true_wheel.static_load_kN,
-                                 result.static_load_kN or np.nan, flat.kind == "rounded",
+                                 result.evidence["seen_load_kN"] or np.nan, flat.kind == "rounded",
                                  pulse_hz or np.nan, slope_hz or np.nan, sleeper_cosine_at(x, layout.sleepers_x_m),
                                  float(sleeper_offsets(np.array([x]), layout.sleepers_x_m)[0]),
                                  float(np.min(np.abs(foot_x - x))), max(amplitudes) / min(amplitudes),
@@ -149,18 +148,39 @@ def simulated_features(layout, params: FlatParams, jobs, rng: np.random.Generato
     return features, loads
 
 
-def depth_design(f: dict[str, np.ndarray], params: FlatParams) -> np.ndarray:
-    """Columns ``MODEL_TERMS`` of the depth model, shape (n, 14), from the feature columns ``f``."""
-    log_a = np.log(f["amplitude_ue"])
+def log_features(f: dict[str, np.ndarray], params: FlatParams) -> dict[str, np.ndarray]:
+    """The depth and kind models' logs (a, v, load, f, g) from the feature columns ``f``, as the
+    detector takes them (speed held to the calibrated range, unknown load and frequencies at the reference)."""
     slowest, fastest = params.depth_speed_range_kmh
-    log_v = np.log(np.clip(f["speed_mps"], slowest / 3.6, fastest / 3.6))
-    load = np.where(np.isfinite(f["estimated_static_kN"]), f["estimated_static_kN"], params.depth_reference_load_kN)
-    log_load = np.log(load / params.depth_reference_load_kN)
+    load = np.where(np.isfinite(f["seen_load_kN"]), f["seen_load_kN"], params.depth_reference_load_kN)
     log_f, log_g = (np.log(np.where(np.isfinite(hz), hz, params.depth_reference_impact_hz)
                            / params.depth_reference_impact_hz) for hz in (f["impact_hz"], f["slope_hz"]))
-    return np.column_stack([np.ones_like(log_a), log_a, log_a ** 2, log_v, log_v ** 2, log_v ** 3,
-                            log_load, log_load * log_v, log_f, log_f * log_v, log_f * log_v ** 2,
-                            log_g, log_g * log_v, f["sleeper_cosine"]])
+    return {"log_a": np.log(f["amplitude_ue"]), "log_v": np.log(np.clip(f["speed_mps"], slowest / 3.6, fastest / 3.6)),
+            "log_load": np.log(load / params.depth_reference_load_kN), "log_f": log_f, "log_g": log_g}
+
+
+def depth_design(f: dict[str, np.ndarray], params: FlatParams) -> np.ndarray:
+    """Columns ``DEPTH_TERMS`` of the depth model, shape (n, 14), from the feature columns ``f``."""
+    return depth_terms(**log_features(f, params), sleeper_cosine=f["sleeper_cosine"])
+
+
+def kind_design(f: dict[str, np.ndarray], params: FlatParams) -> np.ndarray:
+    """Columns ``KIND_TERMS`` of the kind model, shape (n, 14), from the feature columns ``f``."""
+    return kind_terms(**log_features(f, params))
+
+
+def logistic_fit(design: np.ndarray, rounded: np.ndarray, ridge: float = 1e-3) -> np.ndarray:
+    """Weights of P(rounded) = expit(design @ w) by maximum likelihood, a small ridge on all but the intercept
+    (the classes separate almost perfectly at low speed, where the weights would otherwise grow without bound)."""
+    penalty = np.full(design.shape[1], ridge)
+    penalty[0] = 0.0
+
+    def cost(w: np.ndarray) -> tuple[float, np.ndarray]:
+        z = design @ w
+        gradient = design.T @ (scipy.special.expit(z) - rounded) + 2 * penalty * w
+        return float(np.sum(np.logaddexp(0.0, z) - rounded * z) + penalty @ w ** 2), gradient
+
+    return scipy.optimize.minimize(cost, np.zeros(design.shape[1]), jac=True, method="L-BFGS-B").x
 
 
 def robust_fit(design: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -222,27 +242,63 @@ def residual_table(f: dict[str, np.ndarray], rel_by_model: dict[str, np.ndarray]
                 print(f"{factor:44s} {f'{lo:g}-{hi:g}':>14s} {kind:>8s} {sel.sum():4d}{cells}")
 
 
+class DepthModels:
+    """The pooled depth relation, and the kind model with one relation per kind, fitted on some rows."""
+
+    def __init__(self, design: np.ndarray, kinds: np.ndarray, target: np.ndarray, rounded: np.ndarray,
+                 measured: np.ndarray):
+        self.pooled = robust_fit(design, target)
+        self.fresh = robust_fit(design[~rounded], target[~rounded])
+        self.rounded = robust_fit(design[rounded], target[rounded])
+        self.kind_weights = logistic_fit(kinds[measured], rounded[measured].astype(float))
+
+    def called_rounded(self, kinds: np.ndarray) -> np.ndarray:
+        """Whether the kind model calls each row rounded (the detector's rule: probability >= 0.5)."""
+        return scipy.special.expit(kinds @ self.kind_weights) >= 0.5
+
+    def log_depth(self, name: str, design: np.ndarray, kinds: np.ndarray, measured: np.ndarray) -> np.ndarray:
+        """ln d of each row by the pooled relation (``name`` "pooled") or as the detector takes it
+        ("by kind": the called kind's relation where both frequencies were measured, else pooled)."""
+        pooled = design @ self.pooled
+        if name == "pooled":
+            return pooled
+        by_kind = np.where(self.called_rounded(kinds), design @ self.rounded, design @ self.fresh)
+        return np.where(measured, by_kind, pooled)
+
+
+def _coefficient_text(values: np.ndarray) -> str:
+    return "(" + ", ".join(f"{v:.4f}" for v in values) + ")"
+
+
 def report_depth(f: dict[str, np.ndarray], params: FlatParams) -> None:
-    """Fit the previous and the new depth relation on the calibration rows, print the comparison and the values."""
+    """Fit the pooled and the by-kind relations on the calibration rows; print the comparison and the values."""
     calibration, holdout = f["holdout"] == 0, f["holdout"] == 1
-    design, target = depth_design(f, params), np.log(f["depth_mm"])
-    fits = {"previous": slice(0, PREVIOUS_TERMS), "new": slice(None)}
-    coefficients, rel_cal, cross, rel_hold = {}, {}, {}, {}
-    folds = np.arange(calibration.sum()) % 4
-    for name, terms in fits.items():
-        x_cal, y_cal = design[calibration][:, terms], target[calibration]
-        coefficients[name] = robust_fit(x_cal, y_cal)
-        rel_cal[name] = np.exp(x_cal @ coefficients[name]) / f["depth_mm"][calibration] - 1
-        held = np.empty_like(rel_cal[name])
-        for k in range(4):
-            train = folds != k
-            held[~train] = np.exp(x_cal[~train] @ robust_fit(x_cal[train], y_cal[train])) \
-                / f["depth_mm"][calibration][~train] - 1
-        cross[name] = held
-        rel_hold[name] = np.exp(design[holdout][:, terms] @ coefficients[name]) / f["depth_mm"][holdout] - 1
+    design, kinds, target = depth_design(f, params), kind_design(f, params), np.log(f["depth_mm"])
+    rounded = f["rounded"] == 1
+    measured = np.isfinite(f["impact_hz"]) & np.isfinite(f["slope_hz"])
+
+    def fitted(rows: np.ndarray) -> DepthModels:
+        return DepthModels(design[rows], kinds[rows], target[rows], rounded[rows], measured[rows])
+
+    def relative_error(models: DepthModels, name: str, rows: np.ndarray) -> np.ndarray:
+        return np.exp(models.log_depth(name, design[rows], kinds[rows], measured[rows]) - target[rows]) - 1
+
+    models = fitted(calibration)
+    names = ("pooled", "by kind")
+    rel_cal = {name: relative_error(models, name, calibration) for name in names}
+    rel_hold = {name: relative_error(models, name, holdout) for name in names}
+    rows = np.flatnonzero(calibration)
+    folds = np.arange(rows.size) % 4
+    cross = {name: np.empty(rows.size) for name in names}
+    for k in range(4):
+        train, test = np.zeros_like(calibration), np.zeros_like(calibration)
+        train[rows[folds != k]], test[rows[folds == k]] = True, True
+        fold_models = fitted(train)
+        for name in names:
+            cross[name][folds == k] = relative_error(fold_models, name, test)
     print(f"\nresidual of the depth estimate against candidate factors, calibration set ({calibration.sum()} defects)")
     residual_table({k: v[calibration] for k, v in f.items()}, rel_cal)
-    coef = coefficients["new"]
+    coef = models.pooled
     print("\ndepth_coefficients =", tuple(round(float(c), 4) for c in coef[[0, 1, 3]]))
     print("depth_quadratic_coefficients =", tuple(round(float(c), 4) for c in coef[[2, 4]]))
     print("depth_speed_cubic_coefficient =", round(float(coef[5]), 4))
@@ -251,26 +307,36 @@ def report_depth(f: dict[str, np.ndarray], params: FlatParams) -> None:
     print("depth_frequency_coefficients =", tuple(round(float(c), 4) for c in coef[8:11]))
     print("depth_slope_frequency_coefficients =", tuple(round(float(c), 4) for c in coef[11:13]))
     print("depth_sleeper_coefficient =", round(float(coef[13]), 4))
+    print("depth_kind_weights =", _coefficient_text(models.kind_weights))
+    print("depth_fresh_coefficients =", _coefficient_text(models.fresh))
+    print("depth_rounded_coefficients =", _coefficient_text(models.rounded))
     log_a = np.log(np.geomspace(3.0, 300.0, 50))
-    slope = coef[1] + 2 * coef[2] * log_a
-    print(f"  d ln d / d ln A* over 3-300 ue: {slope.min():.3f}..{slope.max():.3f}"
-          + ("" if slope.min() > 0 else "  NOT MONOTONIC: do not use"))
+    for name, c in (("pooled", models.pooled), ("fresh", models.fresh), ("rounded", models.rounded)):
+        slope = c[1] + 2 * c[2] * log_a
+        print(f"  {name}: d ln d / d ln A* over 3-300 ue: {slope.min():.3f}..{slope.max():.3f}"
+              + ("" if slope.min() > 0 else "  NOT MONOTONIC: do not use"))
+    called = models.called_rounded(kinds[holdout & measured])
+    truth = rounded[holdout & measured]
+    print(f"  kind model on the hold-out: fresh called fresh {np.mean(~called[~truth]):.1%}, rounded called "
+          f"rounded {np.mean(called[truth]):.1%} ({(~measured[holdout]).sum()} hits without both frequencies: pooled)")
+    vehicles = f["vehicle"][holdout]
+    for name in names:
+        line = f"  {name}: calibration within 30 % {within(rel_cal[name])}, 4-fold cross-validated " \
+               f"{within(cross[name])}; hold-out ({holdout.sum()})"
+        for kind, flag in (("fresh", False), ("rounded", True)):
+            sel = rounded[holdout] == flag
+            line += f" {kind} {within(rel_hold[name][sel])} (median {np.median(rel_hold[name][sel]):+.1%})"
+        line += ", by vehicle " + " ".join(f"{v} {within(rel_hold[name][vehicles == i])}"
+                                           for i, v in enumerate(VEHICLES))
+        print(line)
     # Without the layout's sleepers the support term is 0 (its mean over a bay): the same coefficients.
     no_sleepers = design[holdout].copy()
     no_sleepers[:, -1] = 0.0
-    rel_no_sleepers = np.exp(no_sleepers @ coef) / f["depth_mm"][holdout] - 1
-    for name in fits:
-        line = f"  {name} relation: calibration within 30 % {within(rel_cal[name])}, 4-fold cross-validated " \
-               f"{within(cross[name])}; hold-out ({holdout.sum()})"
-        for kind, flag in (("fresh", 0), ("rounded", 1)):
-            sel = f["rounded"][holdout] == flag
-            line += f" {kind} {within(rel_hold[name][sel])} (median {np.median(rel_hold[name][sel]):+.1%})"
-        print(line)
-    line = "  new relation, sleepers unknown: hold-out"
-    for kind, flag in (("fresh", 0), ("rounded", 1)):
-        sel = f["rounded"][holdout] == flag
-        line += f" {kind} {within(rel_no_sleepers[sel])}"
-    print(line)
+    rel_no_sleepers = np.exp(models.log_depth("by kind", no_sleepers, kinds[holdout], measured[holdout])
+                             - target[holdout]) - 1
+    print("  by kind, sleepers unknown: hold-out" + "".join(
+        f" {kind} {within(rel_no_sleepers[rounded[holdout] == flag])}"
+        for kind, flag in (("fresh", False), ("rounded", True))))
 
 
 def report_impact(f: dict[str, np.ndarray]) -> None:

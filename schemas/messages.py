@@ -219,6 +219,9 @@ class FlatDefect(_Model):
     impact_kN: float | None = None
     tread_position_deg: float | None = None
     gratings: list[str] = Field(default_factory=list, description="gratings that confirmed the hit")
+    kind: Literal["fresh", "rounded"] | None = Field(
+        default=None, description="fresh (an edged chord, just formed) or rounded (worn smooth) as the "
+                                  "impact pulse's shape tells; None where not told")
 
 
 class FlatResult(_Model):

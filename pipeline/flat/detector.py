@@ -40,8 +40,8 @@ from schemas.messages import FlatDefect, FlatResult, SensorHealth
 from pipeline.flat.background import periodic_background_ue
 from pipeline.flat.chauvenet import anomaly_mask, chauvenet_half_widths
 from pipeline.flat.confirmation import Hit, confirm_hits, group_by_revolution
-from pipeline.flat.estimates import (chord_length_mm, depth_mm, hit_impact_frequencies_hz, impact_amplitude_ue, impact_kN,
-                                     sleeper_cosine_at)
+from pipeline.flat.estimates import (flat_length_mm, flat_size, hit_impact_frequencies_hz, impact_amplitude_ue,
+                                     impact_kN, sleeper_cosine_at)
 from pipeline.flat.opposite import HitSummary, echo_source
 from pipeline.flat.params import FlatParams
 from pipeline.flat.posterior import GratingPosterior, column_moments, predictives
@@ -689,14 +689,15 @@ def wheel_result(j: Judged, diameter_m: float, circumference_m: tuple[float, flo
                                         wheel.position_m(j.summaries[strongest].t_s), params)
         impact_hz, slope_hz = hit_impact_frequencies_hz(wheel, j.summaries[strongest].t_s,
                                                         j.peaks_by_grating[strongest], params)
-        depth = depth_mm(amplitude, wheel.speed_mps, seen, params, impact_hz=impact_hz, slope_hz=slope_hz,
+        size = flat_size(amplitude, wheel.speed_mps, seen, params, impact_hz=impact_hz, slope_hz=slope_hz,
                          sleeper_cosine=sleeper_cosine_at(wheel.position_m(j.summaries[strongest].t_s), sleepers_x_m)
                          if sleepers_x_m else None)
         s_first = wheel.speed_mps * (j.summaries[first].t_s - wheel.t_mid_s)
         defects.append(FlatDefect(
             t_hit_s=j.summaries[first].t_s,
-            depth_mm=depth,
-            length_mm=chord_length_mm(depth, diameter_m),
+            depth_mm=size.depth_mm,
+            length_mm=flat_length_mm(size.depth_mm, diameter_m, size.kind),
+            kind=size.kind,
             impact_kN=impact_kN(static, peak, params) if static is not None else None,
             tread_position_deg=float((360.0 * s_first / circumference) % 360.0),
             gratings=sorted({g for i in members for g in j.peaks_by_grating[i]})))

@@ -13,6 +13,19 @@ rail), in the two-step spirit of seed 001 (flat size <-> impact force per speed)
                          x_s impact to nearest sleeper, p sleeper pitch)
     P_max - P_static = k0 + k1 A         (kN)
 
+The relation is fitted three times: on both kinds of flat together (the pooled relation, the
+named ``depth_*`` parameters) and on fresh and on rounded flats alone
+(``depth_fresh_coefficients``, ``depth_rounded_coefficients``, one coefficient per term in the
+order above).  A logistic model of the kind, P(rounded) = 1 / (1 + exp(-w . t)) with t the
+``KIND_TERMS`` of :mod:`pipeline.flat.params` (1, ln f, ln g, ln v, ln P, ln A*, their
+products with ln v and ln P, (ln v)^2 and the frequencies with it), calls each hit fresh or
+rounded and its kind's relation gives the depth (:func:`flat_size`); a hit without both
+frequencies measured keeps the pooled relation and no kind.  Why: the pooled relation must
+average the kinds where the sharpness terms cannot separate them, so it reads an empty
+wagon's fresh flats ~-20 % and its rounded ones ~+15 % (median), and the kinds differ in
+length by sqrt(2) at the same depth; the kind model's products let the frequencies' meaning
+change with speed and load, which the pooled relation's additive terms cannot.
+
 What each term assumes:
 
 * A* is the anomaly at the impact point (:func:`impact_amplitude_ue`), not at the
@@ -62,18 +75,19 @@ What each term assumes:
 * The quadratic in ln A* holds only over the calibrated range (A* 3-300 ue):
   ``bench/flat_calibrate.py`` checks that d still rises with A* there.
 
-Calibration set 1861 defects (a grid of 4 vehicles x 10 speeds 10-120 km/h x 2 kinds x 6
-depths 0.1-0.35 mm, and 400 random vehicles, kinds, speeds and depths 0.1-0.4 mm), hold-out
-1080 more (other seeds): 4-fold cross-validated within 30 % 92 % (the previous relation
-refitted on the same set 87 %); hold-out fresh 95 %, rounded 89 % (previous 90 %, 82 %;
-without the sleepers 95 %, 88 %).  What is left (calibration set, median signed error): the
-kind is not resolved above 100 km/h (fresh -13 %, rounded +17 %: the impact pulse is ~1 ms,
-five samples at 5 kHz), nor on empty wagons (fresh -22 %, rounded +15 %); flats of
-0.1-0.15 mm come out deep (fresh +6 %, rounded +20 %), their anomaly near the noise and the
-pooled scatter shrinking the fit towards the middle depths.
+Calibration set 2060 defects (a grid of 4 vehicles x 10 speeds 10-120 km/h x 2 kinds x 6
+depths 0.1-0.35 mm, and 400 random vehicles, kinds, speeds and depths 0.1-0.4 mm; the load
+as the gratings see it, evidence "seen_load_kN"), hold-out 1210 more (other seeds).  Pooled
+relation: 4-fold cross-validated within 30 % 92 %; hold-out fresh 95 %, rounded 90 % (median
+-6.7 %, +3.0 %), empty wagons 85 %.  By kind: 4-fold 95 %; hold-out fresh 96 %, rounded 92 %
+(median -0.1 %, -0.4 %), empty wagons 90 % (without the sleepers 95 %, 92 %); the kind model
+calls 96.6 % of the hold-out's fresh flats fresh and 95.3 % of its rounded ones rounded.  With
+the true kind the relations would reach 99 % / 96 %: what is left is mostly the kind called
+wrong above 100 km/h and on empty wagons (the impact pulse is ~1 ms, five samples at 5 kHz),
+and flats of 0.1-0.15 mm, whose anomaly is near the noise.
 
-Length assumes the fresh (chord) relation d = R - sqrt(R^2 - L^2/4) ~ L^2/(8R); a rounded
-flat of the same depth is sqrt(2) longer (d = L^2 / (16 R)).  The impact-force model (on the
+Length: the chord d = R - sqrt(R^2 - L^2/4) ~ L^2/(8R) for a fresh flat or one of unknown
+kind; a rounded flat of the same depth is sqrt(2) longer (d = L^2 / (16 R)).  The impact-force model (on the
 hit's largest anomaly A on any grating) was fitted on fresh flats on EMU cars at
 10-50 km/h (RMS 13 kN there).
 """
@@ -82,8 +96,10 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Sequence
+from typing import Literal, NamedTuple
 
 import numpy as np
+import scipy.special
 
 from pipeline.flat.params import FlatParams
 from pipeline.flat.wheel import PreparedWheel, sleeper_offsets
@@ -203,10 +219,42 @@ def _sleeper_pitch_m(sleepers_x_m: tuple[float, ...]) -> float:
     return float(np.median(np.diff(np.asarray(sleepers_x_m, dtype=float))))
 
 
-def depth_mm(peak_ue: float, speed_mps: float, static_load_kN: float | None, params: FlatParams, *,
-             impact_hz: float | None = None, slope_hz: float | None = None,
-             sleeper_cosine: float | None = None) -> float:
-    """Flat depth (mm) from the hit's anomaly at the impact point, the wheel speed and its static load.
+class FlatSize(NamedTuple):
+    """A flat's estimated depth (mm) and kind ("fresh", "rounded", or None where not told) and
+    the kind model's probability that it is rounded (None where not told)."""
+
+    depth_mm: float
+    kind: Literal["fresh", "rounded"] | None
+    rounded_probability: float | None
+
+
+def depth_terms(log_a, log_v, log_load, log_f, log_g, sleeper_cosine) -> np.ndarray:
+    """The log depth model's terms (``DEPTH_TERMS`` of :mod:`pipeline.flat.params`), shape (..., 14),
+    from the logs of the anomaly, speed, load and frequencies (arrays of one shape, or scalars)."""
+    log_a, log_v, log_load, log_f, log_g, sleeper_cosine = np.broadcast_arrays(
+        *(np.asarray(x, dtype=float) for x in (log_a, log_v, log_load, log_f, log_g, sleeper_cosine)))
+    return np.stack([np.ones_like(log_a), log_a, log_a ** 2, log_v, log_v ** 2, log_v ** 3, log_load,
+                     log_load * log_v, log_f, log_f * log_v, log_f * log_v ** 2, log_g, log_g * log_v,
+                     sleeper_cosine], axis=-1)
+
+
+def kind_terms(log_a, log_v, log_load, log_f, log_g) -> np.ndarray:
+    """The kind model's terms (``KIND_TERMS`` of :mod:`pipeline.flat.params`), shape (..., 14)."""
+    log_a, log_v, log_load, log_f, log_g = np.broadcast_arrays(
+        *(np.asarray(x, dtype=float) for x in (log_a, log_v, log_load, log_f, log_g)))
+    return np.stack([np.ones_like(log_a), log_f, log_g, log_v, log_load, log_a, log_f * log_v, log_g * log_v,
+                     log_f * log_load, log_g * log_load, log_a * log_v, log_v ** 2, log_f * log_v ** 2,
+                     log_g * log_v ** 2], axis=-1)
+
+
+def flat_size(peak_ue: float, speed_mps: float, static_load_kN: float | None, params: FlatParams, *,
+              impact_hz: float | None = None, slope_hz: float | None = None,
+              sleeper_cosine: float | None = None) -> FlatSize:
+    """Flat depth (mm) and kind from the hit's anomaly at the impact point, the wheel speed and its load.
+
+    With a kind model (``params.depth_kind_weights``) and both frequencies measured, the hit
+    is called rounded when the model's probability is >= 0.5, fresh otherwise, and the
+    relation fitted on that kind gives the depth; else the pooled relation, kind None.
 
     Parameters
     ----------
@@ -215,37 +263,52 @@ def depth_mm(peak_ue: float, speed_mps: float, static_load_kN: float | None, par
     speed_mps : float
         Wheel speed, m/s; held to ``params.depth_speed_range_kmh``.
     static_load_kN : float or None
-        Quasi-static wheel load, kN; None takes the reference load (no load correction).
+        Wheel load as the gratings see it, kN; None takes the reference load (no load correction).
     params : FlatParams
     impact_hz, slope_hz : float or None
         RMS frequencies of the impact pulse and of its slope (:func:`hit_impact_frequencies_hz`),
-        Hz; None takes ``params.depth_reference_impact_hz`` (no sharpness correction).
+        Hz; None takes ``params.depth_reference_impact_hz`` (no sharpness correction, kind not told).
     sleeper_cosine : float or None
         cos(2 pi s / p) of the impact point (:func:`sleeper_cosine_at`), in [-1, 1]; None
         (sleepers unknown) takes 0, the mean over a sleeper bay.
     """
     if not (peak_ue > 0 and speed_mps > 0):
-        raise ValueError(f"depth_mm: need a positive anomaly and speed, got {peak_ue} ue, {speed_mps} m/s")
+        raise ValueError(f"flat_size: need a positive anomaly and speed, got {peak_ue} ue, {speed_mps} m/s")
     for name, value in (("impact_hz", impact_hz), ("slope_hz", slope_hz)):
         if value is not None and not value > 0:
-            raise ValueError(f"depth_mm: {name} must be positive, got {value}")
+            raise ValueError(f"flat_size: {name} must be positive, got {value}")
     if sleeper_cosine is not None and not -1.0 <= sleeper_cosine <= 1.0:
-        raise ValueError(f"depth_mm: sleeper_cosine must be in [-1, 1], got {sleeper_cosine}")
-    c0, c1, c2 = params.depth_coefficients
-    q1, q2 = params.depth_quadratic_coefficients
-    q3 = params.depth_speed_cubic_coefficient
-    f0, f1, f2 = params.depth_frequency_coefficients
-    g0, g1 = params.depth_slope_frequency_coefficients
+        raise ValueError(f"flat_size: sleeper_cosine must be in [-1, 1], got {sleeper_cosine}")
     slowest, fastest = params.depth_speed_range_kmh
     log_a, log_v = np.log(peak_ue), np.log(np.clip(speed_mps, slowest / 3.6, fastest / 3.6))
     load = static_load_kN if static_load_kN else params.depth_reference_load_kN
     log_load = np.log(load / params.depth_reference_load_kN)
     log_f, log_g = (np.log(hz / params.depth_reference_impact_hz) if hz is not None else 0.0
                     for hz in (impact_hz, slope_hz))
-    return float(np.exp(c0 + c1 * log_a + q1 * log_a ** 2 + c2 * log_v + q2 * log_v ** 2 + q3 * log_v ** 3
-                        + (params.depth_load_exponent + params.depth_load_speed_coefficient * log_v) * log_load
-                        + (f0 + f1 * log_v + f2 * log_v ** 2) * log_f + (g0 + g1 * log_v) * log_g
-                        + params.depth_sleeper_coefficient * (sleeper_cosine or 0.0)))
+    terms = depth_terms(log_a, log_v, log_load, log_f, log_g, sleeper_cosine or 0.0)
+    if not (params.depth_kind_weights and impact_hz is not None and slope_hz is not None):
+        return FlatSize(float(np.exp(terms @ np.array(params.depth_pooled_coefficients))), None, None)
+    score = float(kind_terms(log_a, log_v, log_load, log_f, log_g) @ np.array(params.depth_kind_weights))
+    rounded = float(scipy.special.expit(score))
+    coefficients = params.depth_rounded_coefficients if rounded >= 0.5 else params.depth_fresh_coefficients
+    return FlatSize(float(np.exp(terms @ np.array(coefficients))), "rounded" if rounded >= 0.5 else "fresh", rounded)
+
+
+def depth_mm(peak_ue: float, speed_mps: float, static_load_kN: float | None, params: FlatParams, *,
+             impact_hz: float | None = None, slope_hz: float | None = None,
+             sleeper_cosine: float | None = None) -> float:
+    """Flat depth (mm): :func:`flat_size`'s, same arguments."""
+    return flat_size(peak_ue, speed_mps, static_load_kN, params, impact_hz=impact_hz, slope_hz=slope_hz,
+                     sleeper_cosine=sleeper_cosine).depth_mm
+
+
+def flat_length_mm(depth: float, diameter_m: float, kind: Literal["fresh", "rounded"] | None) -> float:
+    """Length (mm) of a flat of ``depth`` mm on a wheel of ``diameter_m``: the chord
+    (:func:`chord_length_mm`) for a fresh flat or one of unknown kind, L = 4 sqrt(R d) for a
+    rounded one (d = L^2 / (16 R), the simulator's and seed 001's rounded flat)."""
+    if kind == "rounded":
+        return float(4.0 * np.sqrt(diameter_m * 500.0 * depth))
+    return chord_length_mm(depth, diameter_m)
 
 
 def chord_length_mm(depth: float, diameter_m: float) -> float:

@@ -8,6 +8,14 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 # depth model terms added after the first calibrations (off in configurations without them)
 LATER_DEPTH_TERMS = frozenset({"depth_frequency_coefficients", "depth_slope_frequency_coefficients",
                                "depth_sleeper_coefficient"})
+# Terms of the log depth model, in the order of depth_fresh/rounded_coefficients (A* the anomaly at
+# the impact point, v speed m/s, P/P_ref load, f and g the impact pulse's and its slope's RMS
+# frequencies over f_ref, x_s the impact's distance to the nearest sleeper, p the sleeper pitch)
+DEPTH_TERMS = ("1", "ln A*", "(ln A*)^2", "ln v", "(ln v)^2", "(ln v)^3", "ln P", "ln P ln v",
+               "ln f", "ln f ln v", "ln f (ln v)^2", "ln g", "ln g ln v", "cos 2 pi x_s/p")
+# Terms of the logistic model of a flat's kind, in the order of depth_kind_weights
+KIND_TERMS = ("1", "ln f", "ln g", "ln v", "ln P", "ln A*", "ln f ln v", "ln g ln v", "ln f ln P", "ln g ln P",
+              "ln A* ln v", "(ln v)^2", "ln f (ln v)^2", "ln g (ln v)^2")
 
 
 class FlatParams(BaseModel):
@@ -199,17 +207,17 @@ class FlatParams(BaseModel):
                     "crossing strain.  Zero beyond the last distance (|ratio| < 1 % past 2.7 m); "
                     "empty: no neighbour taken off (a configuration recorded before it)")
     depth_coefficients: tuple[float, float, float] = Field(
-        default=(6.703, 0.0149, -11.6329),
+        default=(6.6007, 0.0097, -11.596),
         description="linear terms (c0, c1, c2) of the log depth model ln d_mm = c0 + c1 ln A* "
                     "+ q1 (ln A*)^2 + c2 ln v + q2 (ln v)^2 + q3 (ln v)^3 (+ the load terms), A* = the hit's "
                     "anomaly at the impact point (microstrain), v in m/s; fitted by "
                     "bench/flat_calibrate.py")
     depth_quadratic_coefficients: tuple[float, float] = Field(
-        default=(0.1298, 4.0202),
+        default=(0.1321, 4.0282),
         description="(q1, q2) of the log depth model: curvature in ln A* (contact loss over "
                     "deep flats saturates the impact) and in ln v; fitted by bench/flat_calibrate.py")
     depth_speed_cubic_coefficient: float = Field(
-        default=-0.459,
+        default=-0.4628,
         description="q3 of the log depth model: the impact of a flat rises, falls and rises again "
                     "with speed (contact loss, then the P2 resonance: seed notes), the lowest "
                     "polynomial in ln v with that shape is a cubic; fitted by bench/flat_calibrate.py")
@@ -219,24 +227,24 @@ class FlatParams(BaseModel):
                     "estimated with the relation at the nearer end (the cubic in ln v must not "
                     "be extrapolated)")
     depth_load_exponent: float = Field(
-        default=0.2855,
+        default=0.2891,
         description="c3 of the log depth model: + c3 ln(P / depth_reference_load_kN), P the "
                     "wheel's static load (kN); a lighter wheel strikes with less force for the "
                     "same flat; fitted by bench/flat_calibrate.py")
     depth_load_speed_coefficient: float = Field(
-        default=-0.2152,
+        default=-0.2166,
         description="c4 of the log depth model: + c4 ln(P / depth_reference_load_kN) ln v: a "
                     "lighter wheel loses contact over a flat at a lower speed, so the speed term "
                     "depends on the load; fitted by bench/flat_calibrate.py")
     depth_frequency_coefficients: tuple[float, float, float] = Field(
-        default=(3.0398, -2.4713, 0.3708),
+        default=(2.9834, -2.4339, 0.3659),
         description="(f0, f1, f2) of the log depth model's sharpness term + (f0 + f1 ln v + f2 (ln v)^2) "
                     "ln(f / depth_reference_impact_hz), f the RMS frequency of the impact pulse on the "
                     "hit's strongest grating (pipeline.flat.estimates.hit_impact_frequencies_hz): a "
                     "rounded flat strikes more smoothly than a fresh one of the same depth; fitted by "
                     "bench/flat_calibrate.py")
     depth_slope_frequency_coefficients: tuple[float, float] = Field(
-        default=(-0.9287, 0.6561),
+        default=(-0.8947, 0.6411),
         description="(g0, g1) of the log depth model's edge term + (g0 + g1 ln v) ln(g / "
                     "depth_reference_impact_hz), g the RMS frequency of the impact pulse's slope (its "
                     "first difference): above the pulse's own frequency when a sharp edge rides on it; "
@@ -250,7 +258,7 @@ class FlatParams(BaseModel):
         description="half-width (m of rolling) of the strain around a hit's excitation time whose RMS "
                     "frequency measures the impact's sharpness (one grating pitch)")
     depth_sleeper_coefficient: float = Field(
-        default=0.0956,
+        default=0.0946,
         description="s of the log depth model's support term + s cos(2 pi x_s / p), x_s the impact's "
                     "distance from the nearest sleeper, p the sleeper pitch (+1 over a sleeper, -1 "
                     "mid-span, 0 when the sleepers are not known); fitted by bench/flat_calibrate.py")
@@ -272,10 +280,39 @@ class FlatParams(BaseModel):
                     "fitted with the influence table of before (1.721, 1.995, 2.095 ue/kN), "
                     "x 0.981 (that table over this one, the array's mix of sleeper offsets) so "
                     "the depth relation sees the load it was fitted to")
+    depth_kind_weights: tuple[float, ...] = Field(
+        default=(-95.6630, -55.3392, 38.8418, 57.2888, 1.8233, -7.8733, 28.5544, -36.2698, 2.2495, -4.7044, 1.6586,
+                 -7.6938, -3.9108, 4.9638),
+        description="weights w of the logistic model of a hit's kind, P(rounded) = 1 / (1 + exp(-w . t)), "
+                    "t the KIND_TERMS of pipeline.flat.params (logs as in the depth model): a rounded flat "
+                    "(a smooth dip) strikes in a longer, smoother pulse than a fresh one (an edged chord) "
+                    "of the same depth.  The kind picks depth_fresh_coefficients or "
+                    "depth_rounded_coefficients and the length formula; fitted by "
+                    "bench/flat_calibrate.py.  Empty: the kind is not told, the pooled relation above "
+                    "holds for both (and a configuration recorded before it keeps it so)")
+    depth_fresh_coefficients: tuple[float, ...] = Field(
+        default=(-1.9028, 0.5569, 0.0575, -3.7009, 1.1305, -0.0964, 0.2780, -0.2427, 0.8195, -0.9810, 0.0952,
+                 -0.0250, 0.1659, 0.0965),
+        description="the log depth model fitted on fresh flats alone, one coefficient per DEPTH_TERMS "
+                    "of pipeline.flat.params; used for a hit the kind model calls fresh")
+    depth_rounded_coefficients: tuple[float, ...] = Field(
+        default=(-2.1884, 0.0757, 0.1021, -2.4036, 0.7636, -0.0766, 0.1925, -0.1521, -0.1848, 0.2077, -0.2124,
+                 -0.6290, 0.4523, 0.0778),
+        description="the log depth model fitted on rounded flats alone, one coefficient per DEPTH_TERMS "
+                    "of pipeline.flat.params; used for a hit the kind model calls rounded")
     impact_coefficients: tuple[float, float] = Field(
         default=(-0.188, 0.905),
         description="impact force increment model: P_max - P_static = k0 + k1 A (kN, A in "
                     "microstrain); fitted by bench/flat_calibrate.py")
+
+    @property
+    def depth_pooled_coefficients(self) -> tuple[float, ...]:
+        """The pooled log depth model as one coefficient per DEPTH_TERMS."""
+        c0, c1, c2 = self.depth_coefficients
+        q1, q2 = self.depth_quadratic_coefficients
+        return (c0, c1, q1, c2, q2, self.depth_speed_cubic_coefficient, self.depth_load_exponent,
+                self.depth_load_speed_coefficient, *self.depth_frequency_coefficients,
+                *self.depth_slope_frequency_coefficients, self.depth_sleeper_coefficient)
 
     @model_validator(mode="before")
     @classmethod
@@ -287,6 +324,9 @@ class FlatParams(BaseModel):
         if isinstance(data, dict) and "depth_coefficients" in data and not LATER_DEPTH_TERMS & data.keys():
             data = {**data, "depth_frequency_coefficients": (0.0, 0.0, 0.0),
                     "depth_slope_frequency_coefficients": (0.0, 0.0), "depth_sleeper_coefficient": 0.0}
+        # and one recorded before the kind model used the pooled relation for both kinds
+        if isinstance(data, dict) and "depth_coefficients" in data and "depth_kind_weights" not in data:
+            data = {**data, "depth_kind_weights": ()}
         # Likewise an influence table recorded before the neighbour correction held the bogie
         # mate's share in it: its static loads are those it gave.
         if isinstance(data, dict) and "influence_peak_ue_per_kN" in data and "neighbour_influence_ratio" not in data:
@@ -298,6 +338,12 @@ class FlatParams(BaseModel):
         slowest, fastest = self.depth_speed_range_kmh
         if not 0 < slowest < fastest:
             raise ValueError("depth_speed_range_kmh: need 0 < low < high (km/h)")
+        if self.depth_kind_weights:
+            for name in ("depth_kind_weights", "depth_fresh_coefficients", "depth_rounded_coefficients"):
+                terms = KIND_TERMS if name == "depth_kind_weights" else DEPTH_TERMS
+                if len(getattr(self, name)) != len(terms):
+                    raise ValueError(f"{name}: need {len(terms)} values (one per term), got "
+                                     f"{len(getattr(self, name))}")
         low, high = self.unknown_diameter_range_m
         if not 0.3 < low <= high < 1.5:
             raise ValueError("unknown_diameter_range_m: need 0.3 < low <= high < 1.5 (m)")

@@ -78,7 +78,8 @@ class ReportWheelRow(BaseModel):
     dynamic_ratio: float | None
     flat_status: Literal["judged", "insufficient_data"]
     flat_detected: bool
-    flat_defects: list[dict] = Field(description="t_hit_s, depth_mm, length_mm, impact_kN per defect")
+    flat_defects: list[dict] = Field(description="t_hit_s, depth_mm, length_mm, impact_kN, kind (fresh, "
+                                                          "rounded or null) per defect")
     flat_max_depth_mm: float | None
     polygon_status: Literal["judged", "insufficient_data", "pending"] = Field(
         description="pending: the early verdict is out (flat part final), the polygon verdict follows "
@@ -122,7 +123,8 @@ class TrainReport(BaseModel):
             "side": "left", "rail": "north", "vehicle": "EMU-0420-1", "axle_in_vehicle": 1,
             "speed_kmh": 49.8, "static_load_kN": 71.2, "peak_dynamic_load_kN": 131.0, "dynamic_ratio": 1.84,
             "flat_status": "judged", "flat_detected": True,
-            "flat_defects": [{"t_hit_s": 1797149703.83, "depth_mm": 0.21, "length_mm": 39.0, "impact_kN": 131.0}],
+            "flat_defects": [{"t_hit_s": 1797149703.83, "depth_mm": 0.21, "length_mm": 39.0, "impact_kN": 131.0,
+                              "kind": "fresh"}],
             "flat_max_depth_mm": 0.21, "polygon_status": "judged", "polygon_detected": False,
             "polygon_order": None, "polygon_level_db": None, "detector_tier": "maintenance",
             "alarm": "maintenance", "alarm_state": "open", "damage_score": 3.0, "config_version": "3f2a9c01d4e5"}]}]})

@@ -26,7 +26,7 @@ def train_report(passage: PassageRecord, verdicts: list[WheelVerdict], alarms: d
             static_load_kN=v.static_load_kN, peak_dynamic_load_kN=v.peak_dynamic_load_kN,
             dynamic_ratio=v.dynamic_ratio, flat_status=v.flat.status, flat_detected=v.flat.detected,
             flat_defects=[{"t_hit_s": d.t_hit_s, "depth_mm": d.depth_mm, "length_mm": d.length_mm,
-                           "impact_kN": d.impact_kN} for d in v.flat.defects],
+                           "impact_kN": d.impact_kN, "kind": d.kind} for d in v.flat.defects],
             flat_max_depth_mm=max(depths) if depths else None, polygon_status=v.polygon.status,
             polygon_detected=v.polygon.detected, polygon_order=v.polygon.order,
             polygon_level_db=v.polygon.level_db, detector_tier=v.alarm,

@@ -1,4 +1,4 @@
-"""The depth estimate's sharpness (impact pulse frequency) and sleeper-bay terms."""
+"""The depth estimate's sharpness (impact pulse frequency), sleeper-bay terms and kind model."""
 
 import math
 from types import SimpleNamespace
@@ -9,7 +9,9 @@ import pytest
 from pipeline.detect import DetectorConfig
 from pipeline.flat import FlatParams, detect_flats
 from pipeline.flat.detector import unusable_gratings
-from pipeline.flat.estimates import depth_mm, hit_impact_frequencies_hz, pulse_frequency_hz, sleeper_cosine_at
+from pipeline.flat.estimates import (depth_mm, flat_length_mm, flat_size, hit_impact_frequencies_hz, pulse_frequency_hz,
+                                     sleeper_cosine_at)
+from pipeline.flat.params import DEPTH_TERMS, KIND_TERMS
 from pipeline.flat.wheel import prepare_wheels
 from pipeline.segmentation import Segmenter
 from schemas.messages import PassageRecord, WheelWindow
@@ -73,7 +75,8 @@ def test_sleeper_cosine_is_one_over_a_sleeper_and_minus_one_mid_span():
 
 def test_depth_sharpness_and_sleeper_terms():
     params = FlatParams(depth_frequency_coefficients=(-0.5, 0.2, 0.03), depth_slope_frequency_coefficients=(0.4, -0.1),
-                        depth_reference_impact_hz=800.0, depth_sleeper_coefficient=-0.07)
+                        depth_reference_impact_hz=800.0, depth_sleeper_coefficient=-0.07,
+                        depth_kind_weights=())  # the pooled relation
     lv, lf, lg = math.log(10.0), math.log(400.0 / 800.0), math.log(1600.0 / 800.0)
     plain = depth_mm(20.0, 10.0, 70.0, params)
     assert depth_mm(20.0, 10.0, 70.0, params, impact_hz=400.0) == pytest.approx(
@@ -115,6 +118,47 @@ def test_a_rounded_flat_strikes_more_smoothly_than_a_fresh_one(layout):
         frequency[key], _ = hit_impact_frequencies_hz(wheels[key], strongest["t_s"], strongest["peak_ue_by_grating"],
                                                       params)
     assert frequency[(1, "left")] > 1.3 * frequency[(2, "right")]
+    # and the kind model tells them apart
+    assert [d.kind for d in results[(1, "left")].flat.defects] == ["fresh"]
+    assert [d.kind for d in results[(2, "right")].flat.defects] == ["rounded"]
+
+
+def _one_term(terms, name, value):
+    return tuple(value if t == name else 0.0 for t in terms)
+
+
+def test_the_kind_model_picks_the_relation_of_its_kind():
+    """P(rounded) = expit(ln(f / f_ref)): a pulse above the reference frequency is called
+    rounded here (a made-up model), and the rounded relation (d = 0.3 mm) holds; below, the
+    fresh one (0.1 mm); without a measured frequency, the pooled relation and no kind."""
+    params = FlatParams(depth_kind_weights=_one_term(KIND_TERMS, "ln f", 1.0),
+                        depth_fresh_coefficients=_one_term(DEPTH_TERMS, "1", math.log(0.1)),
+                        depth_rounded_coefficients=_one_term(DEPTH_TERMS, "1", math.log(0.3)))
+    size = flat_size(20.0, 10.0, 70.0, params, impact_hz=2000.0, slope_hz=900.0)
+    assert (size.kind, size.depth_mm, size.rounded_probability) == ("rounded", pytest.approx(0.3, rel=1e-12),
+                                                                   pytest.approx(2 / 3, rel=1e-12))
+    size = flat_size(20.0, 10.0, 70.0, params, impact_hz=500.0, slope_hz=900.0)
+    assert (size.kind, size.depth_mm) == ("fresh", pytest.approx(0.1, rel=1e-12))
+    pooled = flat_size(20.0, 10.0, 70.0, params, impact_hz=2000.0)
+    assert (pooled.kind, pooled.rounded_probability) == (None, None)
+    assert pooled.depth_mm == depth_mm(20.0, 10.0, 70.0, FlatParams(), impact_hz=2000.0)
+
+
+def test_a_rounded_flat_of_the_same_depth_is_sqrt_2_longer():
+    # d = L^2 / (16 R): 0.2 mm on a 0.92 m wheel is 4 sqrt(460 * 0.2) mm long
+    assert flat_length_mm(0.2, 0.92, "rounded") == pytest.approx(4 * math.sqrt(460 * 0.2), rel=1e-12)
+    assert flat_length_mm(0.2, 0.92, "rounded") / flat_length_mm(0.2, 0.92, "fresh") == pytest.approx(
+        math.sqrt(2), rel=1e-3)
+    assert flat_length_mm(0.2, 0.92, None) == flat_length_mm(0.2, 0.92, "fresh")
+
+
+def test_a_kind_model_needs_one_weight_per_term():
+    with pytest.raises(ValueError, match="depth_kind_weights: need 14"):
+        FlatParams(depth_kind_weights=(1.0, 2.0), depth_fresh_coefficients=FlatParams().depth_pooled_coefficients,
+                   depth_rounded_coefficients=FlatParams().depth_pooled_coefficients)
+    with pytest.raises(ValueError, match="depth_rounded_coefficients: need 14"):
+        FlatParams(depth_kind_weights=(0.0,) * 14, depth_fresh_coefficients=FlatParams().depth_pooled_coefficients,
+                   depth_rounded_coefficients=(1.0,))
 
 
 def test_a_configuration_recorded_before_the_sharpness_terms_keeps_its_depth_relation():
@@ -124,7 +168,9 @@ def test_a_configuration_recorded_before_the_sharpness_terms_keeps_its_depth_rel
     recorded.update(depth_coefficients=[-4.1672, 0.0061, 1.423], depth_quadratic_coefficients=[0.1236, -0.7835],
                     depth_speed_cubic_coefficient=0.111, depth_load_exponent=0.3432,
                     depth_load_speed_coefficient=-0.2471, depth_reference_load_kN=70.0)  # the relation of session 3
+    del recorded["depth_kind_weights"], recorded["depth_fresh_coefficients"], recorded["depth_rounded_coefficients"]
     old = DetectorConfig.model_validate({"flat": recorded}).flat
+    assert old.depth_kind_weights == ()  # it told no kinds, and does not now
     ln_a, ln_v, ln_p = math.log(20.0), math.log(10.0), math.log(35.0 / 70.0)
     by_hand = math.exp(-4.1672 + 0.0061 * ln_a + 0.1236 * ln_a ** 2 + 1.423 * ln_v - 0.7835 * ln_v ** 2
                        + 0.111 * ln_v ** 3 + (0.3432 - 0.2471 * ln_v) * ln_p)
