@@ -78,6 +78,7 @@ def test_a_new_alarm_appears_live_and_can_be_acknowledged(tmp_path, browser):
         wait.until(ec.presence_of_element_located((By.CSS_SELECTOR, '#wheels circle.tier-urgent[data-wheel="1/left"]')))
         wait.until(ec.presence_of_element_located((By.CSS_SELECTOR, "#strain-plots svg path")))
         assert "tier urgent" in browser.find_element(By.ID, "wheel-verdict").text
+        assert "0.30 mm fresh" in browser.find_element(By.ID, "wheel-verdict").text
         # the operator sees that this train's verdicts rest on fewer gratings
         assert "data degraded: grating NF05 dead" in browser.find_element(By.ID, "train-summary").text
 

@@ -38,7 +38,8 @@ def make_passage(t_start_s: float = T0, train_id: str | None = "EMU-0420", axles
 def make_verdict(p: PassageRecord, axle: int, side: str, tier: str = "none", depth_mm: float | None = None,
                  config_version: str = "cfg-a") -> WheelVerdict:
     t_axle = p.axles[axle - 1].t_s
-    defects = [FlatDefect(t_hit_s=t_axle + 0.05, depth_mm=depth_mm, length_mm=39.0, impact_kN=131.0)] \
+    defects = [FlatDefect(t_hit_s=t_axle + 0.05, depth_mm=depth_mm, length_mm=39.0, impact_kN=131.0,
+                          kind="fresh")] \
         if depth_mm is not None else []
     return WheelVerdict(passage_id=p.passage_id, site=p.site, axle_index=axle, side=side,
                         rail="north" if side == "left" else "south", t_s=t_axle, speed_kmh=49.8,

@@ -179,7 +179,7 @@ async function showWheel(passageId, axle, side) {
   const v = detail.verdict;
   document.getElementById("wheel-verdict").textContent =
     `tier ${v.alarm} · ${v.speed_kmh.toFixed(1)} km/h · static load ${v.static_load_kN === null ? "–" : v.static_load_kN.toFixed(1) + " kN"}\n` +
-    `flat: ${v.flat.status}, ${v.flat.detected ? v.flat.defects.map(d => (d.depth_mm === null ? "?" : d.depth_mm.toFixed(2)) + " mm").join(", ") : "none"}\n` +
+    `flat: ${v.flat.status}, ${v.flat.detected ? v.flat.defects.map(d => (d.depth_mm === null ? "?" : d.depth_mm.toFixed(2)) + " mm" + (d.kind ? ` ${d.kind}` : "")).join(", ") : "none"}\n` +
     `polygon: ${v.polygon.status}, ${v.polygon.detected ? `order ${v.polygon.order} at ${v.polygon.level_db === null ? "?" : v.polygon.level_db.toFixed(1)} dB` : "none"}`;
   link.href = `/api/v1/recordings/${enc(passageId)}/file`;
   link.hidden = false;
