@@ -509,12 +509,11 @@ def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> li
     slope, intercept = wheel_slopes[owner], wheel_intercepts[owner]
     speed = 1.0 / np.abs(slope)
     t_cross = intercept + slope * x_g
-    # u = speed (t0 + window row / rate - t_cross), in place: arrays of the whole stack.
-    t_rows = np.divide(start[columns][None, :] + np.arange(residual.shape[0])[:, None], rate)
-    t_rows += per_column([f[1].t0_s for f in fitted])
-    first_row_s = t_rows[0].copy()
-    u = np.subtract(t_rows, t_cross, out=t_rows)
-    u *= speed
+    # u = speed (t0 + window row / rate - t_cross) is linear in the row: its first row plus
+    # a step per row, two passes over the stack (to ~1e-15 of the direct form).
+    first_row_s = start[columns] / rate + per_column([f[1].t0_s for f in fitted])
+    u = np.multiply.outer(np.arange(residual.shape[0], dtype=float), speed / rate)
+    u += (first_row_s - t_cross) * speed
     # Crossing load: raw strain within +-1 cm of the crossing, over the influence peak.  u
     # grows with the row, so only a band of rows around the crossings can be that near.
     crossing_row = (t_cross - first_row_s) * rate
