@@ -8,6 +8,12 @@ three runs: the machine is shared) fed
 * as a replay (``trackside replay``/``analyze``): 1 s chunks per group, interleaved;
 * as live batches: the interrogator's 10 ms batches, one ``feed`` call each.
 
+Both get the samples as the services do: each simulator block goes through the frame
+format (``services/sim_service.py`` encodes it, the segment service decodes it; a
+recording's batches are decoded and joined per 1 s by ``trackside replay``), so the rows
+arrive C-ordered.  The simulator's own arrays are column-major views: fed as they are, the
+ring writes would transpose them (~5 ms more over this stream than from decoded batches).
+
 Both include the PassageProgress events (every 20 ms of stream time while the train is
 on the array).  The live feed only copies each 10 ms batch into the ring and processes a
 group once ``process_s`` (100 ms) of new data is in, or earlier when something is due
@@ -30,12 +36,15 @@ import sys
 import time
 from pathlib import Path
 
+import dataclasses
+
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from interrogator_sim import SimBlock, Simulator, load_scenario  # noqa: E402
 from pipeline.segmentation import Segmenter  # noqa: E402
+from schemas import frames  # noqa: E402
 from schemas.layout import default_layout  # noqa: E402
 from schemas.messages import PassageProgress, PassageRecord, WheelWindow  # noqa: E402
 
@@ -48,7 +57,18 @@ BEHIND_M = 5.5
 
 
 def simulated(scenario: dict, layout) -> list[SimBlock]:
-    return [b for b in Simulator(load_scenario(scenario), layout).stream(0.01) if isinstance(b, SimBlock)]
+    """The scenario's 10 ms blocks, wavelengths as decoded from the frame format."""
+    return [received(b, layout) for b in Simulator(load_scenario(scenario), layout).stream(0.01)
+            if isinstance(b, SimBlock)]
+
+
+def received(block: SimBlock, layout) -> SimBlock:
+    """``block`` after the wire: encoded as the simulator service publishes it, decoded as
+    the segment service reads it (a read-only C-ordered array over the payload)."""
+    batch = frames.FrameBatch(site=layout.site, group=block.group, first_sample_index=block.first_sample_index,
+                              t0_ns=round(block.t0_s * 1e9), rate_hz=layout.group(block.group).rate_hz,
+                              layout_id=0, wavelengths_nm=block.wavelengths_nm)
+    return dataclasses.replace(block, wavelengths_nm=frames.decode(frames.encode(batch)).wavelengths_nm)
 
 
 def replay_chunks(blocks: list[SimBlock], chunk_s: float) -> list[tuple[str, int, float, np.ndarray]]:
@@ -60,8 +80,9 @@ def replay_chunks(blocks: list[SimBlock], chunk_s: float) -> list[tuple[str, int
     for group, bs in per_group.items():
         for j in range(0, len(bs), n):
             part = bs[j:j + n]
+            # joined as ``trackside replay`` joins a recording's batches
             chunks.append((part[0].t0_s, group, part[0].first_sample_index, part[0].t0_s,
-                           np.vstack([b.wavelengths_nm for b in part])))
+                           np.concatenate([b.wavelengths_nm for b in part])))
     chunks.sort(key=lambda c: (c[0], c[1]))
     return [c[1:] for c in chunks]
 
