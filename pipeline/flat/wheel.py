@@ -612,11 +612,18 @@ def neighbour_loads_kN(plans: list[_Plan], window_columns: np.ndarray, t_cross_s
         inside = at.view(np.uintp) < frame_count[lo:hi]  # a row before the first wraps to a huge unsigned
         at *= row_step[lo:hi]
         at += column_start[lo:hi, None]
-        for k in chunk:
-            a, b = first[k] - lo, first[k] - lo + widths[k]
-            seen = memory[k][0].take(at[a:b], mode="clip")  # rows outside the window: masked below
-            seen /= peak_ue_per_kN[lo + a:lo + b, None]
-            np.copyto(loads[k, :, :widths[k]], seen.T, where=inside[a:b].T)
+        seen = np.empty(at.shape)  # the chunk's gratings, read window by window, then one divide
+        spans = [(k, first[k] - lo, first[k] - lo + widths[k]) for k in chunk]
+        for k, a, b in spans:
+            memory[k][0].take(at[a:b], out=seen[a:b], mode="clip")  # rows outside the window: masked below
+        seen /= peak_ue_per_kN[lo:hi, None]
+        if all(widths[k] == widest for k in chunk):  # usually: the chunk's wheels fill loads in one copy
+            shape = (len(chunk), widest, u_m.size)
+            np.copyto(loads[chunk[0]:chunk[-1] + 1], seen.reshape(shape).transpose(0, 2, 1),
+                      where=inside.reshape(shape).transpose(0, 2, 1))
+        else:
+            for k, a, b in spans:
+                np.copyto(loads[k, :, :widths[k]], seen[a:b].T, where=inside[a:b].T)
     # Median over the gratings seen by one sort (NaN sorts last; nanmedian is 10x slower here).
     count = np.isfinite(loads).sum(axis=2)
     ordered = np.sort(loads, axis=2).ravel()
