@@ -19,6 +19,8 @@ from services.recorder import RecordingError, read_messages, read_metadata, reco
 from services.runtime import SOFTWARE_VERSION
 
 _COMPARED = ("alarm", "flat", "polygon", "static_load_kN", "peak_dynamic_load_kN", "dynamic_ratio")
+# Estimates this close are the same verdict computed in another order (another build's sums)
+LAST_DIGITS_REL = 1e-6
 
 
 @dataclass
@@ -28,6 +30,8 @@ class ReplayDiff:
     replayed: dict[tuple[int, str], WheelVerdict]
     differences: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    # largest relative difference of the numbers, when every difference is only in numbers that close
+    last_digits_rel: float | None = None
 
     @property
     def identical(self) -> bool:
@@ -38,7 +42,55 @@ class ReplayDiff:
                           *self.notes])
         if self.identical:
             return head + "\nidentical: every wheel gets the same verdict"
-        return head + "\n" + "\n".join(self.differences)
+        tail = ([f"same verdicts: the differences are only in the last digits of estimates (at most "
+                 f"{self.last_digits_rel:.1e} relative), as from a build that sums in another order"]
+                if self.last_digits_rel is not None else [])
+        return head + "\n" + "\n".join(self.differences + tail)
+
+
+def numbers_apart(a, b) -> float | None:
+    """Largest relative difference between the numbers of two JSON-like values (dicts,
+    lists, numbers, strings, None) that are otherwise equal; None when they differ otherwise."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        parts = [numbers_apart(a[k], b[k]) for k in a] if a.keys() == b.keys() else [None]
+    elif isinstance(a, list) and isinstance(b, list):
+        parts = [numbers_apart(x, y) for x, y in zip(a, b)] if len(a) == len(b) else [None]
+    elif _is_number(a) and _is_number(b):
+        return 0.0 if a == b else abs(a - b) / max(abs(a), abs(b))
+    else:
+        return 0.0 if type(a) is type(b) and a == b else None
+    return None if None in parts else max(parts, default=0.0)
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def compare_verdicts(recorded: dict[tuple[int, str], WheelVerdict], replayed: dict[tuple[int, str], WheelVerdict]
+                     ) -> tuple[list[str], float | None]:
+    """A line per difference between the recorded and the replayed verdicts, and the largest
+    relative difference of their numbers when every difference is only in numbers within
+    ``LAST_DIGITS_REL`` (else None)."""
+    differences, worst = [], 0.0
+    for key in sorted(set(recorded) | set(replayed)):
+        a, b = recorded.get(key), replayed.get(key)
+        where = f"axle {key[0]} {key[1]}"
+        if a is None:
+            differences.append(f"{where}: not in the recording, replay says {b.alarm}")
+            worst = None
+        elif b is None:
+            differences.append(f"{where}: recorded {a.alarm}, replay found no such wheel")
+            worst = None
+        else:
+            for name in _COMPARED:
+                va, vb = getattr(a, name), getattr(b, name)
+                if va != vb:
+                    fmt = (lambda v: v.model_dump_json()) if hasattr(va, "model_dump_json") else repr
+                    differences.append(f"{where}: {name} recorded {fmt(va)} -> replayed {fmt(vb)}")
+                    plain = [v.model_dump(mode="json") if hasattr(v, "model_dump") else v for v in (va, vb)]
+                    apart = numbers_apart(*plain)
+                    worst = None if worst is None or apart is None or apart > LAST_DIGITS_REL else max(worst, apart)
+    return differences, worst if differences else None
 
 
 MERGE_S = 1.0
@@ -136,18 +188,5 @@ def replay_file(path: Path, config_path: Path | None = None, start_s: float | No
                           config, SOFTWARE_VERSION, train=train, site_state=site_state, live_clock=live_clock,
                           live_segmenter_train=starts[0].train if starts else None)
     replayed = {(v.axle_index, v.side): v for v in result.verdicts}
-    diff = ReplayDiff(Path(path), recorded, replayed, notes=notes)
-    for key in sorted(set(recorded) | set(replayed)):
-        a, b = recorded.get(key), replayed.get(key)
-        where = f"axle {key[0]} {key[1]}"
-        if a is None:
-            diff.differences.append(f"{where}: not in the recording, replay says {b.alarm}")
-        elif b is None:
-            diff.differences.append(f"{where}: recorded {a.alarm}, replay found no such wheel")
-        else:
-            for name in _COMPARED:
-                va, vb = getattr(a, name), getattr(b, name)
-                if va != vb:
-                    fmt = (lambda v: v.model_dump_json()) if hasattr(va, "model_dump_json") else repr
-                    diff.differences.append(f"{where}: {name} recorded {fmt(va)} -> replayed {fmt(vb)}")
-    return diff
+    differences, last_digits = compare_verdicts(recorded, replayed)
+    return ReplayDiff(Path(path), recorded, replayed, differences, notes, last_digits)
