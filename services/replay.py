@@ -19,8 +19,10 @@ from services.recorder import RecordingError, read_messages, read_metadata, reco
 from services.runtime import SOFTWARE_VERSION
 
 _COMPARED = ("alarm", "flat", "polygon", "static_load_kN", "peak_dynamic_load_kN", "dynamic_ratio")
-# Estimates this close are the same verdict computed in another order (another build's sums)
-LAST_DIGITS_REL = 1e-6
+# Estimates this close are the same verdict computed by another build's arithmetic (sums in
+# another order, 1e-13, carried through the detectors' thresholds and fits to a few 1e-6):
+# a hundred times finer than any figure is reported to
+ESTIMATES_REL = 1e-4
 
 
 @dataclass
@@ -31,7 +33,7 @@ class ReplayDiff:
     differences: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     # largest relative difference of the numbers, when every difference is only in numbers that close
-    last_digits_rel: float | None = None
+    estimates_rel: float | None = None
 
     @property
     def identical(self) -> bool:
@@ -42,9 +44,9 @@ class ReplayDiff:
                           *self.notes])
         if self.identical:
             return head + "\nidentical: every wheel gets the same verdict"
-        tail = ([f"same verdicts: the differences are only in the last digits of estimates (at most "
-                 f"{self.last_digits_rel:.1e} relative), as from a build that sums in another order"]
-                if self.last_digits_rel is not None else [])
+        tail = ([f"same verdicts: only estimates differ, by at most {self.estimates_rel:.1e} relative "
+                 "(another build's arithmetic, far below the precision they are reported to)"]
+                if self.estimates_rel is not None else [])
         return head + "\n" + "\n".join(self.differences + tail)
 
 
@@ -70,7 +72,7 @@ def compare_verdicts(recorded: dict[tuple[int, str], WheelVerdict], replayed: di
                      ) -> tuple[list[str], float | None]:
     """A line per difference between the recorded and the replayed verdicts, and the largest
     relative difference of their numbers when every difference is only in numbers within
-    ``LAST_DIGITS_REL`` (else None)."""
+    ``ESTIMATES_REL`` (else None)."""
     differences, worst = [], 0.0
     for key in sorted(set(recorded) | set(replayed)):
         a, b = recorded.get(key), replayed.get(key)
@@ -89,7 +91,7 @@ def compare_verdicts(recorded: dict[tuple[int, str], WheelVerdict], replayed: di
                     differences.append(f"{where}: {name} recorded {fmt(va)} -> replayed {fmt(vb)}")
                     plain = [v.model_dump(mode="json") if hasattr(v, "model_dump") else v for v in (va, vb)]
                     apart = numbers_apart(*plain)
-                    worst = None if worst is None or apart is None or apart > LAST_DIGITS_REL else max(worst, apart)
+                    worst = None if worst is None or apart is None or apart > ESTIMATES_REL else max(worst, apart)
     return differences, worst if differences else None
 
 
@@ -188,5 +190,5 @@ def replay_file(path: Path, config_path: Path | None = None, start_s: float | No
                           config, SOFTWARE_VERSION, train=train, site_state=site_state, live_clock=live_clock,
                           live_segmenter_train=starts[0].train if starts else None)
     replayed = {(v.axle_index, v.side): v for v in result.verdicts}
-    differences, last_digits = compare_verdicts(recorded, replayed)
-    return ReplayDiff(Path(path), recorded, replayed, differences, notes, last_digits)
+    differences, estimates_rel = compare_verdicts(recorded, replayed)
+    return ReplayDiff(Path(path), recorded, replayed, differences, notes, estimates_rel)

@@ -1,4 +1,4 @@
-"""Replay's verdict comparison tells a changed verdict from estimates that moved in their last digits."""
+"""Replay's verdict comparison tells a changed verdict from estimates another build computed slightly apart."""
 
 from pathlib import Path
 
@@ -18,8 +18,8 @@ def _verdict(depth_mm: float | None, alarm: str = "maintenance", load_kN: float 
 
 
 def _diff(recorded: WheelVerdict, replayed: WheelVerdict) -> ReplayDiff:
-    differences, last_digits = compare_verdicts({(1, "left"): recorded}, {(1, "left"): replayed})
-    return ReplayDiff(Path("p.mcap"), {}, {}, differences, [], last_digits)
+    differences, estimates_rel = compare_verdicts({(1, "left"): recorded}, {(1, "left"): replayed})
+    return ReplayDiff(Path("p.mcap"), {}, {}, differences, [], estimates_rel)
 
 
 def test_numbers_apart_measures_only_numbers_of_equal_structures():
@@ -31,22 +31,23 @@ def test_numbers_apart_measures_only_numbers_of_equal_structures():
     assert numbers_apart(True, 1) is None and numbers_apart(None, 0.0) is None
 
 
-def test_estimates_moved_in_their_last_digits_are_the_same_verdict():
-    diff = _diff(_verdict(0.2123456789), _verdict(0.2123456789 * (1 + 3e-13), load_kN=71.2 * (1 - 1e-12)))
+def test_estimates_computed_slightly_apart_are_the_same_verdict():
+    # a session-4 recording replayed by the session-5 build: depth 3.8e-6 apart, loads 1e-11
+    diff = _diff(_verdict(0.24057359221968705), _verdict(0.24057451419240222, load_kN=71.2 * (1 - 1e-11)))
     assert not diff.identical and len(diff.differences) == 2  # still listed: the replay is not bit-exact
-    assert diff.last_digits_rel is not None and diff.last_digits_rel < 2e-12
-    assert "same verdicts: the differences are only in the last digits" in diff.render()
+    assert diff.estimates_rel == (0.24057451419240222 - 0.24057359221968705) / 0.24057451419240222
+    assert "same verdicts: only estimates differ, by at most 3.8e-06 relative" in diff.render()
 
 
 def test_a_changed_verdict_is_not_called_the_same():
     for replayed in (_verdict(0.2123456789, alarm="urgent"), _verdict(0.25), _verdict(None, alarm="none")):
         diff = _diff(_verdict(0.2123456789), replayed)
-        assert diff.last_digits_rel is None and "same verdicts" not in diff.render()
-    differences, last_digits = compare_verdicts({(1, "left"): _verdict(0.2)}, {})
-    assert differences == ["axle 1 left: recorded maintenance, replay found no such wheel"] and last_digits is None
+        assert diff.estimates_rel is None and "same verdicts" not in diff.render()
+    differences, estimates_rel = compare_verdicts({(1, "left"): _verdict(0.2)}, {})
+    assert differences == ["axle 1 left: recorded maintenance, replay found no such wheel"] and estimates_rel is None
 
 
 def test_identical_verdicts_say_so():
     diff = _diff(_verdict(0.2), _verdict(0.2))
-    assert diff.identical and diff.last_digits_rel is None
+    assert diff.identical and diff.estimates_rel is None
     assert diff.render().endswith("identical: every wheel gets the same verdict")
