@@ -60,7 +60,7 @@ from harness import simulate_and_segment  # noqa: E402
 from pipeline.flat import FlatParams, detect_flats  # noqa: E402
 from pipeline.flat.detector import unusable_gratings  # noqa: E402
 from pipeline.flat.estimates import (depth_terms, hit_impact_frequencies_hz, impact_amplitude_ue,  # noqa: E402
-                                     kind_terms, sleeper_cosine_at)
+                                     kind_terms, model_logs, sleeper_cosine_at)
 from pipeline.flat.wheel import influence_peak, prepare_wheels, sleeper_offsets  # noqa: E402
 from schemas.layout import default_layout  # noqa: E402
 
@@ -148,25 +148,19 @@ def simulated_features(layout, params: FlatParams, jobs, rng: np.random.Generato
     return features, loads
 
 
-def log_features(f: dict[str, np.ndarray], params: FlatParams) -> dict[str, np.ndarray]:
-    """The depth and kind models' logs (a, v, load, f, g) from the feature columns ``f``, as the
-    detector takes them (speed held to the calibrated range, unknown load and frequencies at the reference)."""
-    slowest, fastest = params.depth_speed_range_kmh
-    load = np.where(np.isfinite(f["seen_load_kN"]), f["seen_load_kN"], params.depth_reference_load_kN)
-    log_f, log_g = (np.log(np.where(np.isfinite(hz), hz, params.depth_reference_impact_hz)
-                           / params.depth_reference_impact_hz) for hz in (f["impact_hz"], f["slope_hz"]))
-    return {"log_a": np.log(f["amplitude_ue"]), "log_v": np.log(np.clip(f["speed_mps"], slowest / 3.6, fastest / 3.6)),
-            "log_load": np.log(load / params.depth_reference_load_kN), "log_f": log_f, "log_g": log_g}
-
-
 def depth_design(f: dict[str, np.ndarray], params: FlatParams) -> np.ndarray:
     """Columns ``DEPTH_TERMS`` of the depth model, shape (n, 14), from the feature columns ``f``."""
-    return depth_terms(**log_features(f, params), sleeper_cosine=f["sleeper_cosine"])
+    return depth_terms(**_logs(f, params), sleeper_cosine=f["sleeper_cosine"])
 
 
 def kind_design(f: dict[str, np.ndarray], params: FlatParams) -> np.ndarray:
     """Columns ``KIND_TERMS`` of the kind model, shape (n, 14), from the feature columns ``f``."""
-    return kind_terms(**log_features(f, params))
+    return kind_terms(**_logs(f, params))
+
+
+def _logs(f: dict[str, np.ndarray], params: FlatParams) -> dict[str, np.ndarray]:
+    """The models' logs of the feature columns ``f``, exactly as the detector takes them."""
+    return model_logs(f["amplitude_ue"], f["speed_mps"], f["seen_load_kN"], f["impact_hz"], f["slope_hz"], params)
 
 
 def logistic_fit(design: np.ndarray, rounded: np.ndarray, ridge: float = 1e-3) -> np.ndarray:

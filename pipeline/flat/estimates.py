@@ -279,19 +279,31 @@ def flat_size(peak_ue: float, speed_mps: float, static_load_kN: float | None, pa
             raise ValueError(f"flat_size: {name} must be positive, got {value}")
     if sleeper_cosine is not None and not -1.0 <= sleeper_cosine <= 1.0:
         raise ValueError(f"flat_size: sleeper_cosine must be in [-1, 1], got {sleeper_cosine}")
-    slowest, fastest = params.depth_speed_range_kmh
-    log_a, log_v = np.log(peak_ue), np.log(np.clip(speed_mps, slowest / 3.6, fastest / 3.6))
-    load = static_load_kN if static_load_kN else params.depth_reference_load_kN
-    log_load = np.log(load / params.depth_reference_load_kN)
-    log_f, log_g = (np.log(hz / params.depth_reference_impact_hz) if hz is not None else 0.0
-                    for hz in (impact_hz, slope_hz))
-    terms = depth_terms(log_a, log_v, log_load, log_f, log_g, sleeper_cosine or 0.0)
+    logs = model_logs(peak_ue, speed_mps, static_load_kN or np.nan, np.nan if impact_hz is None else impact_hz,
+                      np.nan if slope_hz is None else slope_hz, params)
+    terms = depth_terms(**logs, sleeper_cosine=sleeper_cosine or 0.0)
     if not (params.depth_kind_weights and impact_hz is not None and slope_hz is not None):
         return FlatSize(float(np.exp(terms @ np.array(params.depth_pooled_coefficients))), None, None)
-    score = float(kind_terms(log_a, log_v, log_load, log_f, log_g) @ np.array(params.depth_kind_weights))
-    rounded = float(scipy.special.expit(score))
-    coefficients = params.depth_rounded_coefficients if rounded >= 0.5 else params.depth_fresh_coefficients
-    return FlatSize(float(np.exp(terms @ np.array(coefficients))), "rounded" if rounded >= 0.5 else "fresh", rounded)
+    probability = float(scipy.special.expit(kind_terms(**logs) @ np.array(params.depth_kind_weights)))
+    kind = "rounded" if probability >= 0.5 else "fresh"
+    coefficients = params.depth_rounded_coefficients if kind == "rounded" else params.depth_fresh_coefficients
+    return FlatSize(float(np.exp(terms @ np.array(coefficients))), kind, probability)
+
+
+def model_logs(peak_ue, speed_mps, load_kN, impact_hz, slope_hz, params: FlatParams) -> dict[str, np.ndarray]:
+    """The depth and kind models' logs ``log_a, log_v, log_load, log_f, log_g`` (arrays of one
+    shape, or scalars), as :func:`flat_size` takes them and ``bench/flat_calibrate.py`` fits
+    them: the speed (m/s) held to ``params.depth_speed_range_kmh``; a load (kN) or frequency
+    (Hz) that is NaN (not known) at its reference, so its terms vanish."""
+    def known_or(values, reference: float) -> np.ndarray:
+        values = np.asarray(values, dtype=float)
+        return np.where(np.isfinite(values), values, reference)
+
+    slowest, fastest = params.depth_speed_range_kmh
+    load_ref, hz_ref = params.depth_reference_load_kN, params.depth_reference_impact_hz
+    return {"log_a": np.log(peak_ue), "log_v": np.log(np.clip(speed_mps, slowest / 3.6, fastest / 3.6)),
+            "log_load": np.log(known_or(load_kN, load_ref) / load_ref),
+            "log_f": np.log(known_or(impact_hz, hz_ref) / hz_ref), "log_g": np.log(known_or(slope_hz, hz_ref) / hz_ref)}
 
 
 def depth_mm(peak_ue: float, speed_mps: float, static_load_kN: float | None, params: FlatParams, *,
