@@ -73,26 +73,24 @@ def compare_verdicts(recorded: dict[tuple[int, str], WheelVerdict], replayed: di
     """A line per difference between the recorded and the replayed verdicts, and the largest
     relative difference of their numbers when every difference is only in numbers within
     ``ESTIMATES_REL`` (else None)."""
-    differences, worst = [], 0.0
+    differences, apart = [], []  # apart: per difference, numbers_apart (None: not only numbers)
     for key in sorted(set(recorded) | set(replayed)):
         a, b = recorded.get(key), replayed.get(key)
         where = f"axle {key[0]} {key[1]}"
-        if a is None:
-            differences.append(f"{where}: not in the recording, replay says {b.alarm}")
-            worst = None
-        elif b is None:
-            differences.append(f"{where}: recorded {a.alarm}, replay found no such wheel")
-            worst = None
-        else:
-            for name in _COMPARED:
-                va, vb = getattr(a, name), getattr(b, name)
-                if va != vb:
-                    fmt = (lambda v: v.model_dump_json()) if hasattr(va, "model_dump_json") else repr
-                    differences.append(f"{where}: {name} recorded {fmt(va)} -> replayed {fmt(vb)}")
-                    plain = [v.model_dump(mode="json") if hasattr(v, "model_dump") else v for v in (va, vb)]
-                    apart = numbers_apart(*plain)
-                    worst = None if worst is None or apart is None or apart > ESTIMATES_REL else max(worst, apart)
-    return differences, worst if differences else None
+        if a is None or b is None:
+            differences.append(f"{where}: not in the recording, replay says {b.alarm}" if a is None else
+                               f"{where}: recorded {a.alarm}, replay found no such wheel")
+            apart.append(None)
+            continue
+        for name in _COMPARED:
+            va, vb = getattr(a, name), getattr(b, name)
+            if va != vb:
+                fmt = (lambda v: v.model_dump_json()) if hasattr(va, "model_dump_json") else repr
+                differences.append(f"{where}: {name} recorded {fmt(va)} -> replayed {fmt(vb)}")
+                apart.append(numbers_apart(*(v.model_dump(mode="json") if hasattr(v, "model_dump") else v
+                                             for v in (va, vb))))
+    same = apart and None not in apart and max(apart) <= ESTIMATES_REL
+    return differences, max(apart) if same else None
 
 
 MERGE_S = 1.0

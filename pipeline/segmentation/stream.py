@@ -129,11 +129,6 @@ class GroupStream:
         """Is time a linear function of sample index (no clock jump kept)?"""
         return len(self._anchors) <= 1
 
-    @property
-    def covered_until_s(self) -> float:
-        """Time of the first sample not yet processed; -inf before any data."""
-        return -np.inf if self.next_block is None else self.time_of(self.next_block)
-
     # -- input -----------------------------------------------------------------------------
     def write(self, first: int, t0_s: float, values: np.ndarray) -> str | None:
         """Store one batch (at most ``ring_len`` rows).
