@@ -42,6 +42,11 @@ NEIGHBOUR_NEAREST_M = 1.2
 """Nearest distance (m) at which the load profile is read for a neighbour: wheels on a rail are
 at least 1.8 m apart (freight bogies 1.83 m), and from the rail's hogging dip at ~1.1 m the
 profile only rises towards a neighbour."""
+NEIGHBOUR_COARSE_STEPS = 5
+"""The load profile is first read every this many NEIGHBOUR_STEP_M steps, then every step within
+as many of the coarse maximum: a neighbour's peak rises and falls steadily over ~0.7 m on each
+side (an EMU bogie mate's from 0.1 to 0.95 of the wheel's load), so the 0.1 m coarse read
+lands next to it (half the reads of the whole grid, the same peak)."""
 NEIGHBOUR_MIN_FRACTION = 0.1
 """A neighbour's peak in the load profile must reach, and rise above the profile nearer the
 wheel by, this fraction of the wheel's own crossing load (an empty wagon's 25 kN next to a loaded one's 120 kN is 0.19 of it;
@@ -556,6 +561,85 @@ def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> li
     return wheels
 
 
+@dataclass(frozen=True)
+class _ProfileReader:
+    """Reads wheels' load profiles: per grating of the wheels, where its window's memory holds the wheel's crossing.
+
+    Built once per batch (:func:`neighbour_loads_kN`); arrays have one entry per grating of the
+    wheels, wheel after wheel, and the (n, 1) ones broadcast against the distances read.
+    """
+
+    memory: list[np.ndarray]  # each wheel's window as 1-D memory (:func:`_flat_memory`)
+    widths: list[int]
+    first: list[int]  # each wheel's first grating
+    crossing_row: np.ndarray  # (n,): window row (fractional) of the wheel's crossing
+    rows_per_m: np.ndarray  # (n, 1)
+    frame_count: np.ndarray  # (n, 1), unsigned
+    row_step: np.ndarray  # (n, 1)
+    column_start: np.ndarray  # (n,): memory index of the grating's first row
+    peak_ue_per_kN: np.ndarray  # (n,)
+
+    @classmethod
+    def of(cls, plans: list[_Plan], window_columns: np.ndarray, t_cross_s: np.ndarray, speed_mps: np.ndarray,
+           peak_ue_per_kN: np.ndarray, widths: list[int]) -> _ProfileReader:
+        memory = [_flat_memory(p.strain) for p in plans]
+        per_column = lambda values: np.repeat(values, widths)  # noqa: E731
+        rate_hz = per_column([p.rate_hz for p in plans])
+        return cls(memory=[m[0] for m in memory], widths=widths, first=np.cumsum([0] + widths[:-1]).tolist(),
+                   crossing_row=(t_cross_s - per_column([p.t0_s for p in plans])) * rate_hz,
+                   rows_per_m=(rate_hz / per_column(speed_mps))[:, None],
+                   frame_count=per_column(np.array([p.frame_count for p in plans], dtype=np.uintp))[:, None],
+                   row_step=per_column([m[1] for m in memory])[:, None],
+                   column_start=per_column([m[2] for m in memory]) * window_columns,
+                   peak_ue_per_kN=peak_ue_per_kN)
+
+    def profiles(self, u_m: np.ndarray) -> np.ndarray:
+        """Each wheel's load profile (kN) with the wheel ``u_m`` past its gratings; -inf where unseen.
+
+        Parameters
+        ----------
+        u_m : ndarray, shape (n_w, n_u) or (1, n_u)
+            Distances (m) per wheel, or the same for every wheel.
+
+        Returns
+        -------
+        ndarray, shape (n_w, n_u)
+            The median over the wheel's gratings of raw strain over influence peak, -inf where
+            fewer than 3 gratings saw the wheel that far (one grating's noise is no profile).
+        """
+        # Read grating by grating, each along its column (the segmenter's windows are Fortran
+        # ordered, and cold in cache here); the rows read are found for a chunk of wheels at once.
+        widths, first = self.widths, self.first
+        n_w, n_u, widest = len(widths), u_m.shape[1], max(widths)
+        loads = np.full((n_w, n_u, widest), np.nan)
+        for chunk in cache_sized_chunks(list(range(n_w)), [w * n_u for w in widths], ELEMENTWISE_SAMPLES):
+            lo, hi = first[chunk[0]], first[chunk[-1]] + widths[chunk[-1]]
+            u_chunk = u_m if u_m.shape[0] == 1 else np.repeat(u_m[chunk[0]:chunk[-1] + 1], widths[chunk[0]:chunk[-1] + 1],
+                                                              axis=0)
+            at = np.rint(self.crossing_row[lo:hi, None] + u_chunk * self.rows_per_m[lo:hi]).astype(np.intp)
+            inside = at.view(np.uintp) < self.frame_count[lo:hi]  # a row before the first wraps to a huge unsigned
+            at *= self.row_step[lo:hi]
+            at += self.column_start[lo:hi, None]
+            seen = np.empty(at.shape)  # the chunk's gratings, read window by window, then one divide
+            spans = [(k, first[k] - lo, first[k] - lo + widths[k]) for k in chunk]
+            for k, a, b in spans:
+                self.memory[k].take(at[a:b], out=seen[a:b], mode="clip")  # rows outside the window: masked below
+            seen /= self.peak_ue_per_kN[lo:hi, None]
+            if all(widths[k] == widest for k in chunk):  # usually: the chunk's wheels fill loads in one copy
+                shape = (len(chunk), widest, n_u)
+                np.copyto(loads[chunk[0]:chunk[-1] + 1], seen.reshape(shape).transpose(0, 2, 1),
+                          where=inside.reshape(shape).transpose(0, 2, 1))
+            else:
+                for k, a, b in spans:
+                    np.copyto(loads[k, :, :widths[k]], seen[a:b].T, where=inside[a:b].T)
+        # Median over the gratings seen by one sort (NaN sorts last; nanmedian is 10x slower here).
+        count = np.isfinite(loads).sum(axis=2)
+        ordered = np.sort(loads, axis=2).ravel()
+        row_start = np.arange(0, ordered.size, widest).reshape(count.shape)  # each profile point's gratings
+        middle = (ordered.take(row_start + np.maximum(count - 1, 0) // 2) + ordered.take(row_start + count // 2)) / 2.0
+        return np.where(count >= 3, middle, -np.inf)
+
+
 def neighbour_loads_kN(plans: list[_Plan], window_columns: np.ndarray, t_cross_s: np.ndarray, speed_mps: np.ndarray,
                        peak_ue_per_kN: np.ndarray, widths: list[int], own_kN: np.ndarray, params: FlatParams
                        ) -> np.ndarray:
@@ -569,6 +653,11 @@ def neighbour_loads_kN(plans: list[_Plan], window_columns: np.ndarray, t_cross_s
     neighbour at most: the profile's largest value on that side, when it is not at either
     end of the distances read, reaches NEIGHBOUR_MIN_FRACTION of f(0) and rises that much
     above the profile nearer the wheel.
+
+    The peak is a kink (the rail's moment under a point load), so its height is read on the
+    NEIGHBOUR_STEP_M grid, but only near the neighbour: the profile is read every
+    NEIGHBOUR_COARSE_STEPS grid steps, then on the grid within that many steps of the coarse
+    maximum.  One peak per side, the fine maximum lies there: the same height and distance.
 
     Parameters
     ----------
@@ -592,56 +681,30 @@ def neighbour_loads_kN(plans: list[_Plan], window_columns: np.ndarray, t_cross_s
     table = np.array(params.neighbour_influence_ratio, dtype=float)
     side_m = np.arange(round(max(table[0, 0], NEIGHBOUR_NEAREST_M) / NEIGHBOUR_STEP_M),
                        round(table[-1, 0] / NEIGHBOUR_STEP_M) + 1) * NEIGHBOUR_STEP_M
-    u_m = np.concatenate([-side_m, side_m])  # the wheel's two sides, each nearest first
-    # Read grating by grating, each along its column (the segmenter's windows are Fortran
-    # ordered, and cold in cache here); the rows read are found for a chunk of wheels at once.
-    n_w, widest = len(plans), max(widths)
-    loads = np.full((n_w, u_m.size, widest), np.nan)
-    memory = [_flat_memory(p.strain) for p in plans]
-    per_column = lambda values: np.repeat(values, widths)  # noqa: E731
-    rate_hz = per_column([p.rate_hz for p in plans])
-    crossing_row = (t_cross_s - per_column([p.t0_s for p in plans])) * rate_hz
-    rows_per_m = (rate_hz / per_column(speed_mps))[:, None]
-    frame_count = per_column(np.array([p.frame_count for p in plans], dtype=np.uintp))[:, None]
-    row_step = per_column([m[1] for m in memory])[:, None]
-    column_start = per_column([m[2] for m in memory]) * window_columns
-    first = np.cumsum([0] + widths[:-1]).tolist()
-    for chunk in cache_sized_chunks(list(range(n_w)), [w * u_m.size for w in widths], ELEMENTWISE_SAMPLES):
-        lo, hi = first[chunk[0]], first[chunk[-1]] + widths[chunk[-1]]
-        at = np.rint(crossing_row[lo:hi, None] + u_m[None, :] * rows_per_m[lo:hi]).astype(np.intp)
-        inside = at.view(np.uintp) < frame_count[lo:hi]  # a row before the first wraps to a huge unsigned
-        at *= row_step[lo:hi]
-        at += column_start[lo:hi, None]
-        seen = np.empty(at.shape)  # the chunk's gratings, read window by window, then one divide
-        spans = [(k, first[k] - lo, first[k] - lo + widths[k]) for k in chunk]
-        for k, a, b in spans:
-            memory[k][0].take(at[a:b], out=seen[a:b], mode="clip")  # rows outside the window: masked below
-        seen /= peak_ue_per_kN[lo:hi, None]
-        if all(widths[k] == widest for k in chunk):  # usually: the chunk's wheels fill loads in one copy
-            shape = (len(chunk), widest, u_m.size)
-            np.copyto(loads[chunk[0]:chunk[-1] + 1], seen.reshape(shape).transpose(0, 2, 1),
-                      where=inside.reshape(shape).transpose(0, 2, 1))
-        else:
-            for k, a, b in spans:
-                np.copyto(loads[k, :, :widths[k]], seen[a:b].T, where=inside[a:b].T)
-    # Median over the gratings seen by one sort (NaN sorts last; nanmedian is 10x slower here).
-    count = np.isfinite(loads).sum(axis=2)
-    ordered = np.sort(loads, axis=2).ravel()
-    row_start = np.arange(0, ordered.size, widest).reshape(count.shape)  # each profile point's gratings
-    middle = (ordered.take(row_start + np.maximum(count - 1, 0) // 2) + ordered.take(row_start + count // 2)) / 2.0
-    # A median of fewer than 3 gratings is one grating's noise: unseen, below any neighbour.
-    profile = np.where(count >= 3, middle, -np.inf).reshape(len(plans), 2, side_m.size)
-    at = np.argmax(profile, axis=2)
-    height = np.take_along_axis(profile, at[..., None], axis=2)[..., 0]
-    nearer_low = np.take_along_axis(np.minimum.accumulate(profile, axis=2), np.maximum(at - 1, 0)[..., None],
-                                    axis=2)[..., 0]
-    beside = [np.take_along_axis(profile, np.clip(at + step, 0, side_m.size - 1)[..., None], axis=2)[..., 0]
+    n_side, n_w = side_m.size, len(plans)
+    side_sign = np.array([-1.0, 1.0])[:, None]  # the wheel's two sides, each nearest first
+    reader = _ProfileReader.of(plans, window_columns, t_cross_s, speed_mps, peak_ue_per_kN, widths)
+    # Grid indices read: every NEIGHBOUR_COARSE_STEPS-th and the last (a flank cut by the end
+    # of the distances read must stay at the end), then the steps around each coarse maximum.
+    coarse = np.unique(np.append(np.arange(0, n_side, NEIGHBOUR_COARSE_STEPS), n_side - 1))
+    coarse_profile = reader.profiles((side_sign * side_m[coarse]).reshape(1, -1)).reshape(n_w, 2, coarse.size)
+    around = coarse[np.argmax(coarse_profile, axis=2)][..., None] + np.arange(-NEIGHBOUR_COARSE_STEPS,
+                                                                             NEIGHBOUR_COARSE_STEPS + 1)
+    around = np.clip(around, 0, n_side - 1)
+    near_profile = reader.profiles((side_sign * side_m[around]).reshape(n_w, -1)).reshape(around.shape)
+    index = np.concatenate([np.broadcast_to(coarse, coarse_profile.shape), around], axis=2)
+    profile = np.concatenate([coarse_profile, near_profile], axis=2)
+    best = np.argmax(near_profile, axis=2)[..., None]
+    at = np.take_along_axis(around, best, axis=2)[..., 0]
+    height = np.take_along_axis(near_profile, best, axis=2)[..., 0]
+    nearer_low = np.min(np.where(index <= np.maximum(at - 1, 0)[..., None], profile, np.inf), axis=2)
+    beside = [np.take_along_axis(near_profile, np.clip(best + step, 0, around.shape[2] - 1), axis=2)[..., 0]
               for step in (-1, 1)]
     threshold = NEIGHBOUR_MIN_FRACTION * own_kN[:, None]
     with np.errstate(invalid="ignore"):
         # Not at an end of the distances read, nor next to an unseen one: there the window's
         # edge (or the nearest distance read) cuts a flank, which is no neighbour's peak.
-        found = ((at > 0) & (at < side_m.size - 1) & np.isfinite(beside[0]) & np.isfinite(beside[1])
+        found = ((at > 0) & (at < n_side - 1) & np.isfinite(beside[0]) & np.isfinite(beside[1])
                  & (height >= threshold) & (height - nearer_low >= threshold))
     ratio = np.interp(side_m[at], table[:, 0], table[:, 1])
     # The wheel adds ratio(d) of its own load to its neighbour's peak in turn.
