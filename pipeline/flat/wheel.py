@@ -257,12 +257,12 @@ class _Plan:
     strain: np.ndarray
     t0_s: float
     frame_count: int
-    sensor_ids: list[str]
     rate_hz: float
     direction: float
     speed0_mps: float
     x_mid_m: float
     columns: np.ndarray
+    column_ids: tuple[str, ...]  # the gratings of ``columns``
     x_g: np.ndarray
     excluded: dict[str, str]
     passes: int
@@ -277,8 +277,8 @@ class _Plan:
 
 
 def _rail_columns(geometry: _RailGeometry, layout: Layout, rail: str, sensor_ids: tuple[str, ...],
-                  unusable: dict[str, str]) -> tuple[np.ndarray, np.ndarray, dict[str, str]]:
-    """Window columns of the rail's usable foot gratings, their positions (m), and the gratings left out.
+                  unusable: dict[str, str]) -> tuple[np.ndarray, tuple[str, ...], np.ndarray, dict[str, str]]:
+    """Window columns of the rail's usable foot gratings, their ids and positions (m), and the gratings left out.
 
     Cached per batch (:attr:`_RailGeometry.columns`): every wheel of a rail has the same columns.
     """
@@ -301,10 +301,10 @@ def _rail_columns(geometry: _RailGeometry, layout: Layout, rail: str, sensor_ids
         for sid in geometry.foot_ids.get(rail, ()):
             if sid not in in_window:
                 excluded[sid] = unusable.get(sid, "not in the window")
-        geometry.columns[key] = (np.array(columns, dtype=int),
+        geometry.columns[key] = (np.array(columns, dtype=int), tuple(sensor_ids[j] for j in columns),
                                  np.array([sensors[sensor_ids[j]].x_m for j in columns]), excluded)
-    columns, x_g, excluded = geometry.columns[key]
-    return columns, x_g, dict(excluded)
+    columns, ids, x_g, excluded = geometry.columns[key]
+    return columns, ids, x_g, dict(excluded)
 
 
 def _plan(geometry: _RailGeometry, layout: Layout, window: WheelWindow, unusable: dict[str, str],
@@ -331,7 +331,8 @@ def _plan(geometry: _RailGeometry, layout: Layout, window: WheelWindow, unusable
     speed0 = header.speed_kmh / 3.6
     x_mid = geometry.x_mid_m.get(header.rail, np.nan)
 
-    columns, x_g, excluded = _rail_columns(geometry, layout, header.rail, tuple(group.sensor_ids), unusable)
+    columns, column_ids, x_g, excluded = _rail_columns(geometry, layout, header.rail, tuple(group.sensor_ids),
+                                                       unusable)
 
     # Segments centred on the crossings the header predicts, long enough for the own zone,
     # the crossing search and the filter's impulse response on both sides.
@@ -341,8 +342,8 @@ def _plan(geometry: _RailGeometry, layout: Layout, window: WheelWindow, unusable
     pad = impulse_response_half_length(passes)
     # A 5-smooth segment length keeps the FFT fast (a prime length costs 5x).
     length = scipy.fft.next_fast_len(2 * (zone + pad) + 1, real=True)
-    return _Plan(window, strain, group.t0_s, group.frame_count, group.sensor_ids, rate, direction, speed0,
-                 x_mid, columns, x_g, excluded, passes, zone, pad, length)
+    return _Plan(window, strain, group.t0_s, group.frame_count, rate, direction, speed0,
+                 x_mid, columns, column_ids, x_g, excluded, passes, zone, pad, length)
 
 
 def prepare_wheel(layout: Layout, window: WheelWindow, unusable: dict[str, str],
@@ -458,14 +459,15 @@ def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> li
     for k, (p, a, b) in enumerate(zip(plans, bounds[:-1].tolist(), bounds[1:].tolist())):
         header = p.window.header
         excluded = dict(p.excluded)
-        window_columns = p.columns.tolist()
-        for j in range(a, b):
-            if not usable_flags[j]:
-                excluded[p.sensor_ids[window_columns[j - a]]] = (
-                    f"lost {lost_fractions[j]:.0%} of samples near the wheel" if not keep[j]
-                    else "no strain response (stuck or dead)")
         kept = usable_columns[first_usable[k]:first_usable[k + 1]]
-        ids = tuple(p.sensor_ids[window_columns[j - a]] for j in kept.tolist())
+        if kept.size == b - a:  # usually: every column usable, the ids are the plan's
+            ids = p.column_ids
+        else:
+            for j in range(a, b):
+                if not usable_flags[j]:
+                    excluded[p.column_ids[j - a]] = (f"lost {lost_fractions[j]:.0%} of samples near the wheel"
+                                                     if not keep[j] else "no strain response (stuck or dead)")
+            ids = tuple(p.column_ids[j - a] for j in kept.tolist())
         if header.speed_kmh < params.min_speed_kmh:
             excluded.update({g: f"wheel speed {header.speed_kmh:.1f} km/h is below "
                                 f"{params.min_speed_kmh} km/h" for g in ids})

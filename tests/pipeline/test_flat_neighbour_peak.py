@@ -24,8 +24,8 @@ def _plan_with_neighbour(distance_m: float, height_kN: float) -> tuple[_Plan, np
     profile_kN = height_kN * np.maximum(0.0, 1.0 - np.abs(u_m - distance_m) / TENT_HALF_WIDTH_M)
     profile_kN[np.abs(u_m) < 0.005] = OWN_KN
     plan = _Plan(window=None, strain=np.asfortranarray(profile_kN * PEAK_UE_PER_KN), t0_s=0.0, frame_count=FRAMES,
-                 sensor_ids=[f"F{j}" for j in range(GRATINGS)], rate_hz=RATE_HZ, direction=1.0,
-                 speed0_mps=SPEED_MPS, x_mid_m=0.0, columns=np.arange(GRATINGS), x_g=np.zeros(GRATINGS),
+                 rate_hz=RATE_HZ, direction=1.0, speed0_mps=SPEED_MPS, x_mid_m=0.0, columns=np.arange(GRATINGS),
+                 column_ids=tuple(f"F{j}" for j in range(GRATINGS)), x_g=np.zeros(GRATINGS),
                  excluded={}, passes=1, zone=0, pad=0, length=0)
     return plan, crossing_rows / RATE_HZ
 
