@@ -51,6 +51,11 @@ NEIGHBOUR_MIN_FRACTION = 0.1
 """A neighbour's peak in the load profile must reach, and rise above the profile nearer the
 wheel by, this fraction of the wheel's own crossing load (an empty wagon's 25 kN next to a loaded one's 120 kN is 0.19 of it;
 without a neighbour the profile stays below 0.01 of it where neighbours can be)."""
+RUN_COPY_MIN_ROWS = 768
+"""Segments at least this long are copied out of a Fortran-ordered window column by column, shorter
+ones in one take: 21 segments from each of 64 windows not in cache took 6.8 ms by column against
+7.8 ms by take at 2880 rows (10 km/h), 3.7 against 4.0 at 960, 2.9 against 2.8 at 576, 1.9 against
+1.5 at 240 (120 km/h)."""
 MAX_SPEED_MISMATCH = 0.1
 """Largest relative difference between fitted and header speed; beyond it the peaks are
 not the wheel's crossings (a neighbouring wheel, a stuck grating) and the header is used."""
@@ -182,38 +187,47 @@ def _flat_memory(values: np.ndarray) -> tuple[np.ndarray, int, int]:
     return values.ravel(order="K"), row_step, column_step
 
 
-def _segments(values: np.ndarray, columns: np.ndarray, centres: np.ndarray, before: int, out: np.ndarray
-              ) -> np.ndarray:
-    """Per j, ``values[centres[j] - before : centres[j] - before + length, columns[j]]``, mirrored past the ends.
+def _segments(values: np.ndarray, columns: np.ndarray, start: np.ndarray, inside: bool, rows: np.ndarray,
+              out: np.ndarray) -> None:
+    """Per j, ``values[start[j] : start[j] + length, columns[j]]`` into ``out[:, j]``, mirrored past the ends.
 
     Indexes the window directly (no copy of its whole columns: at 10 km/h a window is ~7x
-    longer than the segments) and writes the (length, n_g) segments into ``out``; returns
-    the (n_g,) window index of their first row.
+    longer than the segments).
+
+    Parameters
+    ----------
+    values : ndarray, shape (n_t, n_columns)
+        The window.
+    columns, start : ndarray of int, shape (n_g,)
+        Each segment's window column and first row.
+    inside : bool
+        Whether every segment lies within the window's rows (the caller checks a stack at once).
+    rows : ndarray of int, shape (length,)
+        ``np.arange(length)``, shared by a stack's calls.
+    out : ndarray, shape (length, n_g)
     """
-    n = values.shape[0]
-    length = out.shape[0]
-    start = centres - before
-    inside = start.min() >= 0 and start.max() + length <= n
+    length = rows.size
     if inside and values.flags.f_contiguous:
-        # Each segment is one run of a column's memory (the segmenter's windows): copied run by
-        # run, no index array (1.4x faster on a cold 8-car passage at 50 km/h).
-        for j, (column, first) in enumerate(zip(columns.tolist(), start.tolist())):
-            out[:, j] = values[first:first + length, column]
-        return start
-    if inside and values.flags.c_contiguous and out.T.flags.c_contiguous:
-        # Segment by segment, straight into a Fortran-ordered stack's columns (no transposing copy).
-        flat, row_step, column_step = _flat_memory(values)
-        at = (start * row_step + columns * column_step)[:, None] + (np.arange(length) * row_step)[None, :]
-        flat.take(at, out=out.T, mode="clip")  # every index is inside: clip only skips take's buffering
-        return start
-    rows = start[None, :] + np.arange(length)[:, None]
+        if length >= RUN_COPY_MIN_ROWS:
+            # Each segment is one run of a column's memory (the segmenter's windows): long runs
+            # are copied run by run, no index array.
+            for j, (column, first) in enumerate(zip(columns.tolist(), start.tolist())):
+                out[:, j] = values[first:first + length, column]
+        else:  # segment by segment, straight into a Fortran-ordered stack's columns
+            values.ravel(order="F").take(np.add.outer(columns * values.shape[0] + start, rows), out=out.T,
+                                         mode="clip")  # every index is inside: clip only skips take's buffering
+        return
+    if inside and values.flags.c_contiguous:
+        n_columns = values.shape[1]
+        values.ravel().take(np.add.outer(start * n_columns + columns, rows * n_columns), out=out.T, mode="clip")
+        return
+    at = start[None, :] + rows[:, None]
     if not inside:
         # Even reflection keeps the quasi-static curve smooth where a segment leaves the window.
-        period = 2 * n
-        rows = np.mod(rows, period)
-        rows = np.where(rows < n, rows, period - 1 - rows)
-    out[...] = values[rows, columns[None, :]]
-    return start
+        period = 2 * values.shape[0]
+        at = np.mod(at, period)
+        at = np.where(at < values.shape[0], at, period - 1 - at)
+    out[...] = values[at, columns[None, :]]
 
 
 def _peak_offsets(smooth: np.ndarray, centre_row: int, half_width: int) -> np.ndarray:
@@ -417,7 +431,6 @@ def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> li
     rate, length, zone, pad = plans[0].shape_key
     bounds = np.cumsum([0] + [len(p.columns) for p in plans])
     raw = np.empty((length, bounds[-1]), order="F")  # each column contiguous: the FFT runs along it
-    start = np.empty(bounds[-1], dtype=int)
     # Segments centred on the crossings the headers predict (window rows), all columns at once.
     of_plans = lambda values: np.repeat(values, np.diff(bounds))  # noqa: E731
     x_all = np.concatenate([p.x_g for p in plans])
@@ -425,9 +438,15 @@ def _prepare_stack(layout: Layout, plans: list[_Plan], params: FlatParams) -> li
                        + of_plans([p.direction for p in plans]) * (x_all - of_plans([p.x_mid_m for p in plans]))
                        / of_plans([p.speed0_mps for p in plans]) - of_plans([p.t0_s for p in plans]))
                       * rate).astype(int)
-    for p, a, b in zip(plans, bounds[:-1].tolist(), bounds[1:].tolist()):
+    start = centres - (zone + pad)
+    # Wheels with every segment inside their window, checked for all columns at once.
+    outside_before = np.concatenate([[0], np.cumsum((start < 0) | (start + length > of_plans([p.frame_count
+                                                                                              for p in plans])))])
+    inside = (outside_before[bounds[1:]] == outside_before[bounds[:-1]]).tolist()
+    rows = np.arange(length)
+    for p, a, b, whole in zip(plans, bounds[:-1].tolist(), bounds[1:].tolist(), inside):
         if b > a:
-            start[a:b] = _segments(p.strain, p.columns, centres[a:b], zone + pad, raw[:, a:b])
+            _segments(p.strain, p.columns, start[a:b], whole, rows, raw[:, a:b])
     lost = np.isnan(raw)
     judged_rows = slice(pad, pad + 2 * zone + 1)
 
