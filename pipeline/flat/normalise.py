@@ -211,7 +211,7 @@ def site_ideal_responses(state: FlatSiteState, own_zone_m: float) -> dict[str, t
     if state.ideal_half_length_m is None or not np.isclose(state.ideal_half_length_m, own_zone_m):
         return {}
     grid = state.ideal_grid_m()
-    return {g: (grid, np.array(ideal.ue_per_kN, dtype=float)) for g, ideal in state.ideals.items()}
+    return {g: (grid, ideal.curve()) for g, ideal in state.ideals.items()}
 
 
 def passage_ideal_weight(wheels: list[PreparedWheel], reference_load_kN: float) -> float:
@@ -273,10 +273,5 @@ def blended_ideals(state: FlatSiteState, site_ideal: dict[str, tuple[np.ndarray,
     blended = np.where(np.isnan(previous), new,
                        np.where(np.isnan(new), previous, previous + share * (new - previous)))
     rounded = np.round(blended, IDEAL_DECIMALS)
-    curves = rounded.tolist()
-    for row, point in zip(*np.nonzero(np.isnan(rounded))):  # never seen there yet (the grid's ends): None
-        curves[row][point] = None
-    for (gid, *_), total, curve in zip(chosen, (kept + weight).tolist(), curves):
-        # Values made here are valid by construction: skip pydantic's per-element validation.
-        stored[gid] = LearnedIdeal.model_construct(weight=total, ue_per_kN=curve)
+    stored.update(zip([gid for gid, *_ in chosen], LearnedIdeal.of_curves((kept + weight).tolist(), rounded)))
     return float(grid[-1]), stored

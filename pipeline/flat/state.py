@@ -27,6 +27,20 @@ def ideal_grid(half_length_m: float, step_m: float) -> np.ndarray:
     return np.linspace(-half_length_m, half_length_m, n)
 
 
+class _Derived:
+    """A value computed from a frozen model's fields, kept in the model's ``__dict__``.
+
+    Compares by identity: pydantic's ``==`` compares ``__dict__`` first and, when they differ,
+    the fields alone, so what is derived never decides an equality (nor breaks it, as an
+    array's elementwise ``==`` would).
+    """
+
+    __slots__ = ("value",)
+
+    def __init__(self, value):
+        self.value = value
+
+
 class LearnedIdeal(BaseModel):
     """Ideal high-pass residual per kN of one grating against u, learned over passages.
 
@@ -39,6 +53,35 @@ class LearnedIdeal(BaseModel):
     weight: float = Field(gt=0, description="reference wheels behind the curve "
                                              "(FlatParams.ideal_reference_load_kN)")
     ue_per_kN: list[float | None]
+
+    @classmethod
+    def of_curves(cls, weights: list[float], curves: np.ndarray) -> list[LearnedIdeal]:
+        """One per row of ``curves`` (on the state's grid, NaN where unseen; shape (n, n_grid)), trusted as valid.
+
+        Skips pydantic's per-element validation and keeps each row for :meth:`curve`.
+        """
+        kept = curves.copy()
+        kept.setflags(write=False)
+        values = kept.tolist()
+        for row, point in zip(*np.nonzero(np.isnan(kept))):  # never seen there yet (the grid's ends)
+            values[row][point] = None
+        ideals = [cls.model_construct(weight=weight, ue_per_kN=row_values) for weight, row_values in zip(weights, values)]
+        for ideal, row in zip(ideals, kept):
+            ideal.__dict__["_curve"] = _Derived(row)
+        return ideals
+
+    def curve(self) -> np.ndarray:
+        """``ue_per_kN`` as a read-only array, NaN where None, shape (n_grid,).
+
+        Converted once per curve (a site's 42 curves of 901 points took 1.1 ms to convert,
+        every passage): a curve no passage changed keeps its array in the next state.
+        """
+        derived = self.__dict__.get("_curve")
+        if derived is None:
+            values = np.array(self.ue_per_kN, dtype=float)
+            values.setflags(write=False)
+            derived = self.__dict__["_curve"] = _Derived(values)
+        return derived.value
 
 
 class FlatSiteState(BaseModel):
