@@ -260,6 +260,8 @@ class FlatPassage:
         """Decide axles in index order; while one waits for its context, later axles that need
         none (no surviving hit) are decided too, as their verdict cannot depend on it."""
         released: dict[WheelKey, FlatWheelResult] = {}
+        if self._final is None and not self._progress:
+            return released  # no wheel's health is known yet: none can be prepared (a batch's windows)
         axle, waiting = self._next_axle, False
         axles = sorted(self._axle_keys) if self._final is not None else []
         while True:
