@@ -46,7 +46,7 @@ NEIGHBOUR_COARSE_STEPS = 5
 """The load profile is first read every this many NEIGHBOUR_STEP_M steps, then every step within
 as many of the coarse maximum: a neighbour's peak rises and falls steadily over ~0.7 m on each
 side (an EMU bogie mate's from 0.1 to 0.95 of the wheel's load), so the 0.1 m coarse read
-lands next to it (half the reads of the whole grid, the same peak)."""
+lands next to it (a third of the reads of the whole grid, the same peak)."""
 NEIGHBOUR_MIN_FRACTION = 0.1
 """A neighbour's peak in the load profile must reach, and rise above the profile nearer the
 wheel by, this fraction of the wheel's own crossing load (an empty wagon's 25 kN next to a loaded one's 120 kN is 0.19 of it;
