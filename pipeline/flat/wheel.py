@@ -263,7 +263,7 @@ class _RailGeometry:
                    foot_ids={rail: tuple(s.id for s in on_rail) for rail, on_rail in foot.items()})
 
 
-@dataclass(frozen=True)
+@dataclass  # not frozen: a frozen dataclass's __init__ took 4.5 us against 0.6 for these 17 fields, per wheel
 class _Plan:
     """Which window columns one wheel's segments take, where they are centred and how long they are."""
 
