@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import scipy.integrate
 import scipy.ndimage
 import scipy.signal
 import scipy.special
@@ -11,7 +12,7 @@ from pipeline.flat.background import periodic_background_ue, periodic_background
 from pipeline.flat.chauvenet import anomaly_mask, chauvenet_limits, student_t_quantiles
 from pipeline.flat.confirmation import confirm_hits, group_by_revolution
 from pipeline.flat.posterior import GratingPosterior
-from pipeline.flat.proximity import outlier_mask, similarity_matrix
+from pipeline.flat.proximity import outlier_mask, shared_areas, similarity_matrix, student_t_cdf
 from pipeline.flat.smoothing import (half_gain_frequency_hz, impulse_response_half_length, passes_for_cutoff,
                                      passes_for_wavelength, repeated_savgol_periodic, savgol_response)
 
@@ -125,12 +126,50 @@ def test_nan_samples_are_refused():
 
 
 # --------------------------------------------------------------------------- proximity
+def _quad_shared_area(df_a, loc_a, scale_a, df_b, loc_b, scale_b):
+    def smaller(x):
+        return min(scipy.stats.t.pdf(x, df_a, loc_a, scale_a), scipy.stats.t.pdf(x, df_b, loc_b, scale_b))
+    edges = sorted({loc_a, loc_b})
+    reach = 10 * max(scale_a, scale_b)
+    bounds = [-np.inf, edges[0] - reach, *edges, edges[-1] + reach, np.inf]
+    return sum(scipy.integrate.quad(smaller, a, b, limit=400, epsabs=1e-13, epsrel=1e-11)[0]
+               for a, b in zip(bounds[:-1], bounds[1:]))
+
+
+@pytest.mark.parametrize("df_a, loc_a, scale_a, df_b, loc_b, scale_b, tolerance", [
+    (134, 0.10, 0.50, 150, 0.30, 0.55, 1e-6),  # typical: two wheels' datasets at one grating
+    (134, 0.00, 0.50, 134, 0.00, 1.70, 1e-6),  # a wide one on the same location
+    (200, -1.0, 0.20, 180, 0.40, 0.90, 1e-6),  # a narrow one in the wide one's flank
+    (40, 0.00, 1.00, 40, 3.00, 1.00, 1e-5),  # equal scales: one crossing, at the middle
+    (30, 0.00, 1.00, 31, 0.80, 2.50, 1e-4),
+    (2, 0.00, 1.00, 2, 1.50, 3.00, 1e-6),  # equal degrees of freedom cross exactly, however few
+    (5, 0.00, 1.00, 6, 0.50, 1.80, 3e-3),  # few and different: crossed at their mean
+])
+def test_shared_area_of_two_t_pdfs_is_the_integral_of_their_minimum(df_a, loc_a, scale_a, df_b, loc_b, scale_b,
+                                                                    tolerance):
+    expected = _quad_shared_area(df_a, loc_a, scale_a, df_b, loc_b, scale_b)
+    pair = [np.array([v], dtype=float) for v in (df_a, loc_a, scale_a, df_b, loc_b, scale_b)]
+    assert shared_areas(*pair)[0] == pytest.approx(expected, abs=tolerance)
+    assert shared_areas(*pair[3:], *pair[:3])[0] == pytest.approx(expected, abs=tolerance)  # either order
+
+
+def test_student_t_cdf_is_within_1_1e_5_of_the_exact_one():
+    t = np.concatenate([np.linspace(-12, 12, 2001), [-np.inf, np.inf]])
+    for df in (2.0, 5.0, 29.0, 30.0, 130.0, 1000.0):
+        cdf = student_t_cdf(np.broadcast_to(t[:, None], (t.size, 1)), np.array([df]))[:, 0]
+        np.testing.assert_allclose(cdf, scipy.special.stdtr(df, t), rtol=0, atol=1.1e-5)
+
+
 def test_identical_pdfs_have_proximity_one_and_disjoint_zero():
-    pdfs = np.array([[0, 1, 2, 1, 0, 0, 0, 0], [0, 1, 2, 1, 0, 0, 0, 0], [0, 0, 0, 0, 0, 1, 2, 1]], float)
-    s = similarity_matrix(pdfs)
-    np.testing.assert_allclose(s, [[1, 1, 0], [1, 1, 0], [0, 0, 1]])
-    half = similarity_matrix(np.array([[1, 1, 0], [0, 1, 1]], float))
-    assert half[0, 1] == pytest.approx(1 / 3)  # overlap 1 of covered 3
+    df, loc, scale = (np.array([[1e6, 1e6, 1e6, 1e6]]), np.array([[0.0, 0.0, 50.0, 2.0]]),
+                      np.array([[1.0, 1.0, 1.0, 1.0]]))
+    s = similarity_matrix(df, loc, scale)[0]
+    np.testing.assert_array_equal(s, s.T)
+    np.testing.assert_allclose(np.diag(s), 1.0)
+    assert s[0, 1] == pytest.approx(1.0, abs=1e-12)
+    assert s[0, 2] == pytest.approx(0.0, abs=1e-12)
+    # Two unit normals 2 apart share 2 Phi(-1) = 0.3173 of their area; either covers 2 - 0.3173.
+    assert s[0, 3] == pytest.approx(0.31731 / (2 - 0.31731), abs=1e-5)
 
 
 def test_wide_dataset_is_an_outlier():
