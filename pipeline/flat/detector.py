@@ -86,7 +86,9 @@ class FlatWheelResult:
 class Judged:
     """Per-wheel intermediate results between steps 4 and 6.
 
-    ``rejected`` maps a confirmed hit's index to why it is not this wheel's defect;
+    ``limits`` maps a used grating to its Chauvenet limits [lower, upper] (microstrain; not
+    modified once judged, the evidence shares them); ``rejected`` maps a confirmed hit's
+    index to why it is not this wheel's defect;
     ``background_ue`` is the wheel's periodic background (:mod:`.background`, microstrain),
     NaN when no hit came as far as being compared with it.  ``moments`` holds the
     :func:`~pipeline.flat.posterior.column_moments` of the normalised strain it was judged on,
@@ -99,7 +101,7 @@ class Judged:
     hits: list[Hit]
     summaries: list[HitSummary]
     peaks_by_grating: list[dict[str, float]]
-    limits: dict[str, tuple[float, float]]
+    limits: dict[str, list[float]]
     rejected: dict[int, str] = field(default_factory=dict)
     background_ue: float = float("nan")
     moments: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
@@ -393,10 +395,10 @@ def _judged_rows(chunk: list[tuple[int, list[int]]], used_ids: list[list[str]], 
         backgrounds.update(zip(group, periodic_backgrounds_ue(series[rows] - loc[rows, None], all_offsets[rows],
                                                               [sizes[k] for k in group], params.min_gratings)))
     results = []
-    lowers, uppers = lower.tolist(), upper.tolist()
+    bounds = np.stack([lower, upper], axis=1).tolist()  # [lower, upper] per row, as the evidence lists them
     for k, ((i, columns), used) in enumerate(zip(chunk, used_ids)):
         r0, r1 = first[k], first[k + 1]
-        limits = dict(zip(used, zip(lowers[r0:r1], uppers[r0:r1])))
+        limits = dict(zip(used, bounds[r0:r1]))
         results.append(_checked_hits(wheels[i], used, columns, hits[k], measured[k], spreads[k], backgrounds[k],
                                      origins[k], half_widths[r0:r1], limits, params) if hits[k]
                        else Judged(wheels[i], used, [], [], [], limits))  # most wheels
@@ -527,7 +529,7 @@ def _neighbour_fractions(chunk: list[tuple[int, list[int]]], used_ids: list[list
 def _checked_hits(wheel: PreparedWheel, used: list[str], columns: list[int], hits: list[Hit],
                   measured: list[tuple[list[float], list[float]]],
                   spreads: list[tuple[tuple[str, str], float] | None], periodic_background: float, origin: int,
-                  half_widths: np.ndarray, limits: dict[str, tuple[float, float]], params: FlatParams) -> Judged:
+                  half_widths: np.ndarray, limits: dict[str, list[float]], params: FlatParams) -> Judged:
     """One wheel's confirmed hits with their peaks and the per-wheel plausibility checks.
 
     ``measured`` holds per hit its gratings' largest |strain| and impact RMS
@@ -765,7 +767,7 @@ def wheel_result(j: Judged, diameter_m: float, circumference_m: tuple[float, flo
         "t_mid_s": wheel.t_mid_s,
         "savgol_passes": wheel.passes,
         "gratings_excluded": dict(sorted(wheel.excluded.items())),
-        "limits_ue": {g: list(v) for g, v in j.limits.items()},
+        "limits_ue": dict(j.limits),
         "periodic_background_ue": j.background_ue if math.isfinite(j.background_ue) else None,
         "seen_load_kN": seen,  # what the depth relation takes (bench/flat_calibrate.py refits it)
         "crossing_loads_kN": crossing,
