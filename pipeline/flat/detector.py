@@ -246,7 +246,7 @@ def judge_wheels(wheels: list[PreparedWheel], ys: list[np.ndarray], posteriors: 
         return judged
     # Each grating's predictive once.
     ids = sorted({wheels[i].grating_ids[j] for i, columns in candidates for j in columns})
-    predictive = dict(zip(ids, zip(*(values.tolist() for values in predictives([posteriors[g] for g in ids])))))
+    predictive = ({g: r for r, g in enumerate(ids)}, np.stack(predictives([posteriors[g] for g in ids])))
     for chunk in cache_sized_chunks(candidates, [len(columns) * ys[i].shape[0] for i, columns in candidates],
                                     _STACKED_SAMPLES):
         for i, result in _judge_stack(chunk, wheels, ys, predictive, params):
@@ -255,11 +255,12 @@ def judge_wheels(wheels: list[PreparedWheel], ys: list[np.ndarray], posteriors: 
 
 
 def _judge_stack(chunk: list[tuple[int, list[int]]], wheels: list[PreparedWheel], ys: list[np.ndarray],
-                 predictive: dict[str, tuple[float, float, float]], params: FlatParams) -> list[tuple[int, Judged]]:
+                 predictive: tuple[dict[str, int], np.ndarray], params: FlatParams) -> list[tuple[int, Judged]]:
     """Judge the wheels of one chunk of :func:`judge_wheels` (see there).
 
-    ``chunk`` holds each wheel's index and its informative columns; ``predictive`` maps a
-    grating to its posterior predictive (df, loc, scale).  Returns (index, Judged) pairs.
+    ``chunk`` holds each wheel's index and its informative columns; ``predictive`` gives each
+    grating's column of an array of the posterior predictives' (df, loc, scale), shape (3, n).
+    Returns (index, Judged) pairs.
     """
     widths = [len(columns) for _, columns in chunk]
     first = np.cumsum([0] + widths).tolist()
@@ -289,7 +290,8 @@ def _judge_stack(chunk: list[tuple[int, list[int]]], wheels: list[PreparedWheel]
         widths = [len(columns) for _, columns in chunk]
         first = np.cumsum([0] + widths).tolist()
     used_ids = [[wheels[i].grating_ids[j] for j in columns] for i, columns in chunk]
-    df, loc, scales = (np.array(values) for values in zip(*(predictive[g] for used in used_ids for g in used)))
+    column_of, table = predictive
+    df, loc, scales = table[:, [column_of[g] for used in used_ids for g in used]]
     half_widths = chauvenet_half_widths(df, scales, counts)
     for (i, _), judged in zip(chunk, _judged_rows(chunk, used_ids, wheels, ys, series, loc, scales, half_widths,
                                                   first, params)):
