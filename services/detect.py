@@ -132,6 +132,17 @@ class SiteContext:
     listener_probe: zenoh.Publisher | None = None
     api_listening: bool = False
     metrics: CounterPublisher | None = None
+    _state_text: tuple[SiteState, str] | None = None  # site_state and its JSON text
+
+    def state_json(self) -> str | None:
+        """``site_state`` as JSON text, dumped once per state: a learned state is ~0.5 MB and
+        took ~25 ms to dump, paid when it was saved, published and recorded in each passage's
+        file (the last one at the next passage's start, delaying its first early verdicts)."""
+        if self.site_state is None:
+            return None
+        if self._state_text is None or self._state_text[0] is not self.site_state:
+            self._state_text = (self.site_state, json.dumps(self.site_state.to_json()))
+        return self._state_text[1]
 
     @property
     def site(self) -> str:
@@ -277,7 +288,7 @@ class DetectService:
     def _save_state(ctx: SiteContext) -> None:
         ctx.state_path.parent.mkdir(parents=True, exist_ok=True)
         tmp = ctx.state_path.with_name(f"{ctx.state_path.name}.{id(ctx)}.tmp")
-        tmp.write_text(json.dumps(ctx.site_state.to_json()))
+        tmp.write_text(ctx.state_json())
         tmp.replace(ctx.state_path)
 
     # -- messages ----------------------------------------------------------------------------
@@ -295,8 +306,9 @@ class DetectService:
             elif stage == "recording":
                 self._on_done(ctx, json.loads(payload)["passage_id"])
             elif stage == "state":
-                ctx.site_state = SiteState.from_json(json.loads(payload))
-                self._save_state(ctx)
+                if payload != (ctx.state_json() or "").encode():  # not this worker's own, heard back
+                    ctx.site_state = SiteState.from_json(json.loads(payload))
+                    self._save_state(ctx)
             elif stage == "describer":
                 self._on_announcement(ctx, TrainAnnouncement.model_validate_json(payload))
             elif stage == "config":
@@ -544,7 +556,7 @@ class DetectService:
             rec.META_LAYOUT: {"layout": ctx.layout.model_dump(by_alias=True, mode="json")},
             rec.META_CONFIG: {"version": p.config.version(), "config": p.config.model_dump(mode="json"),
                               "train": p.train or {}},
-            rec.META_SITE_STATE: {"state": ctx.site_state.to_json() if ctx.site_state else None},
+            rec.META_SITE_STATE: {"state": ctx.state_json() or None},  # text: stored as dumped
             rec.META_SOFTWARE: {"version": SOFTWARE_VERSION, "worker": self.instance},
         }, ctx.layout, p.raw)
         p.detector = PassageDetector(ctx.layout, p.started, p.config, ctx.site_state, SOFTWARE_VERSION,
@@ -617,7 +629,7 @@ class DetectService:
         self._put([index])
         self._remember(ctx, p, [*messages, index], also_replayed=[(keys.passage(ctx.site, p.pkey), dumps(passage))])
         self._save_state(ctx)
-        self.session.put(keys.detect_state(ctx.site), json.dumps(ctx.site_state.to_json()))
+        self.session.put(keys.detect_state(ctx.site), ctx.state_json())
         ctx.counters.add("passages_finished")
         logger.info("passage %s: %d verdicts, %d alarms in %.0f ms, recorded %s", passage.passage_id,
                     len(result.verdicts), len(result.alarms), 1e3 * (time.perf_counter() - t0), path)
