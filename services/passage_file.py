@@ -12,6 +12,7 @@ zeroed on the file's first quiet second; the margin's preview (~0.8 s of CPU) wa
 from __future__ import annotations
 
 import warnings
+from collections.abc import Iterable
 from itertools import islice
 from pathlib import Path
 
@@ -22,25 +23,34 @@ from schemas.layout import Layout
 from services.recorder import PassageRecorder
 from services.workers import RawSpool
 
-# Spooled batches read for the preview's zero: the first 2 s of both groups at 10 ms a batch.
+# Spooled batches read at most for the preview's zero: the first 2 s of both groups at 10 ms a batch.
 BASELINE_BATCHES = 400
 
 
-def quiet_baseline(layout: Layout, batches: list[frames.FrameBatch]) -> dict[str, np.ndarray]:
+def quiet_baseline(layout: Layout, batches: Iterable[frames.FrameBatch]) -> dict[str, np.ndarray]:
     """Per group, the median reading over the first second of the file: the zero of the
-    strain preview (the detectors use the segmentation's own baseline, not this)."""
+    strain preview (the detectors use the segmentation's own baseline, not this).
+
+    ``batches`` is read only until every group has its second (decoding the spool's first
+    400 batches took ~25 ms at each passage's start, in the worker's message loop); their
+    wavelengths may be as stored (``frames.decode(convert=False)``): only those read are converted.
+    """
+    first: dict[str, list[np.ndarray]] = {g.name: [] for g in layout.groups}
+    frames_seen = dict.fromkeys(first, 0)
+    wanted = {g.name: g.rate_hz for g in layout.groups}
+    for b in batches:
+        if b.group in first and frames_seen[b.group] < wanted[b.group]:
+            first[b.group].append(frames.to_nm(b.wavelengths_nm))
+            frames_seen[b.group] += b.frame_count
+            if all(frames_seen[g] >= wanted[g] for g in wanted):
+                break
     out = {}
     for g in layout.groups:
-        first, frames_seen = [], 0
-        for b in batches:
-            if b.group == g.name and frames_seen < g.rate_hz:
-                first.append(b.wavelengths_nm)
-                frames_seen += b.frame_count
         lam0 = np.array([s.lambda0_nm for s in layout.sensors_in(g.name)])
-        if first:
+        if first[g.name]:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN column: dead grating
-                base = np.nanmedian(np.vstack(first), axis=0)
+                base = np.nanmedian(np.vstack(first[g.name]), axis=0)
             out[g.name] = np.where(np.isnan(base), lam0, base)
         else:
             out[g.name] = lam0
@@ -54,7 +64,8 @@ class PassageFile(PassageRecorder):
         super().__init__(path, metadata)
         self._layout = layout
         self._spool = spool
-        self._baseline_nm = quiet_baseline(layout, [frames.decode(b) for b in islice(spool, BASELINE_BATCHES)])
+        self._baseline_nm = quiet_baseline(layout, (frames.decode(b, convert=False)
+                                                    for b in islice(spool, BASELINE_BATCHES)))
         self._copy = spool.reader()
         self._margin_batches = spool.count  # spooled before ownership: preview deferred
         self._preview_backlog = 0
