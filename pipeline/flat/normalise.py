@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.flat.nan_median import nan_median
 from pipeline.flat.stacking import ELEMENTWISE_SAMPLES, cache_sized_chunks
 from pipeline.flat.state import IDEAL_DECIMALS, FlatSiteState, LearnedIdeal, ideal_grid
 from pipeline.flat.wheel import PreparedWheel
@@ -65,19 +66,6 @@ def _sample_columns(padded: np.ndarray, rows: np.ndarray, columns: np.ndarray | 
     out *= np.subtract(1.0, frac, out=frac)
     out += after
     return out
-
-
-def _nan_median_first_axis(stack: np.ndarray, finite: np.ndarray | None = None) -> np.ndarray:
-    """Median over axis 0 ignoring NaN (NaN where all are NaN); a sort, faster than nanmedian.
-
-    ``finite`` is ``np.isfinite(stack)`` when the caller has it already.
-    """
-    ordered = np.sort(stack, axis=0).ravel()  # NaN sort last
-    count = (np.isfinite(stack) if finite is None else finite).sum(axis=0)
-    # Flat index of the k-th of each position's sorted values: k rows of the other axes on.
-    position = np.arange(count.size).reshape(count.shape)
-    pick = lambda k: ordered.take(np.clip(k, 0, None) * count.size + position)  # noqa: E731
-    return np.where(count > 0, 0.5 * (pick((count - 1) // 2) + pick(count // 2)), np.nan)
 
 
 def fuse_ideal_responses(wheels: list[PreparedWheel], own_zone_m: float,
@@ -134,7 +122,7 @@ def fuse_ideal_responses(wheels: list[PreparedWheel], own_zone_m: float,
                 lo = hi
     finite = np.isfinite(stack)
     seen_by = finite.any(axis=1).sum(axis=0)
-    median = _nan_median_first_axis(stack, finite)
+    median, _ = nan_median(stack, 0, finite)
     return {g: (grid, median[:, i]) for g, i in column_of.items() if seen_by[i] >= min_wheels}
 
 

@@ -26,6 +26,7 @@ import scipy.fft
 from schemas.layout import Layout
 from schemas.messages import WheelWindow
 
+from pipeline.flat.nan_median import nan_median
 from pipeline.flat.params import FlatParams
 from pipeline.flat.smoothing import impulse_response_half_length, passes_for_wavelength, repeated_savgol_periodic
 from pipeline.flat.stacking import ELEMENTWISE_SAMPLES, cache_sized_chunks
@@ -653,11 +654,7 @@ class _ProfileReader:
             else:
                 for k, a, b in spans:
                     np.copyto(loads[k, :, :widths[k]], seen[a:b].T, where=inside[a:b].T)
-        # Median over the gratings seen by one sort (NaN sorts last; nanmedian is 10x slower here).
-        count = np.isfinite(loads).sum(axis=2)
-        ordered = np.sort(loads, axis=2).ravel()
-        row_start = np.arange(0, ordered.size, widest).reshape(count.shape)  # each profile point's gratings
-        middle = (ordered.take(row_start + np.maximum(count - 1, 0) // 2) + ordered.take(row_start + count // 2)) / 2.0
+        middle, count = nan_median(loads, 2)  # over the gratings seen
         return np.where(count >= 3, middle, -np.inf)
 
 

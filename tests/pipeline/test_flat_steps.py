@@ -284,15 +284,18 @@ def test_lost_samples_are_filled_like_np_interp():
 def test_fused_median_ignores_lost_samples_like_nanmedian():
     import warnings
 
-    from pipeline.flat.normalise import _nan_median_first_axis
+    from pipeline.flat.nan_median import nan_median
     rng = np.random.default_rng(9)
     stack = rng.normal(size=(7, 30, 5))
     stack[rng.random(stack.shape) < 0.3] = np.nan
     stack[:, 0, 0] = np.nan
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # nanmedian of the all-NaN column
-        expected = np.nanmedian(stack, axis=0)
-    np.testing.assert_allclose(_nan_median_first_axis(stack), expected, equal_nan=True)
+    for axis in range(3):  # the wheels of a fusion stack (0), a neighbour profile's gratings (2)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # nanmedian of the all-NaN column
+            expected = np.nanmedian(stack, axis=axis)
+        median, count = nan_median(stack, axis)
+        np.testing.assert_allclose(median, expected, equal_nan=True)
+        np.testing.assert_array_equal(count, np.isfinite(stack).sum(axis=axis))
 
 
 def test_dilation_and_merging_equal_scipy_ndimage_morphology():
